@@ -1,0 +1,239 @@
+//! The messages, as plain data. Layout rules (shapes, lengths) are checked in [`crate::validate`].
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// One observation field of an episode, stored column-wise: `steps + 1` rows of `shape` values.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObsColumn {
+    /// Field name, e.g. `glimpse`; columns are kept in the environment's fixed key order.
+    pub name: String,
+    /// Shape of one row (one step's value), e.g. `[5, 5, 1]`; `[]` or `[1]` for a scalar.
+    pub shape: Vec<u32>,
+    /// `(steps + 1) * prod(shape)` values, row-major, step-major.
+    pub data: ObsData,
+}
+
+/// The element type of an observation column. Images are stored as u8 to keep the replay small.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ObsData {
+    /// Real-valued observations (positions, small float images, the time step).
+    F32(Vec<f32>),
+    /// 8-bit images (tactile images, scaled by 255).
+    U8(Vec<u8>),
+}
+
+impl ObsData {
+    /// Number of stored values.
+    pub fn len(&self) -> usize {
+        match self {
+            ObsData::F32(v) => v.len(),
+            ObsData::U8(v) => v.len(),
+        }
+    }
+
+    /// Whether no value is stored.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The prediction targets of an episode, one per transition.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Targets {
+    /// Class labels in `0..num_classes`; the loss is cross-entropy.
+    Class {
+        /// Number of classes of the task.
+        num_classes: u32,
+        /// One label per transition.
+        labels: Vec<u32>,
+    },
+    /// Real-valued targets; the loss is mean squared error.
+    Regression {
+        /// Values per transition.
+        dim: u32,
+        /// `steps * dim` values.
+        values: Vec<f32>,
+    },
+}
+
+/// A whole episode, as an actor publishes it once it has finished.
+///
+/// Time indices: observations `o_0..o_T` (T + 1 rows); transition `t` in `0..T` is the action
+/// `a_t` taken after `o_t`, its base reward, the target the prediction made with it is scored
+/// against, and whether the episode terminated with it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    /// The publishing actor's id (unique per actor process).
+    pub actor_id: String,
+    /// Sequence number of this episode within its actor, from 0.
+    pub episode_id: u64,
+    /// Version of the weights the actor acted with (0: no learned weights, e.g. random actions).
+    pub policy_version: u64,
+    /// Task id, e.g. `circle-square`.
+    pub task: String,
+    /// Number of transitions T.
+    pub steps: u32,
+    /// Observation columns, each with T + 1 rows.
+    pub observations: Vec<ObsColumn>,
+    /// Values per action.
+    pub action_dim: u32,
+    /// `T * action_dim` control actions, as given to the environment.
+    pub actions: Vec<f32>,
+    /// The environment's base reward per transition (the motion penalty; the prediction loss is
+    /// recomputed by the learner with its current predictor).
+    pub base_rewards: Vec<f32>,
+    /// The prediction targets, one per transition.
+    pub targets: Targets,
+    /// Terminal flag per transition; only the last may be set.
+    pub terminated: Vec<bool>,
+    /// Values per prediction the actor made (0 when it made none).
+    pub prediction_dim: u32,
+    /// `T * prediction_dim` predictions the actor made (logits or regression values).
+    pub predictions: Vec<f32>,
+}
+
+impl Episode {
+    /// Number of transitions.
+    pub fn transitions(&self) -> u64 {
+        u64::from(self.steps)
+    }
+}
+
+/// One named parameter tensor.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NamedTensor {
+    /// Hierarchical parameter name, e.g. `backbone/layer0/attn/q/weight`.
+    pub name: String,
+    /// Tensor shape.
+    pub shape: Vec<u32>,
+    /// `prod(shape)` values, row-major.
+    pub data: Vec<f32>,
+}
+
+/// A versioned set of policy parameters, broadcast by the learner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    /// Monotonically increasing version (1 for the first broadcast).
+    pub version: u64,
+    /// Identifies the network architecture and its sizes; actors refuse weights they cannot load.
+    pub architecture: String,
+    /// The parameters.
+    pub tensors: Vec<NamedTensor>,
+}
+
+/// A learner's request for a batch of whole episodes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SampleRequest {
+    /// Number of episodes, sampled uniformly with replacement.
+    pub batch_size: u32,
+    /// How long the replay may hold the request while the rate limiter blocks sampling.
+    pub max_wait_ms: u32,
+}
+
+/// The replay's answer to a [`SampleRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum SampleReply {
+    /// The sampled episodes.
+    Batch {
+        /// `batch_size` episodes.
+        episodes: Vec<Episode>,
+        /// Transitions inserted into the table so far (all time), for update-to-data accounting.
+        transitions_inserted: u64,
+    },
+    /// Sampling was not possible within `max_wait_ms`; try again.
+    NotReady {
+        /// Why, in words (e.g. the rate limiter's state).
+        reason: String,
+    },
+}
+
+/// Replay statistics, published as JSON on the stats topic once a second.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReplayStats {
+    /// Protocol version of the publishing replay.
+    pub protocol_version: u16,
+    /// Run name.
+    pub run: String,
+    /// Wall-clock time of the snapshot (milliseconds since the Unix epoch).
+    pub time_unix_ms: u64,
+    /// Seconds since this replay process started.
+    pub uptime_s: f64,
+    /// Episodes currently stored.
+    pub episodes_stored: u64,
+    /// Transitions currently stored.
+    pub transitions_stored: u64,
+    /// Capacity in transitions (FIFO eviction beyond it).
+    pub capacity_transitions: u64,
+    /// Episodes ever inserted (restored ones included).
+    pub episodes_inserted: u64,
+    /// Transitions ever inserted (restored ones included).
+    pub transitions_inserted: u64,
+    /// Episodes evicted by the capacity bound.
+    pub episodes_evicted: u64,
+    /// Episodes ever sampled.
+    pub episodes_sampled: u64,
+    /// Sample requests answered with a batch.
+    pub sample_batches: u64,
+    /// Episodes inserted per second over the last stats period.
+    pub inserts_per_s: f64,
+    /// Episodes sampled per second over the last stats period.
+    pub samples_per_s: f64,
+    /// Per-actor counters, by actor id.
+    pub actors: BTreeMap<String, ActorStats>,
+    /// Rejected messages, by reason (see [`crate::Reject::label`]).
+    pub rejected: BTreeMap<String, u64>,
+    /// Total rejected messages.
+    pub rejected_total: u64,
+    /// The rate limiter's configuration and state.
+    pub rate_limiter: RateLimiterState,
+    /// The durable storage's state.
+    pub storage: StorageState,
+}
+
+/// What the replay knows of one actor.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorStats {
+    /// Whether the actor's liveliness token is currently present.
+    pub alive: bool,
+    /// Episodes stored from this actor (all time, restored ones included).
+    pub episodes: u64,
+    /// Transitions stored from this actor.
+    pub transitions: u64,
+    /// Policy version of its latest episode.
+    pub last_policy_version: u64,
+    /// Time of its latest episode (ms since the Unix epoch; 0 if none since start).
+    pub last_insert_unix_ms: u64,
+}
+
+/// A samples-per-insert rate limiter's state (Reverb's `SampleToInsertRatio` semantics).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RateLimiterState {
+    /// Target episodes sampled per episode inserted (`None`: sampling is only gated by size).
+    pub samples_per_insert: Option<f64>,
+    /// Episodes that must be stored before any sampling.
+    pub min_size_to_sample: u64,
+    /// Tolerated deviation from the ratio, in samples.
+    pub error_buffer: f64,
+    /// `inserts * samples_per_insert - samples`, counted since the limiter started.
+    pub diff: f64,
+    /// Whether a one-episode sample would be allowed now.
+    pub can_sample: bool,
+    /// Whether one more insert would be allowed now (actors pause while it is false).
+    pub can_insert: bool,
+    /// Sample requests currently waiting on the limiter.
+    pub waiting_samplers: u64,
+}
+
+/// The replay's durable storage.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StorageState {
+    /// Folder holding the episode log and the state file.
+    pub dir: String,
+    /// Episodes restored from disk at start-up.
+    pub restored_episodes: u64,
+    /// Bytes in the episode log.
+    pub log_bytes: u64,
+    /// Last time the state file was written (ms since the Unix epoch).
+    pub last_checkpoint_unix_ms: u64,
+}

@@ -1,0 +1,131 @@
+//! zenoh session set-up shared by every `tap` subcommand.
+//!
+//! Topology: the replay server (or `tap router`) opens its session in *router* mode and listens;
+//! every other process is a *peer* that connects to it, so all traffic meets at one rendezvous
+//! and an actor on another host needs one endpoint only. Multicast scouting (UDP) and gossip are
+//! off unless asked for, so nothing is discovered or contacted behind the user's back; tests use
+//! 127.0.0.1 only.
+
+use clap::Args;
+use std::path::PathBuf;
+
+/// zenoh connection arguments, flattened into every subcommand that talks to the system.
+#[derive(Args, Clone, Debug, Default)]
+pub struct ZenohArgs {
+    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447`.
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint(s) to listen on, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// zenoh mode: peer, client or router (default: router for the replay, peer otherwise).
+    #[arg(long = "mode", value_name = "MODE")]
+    pub mode: Option<String>,
+    /// A zenoh configuration file (json5) to start from.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub config_file: Option<PathBuf>,
+    /// Extra configuration as KEY:VALUE (VALUE in json5), e.g.
+    /// `--cfg 'transport/link/tx/batch_size:8192'`; applied last.
+    #[arg(long = "cfg", value_name = "KEY:VALUE")]
+    pub cfg: Vec<String>,
+    /// Enable multicast scouting (UDP, off by default).
+    #[arg(long = "multicast-scouting")]
+    pub multicast_scouting: bool,
+}
+
+/// Why a session could not be configured or opened.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    /// A configuration value was refused.
+    #[error("zenoh configuration `{key}`: {message}")]
+    Config {
+        /// The configuration key.
+        key: String,
+        /// zenoh's message.
+        message: String,
+    },
+    /// Opening the session failed.
+    #[error("cannot open the zenoh session: {0}")]
+    Open(String),
+}
+
+fn insert(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), NetError> {
+    config
+        .insert_json5(key, json5)
+        .map_err(|e| NetError::Config {
+            key: key.to_owned(),
+            message: e.to_string(),
+        })
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::to_string(items).unwrap_or_else(|_| "[]".into())
+}
+
+impl ZenohArgs {
+    /// Arguments for a peer that connects to `endpoint` (used by tests and `tap train`).
+    pub fn connect_to(endpoint: &str) -> Self {
+        Self {
+            connect: vec![endpoint.to_owned()],
+            ..Self::default()
+        }
+    }
+
+    /// Arguments for a router that listens on `endpoint`.
+    pub fn listen_on(endpoint: &str) -> Self {
+        Self {
+            listen: vec![endpoint.to_owned()],
+            ..Self::default()
+        }
+    }
+
+    /// Builds the zenoh configuration; `default_mode` applies when `--mode` is not given.
+    pub fn to_config(&self, default_mode: &str) -> Result<zenoh::Config, NetError> {
+        let mut config = match &self.config_file {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| NetError::Config {
+                key: path.display().to_string(),
+                message: e.to_string(),
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let mode = self.mode.as_deref().unwrap_or(default_mode);
+        if !matches!(mode, "peer" | "client" | "router") {
+            return Err(NetError::Config {
+                key: "mode".into(),
+                message: format!("`{mode}` is not one of peer, client, router"),
+            });
+        }
+        insert(&mut config, "mode", &format!("\"{mode}\""))?;
+        let multicast = if self.multicast_scouting { "true" } else { "false" };
+        insert(&mut config, "scouting/multicast/enabled", multicast)?;
+        if self.config_file.is_none() {
+            insert(&mut config, "scouting/gossip/enabled", "false")?;
+            // Without this, a peer listens on every interface on a random port.
+            insert(&mut config, "listen/endpoints", &json_list(&self.listen))?;
+            // A peer retries forever in the background; a client waits for its router.
+            insert(&mut config, "connect/timeout_ms", "-1")?;
+            insert(&mut config, "connect/exit_on_failure", "false")?;
+        } else if !self.listen.is_empty() {
+            insert(&mut config, "listen/endpoints", &json_list(&self.listen))?;
+        }
+        if !self.connect.is_empty() {
+            insert(&mut config, "connect/endpoints", &json_list(&self.connect))?;
+        }
+        for kv in &self.cfg {
+            let (key, value) = kv.split_once(':').ok_or_else(|| NetError::Config {
+                key: kv.clone(),
+                message: "expected KEY:VALUE".into(),
+            })?;
+            insert(&mut config, key, value)?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a session; `default_mode` applies when `--mode` is not given.
+    pub async fn open(&self, default_mode: &str) -> Result<zenoh::Session, NetError> {
+        let config = self.to_config(default_mode)?;
+        zenoh::open(config)
+            .await
+            .map_err(|e| NetError::Open(e.to_string()))
+    }
+}
