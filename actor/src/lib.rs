@@ -1,1 +1,20 @@
-//! actor
+//! tap actors: the environments, the acting loop, episode publishing and weight updates.
+//!
+//! # Layout
+//! - [`env`]: the [`env::Environment`] trait every task implements, [`env::VectorEnv`] (batched
+//!   stepping with next-step auto-reset), the task registry, and the tasks themselves.
+//! - [`policy`]: the [`policy::Policy`] interface the acting loop queries, and the uniform-random
+//!   policy used until learned weights exist.
+//! - [`recorder`]: turns a stream of steps into whole [`tap_proto::Episode`]s.
+//! - [`acting`]: the actor process: steps N environments, publishes each finished episode once,
+//!   follows the replay's rate-limiter gate, applies weights broadcast by the learner.
+//!
+//! # Design
+//! Environment stepping is CPU-bound and runs on its own thread; zenoh I/O runs on the process's
+//! tokio runtime. The two meet at bounded channels, so a slow network pauses stepping instead of
+//! losing episodes.
+
+pub mod acting;
+pub mod env;
+pub mod policy;
+pub mod recorder;

@@ -1,0 +1,342 @@
+//! The actor process: steps N environments, publishes each finished episode once, follows the
+//! replay's rate-limiter gate, and applies weights the learner broadcasts.
+//!
+//! # Flow
+//! ```text
+//! stepping thread ──(bounded channel of finished episodes)──> publisher task ──put(Block)──> replay
+//!      ^ latest weights (mailbox)                                   ^ waits for: a live replay
+//! weights subscriber ──────────────┘                                  and its insert gate open
+//! ```
+//! The channel is bounded, so when the replay is gone or its rate limiter closes the insert gate
+//! the publisher waits, the channel fills, and stepping pauses: episodes are held, never dropped.
+//! Only whole episodes are ever sent, so a killed actor leaves nothing partial behind.
+
+use crate::env::{registry, EnvEvent, Split, VectorEnv};
+use crate::policy::Policy;
+use crate::recorder::EpisodeRecorder;
+use anyhow::{anyhow, Context, Result};
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tap_proto::keys::{Role, RunKeys};
+use tap_proto::{decode, encode, Episode, RejectCounter, ReplayStats, Weights, MAX_MESSAGE_BYTES};
+use tokio::sync::mpsc;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+
+/// What an actor process does.
+#[derive(Clone, Debug)]
+pub struct ActorConfig {
+    /// Run name (key prefix).
+    pub run: String,
+    /// This actor's id (unique among the run's actors).
+    pub actor_id: String,
+    /// Task id.
+    pub task: String,
+    /// Environments stepped together.
+    pub num_envs: usize,
+    /// Seed of the environments' and the random policy's streams.
+    pub seed: u64,
+    /// Stop after publishing this many episodes (None: run until shut down).
+    pub max_episodes: Option<u64>,
+    /// Finished episodes held while the replay is away or the insert gate is closed, before
+    /// stepping pauses.
+    pub backlog: usize,
+    /// Obey the replay's insert gate (its rate limiter's `can_insert`).
+    pub follow_rate_limiter: bool,
+}
+
+/// Counters an actor reports when it stops.
+#[derive(Clone, Debug, Default)]
+pub struct ActorReport {
+    /// Environment steps taken (auto-reset calls excluded).
+    pub env_steps: u64,
+    /// Episodes published.
+    pub episodes_published: u64,
+    /// Weights received and applied.
+    pub weights_applied: u64,
+    /// Weights received that the policy could not use.
+    pub weights_refused: u64,
+    /// Rejected incoming messages.
+    pub rejected: u64,
+}
+
+/// A default actor id: host name and process id, restricted to key-safe characters.
+pub fn default_actor_id() -> String {
+    let host = std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "host".into());
+    let host: String = host
+        .trim()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '-' })
+        .take(40)
+        .collect();
+    format!("{host}-{}", std::process::id())
+}
+
+/// State shared between the zenoh callbacks, the stepping thread and the publisher.
+#[derive(Default)]
+struct Shared {
+    weights: Mutex<Option<Weights>>,
+    replay_alive: AtomicBool,
+    insert_gate_open: AtomicBool,
+    stop: AtomicBool,
+    env_steps: AtomicU64,
+    weights_applied: AtomicU64,
+    weights_refused: AtomicU64,
+    rejects: Mutex<RejectCounter>,
+}
+
+/// Runs the actor until `shutdown` resolves or `max_episodes` are published.
+pub async fn run(
+    config: ActorConfig,
+    session: zenoh::Session,
+    policy: Box<dyn Policy>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<ActorReport> {
+    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
+    tap_proto::keys::check_process_id(&config.actor_id).map_err(|e| anyhow!(e))?;
+    let envs = (0..config.num_envs.max(1))
+        .map(|_| registry::make(&config.task, Split::Train))
+        .collect::<Result<Vec<_>, _>>()?;
+    let vec_env = VectorEnv::new(envs, config.seed)?;
+
+    let shared = Arc::new(Shared {
+        insert_gate_open: AtomicBool::new(true),
+        ..Shared::default()
+    });
+    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Actor, &config.actor_id))
+        .await
+        .map_err(zerr("declaring the liveliness token"))?;
+
+    let replay_watch = {
+        let shared = shared.clone();
+        let live = Arc::new(Mutex::new(std::collections::BTreeSet::<String>::new()));
+        session
+            .liveliness()
+            .declare_subscriber(keys.alive_any(Role::Replay))
+            .history(true)
+            .callback(move |sample| {
+                let Ok(mut live) = live.lock() else { return };
+                let key = sample.key_expr().as_str().to_owned();
+                match sample.kind() {
+                    SampleKind::Put => live.insert(key),
+                    SampleKind::Delete => live.remove(&key),
+                };
+                shared.replay_alive.store(!live.is_empty(), Ordering::SeqCst);
+            })
+            .await
+            .map_err(zerr("watching the replay's liveliness"))?
+    };
+
+    let stats_topic = keys.stats();
+    let gate_watch = {
+        let shared = shared.clone();
+        session
+            .declare_subscriber(&stats_topic)
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                if let Ok(stats) = serde_json::from_slice::<ReplayStats>(&bytes) {
+                    shared
+                        .insert_gate_open
+                        .store(stats.rate_limiter.can_insert, Ordering::SeqCst);
+                }
+            })
+            .await
+            .map_err(zerr("subscribing to the replay stats"))?
+    };
+
+    let weights_topic = keys.weights();
+    let weights_sub = {
+        let shared = shared.clone();
+        let topic = weights_topic.clone();
+        session
+            .declare_subscriber(&weights_topic)
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                match decode::<Weights>(&bytes, MAX_MESSAGE_BYTES) {
+                    Ok(w) => {
+                        if let Ok(mut slot) = shared.weights.lock() {
+                            // Only the newest matters; an older one arriving late is ignored.
+                            if slot.as_ref().is_none_or(|old| old.version < w.version) {
+                                *slot = Some(w);
+                            }
+                        }
+                    }
+                    Err(reject) => {
+                        if let Ok(mut r) = shared.rejects.lock() {
+                            r.record(&topic, &reject);
+                        }
+                    }
+                }
+            })
+            .await
+            .map_err(zerr("subscribing to weights"))?
+    };
+
+    let publisher = session
+        .declare_publisher(keys.episodes(&config.actor_id))
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::Data)
+        .await
+        .map_err(zerr("declaring the episode publisher"))?;
+
+    let (tx, mut rx) = mpsc::channel::<Episode>(config.backlog.max(1));
+    let stepping = {
+        let shared = shared.clone();
+        let config = config.clone();
+        std::thread::Builder::new()
+            .name("tap-actor-envs".into())
+            .spawn(move || step_loop(vec_env, policy, &config, &shared, tx))
+            .context("starting the stepping thread")?
+    };
+
+    tracing::info!(
+        actor = %config.actor_id, task = %config.task, envs = config.num_envs,
+        "actor started; waiting for a replay server"
+    );
+    let mut published = 0u64;
+    let mut announced_wait = false;
+    tokio::pin!(shutdown);
+    let mut log_tick = tokio::time::interval(Duration::from_secs(10));
+    let started = Instant::now();
+    loop {
+        let episode = tokio::select! {
+            _ = &mut shutdown => break,
+            _ = log_tick.tick() => {
+                let steps = shared.env_steps.load(Ordering::Relaxed);
+                tracing::info!(
+                    env_steps = steps,
+                    episodes = published,
+                    steps_per_s = steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
+                    "actor progress"
+                );
+                continue;
+            }
+            episode = rx.recv() => match episode {
+                Some(e) => e,
+                None => break,
+            },
+        };
+        // Hold the episode until a replay is alive and its insert gate is open.
+        let mut shutting_down = false;
+        loop {
+            let alive = shared.replay_alive.load(Ordering::SeqCst);
+            let open = !config.follow_rate_limiter || shared.insert_gate_open.load(Ordering::SeqCst);
+            if alive && open {
+                break;
+            }
+            if !announced_wait {
+                tracing::info!(replay_alive = alive, insert_gate_open = open, "holding episodes");
+                announced_wait = true;
+            }
+            tokio::select! {
+                _ = &mut shutdown => { shutting_down = true; break; }
+                _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+            }
+        }
+        if shutting_down {
+            break;
+        }
+        announced_wait = false;
+        publisher
+            .put(encode(&episode))
+            .await
+            .map_err(zerr("publishing an episode"))?;
+        published += 1;
+        if config.max_episodes.is_some_and(|m| published >= m) {
+            break;
+        }
+    }
+    shared.stop.store(true, Ordering::SeqCst);
+    drop(rx);
+    if stepping.join().is_err() {
+        tracing::error!("the stepping thread panicked");
+    }
+    drop((weights_sub, gate_watch, replay_watch));
+    let rejected = shared.rejects.lock().map(|r| r.total()).unwrap_or(0);
+    Ok(ActorReport {
+        env_steps: shared.env_steps.load(Ordering::SeqCst),
+        episodes_published: published,
+        weights_applied: shared.weights_applied.load(Ordering::SeqCst),
+        weights_refused: shared.weights_refused.load(Ordering::SeqCst),
+        rejected,
+    })
+}
+
+/// The CPU-bound part: act, step, record, hand finished episodes over.
+fn step_loop(
+    mut envs: VectorEnv,
+    mut policy: Box<dyn Policy>,
+    config: &ActorConfig,
+    shared: &Shared,
+    tx: mpsc::Sender<Episode>,
+) {
+    let n = envs.len();
+    let spec = envs.spec().clone();
+    let pdim = policy.prediction_dim();
+    let mut recorders: Vec<_> = (0..n)
+        .map(|_| EpisodeRecorder::new(&spec, &config.actor_id, pdim))
+        .collect();
+    let mut actions = vec![0f32; n * spec.action_dim];
+    let mut predictions = vec![0f32; n * pdim];
+    let mut next_episode_id = 0u64;
+    let mut applied_version = 0u64;
+    let mut events = envs.reset().to_vec();
+    while !shared.stop.load(Ordering::Relaxed) {
+        if let Some(w) = shared.weights.lock().ok().and_then(|mut s| s.take()) {
+            if w.version > applied_version {
+                match policy.apply_weights(&w) {
+                    Ok(()) => {
+                        applied_version = w.version;
+                        shared.weights_applied.fetch_add(1, Ordering::Relaxed);
+                        tracing::info!(version = w.version, "applied new weights");
+                    }
+                    Err(e) => {
+                        shared.weights_refused.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(version = w.version, "weights not applied: {e}");
+                    }
+                }
+            }
+        }
+        for (i, event) in events.iter().enumerate() {
+            if *event == EnvEvent::Reset {
+                policy.begin_episode(i);
+                recorders[i].record(event, &[], &[], 0, &envs.observations()[i], 0);
+            }
+        }
+        policy.act(envs.observations(), &mut actions, &mut predictions);
+        let version = policy.version();
+        events.clone_from_slice(envs.step(&actions));
+        let a = spec.action_dim;
+        let mut steps = 0;
+        for (i, event) in events.iter().enumerate() {
+            if *event == EnvEvent::Reset {
+                continue;
+            }
+            steps += 1;
+            let finished = recorders[i].record(
+                event,
+                &actions[i * a..(i + 1) * a],
+                &predictions[i * pdim..(i + 1) * pdim],
+                version,
+                &envs.observations()[i],
+                next_episode_id,
+            );
+            if let Some(episode) = finished {
+                next_episode_id += 1;
+                if tx.blocking_send(episode).is_err() {
+                    return;
+                }
+            }
+        }
+        shared.env_steps.fetch_add(steps, Ordering::Relaxed);
+    }
+}
