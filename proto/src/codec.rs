@@ -164,3 +164,27 @@ impl RejectCounter {
         self.counts.values().sum()
     }
 }
+
+/// Encodes a [`crate::SampleReply::Batch`] from episodes that are already encoded frames, without
+/// decoding or copying them into `Episode` values first. The bytes are exactly what [`encode`]
+/// makes of the same reply (bincode writes an enum as its variant index, then its fields; a
+/// `Vec` as its length, then its elements).
+pub fn encode_sample_batch(episode_frames: &[&[u8]], transitions_inserted: u64) -> Vec<u8> {
+    let config = bincode::config::standard();
+    let size: usize = episode_frames.iter().map(|f| f.len()).sum();
+    let mut out = Vec::with_capacity(size + 32);
+    out.extend_from_slice(&MAGIC);
+    out.push(<crate::SampleReply as WireMessage>::KIND);
+    out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+    let push = |out: &mut Vec<u8>, v: u64| {
+        bincode::encode_into_std_write(v, out, config).expect("bincode encoding into a Vec");
+    };
+    push(&mut out, 0); // variant `Batch`
+    push(&mut out, episode_frames.len() as u64);
+    for frame in episode_frames {
+        debug_assert!(frame.len() >= HEADER_BYTES && frame[3] == <crate::Episode as WireMessage>::KIND);
+        out.extend_from_slice(&frame[HEADER_BYTES..]);
+    }
+    push(&mut out, transitions_inserted);
+    out
+}

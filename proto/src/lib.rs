@@ -20,12 +20,14 @@
 #![deny(missing_docs)]
 
 pub mod codec;
+#[cfg(feature = "fixtures")]
+pub mod fixtures;
 pub mod keys;
 pub mod messages;
 pub mod net;
 pub mod validate;
 
-pub use codec::{decode, encode, Reject, RejectCounter, WireMessage, MAX_MESSAGE_BYTES};
+pub use codec::{decode, encode, encode_sample_batch, Reject, RejectCounter, WireMessage, MAX_MESSAGE_BYTES};
 pub use messages::*;
 pub use net::ZenohArgs;
 

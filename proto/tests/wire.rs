@@ -245,3 +245,17 @@ fn keys_refuse_wildcards_and_separators() {
     assert_eq!(k.alive(keys::Role::Actor, "a1"), "tap/demo/alive/actor/a1");
     assert_eq!(keys::RunKeys::last_chunk("tap/demo/alive/actor/a1"), "a1");
 }
+
+#[test]
+fn spliced_sample_batches_equal_encoded_ones() {
+    let episodes = vec![episode(3), episode(16), episode(1)];
+    let frames: Vec<Vec<u8>> = episodes.iter().map(encode).collect();
+    let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    let spliced = encode_sample_batch(&refs, 300);
+    let reply = SampleReply::Batch {
+        episodes,
+        transitions_inserted: 300,
+    };
+    assert_eq!(spliced, encode(&reply));
+    assert_eq!(decode::<SampleReply>(&spliced, MAX_MESSAGE_BYTES).unwrap(), reply);
+}

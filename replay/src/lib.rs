@@ -1,1 +1,19 @@
-//! replay
+//! The tap replay server: whole-episode storage, sampling, a samples-per-insert rate limiter,
+//! durability and the stats topic.
+//!
+//! # Layout
+//! - [`table`]: the episodes in memory, bounded by transitions, FIFO eviction, uniform sampling.
+//! - [`rate_limiter`]: Reverb's `SampleToInsertRatio` / `MinSize` semantics.
+//! - [`storage`]: the append-only episode log and state file that survive restarts and crashes.
+//! - [`server`]: [`server::run`], the process: subscribes to episodes, answers sample queries,
+//!   publishes stats, tracks actors' liveliness, checkpoints.
+//!
+//! # Design
+//! Episodes are validated once, on arrival, and kept as their wire frames; the log on disk holds
+//! the same frames. A sample reply splices stored frames together, so serving a batch costs a copy
+//! of its bytes and nothing else.
+
+pub mod rate_limiter;
+pub mod server;
+pub mod storage;
+pub mod table;

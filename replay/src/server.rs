@@ -1,0 +1,570 @@
+//! The replay process.
+//!
+//! # Keys (see `tap_proto::keys`)
+//! - subscribes to `tap/<run>/episodes/*`: each put is one whole episode, validated, appended to
+//!   the log, then stored; the key's last chunk must equal the episode's `actor_id`;
+//! - answers `tap/<run>/replay/sample` queries (a `SampleRequest` payload) with a `SampleReply`,
+//!   holding a query up to its `max_wait_ms` while the rate limiter blocks sampling;
+//! - publishes `ReplayStats` JSON on `tap/<run>/replay/stats` every `stats_every` (and at once
+//!   when the insert gate flips), and answers `get`s on that key with the latest snapshot;
+//! - watches `tap/<run>/alive/actor/*` and holds `tap/<run>/alive/replay/<id>`.
+
+use crate::rate_limiter::{RateLimiter, RateLimiterConfig};
+use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState};
+use crate::table::{StoredEpisode, Table};
+use anyhow::{anyhow, Context, Result};
+use rand_pcg::Pcg64;
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use tap_proto::keys::{Role, RunKeys};
+use tap_proto::{
+    decode, encode, encode_sample_batch, ActorStats, Episode, RejectCounter, ReplayStats,
+    SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
+};
+use tokio::sync::{mpsc, Notify};
+use zenoh::sample::SampleKind;
+
+/// Longest a sample query is held, whatever it asks for (zenoh's default query timeout is 10 s).
+pub const MAX_SAMPLE_WAIT: Duration = Duration::from_secs(5);
+
+/// How a replay server runs.
+#[derive(Clone, Debug)]
+pub struct ReplayConfig {
+    /// Run name.
+    pub run: String,
+    /// This server's id (its liveliness token).
+    pub id: String,
+    /// Folder of the episode log and state file.
+    pub dir: PathBuf,
+    /// Transitions stored before FIFO eviction.
+    pub capacity_transitions: u64,
+    /// The rate limiter.
+    pub rate_limiter: RateLimiterConfig,
+    /// Checkpoint period (fsync of the log + state file).
+    pub checkpoint_every: Duration,
+    /// Stats period.
+    pub stats_every: Duration,
+    /// Largest episode message accepted.
+    pub max_message_bytes: usize,
+    /// Seed of the sampler.
+    pub seed: u64,
+}
+
+impl ReplayConfig {
+    /// Checks the configuration; errors name the field.
+    pub fn validate(&self) -> Result<()> {
+        RunKeys::new(&self.run).map_err(|e| anyhow!("run: {e}"))?;
+        tap_proto::keys::check_process_id(&self.id).map_err(|e| anyhow!("id: {e}"))?;
+        if self.capacity_transitions == 0 {
+            return Err(anyhow!("capacity_transitions must be at least 1"));
+        }
+        self.rate_limiter
+            .validate()
+            .map_err(|e| anyhow!("rate_limiter: {e}"))?;
+        Ok(())
+    }
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// Everything the tasks share, behind one lock (each critical section is short).
+struct Core {
+    table: Table,
+    limiter: RateLimiter,
+    log: EpisodeLog,
+    /// Counters of episodes compacted out of the log plus those evicted since (for the header).
+    dropped: LogHeader,
+    /// Log records no longer in the table.
+    dead_records: u64,
+    episodes_inserted: u64,
+    transitions_inserted: u64,
+    episodes_evicted: u64,
+    state: ReplayState,
+    actors: BTreeMap<String, ActorStats>,
+    rejects: RejectCounter,
+    rng: Pcg64,
+    waiting_samplers: u64,
+    restored_episodes: u64,
+    last_checkpoint_ms: u64,
+    rate_window: (Instant, u64, u64),
+    rates: (f64, f64),
+}
+
+impl Core {
+    fn restore(config: &ReplayConfig) -> Result<Self> {
+        let (log, restored) = EpisodeLog::open(&config.dir)
+            .with_context(|| format!("opening the replay storage in {}", config.dir.display()))?;
+        let mut table = Table::new(config.capacity_transitions);
+        let mut actors: BTreeMap<String, ActorStats> = restored
+            .header
+            .base_actors
+            .iter()
+            .map(|(id, c)| {
+                (
+                    id.clone(),
+                    ActorStats {
+                        episodes: c.episodes,
+                        transitions: c.transitions,
+                        ..ActorStats::default()
+                    },
+                )
+            })
+            .collect();
+        let mut dropped = restored.header.clone();
+        let mut dead_records = 0;
+        let restored_episodes = restored.episodes.len() as u64;
+        let mut transitions = restored.header.base_transitions;
+        for episode in restored.episodes {
+            let a = actors.entry(episode.actor_id.clone()).or_default();
+            a.episodes += 1;
+            a.transitions += episode.steps;
+            transitions += episode.steps;
+            for old in table.insert(episode) {
+                dead_records += 1;
+                count_dropped(&mut dropped, &old);
+            }
+        }
+        let episodes_inserted = restored.header.base_episodes + restored_episodes;
+        let limiter = RateLimiter::new(
+            config.rate_limiter,
+            episodes_inserted,
+            restored.state.episodes_sampled,
+        );
+        if restored_episodes > 0 {
+            tracing::info!(
+                episodes = restored_episodes,
+                stored = table.len(),
+                transitions = table.transitions(),
+                "restored the replay from disk"
+            );
+        }
+        Ok(Self {
+            table,
+            limiter,
+            log,
+            episodes_evicted: dropped.base_episodes,
+            dropped,
+            dead_records,
+            episodes_inserted,
+            transitions_inserted: transitions,
+            state: restored.state,
+            actors,
+            rejects: RejectCounter::default(),
+            rng: Pcg64::new(0x7e91_a7_u128 ^ u128::from(config.seed), 0x5a3),
+            waiting_samplers: 0,
+            restored_episodes,
+            last_checkpoint_ms: 0,
+            rate_window: (Instant::now(), episodes_inserted, 0),
+            rates: (0.0, 0.0),
+        })
+    }
+
+    /// Stores one validated episode frame: log first, then the table.
+    fn insert(&mut self, stored: StoredEpisode, policy_version: u64) -> Result<()> {
+        self.log.append(&stored.frame)?;
+        let actor = self.actors.entry(stored.actor_id.clone()).or_default();
+        actor.episodes += 1;
+        actor.transitions += stored.steps;
+        actor.last_policy_version = policy_version;
+        actor.last_insert_unix_ms = now_ms();
+        self.episodes_inserted += 1;
+        self.transitions_inserted += stored.steps;
+        self.limiter.inserted();
+        for old in self.table.insert(stored) {
+            self.dead_records += 1;
+            self.episodes_evicted += 1;
+            count_dropped(&mut self.dropped, &old);
+        }
+        // Compact once the log holds more dead episodes than live ones.
+        if self.dead_records > self.table.len().max(64) {
+            self.log.compact(&self.dropped, self.table.iter().map(|e| &**e))?;
+            tracing::info!(
+                dropped = self.dead_records,
+                kept = self.table.len(),
+                "compacted the episode log"
+            );
+            self.dead_records = 0;
+        }
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> Result<()> {
+        self.state.saved_unix_ms = now_ms();
+        self.log.checkpoint(&self.state)?;
+        self.last_checkpoint_ms = self.state.saved_unix_ms;
+        Ok(())
+    }
+
+    fn stats(&mut self, run: &str, started: Instant, dir: &str) -> ReplayStats {
+        let (t0, inserts0, samples0) = self.rate_window;
+        let dt = t0.elapsed().as_secs_f64();
+        if dt >= 0.5 {
+            self.rates = (
+                (self.episodes_inserted - inserts0) as f64 / dt,
+                (self.state.episodes_sampled - samples0) as f64 / dt,
+            );
+            self.rate_window = (
+                Instant::now(),
+                self.episodes_inserted,
+                self.state.episodes_sampled,
+            );
+        }
+        ReplayStats {
+            protocol_version: PROTOCOL_VERSION,
+            run: run.to_owned(),
+            time_unix_ms: now_ms(),
+            uptime_s: started.elapsed().as_secs_f64(),
+            episodes_stored: self.table.len(),
+            transitions_stored: self.table.transitions(),
+            capacity_transitions: self.table.capacity(),
+            episodes_inserted: self.episodes_inserted,
+            transitions_inserted: self.transitions_inserted,
+            episodes_evicted: self.episodes_evicted,
+            episodes_sampled: self.state.episodes_sampled,
+            sample_batches: self.state.sample_batches,
+            inserts_per_s: self.rates.0,
+            samples_per_s: self.rates.1,
+            actors: self.actors.clone(),
+            rejected: self.rejects.counts().clone(),
+            rejected_total: self.rejects.total(),
+            rate_limiter: self
+                .limiter
+                .state(self.table.len(), self.waiting_samplers),
+            storage: StorageState {
+                dir: dir.to_owned(),
+                restored_episodes: self.restored_episodes,
+                log_bytes: self.log.bytes(),
+                last_checkpoint_unix_ms: self.last_checkpoint_ms,
+            },
+        }
+    }
+}
+
+fn count_dropped(header: &mut LogHeader, old: &StoredEpisode) {
+    header.base_episodes += 1;
+    header.base_transitions += old.steps;
+    let c: &mut ActorCounts = header.base_actors.entry(old.actor_id.clone()).or_default();
+    c.episodes += 1;
+    c.transitions += old.steps;
+}
+
+/// The shared state plus what the tasks need to talk about it.
+struct Shared {
+    core: Mutex<Core>,
+    inserted: Notify,
+    keys: RunKeys,
+    config: ReplayConfig,
+    started: Instant,
+    latest_stats: Mutex<Vec<u8>>,
+    gate_changed: Notify,
+}
+
+impl Shared {
+    fn core(&self) -> MutexGuard<'_, Core> {
+        // A panic while holding the lock is a bug; keep serving what is there.
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn snapshot(&self) -> ReplayStats {
+        let dir = self.config.dir.display().to_string();
+        self.core().stats(self.keys.run(), self.started, &dir)
+    }
+
+    fn reject(&self, topic: &str, reject: &tap_proto::Reject) {
+        self.core().rejects.record(topic, reject);
+    }
+
+    /// Validates and stores one episode put on `key`.
+    fn handle_episode(&self, key: &str, payload: Vec<u8>) {
+        let episode: Episode = match decode(&payload, self.config.max_message_bytes) {
+            Ok(e) => e,
+            Err(reject) => return self.reject(key, &reject),
+        };
+        let from = RunKeys::last_chunk(key);
+        if from != episode.actor_id {
+            let reject = tap_proto::Reject::Invalid(format!(
+                "episode of actor `{}` published on `{key}`",
+                episode.actor_id
+            ));
+            return self.reject(key, &reject);
+        }
+        let version = episode.policy_version;
+        let stored = StoredEpisode {
+            steps: episode.transitions(),
+            actor_id: episode.actor_id,
+            frame: payload,
+        };
+        let mut core = self.core();
+        let gate_before = core.limiter.can_insert(core.table.len());
+        if let Err(e) = core.insert(stored, version) {
+            // The disk refused it: the episode is not stored (nor sampleable). Say so loudly.
+            tracing::error!("storing an episode failed, episode dropped: {e:#}");
+            return;
+        }
+        let gate_after = core.limiter.can_insert(core.table.len());
+        drop(core);
+        self.inserted.notify_waiters();
+        if gate_before != gate_after {
+            self.gate_changed.notify_one();
+        }
+    }
+
+    /// Serves one sample request, waiting on the limiter up to the request's deadline.
+    async fn sample(&self, request: SampleRequest) -> Vec<u8> {
+        let n = u64::from(request.batch_size);
+        let wait = Duration::from_millis(u64::from(request.max_wait_ms)).min(MAX_SAMPLE_WAIT);
+        let deadline = tokio::time::Instant::now() + wait;
+        let mut counted_wait = false;
+        let reply = loop {
+            let notified = self.inserted.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            {
+                let mut core = self.core();
+                if !core.limiter.can_ever_sample(n) {
+                    break encode(&SampleReply::NotReady {
+                        reason: format!(
+                            "a batch of {n} exceeds the rate limiter's window (2 x error_buffer)"
+                        ),
+                    });
+                }
+                let stored = core.table.len();
+                if core.limiter.can_sample(n, stored) {
+                    let Core { table, rng, .. } = &mut *core;
+                    let batch = table.sample(n as usize, rng);
+                    core.limiter.sampled(n);
+                    core.state.episodes_sampled += n;
+                    core.state.sample_batches += 1;
+                    let transitions = core.transitions_inserted;
+                    if counted_wait {
+                        core.waiting_samplers -= 1;
+                    }
+                    let gate_open = core.limiter.can_insert(stored);
+                    drop(core);
+                    if gate_open {
+                        self.gate_changed.notify_one();
+                    }
+                    let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
+                    return encode_sample_batch(&frames, transitions);
+                }
+                if !counted_wait {
+                    core.waiting_samplers += 1;
+                    counted_wait = true;
+                }
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                let core = self.core();
+                let state = core.limiter.state(core.table.len(), core.waiting_samplers);
+                break encode(&SampleReply::NotReady {
+                    reason: format!(
+                        "rate limiter: {} episodes stored (min {}), diff {:.1}",
+                        core.table.len(),
+                        state.min_size_to_sample,
+                        state.diff
+                    ),
+                });
+            }
+        };
+        if counted_wait {
+            self.core().waiting_samplers -= 1;
+        }
+        reply
+    }
+}
+
+/// Runs the replay server until `shutdown` resolves, then writes a final checkpoint.
+pub async fn run(
+    config: ReplayConfig,
+    session: zenoh::Session,
+    shutdown: impl Future<Output = ()>,
+) -> Result<()> {
+    config.validate()?;
+    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
+    let core = Core::restore(&config)?;
+    let shared = Arc::new(Shared {
+        core: Mutex::new(core),
+        inserted: Notify::new(),
+        keys: keys.clone(),
+        config: config.clone(),
+        started: Instant::now(),
+        latest_stats: Mutex::new(Vec::new()),
+        gate_changed: Notify::new(),
+    });
+    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let runtime = tokio::runtime::Handle::current();
+
+    // Episodes: the callback only queues bytes, so zenoh's threads never wait on the disk.
+    let (episode_tx, mut episode_rx) = mpsc::unbounded_channel::<(String, Vec<u8>)>();
+    let _episodes = session
+        .declare_subscriber(keys.episodes_any())
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str().to_owned();
+            let _ = episode_tx.send((key, sample.payload().to_bytes().into_owned()));
+        })
+        .await
+        .map_err(zerr("subscribing to episodes"))?;
+    let inserter = {
+        let shared = shared.clone();
+        tokio::task::spawn_blocking(move || {
+            while let Some((key, payload)) = episode_rx.blocking_recv() {
+                shared.handle_episode(&key, payload);
+            }
+        })
+    };
+
+    let sample_topic = keys.sample();
+    let _sampler = {
+        let shared = shared.clone();
+        let runtime = runtime.clone();
+        session
+            .declare_queryable(&sample_topic)
+            .callback(move |query| {
+                let shared = shared.clone();
+                runtime.spawn(async move {
+                    let topic = shared.keys.sample();
+                    let payload = query.payload().map(|p| p.to_bytes().into_owned());
+                    let request = match payload {
+                        Some(bytes) => decode::<SampleRequest>(&bytes, 1 << 16),
+                        None => Err(tap_proto::Reject::NotTap),
+                    };
+                    let reply = match request {
+                        Ok(request) => shared.sample(request).await,
+                        Err(reject) => {
+                            shared.reject(&topic, &reject);
+                            let _ = query.reply_err(reject.to_string()).await;
+                            return;
+                        }
+                    };
+                    // Replies travel with the query's congestion control (the learner asks Block).
+                    if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
+                        tracing::warn!("sending a sample reply failed: {e}");
+                    }
+                });
+            })
+            .await
+            .map_err(zerr("declaring the sample queryable"))?
+    };
+
+    let stats_publisher = session
+        .declare_publisher(keys.stats())
+        .await
+        .map_err(zerr("declaring the stats publisher"))?;
+    let _stats_queryable = {
+        let shared = shared.clone();
+        let runtime = runtime.clone();
+        session
+            .declare_queryable(keys.stats())
+            .callback(move |query| {
+                let latest = shared
+                    .latest_stats
+                    .lock()
+                    .map(|s| s.clone())
+                    .unwrap_or_default();
+                runtime.spawn(async move {
+                    let _ = query.reply(query.key_expr().clone(), latest).await;
+                });
+            })
+            .await
+            .map_err(zerr("declaring the stats queryable"))?
+    };
+
+    let _actor_watch = {
+        let shared = shared.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys.alive_any(Role::Actor))
+            .history(true)
+            .callback(move |sample| {
+                let id = RunKeys::last_chunk(sample.key_expr().as_str()).to_owned();
+                let alive = sample.kind() == SampleKind::Put;
+                tracing::info!(actor = %id, alive, "actor liveliness changed");
+                shared.core().actors.entry(id).or_default().alive = alive;
+            })
+            .await
+            .map_err(zerr("watching actors"))?
+    };
+
+    // The token goes last: actors publish only once everything above is ready.
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Replay, &config.id))
+        .await
+        .map_err(zerr("declaring the liveliness token"))?;
+    tracing::info!(
+        run = %config.run, dir = %config.dir.display(),
+        capacity = config.capacity_transitions, "replay server ready"
+    );
+
+    let mut stats_tick = tokio::time::interval(config.stats_every);
+    let mut checkpoint_tick = tokio::time::interval(config.checkpoint_every);
+    checkpoint_tick.tick().await;
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = stats_tick.tick() => {}
+            _ = shared.gate_changed.notified() => {}
+            _ = checkpoint_tick.tick() => {
+                let shared = shared.clone();
+                let result = tokio::task::spawn_blocking(move || shared.core().checkpoint()).await;
+                match result {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => tracing::error!("checkpoint failed: {e:#}"),
+                    Err(e) => tracing::error!("checkpoint task failed: {e}"),
+                }
+                continue;
+            }
+        }
+        let json = match serde_json::to_vec(&shared.snapshot()) {
+            Ok(json) => json,
+            Err(e) => {
+                tracing::error!("encoding stats: {e}");
+                continue;
+            }
+        };
+        if let Ok(mut latest) = shared.latest_stats.lock() {
+            latest.clone_from(&json);
+        }
+        if let Err(e) = stats_publisher.put(json).await {
+            tracing::warn!("publishing stats failed: {e}");
+        }
+    }
+
+    tracing::info!("replay shutting down: final checkpoint");
+    drop(_episodes);
+    // Episodes already received are stored before the final checkpoint.
+    let _ = inserter.await;
+    let final_shared = shared.clone();
+    tokio::task::spawn_blocking(move || final_shared.core().checkpoint())
+        .await
+        .map_err(|e| anyhow!("checkpoint task: {e}"))??;
+    let stats = shared.snapshot();
+    tracing::info!(
+        episodes = stats.episodes_stored,
+        transitions = stats.transitions_stored,
+        "replay stopped"
+    );
+    Ok(())
+}
+
+/// Restores storage in `dir` without serving (for `tap replay --inspect` and tests): the
+/// episodes in the table, oldest first.
+pub fn read_stored(dir: &std::path::Path, capacity_transitions: u64) -> Result<Vec<Episode>> {
+    let (_log, restored) = EpisodeLog::open(dir)?;
+    let mut table = Table::new(capacity_transitions);
+    for episode in restored.episodes {
+        table.insert(episode);
+    }
+    table
+        .iter()
+        .map(|e| decode::<Episode>(&e.frame, usize::MAX).map_err(|r| anyhow!("{r}")))
+        .collect()
+}

@@ -1,0 +1,357 @@
+//! Durable storage: an append-only episode log plus a small state file.
+//!
+//! # Format
+//! `episodes.log`:
+//! ```text
+//! "TAPLOG01" <u32 LE header length> <header JSON> <u32 LE crc32 of the header JSON>
+//! then per episode: <u32 LE frame length> <u32 LE crc32 of the frame> <Episode frame>
+//! ```
+//! The header carries the counters of the episodes that compaction has removed from the log, so
+//! all-time counts survive compaction. `state.json` holds the sampling counters.
+//!
+//! # Crash safety
+//! Every episode is appended (and handed to the OS) before it becomes sampleable, so a killed
+//! replay process loses nothing it stored; `fsync` runs at every checkpoint, so a power loss loses
+//! at most one checkpoint period. A torn last record (a crash mid-append) fails its length or CRC
+//! check and is cut off at start-up; a record whose CRC fails is damage, not a crash, and the
+//! replay refuses to start rather than drop what follows it. Compaction and the state file are written to a temporary file,
+//! synced and renamed over the old one, so a reader sees either the old or the new file, whole.
+//! Frames are decoded and validated again on restore: a log from another protocol version is
+//! refused rather than served.
+
+use crate::table::StoredEpisode;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use tap_proto::{decode, Episode, MAX_MESSAGE_BYTES};
+
+const MAGIC: &[u8; 8] = b"TAPLOG01";
+const LOG_FILE: &str = "episodes.log";
+const STATE_FILE: &str = "state.json";
+
+/// Per-actor all-time counters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActorCounts {
+    /// Episodes inserted.
+    pub episodes: u64,
+    /// Transitions inserted.
+    pub transitions: u64,
+}
+
+/// Counters of the episodes no longer in the log (compacted away).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LogHeader {
+    /// Episodes inserted before the log's first record.
+    pub base_episodes: u64,
+    /// Transitions inserted before the log's first record.
+    pub base_transitions: u64,
+    /// Per-actor counts of those episodes.
+    pub base_actors: BTreeMap<String, ActorCounts>,
+}
+
+/// Sampling counters, saved at each checkpoint.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReplayState {
+    /// Episodes ever sampled.
+    pub episodes_sampled: u64,
+    /// Sample batches served.
+    pub sample_batches: u64,
+    /// When this state was written (ms since the Unix epoch).
+    pub saved_unix_ms: u64,
+}
+
+/// Storage errors, with the file they concern.
+#[derive(Debug, thiserror::Error)]
+pub enum StorageError {
+    /// An I/O error.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: io::Error,
+    },
+    /// A file that is not what it should be.
+    #[error("{path}: {message}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StorageError + '_ {
+    move |source| StorageError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// What [`EpisodeLog::open`] found on disk.
+pub struct Restored {
+    /// The log header.
+    pub header: LogHeader,
+    /// The episodes in the log, oldest first.
+    pub episodes: Vec<StoredEpisode>,
+    /// The saved sampling counters (default if none were saved).
+    pub state: ReplayState,
+    /// Bytes cut off a torn last record.
+    pub truncated_bytes: u64,
+}
+
+/// The open episode log.
+pub struct EpisodeLog {
+    dir: PathBuf,
+    writer: BufWriter<File>,
+    bytes: u64,
+    records: u64,
+}
+
+fn write_header(out: &mut impl Write, header: &LogHeader) -> io::Result<u64> {
+    let json = serde_json::to_vec(header).map_err(io::Error::other)?;
+    out.write_all(MAGIC)?;
+    out.write_all(&(json.len() as u32).to_le_bytes())?;
+    out.write_all(&json)?;
+    out.write_all(&crc32fast::hash(&json).to_le_bytes())?;
+    Ok((MAGIC.len() + 8 + json.len()) as u64)
+}
+
+fn write_record(out: &mut impl Write, frame: &[u8]) -> io::Result<u64> {
+    out.write_all(&(frame.len() as u32).to_le_bytes())?;
+    out.write_all(&crc32fast::hash(frame).to_le_bytes())?;
+    out.write_all(frame)?;
+    Ok(8 + frame.len() as u64)
+}
+
+/// Reads exactly `buf.len()` bytes; `Ok(false)` on a clean or torn end of file.
+fn read_full(reader: &mut impl Read, buf: &mut [u8]) -> io::Result<bool> {
+    match reader.read_exact(buf) {
+        Ok(()) => Ok(true),
+        Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => Ok(false),
+        Err(e) => Err(e),
+    }
+}
+
+/// Decodes a stored frame back into what the table keeps.
+pub fn stored_from_frame(frame: Vec<u8>) -> Result<StoredEpisode, tap_proto::Reject> {
+    let episode: Episode = decode(&frame, MAX_MESSAGE_BYTES)?;
+    Ok(StoredEpisode {
+        steps: episode.transitions(),
+        actor_id: episode.actor_id,
+        frame,
+    })
+}
+
+/// Writes `bytes` to `path` atomically: temporary file, fsync, rename, fsync of the folder.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), StorageError> {
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(bytes).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+    }
+    fs::rename(&tmp, path).map_err(io_err(path))?;
+    sync_dir(path)
+}
+
+fn sync_dir(path: &Path) -> Result<(), StorageError> {
+    if let Some(dir) = path.parent() {
+        File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(io_err(dir))?;
+    }
+    Ok(())
+}
+
+impl EpisodeLog {
+    /// Opens (or creates) the log in `dir` and reads back everything it holds.
+    pub fn open(dir: &Path) -> Result<(Self, Restored), StorageError> {
+        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let path = dir.join(LOG_FILE);
+        if !path.exists() {
+            let mut bytes = Vec::new();
+            write_header(&mut bytes, &LogHeader::default()).map_err(io_err(&path))?;
+            write_atomically(&path, &bytes)?;
+        }
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        let file_len = file.metadata().map_err(io_err(&path))?.len();
+        let corrupt = |message: String| StorageError::Corrupt {
+            path: path.clone(),
+            message,
+        };
+        let mut reader = BufReader::new(&file);
+        let mut magic = [0u8; 8];
+        let mut len = [0u8; 4];
+        if !read_full(&mut reader, &mut magic).map_err(io_err(&path))? || &magic != MAGIC {
+            return Err(corrupt("not a tap episode log (bad magic)".into()));
+        }
+        if !read_full(&mut reader, &mut len).map_err(io_err(&path))? {
+            return Err(corrupt("truncated header".into()));
+        }
+        let header_len = u32::from_le_bytes(len) as usize;
+        if header_len > 64 << 20 {
+            return Err(corrupt(format!("header of {header_len} bytes")));
+        }
+        let mut json = vec![0u8; header_len];
+        let mut crc = [0u8; 4];
+        if !read_full(&mut reader, &mut json).map_err(io_err(&path))?
+            || !read_full(&mut reader, &mut crc).map_err(io_err(&path))?
+            || crc32fast::hash(&json) != u32::from_le_bytes(crc)
+        {
+            return Err(corrupt("damaged header".into()));
+        }
+        let header: LogHeader =
+            serde_json::from_slice(&json).map_err(|e| corrupt(format!("header: {e}")))?;
+        let mut good = (MAGIC.len() + 8 + header_len) as u64;
+        let mut episodes = Vec::new();
+        loop {
+            let mut crc = [0u8; 4];
+            if !read_full(&mut reader, &mut len).map_err(io_err(&path))?
+                || !read_full(&mut reader, &mut crc).map_err(io_err(&path))?
+            {
+                break;
+            }
+            let frame_len = u32::from_le_bytes(len) as usize;
+            if frame_len > MAX_MESSAGE_BYTES || good + 8 + frame_len as u64 > file_len {
+                break;
+            }
+            let mut frame = vec![0u8; frame_len];
+            if !read_full(&mut reader, &mut frame).map_err(io_err(&path))? {
+                break;
+            }
+            // A crashed process leaves a short tail, never wrong bytes: a CRC mismatch is damage
+            // of the file itself, and silently dropping every later record would lose data.
+            if crc32fast::hash(&frame) != u32::from_le_bytes(crc) {
+                return Err(corrupt(format!(
+                    "damaged record at byte {good} (CRC mismatch); the {} records before it are \
+                     intact: move the file away to start afresh, or keep a copy and truncate it \
+                     to {good} bytes to keep them",
+                    episodes.len()
+                )));
+            }
+            let stored = stored_from_frame(frame)
+                .map_err(|e| corrupt(format!("record at byte {good}: {e}")))?;
+            episodes.push(stored);
+            good += 8 + frame_len as u64;
+        }
+        drop(reader);
+        let truncated_bytes = file_len - good;
+        if truncated_bytes > 0 {
+            tracing::warn!(
+                path = %path.display(), bytes = truncated_bytes,
+                "cutting off a torn last record (the process stopped mid-append)"
+            );
+            file.set_len(good).map_err(io_err(&path))?;
+            file.sync_all().map_err(io_err(&path))?;
+        }
+        let mut file = file;
+        file.seek(SeekFrom::Start(good)).map_err(io_err(&path))?;
+        let state_path = dir.join(STATE_FILE);
+        let state = match fs::read(&state_path) {
+            Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| StorageError::Corrupt {
+                path: state_path.clone(),
+                message: e.to_string(),
+            })?,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => ReplayState::default(),
+            Err(e) => return Err(io_err(&state_path)(e)),
+        };
+        let records = episodes.len() as u64;
+        Ok((
+            Self {
+                dir: dir.to_owned(),
+                writer: BufWriter::new(file),
+                bytes: good,
+                records,
+            },
+            Restored {
+                header,
+                episodes,
+                state,
+                truncated_bytes,
+            },
+        ))
+    }
+
+    fn path(&self) -> PathBuf {
+        self.dir.join(LOG_FILE)
+    }
+
+    /// The folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Bytes in the log.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Records in the log.
+    pub fn records(&self) -> u64 {
+        self.records
+    }
+
+    /// Appends one validated episode frame and hands it to the OS.
+    pub fn append(&mut self, frame: &[u8]) -> Result<(), StorageError> {
+        let path = self.path();
+        let n = write_record(&mut self.writer, frame).map_err(io_err(&path))?;
+        self.writer.flush().map_err(io_err(&path))?;
+        self.bytes += n;
+        self.records += 1;
+        Ok(())
+    }
+
+    /// Makes everything appended so far durable and saves `state` (a checkpoint).
+    pub fn checkpoint(&mut self, state: &ReplayState) -> Result<(), StorageError> {
+        let path = self.path();
+        self.writer.flush().map_err(io_err(&path))?;
+        self.writer.get_ref().sync_data().map_err(io_err(&path))?;
+        let json = serde_json::to_vec_pretty(state).map_err(|e| StorageError::Corrupt {
+            path: self.dir.join(STATE_FILE),
+            message: e.to_string(),
+        })?;
+        write_atomically(&self.dir.join(STATE_FILE), &json)
+    }
+
+    /// Rewrites the log to hold only `live` (the table's episodes, oldest first) under `header`
+    /// (which must count everything dropped), replacing the old log atomically.
+    pub fn compact<'a>(
+        &mut self,
+        header: &LogHeader,
+        live: impl Iterator<Item = &'a StoredEpisode>,
+    ) -> Result<(), StorageError> {
+        let path = self.path();
+        let tmp = path.with_extension("compact");
+        let mut bytes = 0;
+        let mut records = 0;
+        {
+            let file = File::create(&tmp).map_err(io_err(&tmp))?;
+            let mut out = BufWriter::new(file);
+            bytes += write_header(&mut out, header).map_err(io_err(&tmp))?;
+            for episode in live {
+                bytes += write_record(&mut out, &episode.frame).map_err(io_err(&tmp))?;
+                records += 1;
+            }
+            let file = out.into_inner().map_err(|e| io_err(&tmp)(e.into_error()))?;
+            file.sync_all().map_err(io_err(&tmp))?;
+        }
+        fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        sync_dir(&path)?;
+        let mut file = OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        file.seek(SeekFrom::End(0)).map_err(io_err(&path))?;
+        self.writer = BufWriter::new(file);
+        self.bytes = bytes;
+        self.records = records;
+        Ok(())
+    }
+}

@@ -1,0 +1,133 @@
+//! Whole-episode storage bounded by transitions, with FIFO eviction and uniform sampling.
+//!
+//! Episodes are kept as the validated wire frames they arrived in: sampling splices frames into
+//! a reply without decoding or copying episodes (see `tap_proto::encode_sample_batch`).
+
+use rand::Rng;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// One stored episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredEpisode {
+    /// The validated `Episode` frame.
+    pub frame: Vec<u8>,
+    /// The publishing actor.
+    pub actor_id: String,
+    /// Its transitions.
+    pub steps: u64,
+}
+
+/// The episodes currently stored, oldest first.
+#[derive(Debug)]
+pub struct Table {
+    episodes: VecDeque<Arc<StoredEpisode>>,
+    transitions: u64,
+    capacity: u64,
+}
+
+impl Table {
+    /// An empty table holding at most `capacity` transitions (at least one episode is kept).
+    pub fn new(capacity: u64) -> Self {
+        Self {
+            episodes: VecDeque::new(),
+            transitions: 0,
+            capacity,
+        }
+    }
+
+    /// Episodes stored.
+    pub fn len(&self) -> u64 {
+        self.episodes.len() as u64
+    }
+
+    /// Whether no episode is stored.
+    pub fn is_empty(&self) -> bool {
+        self.episodes.is_empty()
+    }
+
+    /// Transitions stored.
+    pub fn transitions(&self) -> u64 {
+        self.transitions
+    }
+
+    /// Capacity in transitions.
+    pub fn capacity(&self) -> u64 {
+        self.capacity
+    }
+
+    /// Stores `episode`, evicting the oldest episodes beyond capacity; returns the evicted ones.
+    pub fn insert(&mut self, episode: StoredEpisode) -> Vec<Arc<StoredEpisode>> {
+        self.transitions += episode.steps;
+        self.episodes.push_back(Arc::new(episode));
+        let mut evicted = Vec::new();
+        while self.transitions > self.capacity && self.episodes.len() > 1 {
+            if let Some(old) = self.episodes.pop_front() {
+                self.transitions -= old.steps;
+                evicted.push(old);
+            }
+        }
+        evicted
+    }
+
+    /// `n` episodes drawn uniformly with replacement (empty if the table is).
+    pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Vec<Arc<StoredEpisode>> {
+        if self.episodes.is_empty() {
+            return Vec::new();
+        }
+        (0..n)
+            .map(|_| self.episodes[rng.gen_range(0..self.episodes.len())].clone())
+            .collect()
+    }
+
+    /// The stored episodes, oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &Arc<StoredEpisode>> {
+        self.episodes.iter()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_pcg::Pcg64;
+
+    fn ep(id: u8, steps: u64) -> StoredEpisode {
+        StoredEpisode {
+            frame: vec![id],
+            actor_id: "a".into(),
+            steps,
+        }
+    }
+
+    #[test]
+    fn evicts_oldest_beyond_capacity() {
+        let mut t = Table::new(40);
+        assert!(t.insert(ep(1, 16)).is_empty());
+        assert!(t.insert(ep(2, 16)).is_empty());
+        let evicted = t.insert(ep(3, 16));
+        assert_eq!(evicted.len(), 1);
+        assert_eq!(evicted[0].frame, [1]);
+        assert_eq!((t.len(), t.transitions()), (2, 32));
+        // An episode larger than the capacity is still kept, alone.
+        let evicted = t.insert(ep(4, 100));
+        assert_eq!(evicted.len(), 2);
+        assert_eq!((t.len(), t.transitions()), (1, 100));
+    }
+
+    #[test]
+    fn samples_uniformly() {
+        let mut t = Table::new(1000);
+        for i in 0..4 {
+            t.insert(ep(i, 1));
+        }
+        let mut rng = Pcg64::new(3, 5);
+        let mut counts = [0usize; 4];
+        for e in t.sample(40_000, &mut rng) {
+            counts[e.frame[0] as usize] += 1;
+        }
+        for c in counts {
+            assert!((9_000..11_000).contains(&c), "{counts:?}");
+        }
+        assert!(Table::new(10).sample(3, &mut rng).is_empty());
+    }
+}
