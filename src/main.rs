@@ -1,1 +1,18 @@
-fn main() {}
+//! `tap`: the one command-line entry point of the system. Each subcommand parses its arguments,
+//! sets up logging and a tokio runtime, and calls into the role crates; no role logic lives here.
+
+mod cli;
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let args = cli::Cli::parse();
+    cli::init_tracing(args.verbose);
+    match cli::run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

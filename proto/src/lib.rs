@@ -10,6 +10,7 @@
 //!   and [`Reject`], the counted reason a message was refused.
 //! - [`validate`]: shape, range and finiteness checks of decoded messages.
 //! - [`keys`]: the key expressions, all under `tap/<run>/`.
+//! - [`client`]: calls on the replay's queryables (sampling, stats).
 //! - [`net`]: [`ZenohArgs`], shared by every `tap` subcommand, and session opening.
 //!
 //! # Design
@@ -19,6 +20,7 @@
 //! zenoh client can read them without this crate.
 #![deny(missing_docs)]
 
+pub mod client;
 pub mod codec;
 #[cfg(feature = "fixtures")]
 pub mod fixtures;

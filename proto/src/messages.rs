@@ -230,7 +230,7 @@ pub struct RateLimiterState {
 pub struct StorageState {
     /// Folder holding the episode log and the state file.
     pub dir: String,
-    /// Episodes restored from disk at start-up.
+    /// Episodes back in the table from disk at start-up.
     pub restored_episodes: u64,
     /// Bytes in the episode log.
     pub log_bytes: u64,

@@ -133,6 +133,7 @@ impl Core {
             }
         }
         let episodes_inserted = restored.header.base_episodes + restored_episodes;
+        let table_len_restored = table.len();
         let limiter = RateLimiter::new(
             config.rate_limiter,
             episodes_inserted,
@@ -160,7 +161,7 @@ impl Core {
             rejects: RejectCounter::default(),
             rng: Pcg64::new(0x7e91_a7_u128 ^ u128::from(config.seed), 0x5a3),
             waiting_samplers: 0,
-            restored_episodes,
+            restored_episodes: table_len_restored,
             last_checkpoint_ms: 0,
             rate_window: (Instant::now(), episodes_inserted, 0),
             rates: (0.0, 0.0),

@@ -1,0 +1,72 @@
+//! `tap actor`.
+
+use anyhow::Result;
+use clap::Args;
+use tap_actor::acting::{self, ActorConfig};
+use tap_actor::env::registry;
+use tap_actor::env::Split;
+use tap_actor::policy::RandomPolicy;
+use tap_proto::ZenohArgs;
+
+/// Arguments of `tap actor`.
+#[derive(Args, Debug)]
+pub struct ActorArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name.
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Task id (see `tap env list`).
+    #[arg(long, default_value = "circle-square")]
+    task: String,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 4)]
+    envs: usize,
+    /// Seed of the environments and the random policy.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// This actor's id (default: host name and process id).
+    #[arg(long)]
+    id: Option<String>,
+    /// Stop after publishing this many episodes.
+    #[arg(long)]
+    max_episodes: Option<u64>,
+    /// Finished episodes held while the replay is away or its insert gate is closed.
+    #[arg(long, default_value_t = 256)]
+    backlog: usize,
+    /// Publish even while the replay's rate limiter closes its insert gate.
+    #[arg(long)]
+    ignore_rate_limiter: bool,
+}
+
+pub async fn run(args: ActorArgs) -> Result<()> {
+    let mut zenoh = args.zenoh;
+    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.connect.push("tcp/127.0.0.1:7447".into());
+    }
+    let spec = registry::make(&args.task, Split::Train)?.spec().clone();
+    let config = ActorConfig {
+        run: args.run,
+        actor_id: args.id.unwrap_or_else(acting::default_actor_id),
+        task: args.task,
+        num_envs: args.envs,
+        seed: args.seed,
+        max_episodes: args.max_episodes,
+        backlog: args.backlog,
+        follow_rate_limiter: !args.ignore_rate_limiter,
+    };
+    let session = super::open_session(&zenoh, "peer", "actor").await?;
+    let policy = Box::new(RandomPolicy::new(&spec, args.seed));
+    let report = acting::run(config, session.clone(), policy, super::shutdown_signal()).await;
+    let _ = session.close().await;
+    let report = report?;
+    tracing::info!(
+        env_steps = report.env_steps,
+        episodes = report.episodes_published,
+        weights_applied = report.weights_applied,
+        weights_refused = report.weights_refused,
+        rejected = report.rejected,
+        "actor stopped"
+    );
+    Ok(())
+}

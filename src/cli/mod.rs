@@ -1,0 +1,106 @@
+//! Argument parsing and dispatch for every subcommand.
+
+mod actor;
+mod bench;
+mod env;
+mod replay;
+mod router;
+mod stats;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+/// TAP: active tactile perception, trained by a distributed actor-learner system over zenoh.
+#[derive(Parser, Debug)]
+#[command(name = "tap", version, about)]
+pub struct Cli {
+    /// More log output (-v: debug, -vv: trace); `RUST_LOG` overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a replay server (router of the run's zenoh traffic unless --mode says otherwise).
+    Replay(replay::ReplayArgs),
+    /// Run an actor: step environments, publish episodes, follow the learner's weights.
+    Actor(actor::ActorArgs),
+    /// Show the replay's statistics, live or once.
+    Stats(stats::StatsArgs),
+    /// Inspect environments and replay recorded rollouts.
+    #[command(subcommand)]
+    Env(env::EnvCommand),
+    /// Run a bare zenoh router (a rendezvous for processes on several hosts).
+    Router(router::RouterArgs),
+    /// Benchmarks (environment steps/s, replay throughput).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Logs to stderr; `RUST_LOG` wins over `-v`.
+pub fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        // Two zenoh warnings fire on every start in this topology and mean nothing here.
+        0 => "info,zenoh=warn,zenoh::net::routing::hat=error,zenoh::net::runtime::orchestrator=error",
+        1 => "debug,zenoh=info",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Env(cmd) => env::run(cmd),
+        Command::Bench(cmd) => bench::run(cmd),
+        Command::Replay(args) => runtime()?.block_on(replay::run(args)),
+        Command::Actor(args) => runtime()?.block_on(actor::run(args)),
+        Command::Stats(args) => runtime()?.block_on(stats::run(args)),
+        Command::Router(args) => runtime()?.block_on(router::run(args)),
+    }
+}
+
+/// The process's one multi-thread runtime (zenoh needs a multi-thread runtime).
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let term = signal(SignalKind::terminate());
+    let int = signal(SignalKind::interrupt());
+    match (term, int) {
+        (Ok(mut term), Ok(mut int)) => {
+            tokio::select! {
+                _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+                _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+            }
+        }
+        _ => {
+            tracing::warn!("cannot install signal handlers; stop with kill -9 only");
+            std::future::pending::<()>().await
+        }
+    }
+}
+
+/// Opens a zenoh session, naming the process role in the error.
+async fn open_session(
+    args: &tap_proto::ZenohArgs,
+    default_mode: &str,
+    role: &str,
+) -> Result<zenoh::Session> {
+    args.open(default_mode)
+        .await
+        .with_context(|| format!("{role}: opening the zenoh session"))
+}

@@ -1,0 +1,89 @@
+//! `tap replay`.
+
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+use std::time::Duration;
+use tap_proto::ZenohArgs;
+use tap_replay::rate_limiter::RateLimiterConfig;
+use tap_replay::server::{self, ReplayConfig};
+
+/// Arguments of `tap replay`.
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name: every key of the run lives under `tap/<run>/`.
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Storage folder (default: runs/<run>/replay).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Transitions kept before the oldest episodes are evicted.
+    #[arg(long, default_value_t = 1_000_000)]
+    capacity: u64,
+    /// Target episodes sampled per episode inserted (unset: no ratio, only --min-size).
+    #[arg(long)]
+    samples_per_insert: Option<f64>,
+    /// Episodes stored before sampling may start.
+    #[arg(long, default_value_t = 1)]
+    min_size: u64,
+    /// Tolerated deviation from the ratio, in sampled episodes (default: 10 x max(1, ratio)).
+    #[arg(long)]
+    error_buffer: Option<f64>,
+    /// Seconds between checkpoints (log fsync + state file).
+    #[arg(long, default_value_t = 10.0)]
+    checkpoint_secs: f64,
+    /// Seconds between stats publications.
+    #[arg(long, default_value_t = 1.0)]
+    stats_secs: f64,
+    /// Largest episode message accepted, in bytes.
+    #[arg(long, default_value_t = 64 << 20)]
+    max_message_bytes: usize,
+    /// Sampler seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// This server's id.
+    #[arg(long, default_value = "replay")]
+    id: String,
+}
+
+fn seconds(what: &str, s: f64) -> Result<Duration> {
+    if s.is_finite() && s > 0.0 {
+        Ok(Duration::from_secs_f64(s))
+    } else {
+        anyhow::bail!("--{what} must be a positive number of seconds, got {s}")
+    }
+}
+
+pub async fn run(args: ReplayArgs) -> Result<()> {
+    let ratio = args.samples_per_insert;
+    let config = ReplayConfig {
+        dir: args
+            .dir
+            .unwrap_or_else(|| PathBuf::from("runs").join(&args.run).join("replay")),
+        run: args.run,
+        id: args.id,
+        capacity_transitions: args.capacity,
+        rate_limiter: RateLimiterConfig {
+            samples_per_insert: ratio,
+            min_size_to_sample: args.min_size,
+            error_buffer: args
+                .error_buffer
+                .unwrap_or_else(|| 10.0 * ratio.unwrap_or(1.0).max(1.0)),
+        },
+        checkpoint_every: seconds("checkpoint-secs", args.checkpoint_secs)?,
+        stats_every: seconds("stats-secs", args.stats_secs)?,
+        max_message_bytes: args.max_message_bytes,
+        seed: args.seed,
+    };
+    config.validate()?;
+    let mut zenoh = args.zenoh;
+    if zenoh.listen.is_empty() && zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.listen.push("tcp/127.0.0.1:7447".into());
+    }
+    let session = super::open_session(&zenoh, "router", "replay").await?;
+    let result = server::run(config, session.clone(), super::shutdown_signal()).await;
+    let _ = session.close().await;
+    result
+}

@@ -1,0 +1,179 @@
+//! `tap stats`: the replay's statistics, from its stats topic.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use std::io::{IsTerminal, Write};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use tap_proto::keys::RunKeys;
+use tap_proto::{ReplayStats, ZenohArgs};
+
+/// Arguments of `tap stats`.
+#[derive(Args, Debug)]
+pub struct StatsArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name.
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Print one snapshot and exit.
+    #[arg(long)]
+    once: bool,
+    /// Print JSON (one object per line) instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Give up after this many seconds without stats.
+    #[arg(long, default_value_t = 10.0)]
+    timeout: f64,
+}
+
+pub async fn run(args: StatsArgs) -> Result<()> {
+    let keys = RunKeys::new(&args.run).map_err(|e| anyhow!(e))?;
+    let mut zenoh = args.zenoh;
+    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.connect.push("tcp/127.0.0.1:7447".into());
+    }
+    let session = super::open_session(&zenoh, "peer", "stats").await?;
+    let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
+    let subscriber = session
+        .declare_subscriber(keys.stats())
+        .await
+        .map_err(|e| anyhow!("subscribing to {}: {e}", keys.stats()))?;
+    let deadline = tokio::time::Instant::now() + timeout;
+    let mut first = None;
+    // The latest snapshot answers a `get`; retry while the connection comes up.
+    while first.is_none() && tokio::time::Instant::now() < deadline {
+        match tap_proto::client::stats(&session, &keys, Duration::from_secs(1)).await {
+            Ok(Some(stats)) => first = Some(stats),
+            Ok(None) | Err(tap_proto::client::ClientError::NoReply(_)) => {
+                tokio::time::sleep(Duration::from_millis(200)).await
+            }
+            Err(e) => return Err(anyhow!("{}: {e}", keys.stats())),
+        }
+    }
+    let mut next = first;
+    loop {
+        let stats = match next.take() {
+            Some(s) => s,
+            None => match tokio::time::timeout(timeout, subscriber.recv_async()).await {
+                Ok(Ok(sample)) => parse(&sample.payload().to_bytes())?,
+                Ok(Err(e)) => bail!("stats subscription closed: {e}"),
+                Err(_) => bail!(
+                    "no stats from a replay of run `{}` within {:.1} s (is `tap replay --run {}` \
+                     running and reachable at {:?}?)",
+                    args.run,
+                    timeout.as_secs_f64(),
+                    args.run,
+                    zenoh.connect
+                ),
+            },
+        };
+        let mut out = std::io::stdout().lock();
+        if args.json {
+            writeln!(out, "{}", serde_json::to_string(&stats)?)?;
+        } else {
+            if !args.once && std::io::stdout().is_terminal() {
+                write!(out, "\x1b[2J\x1b[H")?;
+            }
+            write!(out, "{}", render_table(&stats))?;
+        }
+        out.flush()?;
+        if args.once {
+            break;
+        }
+    }
+    let _ = session.close().await;
+    Ok(())
+}
+
+fn parse(bytes: &[u8]) -> Result<ReplayStats> {
+    serde_json::from_slice(bytes).context("the stats topic carried something that is not stats")
+}
+
+fn age(unix_ms: u64) -> String {
+    if unix_ms == 0 {
+        return "-".into();
+    }
+    let now = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0);
+    format!("{:.1}s ago", now.saturating_sub(unix_ms) as f64 / 1000.0)
+}
+
+/// The stats as a human-readable table.
+pub fn render_table(s: &ReplayStats) -> String {
+    let l = &s.rate_limiter;
+    let mut t = String::new();
+    let mut line = |k: &str, v: String| t.push_str(&format!("{k:<24} {v}\n"));
+    line("run", format!("{} (up {:.0} s)", s.run, s.uptime_s));
+    line(
+        "stored",
+        format!(
+            "{} episodes, {} / {} transitions",
+            s.episodes_stored, s.transitions_stored, s.capacity_transitions
+        ),
+    );
+    line(
+        "inserted (all time)",
+        format!(
+            "{} episodes, {} transitions, {} evicted",
+            s.episodes_inserted, s.transitions_inserted, s.episodes_evicted
+        ),
+    );
+    line(
+        "sampled (all time)",
+        format!("{} episodes in {} batches", s.episodes_sampled, s.sample_batches),
+    );
+    line("inserts/s", format!("{:.1} episodes", s.inserts_per_s));
+    line("samples/s", format!("{:.1} episodes", s.samples_per_s));
+    let ratio = l
+        .samples_per_insert
+        .map_or("none (min size only)".to_string(), |r| format!("{r}"));
+    line(
+        "rate limiter",
+        format!(
+            "samples/insert {ratio}, min size {}, error buffer {}, diff {:.1}",
+            l.min_size_to_sample, l.error_buffer, l.diff
+        ),
+    );
+    line(
+        "",
+        format!(
+            "can sample: {}, can insert: {}, waiting samplers: {}",
+            l.can_sample, l.can_insert, l.waiting_samplers
+        ),
+    );
+    let rejected = if s.rejected.is_empty() {
+        "0".to_string()
+    } else {
+        let reasons: Vec<_> = s.rejected.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        format!("{} ({})", s.rejected_total, reasons.join(", "))
+    };
+    line("rejected messages", rejected);
+    line(
+        "storage",
+        format!(
+            "{} ({} bytes, {} restored, checkpoint {})",
+            s.storage.dir,
+            s.storage.log_bytes,
+            s.storage.restored_episodes,
+            age(s.storage.last_checkpoint_unix_ms)
+        ),
+    );
+    t.push_str(&format!(
+        "\n{:<32} {:>6} {:>10} {:>12} {:>8} {:>12}\n",
+        "actor", "alive", "episodes", "transitions", "policy", "last insert"
+    ));
+    for (id, a) in &s.actors {
+        t.push_str(&format!(
+            "{:<32} {:>6} {:>10} {:>12} {:>8} {:>12}\n",
+            id,
+            if a.alive { "yes" } else { "no" },
+            a.episodes,
+            a.transitions,
+            a.last_policy_version,
+            age(a.last_insert_unix_ms)
+        ));
+    }
+    t
+}
