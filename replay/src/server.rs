@@ -24,11 +24,14 @@ use tap_proto::{
     decode, encode, encode_sample_batch, ActorStats, Episode, RejectCounter, ReplayStats,
     SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
 };
-use tokio::sync::{mpsc, Notify};
+use tokio::sync::Notify;
 use zenoh::sample::SampleKind;
 
 /// Longest a sample query is held, whatever it asks for (zenoh's default query timeout is 10 s).
 pub const MAX_SAMPLE_WAIT: Duration = Duration::from_secs(5);
+
+/// Episodes received but not yet stored, before back-pressure reaches the actors.
+const EPISODE_QUEUE: usize = 256;
 
 /// How a replay server runs.
 #[derive(Clone, Debug)]
@@ -402,21 +405,20 @@ pub async fn run(
     let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
     let runtime = tokio::runtime::Handle::current();
 
-    // Episodes: the callback only queues bytes, so zenoh's threads never wait on the disk.
-    let (episode_tx, mut episode_rx) = mpsc::unbounded_channel::<(String, Vec<u8>)>();
-    let _episodes = session
+    // Episodes queue in a bounded FIFO; when the disk falls behind, zenoh blocks the link the
+    // episodes arrive on, and the actors' blocking puts wait: back-pressure, never a drop.
+    let episodes = session
         .declare_subscriber(keys.episodes_any())
-        .callback(move |sample| {
-            let key = sample.key_expr().as_str().to_owned();
-            let _ = episode_tx.send((key, sample.payload().to_bytes().into_owned()));
-        })
+        .with(zenoh::handlers::FifoChannel::new(EPISODE_QUEUE))
         .await
         .map_err(zerr("subscribing to episodes"))?;
     let inserter = {
         let shared = shared.clone();
+        let episodes = episodes.handler().clone();
         tokio::task::spawn_blocking(move || {
-            while let Some((key, payload)) = episode_rx.blocking_recv() {
-                shared.handle_episode(&key, payload);
+            while let Ok(sample) = episodes.recv() {
+                let key = sample.key_expr().as_str().to_owned();
+                shared.handle_episode(&key, sample.payload().to_bytes().into_owned());
             }
         })
     };
@@ -540,8 +542,10 @@ pub async fn run(
     }
 
     tracing::info!("replay shutting down: final checkpoint");
-    drop(_episodes);
-    // Episodes already received are stored before the final checkpoint.
+    // Undeclaring closes the FIFO; episodes already received are stored before the checkpoint.
+    if let Err(e) = episodes.undeclare().await {
+        tracing::warn!("undeclaring the episode subscriber: {e}");
+    }
     let _ = inserter.await;
     let final_shared = shared.clone();
     tokio::task::spawn_blocking(move || final_shared.core().checkpoint())
