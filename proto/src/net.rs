@@ -1,13 +1,19 @@
 //! zenoh session set-up shared by every `tap` subcommand.
 //!
 //! Topology: the replay server (or `tap router`) opens its session in *router* mode and listens;
-//! every other process is a *peer* that connects to it, so all traffic meets at one rendezvous
-//! and an actor on another host needs one endpoint only. Multicast scouting (UDP) and gossip are
+//! every other process is a *client* that connects to it, so all traffic meets at one rendezvous
+//! and an actor on another host needs one endpoint only. (Peers attached to a router do not get
+//! each other's traffic routed without gossip; clients do, and they reconnect by themselves.) Multicast scouting (UDP) and gossip are
 //! off unless asked for, so nothing is discovered or contacted behind the user's back; tests use
 //! 127.0.0.1 only.
 
 use clap::Args;
 use std::path::PathBuf;
+
+/// The mode of the rendezvous process (the replay server or `tap router`).
+pub const RENDEZVOUS_MODE: &str = "router";
+/// The mode of every other process.
+pub const MEMBER_MODE: &str = "client";
 
 /// zenoh connection arguments, flattened into every subcommand that talks to the system.
 #[derive(Args, Clone, Debug, Default)]
@@ -18,7 +24,7 @@ pub struct ZenohArgs {
     /// Endpoint(s) to listen on, e.g. `tcp/0.0.0.0:7447`.
     #[arg(long = "listen", value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// zenoh mode: peer, client or router (default: router for the replay, peer otherwise).
+    /// zenoh mode: peer, client or router (default: router for the replay, client otherwise).
     #[arg(long = "mode", value_name = "MODE")]
     pub mode: Option<String>,
     /// A zenoh configuration file (json5) to start from.
@@ -63,7 +69,7 @@ fn json_list(items: &[String]) -> String {
 }
 
 impl ZenohArgs {
-    /// Arguments for a peer that connects to `endpoint` (used by tests and `tap train`).
+    /// Arguments for a client that connects to `endpoint` (used by tests and `tap train`).
     pub fn connect_to(endpoint: &str) -> Self {
         Self {
             connect: vec![endpoint.to_owned()],

@@ -55,7 +55,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         backlog: args.backlog,
         follow_rate_limiter: !args.ignore_rate_limiter,
     };
-    let session = super::open_session(&zenoh, "peer", "actor").await?;
+    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;
     let policy = Box::new(RandomPolicy::new(&spec, args.seed));
     let report = acting::run(config, session.clone(), policy, super::shutdown_signal()).await;
     let _ = session.close().await;

@@ -42,8 +42,7 @@ enum Command {
 /// Logs to stderr; `RUST_LOG` wins over `-v`.
 pub fn init_tracing(verbose: u8) {
     let default = match verbose {
-        // Two zenoh warnings fire on every start in this topology and mean nothing here.
-        0 => "info,zenoh=warn,zenoh::net::routing::hat=error,zenoh::net::runtime::orchestrator=error",
+        0 => "info,zenoh=warn",
         1 => "debug,zenoh=info",
         _ => "trace",
     };
@@ -52,6 +51,7 @@ pub fn init_tracing(verbose: u8) {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
 }
 

@@ -17,7 +17,7 @@ pub async fn run(args: RouterArgs) -> Result<()> {
     if zenoh.listen.is_empty() && zenoh.config_file.is_none() {
         zenoh.listen.push("tcp/127.0.0.1:7447".into());
     }
-    let session = super::open_session(&zenoh, "router", "router").await?;
+    let session = super::open_session(&zenoh, tap_proto::net::RENDEZVOUS_MODE, "router").await?;
     tracing::info!(listen = ?zenoh.listen, "zenoh router up");
     super::shutdown_signal().await;
     let _ = session.close().await;

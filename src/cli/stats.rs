@@ -32,7 +32,7 @@ pub async fn run(args: StatsArgs) -> Result<()> {
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());
     }
-    let session = super::open_session(&zenoh, "peer", "stats").await?;
+    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "stats").await?;
     let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
     let subscriber = session
         .declare_subscriber(keys.stats())

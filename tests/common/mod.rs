@@ -165,7 +165,7 @@ pub fn start_actor(dir: &Path, endpoint: &str, run: &str, id: &str, extra: &[&st
 /// A zenoh peer session for the test process itself, on loopback.
 pub async fn test_session(endpoint: &str) -> zenoh::Session {
     tap_proto::ZenohArgs::connect_to(endpoint)
-        .open("peer")
+        .open(tap_proto::net::MEMBER_MODE)
         .await
         .expect("opening a test session")
 }
