@@ -15,10 +15,21 @@ const RUN: &str = "it-bad";
 async fn bad_messages_are_rejected_and_counted() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let mut replay = start_replay(dir.path(), &endpoint, RUN, &["--max-message-bytes", "100000"]);
+    let mut replay = start_replay(
+        dir.path(),
+        &endpoint,
+        RUN,
+        &["--max-message-bytes", "100000"],
+    );
     let keys = RunKeys::new(RUN).unwrap();
     let session = test_session(&endpoint).await;
-    wait_stats(&endpoint, RUN, Duration::from_secs(30), "the replay", |_| true);
+    wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the replay",
+        |_| true,
+    );
 
     let put = |key: String, bytes: Vec<u8>| {
         let session = session.clone();
@@ -56,7 +67,11 @@ async fn bad_messages_are_rejected_and_counted() {
     short.base_rewards.pop();
     put(key.clone(), encode(&short)).await;
     put(key.clone(), encode(&fixtures::episode("intruder", 1, 1000))).await; // ~ 125 kB
-    put(key.clone(), encode(&fixtures::episode("someone-else", 2, 16))).await;
+    put(
+        key.clone(),
+        encode(&fixtures::episode("someone-else", 2, 16)),
+    )
+    .await;
     // Then one valid episode.
     put(key.clone(), encode(&good)).await;
 
@@ -68,9 +83,21 @@ async fn bad_messages_are_rejected_and_counted() {
         .await
         .unwrap();
     let reply = replies.recv_async().await.expect("an answer");
-    assert!(reply.result().is_err(), "a malformed request is answered with an error");
-    let replies = session.get(keys.sample()).timeout(Duration::from_secs(5)).await.unwrap();
-    assert!(replies.recv_async().await.expect("an answer").result().is_err());
+    assert!(
+        reply.result().is_err(),
+        "a malformed request is answered with an error"
+    );
+    let replies = session
+        .get(keys.sample())
+        .timeout(Duration::from_secs(5))
+        .await
+        .unwrap();
+    assert!(replies
+        .recv_async()
+        .await
+        .expect("an answer")
+        .result()
+        .is_err());
     let zero = SampleRequest {
         batch_size: 0,
         max_wait_ms: 0,
@@ -87,11 +114,20 @@ async fn bad_messages_are_rejected_and_counted() {
         ("oversize", 1),
     ];
     let total: u64 = expected.iter().map(|(_, n)| n).sum();
-    let s = wait_stats(&endpoint, RUN, Duration::from_secs(20), "all rejections", |s| {
-        s.rejected_total >= total && s.episodes_inserted >= 1
-    });
+    let s = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(20),
+        "all rejections",
+        |s| s.rejected_total >= total && s.episodes_inserted >= 1,
+    );
     for (reason, n) in expected {
-        assert_eq!(s.rejected.get(reason), Some(&n), "{reason}: {:?}", s.rejected);
+        assert_eq!(
+            s.rejected.get(reason),
+            Some(&n),
+            "{reason}: {:?}",
+            s.rejected
+        );
     }
     assert_eq!(s.rejected_total, total);
     assert_eq!(s.episodes_stored, 1, "only the valid episode is stored");
@@ -99,7 +135,10 @@ async fn bad_messages_are_rejected_and_counted() {
         batch_size: 1,
         max_wait_ms: 500,
     };
-    match tap_proto::client::sample(&session, &keys, &ok, Duration::from_secs(5)).await.unwrap() {
+    match tap_proto::client::sample(&session, &keys, &ok, Duration::from_secs(5))
+        .await
+        .unwrap()
+    {
         SampleReply::Batch { episodes, .. } => assert_eq!(episodes[0], good),
         other => panic!("{other:?}"),
     }
@@ -108,7 +147,9 @@ async fn bad_messages_are_rejected_and_counted() {
     // An actor refuses bad weights (and counts them), keeps acting, and exits cleanly.
     let actor = start_actor(dir.path(), &endpoint, RUN, "a1", &["--envs", "2"]);
     wait_stats(&endpoint, RUN, Duration::from_secs(30), "the actor", |s| {
-        s.actors.get("a1").is_some_and(|a| a.alive && a.episodes > 0)
+        s.actors
+            .get("a1")
+            .is_some_and(|a| a.alive && a.episodes > 0)
     });
     let mut nan_weights = Weights {
         version: 3,
@@ -124,12 +165,19 @@ async fn bad_messages_are_rejected_and_counted() {
     nan_weights.tensors[0].data[1] = 2.0;
     put(keys.weights(), encode(&nan_weights)).await; // valid, but the random policy has no use
     let before = stats_once(&endpoint, RUN).unwrap().actors["a1"].episodes;
-    wait_stats(&endpoint, RUN, Duration::from_secs(30), "the actor to go on", |s| {
-        s.actors["a1"].episodes > before + 10
-    });
+    wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the actor to go on",
+        |s| s.actors["a1"].episodes > before + 10,
+    );
     assert!(actor.terminate().success());
     let log = std::fs::read_to_string(dir.path().join("a1.log")).unwrap();
-    assert!(log.contains("rejected=2"), "the actor counts 2 rejected weights:\n{log}");
+    assert!(
+        log.contains("rejected=2"),
+        "the actor counts 2 rejected weights:\n{log}"
+    );
     assert!(log.contains("weights_refused=1"), "{log}");
     drop(session);
     assert!(replay.terminate().success());

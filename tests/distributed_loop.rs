@@ -32,7 +32,11 @@ fn check_circle_square_episode(e: &Episode) {
     assert_eq!(names, ["glimpse", "glimpse_pos", "time_step"]);
     assert_eq!(e.terminated.iter().filter(|&&d| d).count(), 1);
     assert!(e.terminated[15]);
-    let Targets::Class { num_classes: 2, labels } = &e.targets else {
+    let Targets::Class {
+        num_classes: 2,
+        labels,
+    } = &e.targets
+    else {
         panic!("classification targets expected");
     };
     let label = labels[0];
@@ -43,7 +47,10 @@ fn check_circle_square_episode(e: &Episode) {
     }
     for t in 0..16 {
         let (x, y) = (f64::from(e.actions[2 * t]), f64::from(e.actions[2 * t + 1]));
-        assert!(x.abs() <= 1.0 && y.abs() <= 1.0, "random actions are in [-1, 1]");
+        assert!(
+            x.abs() <= 1.0 && y.abs() <= 1.0,
+            "random actions are in [-1, 1]"
+        );
         let expected = -(1e-3 * (x * x + y * y).sqrt()) as f32;
         assert!((e.base_rewards[t] - expected).abs() < 1e-9);
     }
@@ -62,10 +69,19 @@ fn check_circle_square_episode(e: &Episode) {
             let mut ok = true;
             for t in 0..=16 {
                 if t > 0 {
-                    env.step(&mut rng, &e.actions[2 * (t - 1)..2 * t], &mut obs, &mut target);
+                    env.step(
+                        &mut rng,
+                        &e.actions[2 * (t - 1)..2 * t],
+                        &mut obs,
+                        &mut target,
+                    );
                 }
-                let FieldData::F32(g) = &obs.fields[0] else { unreachable!() };
-                let FieldData::F32(p) = &obs.fields[1] else { unreachable!() };
+                let FieldData::F32(g) = &obs.fields[0] else {
+                    unreachable!()
+                };
+                let FieldData::F32(p) = &obs.fields[1] else {
+                    unreachable!()
+                };
                 let g_ok = g
                     .iter()
                     .zip(&glimpses[t * 25..(t + 1) * 25])
@@ -79,7 +95,10 @@ fn check_circle_square_episode(e: &Episode) {
             matches += usize::from(ok);
         }
     }
-    assert!(matches >= 1, "no CircleSquare episode reproduces the stored observations");
+    assert!(
+        matches >= 1,
+        "no CircleSquare episode reproduces the stored observations"
+    );
 }
 
 async fn sample(session: &zenoh::Session, n: u32) -> Vec<Episode> {
@@ -100,7 +119,9 @@ async fn sample(session: &zenoh::Session, n: u32) -> Vec<Episode> {
 fn by_actor(episodes: &[Episode]) -> BTreeMap<String, Vec<u64>> {
     let mut ids: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     for e in episodes {
-        ids.entry(e.actor_id.clone()).or_default().push(e.episode_id);
+        ids.entry(e.actor_id.clone())
+            .or_default()
+            .push(e.episode_id);
     }
     ids
 }
@@ -110,14 +131,34 @@ async fn replay_and_actors_survive_kills_and_restarts() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let replay = start_replay(dir.path(), &endpoint, RUN, &[]);
-    let a1 = start_actor(dir.path(), &endpoint, RUN, "a1", &["--envs", "16", "--seed", "1"]);
-    let a2 = start_actor(dir.path(), &endpoint, RUN, "a2", &["--envs", "4", "--seed", "2"]);
+    let a1 = start_actor(
+        dir.path(),
+        &endpoint,
+        RUN,
+        "a1",
+        &["--envs", "16", "--seed", "1"],
+    );
+    let a2 = start_actor(
+        dir.path(),
+        &endpoint,
+        RUN,
+        "a2",
+        &["--envs", "4", "--seed", "2"],
+    );
 
-    let both = wait_stats(&endpoint, RUN, Duration::from_secs(60), "both actors", |s| {
-        ["a1", "a2"]
-            .iter()
-            .all(|id| s.actors.get(*id).is_some_and(|a| a.alive && a.episodes >= 20))
-    });
+    let both = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(60),
+        "both actors",
+        |s| {
+            ["a1", "a2"].iter().all(|id| {
+                s.actors
+                    .get(*id)
+                    .is_some_and(|a| a.alive && a.episodes >= 20)
+            })
+        },
+    );
     assert_eq!(both.rejected_total, 0);
     assert_eq!(both.transitions_stored, 16 * both.episodes_stored);
 
@@ -131,9 +172,13 @@ async fn replay_and_actors_survive_kills_and_restarts() {
 
     // kill -9 one actor mid-run: it is seen leaving, the other keeps inserting.
     a1.kill9();
-    let gone = wait_stats(&endpoint, RUN, Duration::from_secs(30), "a1 to leave", |s| {
-        s.actors.get("a1").is_some_and(|a| !a.alive)
-    });
+    let gone = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "a1 to leave",
+        |s| s.actors.get("a1").is_some_and(|a| !a.alive),
+    );
     // What a1 sent before it died may still be queued; wait until its count settles.
     let mut a1_count = gone.actors["a1"].episodes;
     loop {
@@ -145,19 +190,33 @@ async fn replay_and_actors_survive_kills_and_restarts() {
         a1_count = now;
     }
     let a2_count = stats_once(&endpoint, RUN).expect("stats").actors["a2"].episodes;
-    let later = wait_stats(&endpoint, RUN, Duration::from_secs(30), "a2 to go on", |s| {
-        s.actors["a2"].episodes > a2_count + 50
-    });
-    assert_eq!(later.actors["a1"].episodes, a1_count, "a dead actor inserts nothing");
+    let later = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "a2 to go on",
+        |s| s.actors["a2"].episodes > a2_count + 50,
+    );
+    assert_eq!(
+        later.actors["a1"].episodes, a1_count,
+        "a dead actor inserts nothing"
+    );
     assert!(later.actors["a2"].alive);
 
     // Stop the other actor cleanly, then the replay with SIGTERM.
     assert!(a2.terminate().success());
-    let settled = wait_stats(&endpoint, RUN, Duration::from_secs(30), "a2 to leave", |s| {
-        s.actors.get("a2").is_some_and(|a| !a.alive)
-    });
+    let settled = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "a2 to leave",
+        |s| s.actors.get("a2").is_some_and(|a| !a.alive),
+    );
     drop(session);
-    assert!(replay.terminate().success(), "the replay exits cleanly on SIGTERM");
+    assert!(
+        replay.terminate().success(),
+        "the replay exits cleanly on SIGTERM"
+    );
 
     // On disk: every episode whole, each actor's ids a gap-free prefix (nothing partial).
     let stored = tap_replay::server::read_stored(&dir.path().join("replay"), 1_000_000).unwrap();
@@ -171,13 +230,22 @@ async fn replay_and_actors_survive_kills_and_restarts() {
 
     // Restart from the checkpoint: everything is back.
     let replay = start_replay(dir.path(), &endpoint, RUN, &[]);
-    let back = wait_stats(&endpoint, RUN, Duration::from_secs(30), "the restarted replay", |_| true);
+    let back = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the restarted replay",
+        |_| true,
+    );
     assert_eq!(back.episodes_stored, settled.episodes_stored);
     assert_eq!(back.transitions_stored, settled.transitions_stored);
     assert_eq!(back.episodes_inserted, settled.episodes_inserted);
     assert_eq!(back.storage.restored_episodes, settled.episodes_stored);
     for id in ["a1", "a2"] {
-        assert_eq!(back.actors[id].episodes, settled.actors[id].episodes, "{id}");
+        assert_eq!(
+            back.actors[id].episodes, settled.actors[id].episodes,
+            "{id}"
+        );
     }
     assert!(back.episodes_sampled >= 12, "sampling counters survive too");
     let session = test_session(&endpoint).await;

@@ -1,14 +1,14 @@
-//! The actor process: steps N environments, publishes each finished episode once, follows the
-//! replay's rate-limiter gate, and applies weights the learner broadcasts.
+//! The actor process: steps N environments, publishes each finished episode once, asks the
+//! replay's rate limiter for insert grants, and applies weights the learner broadcasts.
 //!
 //! # Flow
 //! ```text
 //! stepping thread ──(bounded channel of finished episodes)──> publisher task ──put(Block)──> replay
 //!      ^ latest weights (mailbox)                                   ^ waits for: a live replay
-//! weights subscriber ──────────────┘                                  and its insert gate open
+//! weights subscriber ──────────────┘                                  and an insert grant
 //! ```
-//! The channel is bounded, so when the replay is gone or its rate limiter closes the insert gate
-//! the publisher waits, the channel fills, and stepping pauses: episodes are held, never dropped.
+//! The channel is bounded, so when the replay is gone or its rate limiter grants no insert the
+//! publisher waits, the channel fills, and stepping pauses: episodes are held, never dropped.
 //! Only whole episodes are ever sent, so a killed actor leaves nothing partial behind.
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
@@ -20,7 +20,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tap_proto::keys::{Role, RunKeys};
-use tap_proto::{decode, encode, Episode, RejectCounter, ReplayStats, Weights, MAX_MESSAGE_BYTES};
+use tap_proto::{
+    client, decode, encode, AdmitReply, AdmitRequest, Episode, RejectCounter, Weights,
+    MAX_MESSAGE_BYTES,
+};
 use tokio::sync::mpsc;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
@@ -43,7 +46,7 @@ pub struct ActorConfig {
     /// Finished episodes held while the replay is away or the insert gate is closed, before
     /// stepping pauses.
     pub backlog: usize,
-    /// Obey the replay's insert gate (its rate limiter's `can_insert`).
+    /// Ask the replay's rate limiter before inserting (off: publish as fast as stepping goes).
     pub follow_rate_limiter: bool,
 }
 
@@ -71,7 +74,13 @@ pub fn default_actor_id() -> String {
     let host: String = host
         .trim()
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '-' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '-'
+            }
+        })
         .take(40)
         .collect();
     format!("{host}-{}", std::process::id())
@@ -82,7 +91,8 @@ pub fn default_actor_id() -> String {
 struct Shared {
     weights: Mutex<Option<Weights>>,
     replay_alive: AtomicBool,
-    insert_gate_open: AtomicBool,
+    /// Counts appearances of a replay token: grants of an earlier replay process are void.
+    replay_epoch: AtomicU64,
     stop: AtomicBool,
     env_steps: AtomicU64,
     weights_applied: AtomicU64,
@@ -104,10 +114,7 @@ pub async fn run(
         .collect::<Result<Vec<_>, _>>()?;
     let vec_env = VectorEnv::new(envs, config.seed)?;
 
-    let shared = Arc::new(Shared {
-        insert_gate_open: AtomicBool::new(true),
-        ..Shared::default()
-    });
+    let shared = Arc::new(Shared::default());
     let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
 
     let _token = session
@@ -127,30 +134,18 @@ pub async fn run(
                 let Ok(mut live) = live.lock() else { return };
                 let key = sample.key_expr().as_str().to_owned();
                 match sample.kind() {
-                    SampleKind::Put => live.insert(key),
+                    SampleKind::Put => {
+                        shared.replay_epoch.fetch_add(1, Ordering::SeqCst);
+                        live.insert(key)
+                    }
                     SampleKind::Delete => live.remove(&key),
                 };
-                shared.replay_alive.store(!live.is_empty(), Ordering::SeqCst);
+                shared
+                    .replay_alive
+                    .store(!live.is_empty(), Ordering::SeqCst);
             })
             .await
             .map_err(zerr("watching the replay's liveliness"))?
-    };
-
-    let stats_topic = keys.stats();
-    let gate_watch = {
-        let shared = shared.clone();
-        session
-            .declare_subscriber(&stats_topic)
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                if let Ok(stats) = serde_json::from_slice::<ReplayStats>(&bytes) {
-                    shared
-                        .insert_gate_open
-                        .store(stats.rate_limiter.can_insert, Ordering::SeqCst);
-                }
-            })
-            .await
-            .map_err(zerr("subscribing to the replay stats"))?
     };
 
     let weights_topic = keys.weights();
@@ -204,6 +199,7 @@ pub async fn run(
     );
     let mut published = 0u64;
     let mut announced_wait = false;
+    let mut grants = Grants::new(u64::MAX, !config.follow_rate_limiter);
     tokio::pin!(shutdown);
     let mut log_tick = tokio::time::interval(Duration::from_secs(10));
     let started = Instant::now();
@@ -225,27 +221,54 @@ pub async fn run(
                 None => break,
             },
         };
-        // Hold the episode until a replay is alive and its insert gate is open.
+        // Hold the episode until a replay is alive and has granted an insert.
         let mut shutting_down = false;
         loop {
+            let epoch = shared.replay_epoch.load(Ordering::SeqCst);
+            if epoch != grants.epoch {
+                grants = Grants::new(epoch, !config.follow_rate_limiter);
+            }
             let alive = shared.replay_alive.load(Ordering::SeqCst);
-            let open = !config.follow_rate_limiter || shared.insert_gate_open.load(Ordering::SeqCst);
-            if alive && open {
+            if alive && (grants.unlimited || grants.credits > 0) {
                 break;
             }
             if !announced_wait {
-                tracing::info!(replay_alive = alive, insert_gate_open = open, "holding episodes");
+                tracing::info!(
+                    replay_alive = alive,
+                    "holding episodes until the replay admits them"
+                );
                 announced_wait = true;
             }
-            tokio::select! {
+            if !alive {
+                tokio::select! {
+                    _ = &mut shutdown => { shutting_down = true; break; }
+                    _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+                }
+                continue;
+            }
+            let request = AdmitRequest {
+                actor_id: config.actor_id.clone(),
+                episodes: (1 + rx.len()).min(64) as u32,
+                max_wait_ms: 1000,
+            };
+            let answer = tokio::select! {
                 _ = &mut shutdown => { shutting_down = true; break; }
-                _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+                a = client::admit(&session, &keys, &request, Duration::from_secs(2)) => a,
+            };
+            match answer {
+                Ok(AdmitReply::Unlimited) => grants.unlimited = true,
+                Ok(AdmitReply::Granted(n)) => grants.credits = u64::from(n),
+                Err(e) => {
+                    tracing::debug!("asking for insert grants: {e}");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
             }
         }
         if shutting_down {
             break;
         }
         announced_wait = false;
+        grants.credits = grants.credits.saturating_sub(1);
         publisher
             .put(encode(&episode))
             .await
@@ -260,7 +283,7 @@ pub async fn run(
     if stepping.join().is_err() {
         tracing::error!("the stepping thread panicked");
     }
-    drop((weights_sub, gate_watch, replay_watch));
+    drop((weights_sub, replay_watch));
     let rejected = shared.rejects.lock().map(|r| r.total()).unwrap_or(0);
     Ok(ActorReport {
         env_steps: shared.env_steps.load(Ordering::SeqCst),
@@ -269,6 +292,23 @@ pub async fn run(
         weights_refused: shared.weights_refused.load(Ordering::SeqCst),
         rejected,
     })
+}
+
+/// Inserts the current replay process has granted this actor.
+struct Grants {
+    epoch: u64,
+    unlimited: bool,
+    credits: u64,
+}
+
+impl Grants {
+    fn new(epoch: u64, unlimited: bool) -> Self {
+        Self {
+            epoch,
+            unlimited,
+            credits: 0,
+        }
+    }
 }
 
 /// The CPU-bound part: act, step, record, hand finished episodes over.

@@ -41,7 +41,10 @@ fn spec_matches_ap_gym() {
     assert_eq!(names, ["glimpse", "glimpse_pos", "time_step"]);
     assert_eq!(spec.observation[0].shape, [5, 5, 1]);
     assert_eq!(spec.action_dim, 2);
-    assert_eq!(spec.prediction, PredictionSpec::Classification { num_classes: 2 });
+    assert_eq!(
+        spec.prediction,
+        PredictionSpec::Classification { num_classes: 2 }
+    );
     assert_eq!(spec.step_limit, 16);
     assert_eq!(DATASET_SIZE, 1568);
 }
@@ -118,7 +121,10 @@ fn long_actions_are_projected_and_penalised_as_given() {
     let r = env.step(&mut rng(), &[3.0, 4.0], &mut obs, &mut target);
     assert!((f64::from(r.base_reward) + 0.005).abs() < 1e-9); // -1e-3 * |(3, 4)|
     let [x, y] = env.position();
-    assert!((x - 0.62).abs() < 1e-12 && (y - 0.66).abs() < 1e-12, "{x} {y}");
+    assert!(
+        (x - 0.62).abs() < 1e-12 && (y - 0.66).abs() < 1e-12,
+        "{x} {y}"
+    );
     assert_eq!(target, Target::Class(0));
     // Inside the disk, no projection.
     let r = env.step(&mut rng(), &[0.3, -0.4], &mut obs, &mut target);
@@ -156,7 +162,8 @@ fn time_step_reward_and_termination() {
 
 #[test]
 fn vector_env_auto_resets_on_the_next_call() {
-    let envs: Vec<Box<dyn Environment>> = (0..3).map(|_| Box::new(CircleSquare::new()) as _).collect();
+    let envs: Vec<Box<dyn Environment>> =
+        (0..3).map(|_| Box::new(CircleSquare::new()) as _).collect();
     let mut venv = VectorEnv::new(envs, 42).unwrap();
     assert!(venv.reset().iter().all(|e| *e == EnvEvent::Reset));
     let actions = vec![0.5f32; 6];
@@ -182,7 +189,10 @@ fn vector_env_auto_resets_on_the_next_call() {
     let after: Vec<_> = (0..3).map(|i| venv.episode(i)).collect();
     assert_ne!(before, after);
     // Then stepping continues normally.
-    assert!(matches!(venv.step(&actions)[0], EnvEvent::Transition { .. }));
+    assert!(matches!(
+        venv.step(&actions)[0],
+        EnvEvent::Transition { .. }
+    ));
 }
 
 #[test]

@@ -1,8 +1,8 @@
 //! Client calls on the replay's queryables, shared by the learner, `tap stats` and the benchmarks.
 
-use crate::codec::{decode, encode, Reject, MAX_MESSAGE_BYTES};
+use crate::codec::{decode, encode, Reject, WireMessage, MAX_MESSAGE_BYTES};
 use crate::keys::RunKeys;
-use crate::messages::{ReplayStats, SampleReply, SampleRequest};
+use crate::messages::{AdmitReply, AdmitRequest, ReplayStats, SampleReply, SampleRequest};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 
@@ -29,6 +29,32 @@ impl From<Reject> for ClientError {
     }
 }
 
+/// One query with a binary request; the first reply, decoded.
+async fn query<Req: WireMessage, Rep: WireMessage>(
+    session: &zenoh::Session,
+    key: String,
+    request: &Req,
+    timeout: Duration,
+    reply_limit: usize,
+) -> Result<Rep, ClientError> {
+    let replies = session
+        .get(&key)
+        .payload(encode(request))
+        .congestion_control(CongestionControl::Block)
+        .timeout(timeout)
+        .await
+        .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+    match replies.recv_async().await {
+        Ok(reply) => match reply.result() {
+            Ok(sample) => Ok(decode(&sample.payload().to_bytes(), reply_limit)?),
+            Err(err) => Err(ClientError::Refused(
+                String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
+            )),
+        },
+        Err(_) => Err(ClientError::NoReply(key)),
+    }
+}
+
 /// Asks the replay for a batch; waits up to `request.max_wait_ms` for the rate limiter, plus
 /// `slack` for the round trip.
 pub async fn sample(
@@ -37,23 +63,20 @@ pub async fn sample(
     request: &SampleRequest,
     slack: Duration,
 ) -> Result<SampleReply, ClientError> {
-    let key = keys.sample();
-    let replies = session
-        .get(&key)
-        .payload(encode(request))
-        .congestion_control(CongestionControl::Block)
-        .timeout(Duration::from_millis(u64::from(request.max_wait_ms)) + slack)
-        .await
-        .map_err(|e| ClientError::Zenoh(e.to_string()))?;
-    match replies.recv_async().await {
-        Ok(reply) => match reply.result() {
-            Ok(sample) => Ok(decode(&sample.payload().to_bytes(), MAX_MESSAGE_BYTES)?),
-            Err(err) => Err(ClientError::Refused(
-                String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
-            )),
-        },
-        Err(_) => Err(ClientError::NoReply(key)),
-    }
+    let timeout = Duration::from_millis(u64::from(request.max_wait_ms)) + slack;
+    query(session, keys.sample(), request, timeout, MAX_MESSAGE_BYTES).await
+}
+
+/// Asks the replay for permission to insert `request.episodes` episodes; waits up to
+/// `request.max_wait_ms` for room, plus `slack` for the round trip.
+pub async fn admit(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    request: &AdmitRequest,
+    slack: Duration,
+) -> Result<AdmitReply, ClientError> {
+    let timeout = Duration::from_millis(u64::from(request.max_wait_ms)) + slack;
+    query(session, keys.admit(), request, timeout, 1 << 16).await
 }
 
 /// The replay's latest stats snapshot (`None` if it has published none yet).

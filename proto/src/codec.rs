@@ -182,7 +182,9 @@ pub fn encode_sample_batch(episode_frames: &[&[u8]], transitions_inserted: u64) 
     push(&mut out, 0); // variant `Batch`
     push(&mut out, episode_frames.len() as u64);
     for frame in episode_frames {
-        debug_assert!(frame.len() >= HEADER_BYTES && frame[3] == <crate::Episode as WireMessage>::KIND);
+        debug_assert!(
+            frame.len() >= HEADER_BYTES && frame[3] == <crate::Episode as WireMessage>::KIND
+        );
         out.extend_from_slice(&frame[HEADER_BYTES..]);
     }
     push(&mut out, transitions_inserted);

@@ -5,6 +5,7 @@
 //! | `tap/<run>/episodes/<actor>` | [`crate::Episode`] puts, one per finished episode |
 //! | `tap/<run>/weights` | [`crate::Weights`] puts from the learner |
 //! | `tap/<run>/replay/sample` | queryable: [`crate::SampleRequest`] in, [`crate::SampleReply`] out |
+//! | `tap/<run>/replay/admit` | queryable: [`crate::AdmitRequest`] in, [`crate::AdmitReply`] out |
 //! | `tap/<run>/replay/stats` | [`crate::ReplayStats`] as JSON, published and answered on `get` |
 //! | `tap/<run>/alive/<role>/<id>` | liveliness tokens of every process |
 
@@ -39,8 +40,7 @@ impl Role {
 fn check_chunk(what: &str, s: &str) -> Result<(), String> {
     let ok = !s.is_empty()
         && s.len() <= 64
-        && s
-            .chars()
+        && s.chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
     if ok {
         Ok(())
@@ -61,7 +61,9 @@ impl RunKeys {
     /// Keys for run `run`; the name must be a plain key chunk.
     pub fn new(run: &str) -> Result<Self, String> {
         check_chunk("run name", run)?;
-        Ok(Self { run: run.to_owned() })
+        Ok(Self {
+            run: run.to_owned(),
+        })
     }
 
     /// The run name.
@@ -87,6 +89,11 @@ impl RunKeys {
     /// The replay's sampling queryable.
     pub fn sample(&self) -> String {
         format!("tap/{}/replay/sample", self.run)
+    }
+
+    /// The replay's insert-admission queryable.
+    pub fn admit(&self) -> String {
+        format!("tap/{}/replay/admit", self.run)
     }
 
     /// The replay's stats topic (and queryable).

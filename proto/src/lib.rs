@@ -29,7 +29,9 @@ pub mod messages;
 pub mod net;
 pub mod validate;
 
-pub use codec::{decode, encode, encode_sample_batch, Reject, RejectCounter, WireMessage, MAX_MESSAGE_BYTES};
+pub use codec::{
+    decode, encode, encode_sample_batch, Reject, RejectCounter, WireMessage, MAX_MESSAGE_BYTES,
+};
 pub use messages::*;
 pub use net::ZenohArgs;
 

@@ -221,6 +221,10 @@ pub struct RateLimiterState {
     pub can_sample: bool,
     /// Whether one more insert would be allowed now (actors pause while it is false).
     pub can_insert: bool,
+    /// Inserts granted to actors and not yet used.
+    pub reserved_inserts: u64,
+    /// Episodes that arrived without a grant while a ratio was set (stored all the same).
+    pub inserts_without_grant: u64,
     /// Sample requests currently waiting on the limiter.
     pub waiting_samplers: u64,
 }
@@ -236,4 +240,24 @@ pub struct StorageState {
     pub log_bytes: u64,
     /// Last time the state file was written (ms since the Unix epoch).
     pub last_checkpoint_unix_ms: u64,
+}
+
+/// An actor's request for permission to insert episodes (the rate limiter's insert side).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdmitRequest {
+    /// The asking actor (its reservations are tied to its liveliness).
+    pub actor_id: String,
+    /// Episodes it wants to publish.
+    pub episodes: u32,
+    /// How long the replay may hold the request while no insert is allowed.
+    pub max_wait_ms: u32,
+}
+
+/// The replay's answer to an [`AdmitRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum AdmitReply {
+    /// The replay has no samples-per-insert ratio: publish freely.
+    Unlimited,
+    /// This many inserts are reserved for the actor (0: none allowed within the wait).
+    Granted(u32),
 }

@@ -102,7 +102,11 @@ impl ZenohArgs {
             });
         }
         insert(&mut config, "mode", &format!("\"{mode}\""))?;
-        let multicast = if self.multicast_scouting { "true" } else { "false" };
+        let multicast = if self.multicast_scouting {
+            "true"
+        } else {
+            "false"
+        };
         insert(&mut config, "scouting/multicast/enabled", multicast)?;
         if self.config_file.is_none() {
             insert(&mut config, "scouting/gossip/enabled", "false")?;

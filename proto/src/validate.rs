@@ -58,7 +58,9 @@ impl WireMessage for Episode {
         check_name("task", &self.task)?;
         let steps = self.steps;
         if steps == 0 || steps > MAX_EPISODE_STEPS {
-            return Err(format!("steps = {steps}, must be in 1..={MAX_EPISODE_STEPS}"));
+            return Err(format!(
+                "steps = {steps}, must be in 1..={MAX_EPISODE_STEPS}"
+            ));
         }
         let t = steps as usize;
         if self.observations.is_empty() || self.observations.len() > MAX_OBS_COLUMNS {
@@ -170,5 +172,28 @@ impl WireMessage for SampleReply {
             SampleReply::Batch { episodes, .. } => episodes.iter().try_for_each(|e| e.validate()),
             SampleReply::NotReady { .. } => Ok(()),
         }
+    }
+}
+
+impl WireMessage for AdmitRequest {
+    const KIND: u8 = 5;
+
+    fn validate(&self) -> Result<(), String> {
+        check_name("actor_id", &self.actor_id)?;
+        if self.episodes == 0 || self.episodes > MAX_SAMPLE_BATCH {
+            return Err(format!(
+                "episodes = {}, must be 1..={MAX_SAMPLE_BATCH}",
+                self.episodes
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl WireMessage for AdmitReply {
+    const KIND: u8 = 6;
+
+    fn validate(&self) -> Result<(), String> {
+        Ok(())
     }
 }

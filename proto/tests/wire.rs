@@ -59,19 +59,31 @@ fn invalid(e: &Episode) -> Reject {
 #[test]
 fn every_message_round_trips() {
     let e = episode(16);
-    assert_eq!(decode::<Episode>(&encode(&e), MAX_MESSAGE_BYTES).unwrap(), e);
+    assert_eq!(
+        decode::<Episode>(&encode(&e), MAX_MESSAGE_BYTES).unwrap(),
+        e
+    );
     let w = weights();
-    assert_eq!(decode::<Weights>(&encode(&w), MAX_MESSAGE_BYTES).unwrap(), w);
+    assert_eq!(
+        decode::<Weights>(&encode(&w), MAX_MESSAGE_BYTES).unwrap(),
+        w
+    );
     let r = SampleRequest {
         batch_size: 8,
         max_wait_ms: 500,
     };
-    assert_eq!(decode::<SampleRequest>(&encode(&r), MAX_MESSAGE_BYTES).unwrap(), r);
+    assert_eq!(
+        decode::<SampleRequest>(&encode(&r), MAX_MESSAGE_BYTES).unwrap(),
+        r
+    );
     let reply = SampleReply::Batch {
         episodes: vec![e.clone(), e],
         transitions_inserted: 99,
     };
-    assert_eq!(decode::<SampleReply>(&encode(&reply), MAX_MESSAGE_BYTES).unwrap(), reply);
+    assert_eq!(
+        decode::<SampleReply>(&encode(&reply), MAX_MESSAGE_BYTES).unwrap(),
+        reply
+    );
     let regression = Episode {
         targets: Targets::Regression {
             dim: 4,
@@ -203,15 +215,24 @@ fn non_finite_values_are_rejected() {
 fn bad_weights_and_requests_are_rejected() {
     let mut w = weights();
     w.tensors[0].shape = vec![4, 2];
-    assert!(matches!(reject_of::<Weights>(&encode(&w)), Reject::Invalid(_)));
+    assert!(matches!(
+        reject_of::<Weights>(&encode(&w)),
+        Reject::Invalid(_)
+    ));
     let mut w = weights();
     w.version = 0;
-    assert!(matches!(reject_of::<Weights>(&encode(&w)), Reject::Invalid(_)));
+    assert!(matches!(
+        reject_of::<Weights>(&encode(&w)),
+        Reject::Invalid(_)
+    ));
     let r = SampleRequest {
         batch_size: 0,
         max_wait_ms: 0,
     };
-    assert!(matches!(reject_of::<SampleRequest>(&encode(&r)), Reject::Invalid(_)));
+    assert!(matches!(
+        reject_of::<SampleRequest>(&encode(&r)),
+        Reject::Invalid(_)
+    ));
 }
 
 #[test]
@@ -257,5 +278,8 @@ fn spliced_sample_batches_equal_encoded_ones() {
         transitions_inserted: 300,
     };
     assert_eq!(spliced, encode(&reply));
-    assert_eq!(decode::<SampleReply>(&spliced, MAX_MESSAGE_BYTES).unwrap(), reply);
+    assert_eq!(
+        decode::<SampleReply>(&spliced, MAX_MESSAGE_BYTES).unwrap(),
+        reply
+    );
 }

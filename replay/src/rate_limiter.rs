@@ -4,10 +4,12 @@
 //! `diff = inserts * s - samples` (episodes, counted since the table was created). Then
 //! - sampling `n` episodes is allowed when the table holds at least `m` episodes and
 //!   `diff - n >= s * m - e`; otherwise the sampler waits (it never over-samples);
-//! - inserting is allowed while the table holds at most `m` episodes, or while
-//!   `diff + s <= s * m + e`; the replay publishes this as its insert gate and actors pause while
-//!   it is closed. Episodes already in flight when the gate closes are still stored (never
-//!   dropped), so inserts can overshoot by what was in flight; that only lets sampling run ahead.
+//! - inserting is allowed while the table holds fewer than `m` episodes, or while
+//!   `diff + s <= s * m + e`. Inserts arrive by publication, which cannot block, so actors ask
+//!   first: the replay *grants* inserts ([`RateLimiter::grantable`]), counting granted-but-unused
+//!   ones as if inserted, and holds the request while none is allowed, which is where Reverb's
+//!   insert blocks. An episode that arrives without a grant is stored all the same (never
+//!   dropped) and counted.
 //!
 //! Without a ratio (`samples_per_insert = None`) this is Reverb's `MinSize`: sampling needs `m`
 //! stored episodes, inserting is always allowed.
@@ -41,7 +43,9 @@ impl RateLimiterConfig {
     pub fn validate(&self) -> Result<(), String> {
         if let Some(s) = self.samples_per_insert {
             if !(s.is_finite() && s > 0.0) {
-                return Err(format!("samples_per_insert = {s}: must be a positive number"));
+                return Err(format!(
+                    "samples_per_insert = {s}: must be a positive number"
+                ));
             }
             // Reverb's condition: a narrower window can block both sides forever.
             if !(self.error_buffer.is_finite() && self.error_buffer >= s.max(1.0)) {
@@ -90,7 +94,10 @@ impl RateLimiter {
     fn window(&self) -> Option<(f64, f64)> {
         self.config.samples_per_insert.map(|s| {
             let centre = s * self.config.min_size_to_sample as f64;
-            (centre - self.config.error_buffer, centre + self.config.error_buffer)
+            (
+                centre - self.config.error_buffer,
+                centre + self.config.error_buffer,
+            )
         })
     }
 
@@ -115,13 +122,24 @@ impl RateLimiter {
 
     /// Whether one more episode may be inserted into a table holding `stored` episodes.
     pub fn can_insert(&self, stored: u64) -> bool {
-        if stored < self.config.min_size_to_sample {
-            return true;
+        self.grantable(stored, 0, 1) != Some(0)
+    }
+
+    /// How many of `want` further inserts may be granted now, when `reserved` granted ones have
+    /// not arrived yet; `None` when there is no ratio (every insert is allowed).
+    pub fn grantable(&self, stored: u64, reserved: u64, want: u64) -> Option<u64> {
+        let s = self.config.samples_per_insert?;
+        let (_, max_diff) = self.window()?;
+        let mut granted = 0;
+        while granted < want {
+            let before = reserved + granted;
+            let below_min = stored + before < self.config.min_size_to_sample;
+            if !(below_min || self.diff() + (before + 1) as f64 * s <= max_diff) {
+                break;
+            }
+            granted += 1;
         }
-        match (self.window(), self.config.samples_per_insert) {
-            (Some((_, max_diff)), Some(s)) => self.diff() + s <= max_diff,
-            _ => true,
-        }
+        Some(granted)
     }
 
     /// Counts an insert.
@@ -140,15 +158,23 @@ impl RateLimiter {
     }
 
     /// The state as the stats report it.
-    pub fn state(&self, stored: u64, waiting_samplers: u64) -> RateLimiterState {
+    pub fn state(
+        &self,
+        stored: u64,
+        waiting_samplers: u64,
+        reserved_inserts: u64,
+        inserts_without_grant: u64,
+    ) -> RateLimiterState {
         RateLimiterState {
             samples_per_insert: self.config.samples_per_insert,
             min_size_to_sample: self.config.min_size_to_sample,
             error_buffer: self.config.error_buffer,
             diff: self.diff(),
             can_sample: self.can_sample(1, stored),
-            can_insert: self.can_insert(stored),
+            can_insert: self.grantable(stored, reserved_inserts, 1) != Some(0),
             waiting_samplers,
+            reserved_inserts,
+            inserts_without_grant,
         }
     }
 }
@@ -206,7 +232,25 @@ mod tests {
         l.inserted();
         assert!(l.can_sample(2, 5));
         assert_eq!(l.counters(), (5, 8));
-        assert_eq!(l.state(5, 0).diff, 2.0);
+        assert_eq!(l.state(5, 0, 0, 0).diff, 2.0);
+    }
+
+    #[test]
+    fn grants_count_reserved_inserts() {
+        // Window on diff [0, 8], 2 samples per insert, min size 2.
+        let mut l = ratio(2.0, 2, 4.0);
+        // Empty table: 4 inserts fit (diff 2, 4, 6, 8), the fifth would make 10.
+        assert_eq!(l.grantable(0, 0, 10), Some(4));
+        assert_eq!(l.grantable(0, 3, 10), Some(1));
+        assert_eq!(l.grantable(0, 4, 10), Some(0));
+        for _ in 0..4 {
+            l.inserted();
+        }
+        assert_eq!(l.grantable(4, 0, 10), Some(0));
+        l.sampled(4);
+        assert_eq!(l.grantable(4, 0, 10), Some(2));
+        let unlimited = RateLimiter::new(RateLimiterConfig::default(), 0, 0);
+        assert_eq!(unlimited.grantable(0, 0, 10), None);
     }
 
     #[test]

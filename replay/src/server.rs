@@ -3,6 +3,8 @@
 //! # Keys (see `tap_proto::keys`)
 //! - subscribes to `tap/<run>/episodes/*`: each put is one whole episode, validated, appended to
 //!   the log, then stored; the key's last chunk must equal the episode's `actor_id`;
+//! - answers `tap/<run>/replay/admit` queries (an `AdmitRequest`) with an `AdmitReply`: insert
+//!   grants from the rate limiter, held while none is allowed;
 //! - answers `tap/<run>/replay/sample` queries (a `SampleRequest` payload) with a `SampleReply`,
 //!   holding a query up to its `max_wait_ms` while the rate limiter blocks sampling;
 //! - publishes `ReplayStats` JSON on `tap/<run>/replay/stats` every `stats_every` (and at once
@@ -21,14 +23,17 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{
-    decode, encode, encode_sample_batch, ActorStats, Episode, RejectCounter, ReplayStats,
-    SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
+    decode, encode, encode_sample_batch, ActorStats, AdmitReply, AdmitRequest, Episode,
+    RejectCounter, ReplayStats, SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
 };
 use tokio::sync::Notify;
 use zenoh::sample::SampleKind;
 
 /// Longest a sample query is held, whatever it asks for (zenoh's default query timeout is 10 s).
 pub const MAX_SAMPLE_WAIT: Duration = Duration::from_secs(5);
+
+/// Unused insert grants expire after this long.
+const RESERVATION_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// Episodes received but not yet stored, before back-pressure reaches the actors.
 const EPISODE_QUEUE: usize = 256;
@@ -95,6 +100,9 @@ struct Core {
     rejects: RejectCounter,
     rng: Pcg64,
     waiting_samplers: u64,
+    /// Inserts granted per actor and not yet used, with the time of the latest grant.
+    reservations: BTreeMap<String, (u64, Instant)>,
+    inserts_without_grant: u64,
     restored_episodes: u64,
     last_checkpoint_ms: u64,
     rate_window: (Instant, u64, u64),
@@ -162,8 +170,10 @@ impl Core {
             state: restored.state,
             actors,
             rejects: RejectCounter::default(),
-            rng: Pcg64::new(0x7e91_a7_u128 ^ u128::from(config.seed), 0x5a3),
+            rng: Pcg64::new(0x007e_91a7_u128 ^ u128::from(config.seed), 0x5a3),
             waiting_samplers: 0,
+            reservations: BTreeMap::new(),
+            inserts_without_grant: 0,
             restored_episodes: table_len_restored,
             last_checkpoint_ms: 0,
             rate_window: (Instant::now(), episodes_inserted, 0),
@@ -171,9 +181,46 @@ impl Core {
         })
     }
 
+    fn reserved(&self) -> u64 {
+        self.reservations.values().map(|(n, _)| n).sum()
+    }
+
+    fn limiter_state(&self) -> tap_proto::RateLimiterState {
+        self.limiter.state(
+            self.table.len(),
+            self.waiting_samplers,
+            self.reserved(),
+            self.inserts_without_grant,
+        )
+    }
+
+    /// Grants up to `want` inserts to `actor` (None: no ratio, inserts are free).
+    fn grant(&mut self, actor: &str, want: u64) -> Option<u64> {
+        // A grant unused for this long belongs to an actor that is gone or stuck.
+        self.reservations
+            .retain(|_, (_, since)| since.elapsed() < RESERVATION_TIMEOUT);
+        let granted = self
+            .limiter
+            .grantable(self.table.len(), self.reserved(), want)?;
+        if granted > 0 {
+            let entry = self
+                .reservations
+                .entry(actor.to_owned())
+                .or_insert((0, Instant::now()));
+            *entry = (entry.0 + granted, Instant::now());
+        }
+        Some(granted)
+    }
+
     /// Stores one validated episode frame: log first, then the table.
     fn insert(&mut self, stored: StoredEpisode, policy_version: u64) -> Result<()> {
         self.log.append(&stored.frame)?;
+        if self.limiter.config().samples_per_insert.is_some() {
+            match self.reservations.get_mut(&stored.actor_id) {
+                Some((n, _)) if *n > 0 => *n -= 1,
+                _ => self.inserts_without_grant += 1,
+            }
+        }
         let actor = self.actors.entry(stored.actor_id.clone()).or_default();
         actor.episodes += 1;
         actor.transitions += stored.steps;
@@ -189,7 +236,8 @@ impl Core {
         }
         // Compact once the log holds more dead episodes than live ones.
         if self.dead_records > self.table.len().max(64) {
-            self.log.compact(&self.dropped, self.table.iter().map(|e| &**e))?;
+            self.log
+                .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
             tracing::info!(
                 dropped = self.dead_records,
                 kept = self.table.len(),
@@ -239,9 +287,7 @@ impl Core {
             actors: self.actors.clone(),
             rejected: self.rejects.counts().clone(),
             rejected_total: self.rejects.total(),
-            rate_limiter: self
-                .limiter
-                .state(self.table.len(), self.waiting_samplers),
+            rate_limiter: self.limiter_state(),
             storage: StorageState {
                 dir: dir.to_owned(),
                 restored_episodes: self.restored_episodes,
@@ -268,7 +314,8 @@ struct Shared {
     config: ReplayConfig,
     started: Instant,
     latest_stats: Mutex<Vec<u8>>,
-    gate_changed: Notify,
+    /// Signalled when sampling or a released grant makes room for inserts.
+    room: Notify,
 }
 
 impl Shared {
@@ -306,19 +353,12 @@ impl Shared {
             actor_id: episode.actor_id,
             frame: payload,
         };
-        let mut core = self.core();
-        let gate_before = core.limiter.can_insert(core.table.len());
-        if let Err(e) = core.insert(stored, version) {
+        if let Err(e) = self.core().insert(stored, version) {
             // The disk refused it: the episode is not stored (nor sampleable). Say so loudly.
             tracing::error!("storing an episode failed, episode dropped: {e:#}");
             return;
         }
-        let gate_after = core.limiter.can_insert(core.table.len());
-        drop(core);
         self.inserted.notify_waiters();
-        if gate_before != gate_after {
-            self.gate_changed.notify_one();
-        }
     }
 
     /// Serves one sample request, waiting on the limiter up to the request's deadline.
@@ -351,11 +391,8 @@ impl Shared {
                     if counted_wait {
                         core.waiting_samplers -= 1;
                     }
-                    let gate_open = core.limiter.can_insert(stored);
                     drop(core);
-                    if gate_open {
-                        self.gate_changed.notify_one();
-                    }
+                    self.room.notify_waiters();
                     let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
                     return encode_sample_batch(&frames, transitions);
                 }
@@ -366,7 +403,7 @@ impl Shared {
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
                 let core = self.core();
-                let state = core.limiter.state(core.table.len(), core.waiting_samplers);
+                let state = core.limiter_state();
                 break encode(&SampleReply::NotReady {
                     reason: format!(
                         "rate limiter: {} episodes stored (min {}), diff {:.1}",
@@ -381,6 +418,37 @@ impl Shared {
             self.core().waiting_samplers -= 1;
         }
         reply
+    }
+}
+
+impl Shared {
+    /// Answers one admission request, holding it while no insert may be granted.
+    async fn admit(&self, request: AdmitRequest) -> AdmitReply {
+        let wait = Duration::from_millis(u64::from(request.max_wait_ms)).min(MAX_SAMPLE_WAIT);
+        let deadline = tokio::time::Instant::now() + wait;
+        loop {
+            let room = self.room.notified();
+            tokio::pin!(room);
+            room.as_mut().enable();
+            match self
+                .core()
+                .grant(&request.actor_id, u64::from(request.episodes))
+            {
+                None => return AdmitReply::Unlimited,
+                Some(0) => {}
+                Some(n) => return AdmitReply::Granted(n as u32),
+            }
+            if tokio::time::timeout_at(deadline, room).await.is_err() {
+                return AdmitReply::Granted(0);
+            }
+        }
+    }
+
+    /// Drops an actor's unused grants (it left) and lets waiting actors have the room.
+    fn release(&self, actor: &str) {
+        if self.core().reservations.remove(actor).is_some() {
+            self.room.notify_waiters();
+        }
     }
 }
 
@@ -400,7 +468,7 @@ pub async fn run(
         config: config.clone(),
         started: Instant::now(),
         latest_stats: Mutex::new(Vec::new()),
-        gate_changed: Notify::new(),
+        room: Notify::new(),
     });
     let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
     let runtime = tokio::runtime::Handle::current();
@@ -456,6 +524,37 @@ pub async fn run(
             .map_err(zerr("declaring the sample queryable"))?
     };
 
+    let admit_topic = keys.admit();
+    let _admitter = {
+        let shared = shared.clone();
+        let runtime = runtime.clone();
+        session
+            .declare_queryable(&admit_topic)
+            .callback(move |query| {
+                let shared = shared.clone();
+                runtime.spawn(async move {
+                    let payload = query.payload().map(|p| p.to_bytes().into_owned());
+                    let request = match payload {
+                        Some(bytes) => decode::<AdmitRequest>(&bytes, 1 << 16),
+                        None => Err(tap_proto::Reject::NotTap),
+                    };
+                    let reply = match request {
+                        Ok(request) => shared.admit(request).await,
+                        Err(reject) => {
+                            shared.reject(&shared.keys.admit(), &reject);
+                            let _ = query.reply_err(reject.to_string()).await;
+                            return;
+                        }
+                    };
+                    if let Err(e) = query.reply(query.key_expr().clone(), encode(&reply)).await {
+                        tracing::warn!("sending an admission reply failed: {e}");
+                    }
+                });
+            })
+            .await
+            .map_err(zerr("declaring the admission queryable"))?
+    };
+
     let stats_publisher = session
         .declare_publisher(keys.stats())
         .await
@@ -489,7 +588,10 @@ pub async fn run(
                 let id = RunKeys::last_chunk(sample.key_expr().as_str()).to_owned();
                 let alive = sample.kind() == SampleKind::Put;
                 tracing::info!(actor = %id, alive, "actor liveliness changed");
-                shared.core().actors.entry(id).or_default().alive = alive;
+                shared.core().actors.entry(id.clone()).or_default().alive = alive;
+                if !alive {
+                    shared.release(&id);
+                }
             })
             .await
             .map_err(zerr("watching actors"))?
@@ -514,7 +616,6 @@ pub async fn run(
         tokio::select! {
             _ = &mut shutdown => break,
             _ = stats_tick.tick() => {}
-            _ = shared.gate_changed.notified() => {}
             _ = checkpoint_tick.tick() => {
                 let shared = shared.clone();
                 let result = tokio::task::spawn_blocking(move || shared.core().checkpoint()).await;

@@ -80,7 +80,9 @@ fn a_flipped_byte_is_detected() {
     let n = bytes.len();
     bytes[n - 5] ^= 0x40;
     std::fs::write(&path, bytes).unwrap();
-    let err = EpisodeLog::open(dir.path()).err().expect("damage must be refused");
+    let err = EpisodeLog::open(dir.path())
+        .err()
+        .expect("damage must be refused");
     assert!(err.to_string().contains("damaged record"), "{err}");
     assert!(err.to_string().contains("1 records before it"), "{err}");
 }

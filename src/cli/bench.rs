@@ -57,7 +57,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 }
 
 fn bench_env(args: EnvBenchArgs) -> Result<()> {
-    println!("task {}: env steps/s on one thread (random actions, auto-reset calls counted)", args.task);
+    println!(
+        "task {}: env steps/s on one thread (random actions, auto-reset calls counted)",
+        args.task
+    );
     for &n in &args.envs {
         let envs = (0..n.max(1))
             .map(|_| registry::make(&args.task, Split::Train))
@@ -93,7 +96,9 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{}", args.port);
     let run = "bench";
     let keys = RunKeys::new(run).map_err(|e| anyhow!(e))?;
-    let server_session = ZenohArgs::listen_on(&endpoint).open(tap_proto::net::RENDEZVOUS_MODE).await?;
+    let server_session = ZenohArgs::listen_on(&endpoint)
+        .open(tap_proto::net::RENDEZVOUS_MODE)
+        .await?;
     let config = tap_replay::server::ReplayConfig {
         run: run.into(),
         id: "bench-replay".into(),
@@ -109,7 +114,9 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     let server = tokio::spawn(tap_replay::server::run(config, server_session, async {
         let _ = stop_rx.await;
     }));
-    let client = ZenohArgs::connect_to(&endpoint).open(tap_proto::net::MEMBER_MODE).await?;
+    let client = ZenohArgs::connect_to(&endpoint)
+        .open(tap_proto::net::MEMBER_MODE)
+        .await?;
     let probe = SampleRequest {
         batch_size: 1,
         max_wait_ms: 0,

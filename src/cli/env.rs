@@ -98,7 +98,11 @@ fn rollout(args: RolloutArgs) -> Result<()> {
         Some(text) => serde_json::from_str(text)
             .context("--actions must be a JSON list of lists of numbers")?,
         None => (0..spec.step_limit)
-            .map(|_| (0..spec.action_dim).map(|_| rng.gen_range(-1.0..=1.0)).collect())
+            .map(|_| {
+                (0..spec.action_dim)
+                    .map(|_| rng.gen_range(-1.0..=1.0))
+                    .collect()
+            })
             .collect(),
     };
     if let Some((i, row)) = actions

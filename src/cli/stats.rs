@@ -122,7 +122,10 @@ pub fn render_table(s: &ReplayStats) -> String {
     );
     line(
         "sampled (all time)",
-        format!("{} episodes in {} batches", s.episodes_sampled, s.sample_batches),
+        format!(
+            "{} episodes in {} batches",
+            s.episodes_sampled, s.sample_batches
+        ),
     );
     line("inserts/s", format!("{:.1} episodes", s.inserts_per_s));
     line("samples/s", format!("{:.1} episodes", s.samples_per_s));

@@ -60,8 +60,13 @@ impl Proc {
     /// Sends SIGTERM and waits for a clean exit.
     pub fn terminate(mut self) -> std::process::ExitStatus {
         self.signal("TERM");
-        let status = wait_exit(&mut self.child, Duration::from_secs(20))
-            .unwrap_or_else(|| panic!("{} did not stop after SIGTERM:\n{}", self.name, self.log_text()));
+        let status = wait_exit(&mut self.child, Duration::from_secs(20)).unwrap_or_else(|| {
+            panic!(
+                "{} did not stop after SIGTERM:\n{}",
+                self.name,
+                self.log_text()
+            )
+        });
         std::mem::forget(self);
         status
     }
@@ -111,7 +116,17 @@ fn wait_exit(child: &mut Child, timeout: Duration) -> Option<std::process::ExitS
 /// One stats snapshot through `tap stats --once --json`, as a user would get it.
 pub fn stats_once(endpoint: &str, run: &str) -> Option<ReplayStats> {
     let out = tap()
-        .args(["stats", "--once", "--json", "--timeout", "3", "--run", run, "--connect", endpoint])
+        .args([
+            "stats",
+            "--once",
+            "--json",
+            "--timeout",
+            "3",
+            "--run",
+            run,
+            "--connect",
+            endpoint,
+        ])
         .env("RUST_LOG", "error")
         .output()
         .expect("running tap stats");
@@ -148,8 +163,17 @@ pub fn start_replay(dir: &Path, endpoint: &str, run: &str, extra: &[&str]) -> Pr
     let storage = dir.join("replay");
     let storage = storage.to_str().expect("utf-8 path");
     let mut args = vec![
-        "replay", "--run", run, "--listen", endpoint, "--dir", storage, "--stats-secs", "0.2",
-        "--checkpoint-secs", "0.5",
+        "replay",
+        "--run",
+        run,
+        "--listen",
+        endpoint,
+        "--dir",
+        storage,
+        "--stats-secs",
+        "0.2",
+        "--checkpoint-secs",
+        "0.5",
     ];
     args.extend_from_slice(extra);
     Proc::spawn("replay", dir, &args)

@@ -66,8 +66,15 @@ impl CircleSquareEpisode {
                 self.row, self.col
             )));
         }
-        if !self.start.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)) {
-            return Err(EnvError(format!("start {:?} outside [-1, 1]^2", self.start)));
+        if !self
+            .start
+            .iter()
+            .all(|v| v.is_finite() && (-1.0..=1.0).contains(v))
+        {
+            return Err(EnvError(format!(
+                "start {:?} outside [-1, 1]^2",
+                self.start
+            )));
         }
         Ok(())
     }
@@ -242,8 +249,8 @@ impl Environment for CircleSquare {
         // The penalty uses the action as given; the movement uses its projection into the disk.
         let base_reward = -(ACTION_PENALTY * norm) as f32;
         let scale = if norm > 1.0 { 1.0 / norm } else { 1.0 };
-        for k in 0..2 {
-            self.pos[k] = (self.pos[k] + STEP_SIZE * a[k] * scale).clamp(-1.0, 1.0);
+        for (p, a) in self.pos.iter_mut().zip(a) {
+            *p = (*p + STEP_SIZE * a * scale).clamp(-1.0, 1.0);
         }
         self.t += 1;
         self.observe(obs);

@@ -232,7 +232,9 @@ impl VectorEnv {
             .spec()
             .clone();
         if envs.iter().any(|e| *e.spec() != spec) {
-            return Err(EnvError("all environments of a VectorEnv must share a spec".into()));
+            return Err(EnvError(
+                "all environments of a VectorEnv must share a spec".into(),
+            ));
         }
         let n = envs.len();
         let rngs = (0..n)
