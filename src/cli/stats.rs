@@ -32,8 +32,23 @@ pub async fn run(args: StatsArgs) -> Result<()> {
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());
     }
-    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "stats").await?;
     let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
+    // A client's open waits for its router; give up when the user said.
+    zenoh
+        .cfg
+        .push(format!("connect/timeout_ms:{}", timeout.as_millis()));
+    zenoh.cfg.push("connect/exit_on_failure:true".into());
+    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "stats")
+        .await
+        .map_err(|e| {
+            anyhow!(
+                "no stats: nothing answers at {:?} within {:.1} s (is `tap replay --run {}` \
+                 running?): {e:#}",
+                zenoh.connect,
+                timeout.as_secs_f64(),
+                args.run
+            )
+        })?;
     let subscriber = session
         .declare_subscriber(keys.stats())
         .await

@@ -1,0 +1,99 @@
+//! The command line as a user meets it: rollouts, the live stats table, clear errors.
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+use std::io::Read;
+use std::process::Stdio;
+use std::time::Duration;
+
+#[test]
+fn env_rollout_prints_json_lines() {
+    let out = tap()
+        .args([
+            "env",
+            "rollout",
+            "--task",
+            "circle-square",
+            "--episode",
+            r#"{"label":0,"row":2,"col":2,"start":[-1.0,-1.0]}"#,
+            "--actions",
+            "[[3,4],[0,0]]",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(lines[0]["episode"]["label"], 0);
+    // Position (-1, -1) inside a square centred at pixel (2, 2): an all-ones glimpse.
+    let glimpse = lines[0]["obs"]["glimpse"].as_array().unwrap();
+    assert!(glimpse.iter().all(|v| v.as_f64() == Some(1.0)));
+    assert_eq!(lines[0]["obs"]["time_step"][0], -1.0);
+    let reward = lines[1]["base_reward"].as_f64().unwrap();
+    assert!((reward + 0.005).abs() < 1e-8, "-1e-3 * |(3, 4)|");
+    let pos = lines[1]["obs"]["glimpse_pos"].as_array().unwrap();
+    assert!((pos[0].as_f64().unwrap() + 0.88).abs() < 1e-6); // -1 + 0.2 * 0.6
+    assert!((pos[1].as_f64().unwrap() + 0.84).abs() < 1e-6); // -1 + 0.2 * 0.8
+    assert_eq!(lines[2]["base_reward"], 0.0);
+    assert_eq!(lines[2]["terminated"], false);
+    assert_eq!(lines[2]["target"], 0);
+}
+
+#[test]
+fn bad_arguments_are_one_clear_error() {
+    let cases: [(&[&str], &str); 4] = [
+        (&["env", "rollout", "--task", "nope"], "unknown task `nope`"),
+        (
+            &["env", "rollout", "--episode", r#"{"label":5,"row":0,"col":0,"start":[0,0]}"#],
+            "label 5",
+        ),
+        (&["env", "rollout", "--actions", "[[1,2,3]]"], "action 0 has 3 values"),
+        (
+            &["replay", "--samples-per-insert", "4", "--error-buffer", "1", "--listen", "tcp/127.0.0.1:1"],
+            "error_buffer",
+        ),
+    ];
+    for (args, expected) in cases {
+        let out = tap().args(args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} should fail");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(expected), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn stats_shows_a_live_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let replay = start_replay(dir.path(), &endpoint, "it-cli", &[]);
+    let actor = start_actor(dir.path(), &endpoint, "it-cli", "a1", &["--envs", "2"]);
+    wait_stats(&endpoint, "it-cli", Duration::from_secs(30), "episodes", |s| s.episodes_stored > 0);
+    let mut live = tap()
+        .args(["stats", "--run", "it-cli", "--connect", &endpoint])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    live.kill().unwrap();
+    let mut text = String::new();
+    live.stdout.take().unwrap().read_to_string(&mut text).unwrap();
+    let _ = live.wait();
+    assert!(text.matches("inserts/s").count() >= 3, "one table per snapshot:\n{text}");
+    assert!(text.contains("a1") && text.contains("yes"), "{text}");
+    assert!(actor.terminate().success());
+    assert!(replay.terminate().success());
+    // Without a replay, stats says so instead of hanging.
+    let out = tap()
+        .args(["stats", "--once", "--timeout", "1", "--run", "it-cli", "--connect", &endpoint])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no stats"));
+}
