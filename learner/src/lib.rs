@@ -3,4 +3,6 @@
 //!
 //! # Layout
 //! - [`device`]: choosing where tensors live (`--device auto|cpu|cuda[:N]`).
+//! - [`nn`]: network building blocks (normalisation layers, the tanh-Gaussian policy head).
 pub mod device;
+pub mod nn;

@@ -23,7 +23,7 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run a replay server (router of the run's zenoh traffic unless --mode says otherwise).
+    /// Run a replay server (the run's zenoh router when it listens).
     Replay(replay::ReplayArgs),
     /// Run an actor: step environments, publish episodes, follow the learner's weights.
     Actor(actor::ActorArgs),

@@ -82,7 +82,13 @@ pub async fn run(args: ReplayArgs) -> Result<()> {
     if zenoh.listen.is_empty() && zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.listen.push("tcp/127.0.0.1:7447".into());
     }
-    let session = super::open_session(&zenoh, tap_proto::net::RENDEZVOUS_MODE, "replay").await?;
+    // The rendezvous when it listens; a member of someone else's (`tap router`) when it connects.
+    let mode = if zenoh.listen.is_empty() {
+        tap_proto::net::MEMBER_MODE
+    } else {
+        tap_proto::net::RENDEZVOUS_MODE
+    };
+    let session = super::open_session(&zenoh, mode, "replay").await?;
     let result = server::run(config, session.clone(), super::shutdown_signal()).await;
     let _ = session.close().await;
     result

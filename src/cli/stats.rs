@@ -49,6 +49,12 @@ pub async fn run(args: StatsArgs) -> Result<()> {
                 args.run
             )
         })?;
+    let observer_id = format!("stats-{}", std::process::id());
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(tap_proto::keys::Role::Observer, &observer_id))
+        .await
+        .map_err(|e| anyhow!("declaring the liveliness token: {e}"))?;
     let subscriber = session
         .declare_subscriber(keys.stats())
         .await

@@ -1,0 +1,216 @@
+//! Batch normalisation and Batch Renormalization, as in the CrossQ reference code
+//! (`NOTES.md`, "BatchRenorm, as in the CrossQ reference code").
+//!
+//! For input `x: [N, C]`, in train mode with batch statistics `mu_B`, `var_B` (biased):
+//! ```text
+//! sigma_B = sqrt(var_B + eps),  sigma_ra = sqrt(var_ra + eps)
+//! r = clip(sg(sigma_B / sigma_ra), 1/r_max, r_max),  d = clip(sg((mu_B - mu_ra) / sigma_ra), -d_max, d_max)
+//! after the warm-up:  mu* = mu_B - d * sqrt(var_B) / r,  v* = var_B / r^2    (else mu* = mu_B, v* = var_B)
+//! y = gamma * (x - mu*) / sqrt(v* + eps) + beta
+//! mu_ra <- m * mu_ra + (1 - m) * mu_B,  var_ra <- m * var_ra + (1 - m) * var_B
+//! ```
+//! and in eval mode `y = gamma * (x - mu_ra) / sqrt(var_ra + eps) + beta`. Plain batch
+//! normalisation (CrossQ's critics) is the same layer that never leaves its warm-up.
+//! The running statistics and the step counter live in the `VarStore` (not trainable), so a
+//! checkpoint holds them and a restored layer computes exactly what the saved one did.
+
+use tch::{nn, Kind, Tensor};
+
+/// Settings of one normalisation layer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenormConfig {
+    /// Running-statistics momentum `m` (0.99).
+    pub momentum: f64,
+    /// `eps` (0.001).
+    pub eps: f64,
+    /// `r_max` (3).
+    pub r_max: f64,
+    /// `d_max` (5).
+    pub d_max: f64,
+    /// Train steps before the renormalisation corrections apply (`None`: never, plain batch
+    /// normalisation).
+    pub warmup_steps: Option<u64>,
+}
+
+impl RenormConfig {
+    /// Plain batch normalisation with CrossQ's momentum and eps.
+    pub fn batch_norm() -> Self {
+        Self {
+            momentum: 0.99,
+            eps: 1e-3,
+            r_max: 3.0,
+            d_max: 5.0,
+            warmup_steps: None,
+        }
+    }
+
+    /// Batch Renormalization as TAP-SAC uses it (100k warm-up steps).
+    pub fn batch_renorm() -> Self {
+        Self {
+            warmup_steps: Some(100_000),
+            ..Self::batch_norm()
+        }
+    }
+}
+
+/// A normalisation layer over the last dimension of `[N, C]` inputs.
+#[derive(Debug)]
+pub struct BatchRenorm {
+    config: RenormConfig,
+    gamma: Tensor,
+    beta: Tensor,
+    running_mean: Tensor,
+    running_var: Tensor,
+    steps: Tensor,
+}
+
+impl BatchRenorm {
+    /// A layer of `channels` channels under `path`.
+    pub fn new(path: nn::Path, channels: i64, config: RenormConfig) -> Self {
+        Self {
+            config,
+            gamma: path.ones("gamma", &[channels]),
+            beta: path.zeros("beta", &[channels]),
+            running_mean: path.zeros_no_train("running_mean", &[channels]),
+            running_var: path.ones_no_train("running_var", &[channels]),
+            steps: path.zeros_no_train("steps", &[1]),
+        }
+    }
+
+    /// Train steps taken so far.
+    pub fn steps(&self) -> u64 {
+        self.steps.double_value(&[0]) as u64
+    }
+
+    /// Normalises `x: [N, C]`; in train mode it uses (and updates) batch statistics.
+    pub fn forward(&mut self, x: &Tensor, train: bool) -> Tensor {
+        let eps = self.config.eps;
+        if !train {
+            return (x - &self.running_mean) / (&self.running_var + eps).sqrt() * &self.gamma
+                + &self.beta;
+        }
+        let mean = x.mean_dim(0, false, Kind::Float);
+        let var = x.var_dim(0, false, false);
+        let warm = self
+            .config
+            .warmup_steps
+            .is_some_and(|w| self.steps() >= w);
+        let (mu, v) = if warm {
+            let sigma_ra = (&self.running_var + eps).sqrt();
+            let sigma_b = (&var + eps).sqrt();
+            let r = (sigma_b / &sigma_ra)
+                .detach()
+                .clamp(1.0 / self.config.r_max, self.config.r_max);
+            let d = ((&mean - &self.running_mean) / &sigma_ra)
+                .detach()
+                .clamp(-self.config.d_max, self.config.d_max);
+            (&mean - &d * var.sqrt() / &r, &var / (&r * &r))
+        } else {
+            (mean.shallow_clone(), var.shallow_clone())
+        };
+        let y = (x - mu) / (v + eps).sqrt() * &self.gamma + &self.beta;
+        tch::no_grad(|| {
+            let m = self.config.momentum;
+            self.running_mean
+                .copy_(&(&self.running_mean * m + mean.detach() * (1.0 - m)));
+            self.running_var
+                .copy_(&(&self.running_var * m + var.detach() * (1.0 - m)));
+            let _ = self.steps.g_add_scalar_(1.0);
+        });
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn values(t: &Tensor) -> Vec<f64> {
+        Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).unwrap()
+    }
+
+    fn close(a: &[f64], b: &[f64], tol: f64) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < tol, "{a:?} vs {b:?}");
+        }
+    }
+
+    // One channel, batch [1, 2, 3, 6]: mean 3, biased variance 3.5.
+    fn batch() -> Tensor {
+        Tensor::from_slice(&[1f32, 2.0, 3.0, 6.0]).view([4, 1])
+    }
+
+    #[test]
+    fn batch_norm_train_and_eval_by_hand() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut bn = BatchRenorm::new(vs.root(), 1, RenormConfig::batch_norm());
+        let y = bn.forward(&batch(), true);
+        let s = (3.5f64 + 1e-3).sqrt();
+        close(&values(&y), &[-2.0 / s, -1.0 / s, 0.0, 3.0 / s], 1e-6);
+        // Running stats: 0.99 * (0, 1) + 0.01 * (3, 3.5).
+        close(&values(&bn.running_mean), &[0.03], 1e-7);
+        close(&values(&bn.running_var), &[1.025], 1e-7);
+        assert_eq!(bn.steps(), 1);
+        let y = bn.forward(&Tensor::from_slice(&[2f32]).view([1, 1]), false);
+        close(&values(&y), &[(2.0 - 0.03) / (1.025f64 + 1e-3).sqrt()], 1e-6);
+        // Eval mode leaves the statistics alone.
+        close(&values(&bn.running_mean), &[0.03], 1e-7);
+    }
+
+    #[test]
+    fn batch_renorm_after_warmup_by_hand() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = RenormConfig {
+            warmup_steps: Some(1),
+            ..RenormConfig::batch_norm()
+        };
+        let mut brn = BatchRenorm::new(vs.root(), 1, config);
+        let first = brn.forward(&batch(), true); // warm-up step: plain batch norm
+        let s = (3.5f64 + 1e-3).sqrt();
+        close(&values(&first), &[-2.0 / s, -1.0 / s, 0.0, 3.0 / s], 1e-6);
+        // Second step: running mean 0.03, var 1.025.
+        let y = brn.forward(&batch(), true);
+        let eps = 1e-3;
+        let sigma_ra = (1.025f64 + eps).sqrt();
+        let r = ((3.5f64 + eps).sqrt() / sigma_ra).clamp(1.0 / 3.0, 3.0);
+        let d = ((3.0 - 0.03) / sigma_ra).clamp(-5.0, 5.0);
+        let mu = 3.0 - d * 3.5f64.sqrt() / r;
+        let v = 3.5 / (r * r);
+        let expected: Vec<f64> = [1.0, 2.0, 3.0, 6.0]
+            .iter()
+            .map(|x| (x - mu) / (v + eps).sqrt())
+            .collect();
+        close(&values(&y), &expected, 1e-5);
+        // r and d are stop-gradient: the gradient is that of a fixed affine map of (x - mu_B).
+        let x = batch().set_requires_grad(true);
+        let vs2 = nn::VarStore::new(Device::Cpu);
+        let mut other = BatchRenorm::new(vs2.root(), 1, RenormConfig::batch_norm());
+        let out = other.forward(&x, true).sum(Kind::Float);
+        out.backward();
+        // The sum of a batch-normalised column does not depend on x.
+        close(&values(&x.grad()), &[0.0; 4], 1e-5);
+    }
+
+    #[test]
+    fn clipping_of_r_and_d() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = RenormConfig {
+            warmup_steps: Some(0),
+            ..RenormConfig::batch_norm()
+        };
+        let mut brn = BatchRenorm::new(vs.root(), 1, config);
+        // Running stats (0, 1); a batch with mean 100 and std 10: d clips at 5, r at 3.
+        let x = Tensor::from_slice(&[90f32, 110.0]).view([2, 1]);
+        let y = brn.forward(&x, true);
+        let (eps, r, d) = (1e-3, 3.0, 5.0);
+        let mu = 100.0 - d * 10.0 / r;
+        let v = 100.0 / (r * r);
+        close(
+            &values(&y),
+            &[(90.0 - mu) / (v + eps as f64).sqrt(), (110.0 - mu) / (v + eps).sqrt()],
+            1e-4,
+        );
+    }
+}

@@ -1,0 +1,314 @@
+//! The shared causal transformer (`NOTES.md`, "Agent"): pre-LayerNorm blocks of causal
+//! multi-head self-attention and an MLP, over per-step embeddings of one episode.
+//!
+//! ```text
+//! h_0 = Dense(e_t) * sqrt(d) + PE(t)            (then dropout)
+//! h   = h + Drop(Attn(LN(h)))   causal: step t attends to steps <= t
+//! h   = h + Drop(MLP(LN(h)))    MLP: Dense(mlp) -> GELU -> Dense(d)
+//! out = LN(h)
+//! ```
+//! Shapes: inputs `[B, T, E]`, outputs `[B, T, d]`. [`Transformer::step`] computes the newest
+//! step of every sequence from a key/value cache, so acting costs one step of compute per step;
+//! it equals the full forward pass in eval mode (tested).
+
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+/// Sizes of the transformer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TransformerConfig {
+    /// Model width `d` (128).
+    pub width: i64,
+    /// Blocks (3).
+    pub layers: i64,
+    /// Attention heads (8).
+    pub heads: i64,
+    /// MLP hidden width (64).
+    pub mlp_width: i64,
+    /// Dropout probability (0.1).
+    pub dropout: f64,
+    /// Longest sequence (the task's step limit + 1).
+    pub max_steps: i64,
+}
+
+impl Default for TransformerConfig {
+    fn default() -> Self {
+        Self {
+            width: 128,
+            layers: 3,
+            heads: 8,
+            mlp_width: 64,
+            dropout: 0.1,
+            max_steps: 65,
+        }
+    }
+}
+
+/// Sinusoidal position encoding `[max_steps, width]` (Vaswani et al.).
+pub fn sinusoidal_encoding(max_steps: i64, width: i64, device: Device) -> Tensor {
+    let mut table = vec![0f32; (max_steps * width) as usize];
+    for t in 0..max_steps {
+        for i in 0..width / 2 {
+            let angle = t as f64 / 10_000f64.powf(2.0 * i as f64 / width as f64);
+            table[(t * width + 2 * i) as usize] = angle.sin() as f32;
+            table[(t * width + 2 * i + 1) as usize] = angle.cos() as f32;
+        }
+    }
+    Tensor::from_slice(&table)
+        .view([max_steps, width])
+        .to_device(device)
+}
+
+#[derive(Debug)]
+struct Block {
+    ln1: nn::LayerNorm,
+    qkv: nn::Linear,
+    proj: nn::Linear,
+    ln2: nn::LayerNorm,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+}
+
+/// Keys and values of every block for a batch of sequences being acted on.
+#[derive(Debug)]
+pub struct KvCache {
+    keys: Vec<Tensor>,
+    values: Vec<Tensor>,
+    /// Steps cached per sequence.
+    lengths: Vec<i64>,
+}
+
+impl KvCache {
+    /// Forgets sequence `i` (its episode ended); its next step is step 0.
+    pub fn reset(&mut self, i: usize) {
+        self.lengths[i] = 0;
+    }
+
+    /// Steps cached for sequence `i`.
+    pub fn len(&self, i: usize) -> i64 {
+        self.lengths[i]
+    }
+}
+
+/// The causal transformer.
+#[derive(Debug)]
+pub struct Transformer {
+    config: TransformerConfig,
+    input: nn::Linear,
+    blocks: Vec<Block>,
+    ln_out: nn::LayerNorm,
+    position: Tensor,
+}
+
+impl Transformer {
+    /// A transformer over `embedding`-wide step embeddings, parameters under `path`.
+    pub fn new(path: &nn::Path, embedding: i64, config: TransformerConfig) -> Self {
+        let d = config.width;
+        let blocks = (0..config.layers)
+            .map(|l| {
+                let p = path / format!("block{l}");
+                Block {
+                    ln1: nn::layer_norm(&p / "ln1", vec![d], Default::default()),
+                    qkv: nn::linear(&p / "qkv", d, 3 * d, Default::default()),
+                    proj: nn::linear(&p / "proj", d, d, Default::default()),
+                    ln2: nn::layer_norm(&p / "ln2", vec![d], Default::default()),
+                    fc1: nn::linear(&p / "fc1", d, config.mlp_width, Default::default()),
+                    fc2: nn::linear(&p / "fc2", config.mlp_width, d, Default::default()),
+                }
+            })
+            .collect();
+        Self {
+            config,
+            input: nn::linear(path / "input", embedding, d, Default::default()),
+            blocks,
+            ln_out: nn::layer_norm(path / "ln_out", vec![d], Default::default()),
+            position: sinusoidal_encoding(config.max_steps, d, path.device()),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TransformerConfig {
+        &self.config
+    }
+
+    fn embed(&self, x: &Tensor, positions: &Tensor, train: bool) -> Tensor {
+        let d = self.config.width;
+        let h = x.apply(&self.input) * (d as f64).sqrt() + self.position.index_select(0, positions);
+        h.dropout(self.config.dropout, train)
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Tensor {
+        let (b, t, _) = x.size3().expect("[B, T, d]");
+        let h = self.config.heads;
+        x.view([b, t, h, self.config.width / h]).transpose(1, 2)
+    }
+
+    fn mlp(&self, block: &Block, h: &Tensor, train: bool) -> Tensor {
+        h.apply(&block.ln2)
+            .apply(&block.fc1)
+            .gelu("none")
+            .apply(&block.fc2)
+            .dropout(self.config.dropout, train)
+    }
+
+    /// All steps of `x: [B, T, E]` at once (training, evaluation of whole episodes).
+    pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        let (b, t, _) = x.size3().expect("[B, T, E]");
+        let device = x.device();
+        let positions = Tensor::arange(t, (Kind::Int64, device));
+        let mut h = self.embed(x, &positions, train);
+        // true above the diagonal: step i must not see step j > i.
+        let future = Tensor::ones([t, t], (Kind::Bool, device)).triu(1);
+        let scale = 1.0 / ((self.config.width / self.config.heads) as f64).sqrt();
+        for block in &self.blocks {
+            let qkv = h.apply(&block.ln1).apply(&block.qkv).chunk(3, -1);
+            let (q, k, v) = (
+                self.split_heads(&qkv[0]),
+                self.split_heads(&qkv[1]),
+                self.split_heads(&qkv[2]),
+            );
+            let att = (q.matmul(&k.transpose(-2, -1)) * scale)
+                .masked_fill(&future, f64::NEG_INFINITY)
+                .softmax(-1, Kind::Float)
+                .dropout(self.config.dropout, train);
+            let y = att
+                .matmul(&v)
+                .transpose(1, 2)
+                .contiguous()
+                .view([b, t, self.config.width])
+                .apply(&block.proj)
+                .dropout(self.config.dropout, train);
+            h = &h + y;
+            h = &h + self.mlp(block, &h, train);
+        }
+        h.apply(&self.ln_out)
+    }
+
+    /// An empty cache for `batch` sequences.
+    pub fn cache(&self, batch: i64, device: Device) -> KvCache {
+        let h = self.config.heads;
+        let shape = [batch, h, self.config.max_steps, self.config.width / h];
+        let zeros = || Tensor::zeros(shape, (Kind::Float, device));
+        KvCache {
+            keys: (0..self.config.layers).map(|_| zeros()).collect(),
+            values: (0..self.config.layers).map(|_| zeros()).collect(),
+            lengths: vec![0; batch as usize],
+        }
+    }
+
+    /// The next step of every sequence: `x: [B, E]` is each sequence's newest step embedding;
+    /// returns `[B, d]` and appends to the cache. Eval mode (no dropout).
+    pub fn step(&self, x: &Tensor, cache: &mut KvCache) -> Tensor {
+        let _guard = tch::no_grad_guard();
+        let (b, _) = x.size2().expect("[B, E]");
+        let device = x.device();
+        let max = self.config.max_steps;
+        assert!(
+            cache.lengths.iter().all(|&l| l < max),
+            "a sequence is longer than max_steps = {max}"
+        );
+        let positions = Tensor::from_slice(&cache.lengths).to_device(device);
+        let mut h = self.embed(&x.unsqueeze(1), &positions, false).view([b, 1, -1]);
+        // Slot t of sequence i is visible when t <= length_i.
+        let visible = Tensor::arange(max, (Kind::Int64, device))
+            .view([1, 1, 1, max])
+            .le_tensor(&positions.view([b, 1, 1, 1]));
+        let heads = self.config.heads;
+        let dh = self.config.width / heads;
+        let index = positions.view([b, 1, 1, 1]).expand([b, heads, 1, dh], false);
+        let scale = 1.0 / (dh as f64).sqrt();
+        for (l, block) in self.blocks.iter().enumerate() {
+            let qkv = h.apply(&block.ln1).apply(&block.qkv).chunk(3, -1);
+            let (q, k, v) = (
+                self.split_heads(&qkv[0]),
+                self.split_heads(&qkv[1]),
+                self.split_heads(&qkv[2]),
+            );
+            let _ = cache.keys[l].scatter_(2, &index, &k);
+            let _ = cache.values[l].scatter_(2, &index, &v);
+            let att = (q.matmul(&cache.keys[l].transpose(-2, -1)) * scale)
+                .masked_fill(&visible.logical_not(), f64::NEG_INFINITY)
+                .softmax(-1, Kind::Float);
+            let y = att
+                .matmul(&cache.values[l])
+                .transpose(1, 2)
+                .contiguous()
+                .view([b, 1, self.config.width])
+                .apply(&block.proj);
+            h = &h + y;
+            h = &h + self.mlp(block, &h, false);
+        }
+        for l in cache.lengths.iter_mut() {
+            *l += 1;
+        }
+        h.apply(&self.ln_out).view([b, self.config.width])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> TransformerConfig {
+        TransformerConfig {
+            width: 16,
+            layers: 2,
+            heads: 4,
+            mlp_width: 8,
+            dropout: 0.1,
+            max_steps: 8,
+        }
+    }
+
+    fn max_abs(t: &Tensor) -> f64 {
+        t.abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn future_steps_do_not_change_the_past() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Transformer::new(&vs.root(), 5, small());
+        let x = Tensor::randn([2, 6, 5], (Kind::Float, Device::Cpu));
+        let y = net.forward(&x, false);
+        assert_eq!(y.size(), [2, 6, 16]);
+        let mut changed = x.copy();
+        let _ = changed.narrow(1, 4, 2).fill_(7.0);
+        let y2 = net.forward(&changed, false);
+        assert!(max_abs(&(y.narrow(1, 0, 4) - y2.narrow(1, 0, 4))) < 1e-6);
+        assert!(max_abs(&(y.narrow(1, 4, 2) - y2.narrow(1, 4, 2))) > 1e-3);
+    }
+
+    #[test]
+    fn incremental_steps_equal_the_full_pass() {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Transformer::new(&vs.root(), 5, small());
+        let x = Tensor::randn([3, 7, 5], (Kind::Float, Device::Cpu));
+        let full = net.forward(&x, false);
+        let mut cache = net.cache(3, Device::Cpu);
+        for t in 0..7 {
+            let y = net.step(&x.select(1, t), &mut cache);
+            assert!(max_abs(&(y - full.select(1, t))) < 1e-5, "step {t}");
+        }
+        // Sequences at different lengths in one batch: restart sequence 1 only.
+        let seq = x.get(0);
+        let mut cache = net.cache(2, Device::Cpu);
+        net.step(&Tensor::stack(&[seq.get(0), seq.get(0)], 0), &mut cache);
+        cache.reset(1);
+        let y = net.step(&Tensor::stack(&[seq.get(1), seq.get(0)], 0), &mut cache);
+        assert!(max_abs(&(y.get(0) - full.get(0).get(1))) < 1e-5, "sequence 0 at step 1");
+        assert!(max_abs(&(y.get(1) - full.get(0).get(0))) < 1e-5, "sequence 1 at step 0");
+        assert_eq!((cache.len(0), cache.len(1)), (2, 1));
+    }
+
+    #[test]
+    fn dropout_only_in_train_mode() {
+        tch::manual_seed(2);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Transformer::new(&vs.root(), 5, small());
+        let x = Tensor::randn([2, 4, 5], (Kind::Float, Device::Cpu));
+        assert!(max_abs(&(net.forward(&x, false) - net.forward(&x, false))) == 0.0);
+        assert!(max_abs(&(net.forward(&x, true) - net.forward(&x, true))) > 0.0);
+    }
+}
