@@ -23,7 +23,11 @@ fn env_rollout_prints_json_lines() {
         ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let lines: Vec<Value> = String::from_utf8(out.stdout)
         .unwrap()
         .lines()
@@ -50,12 +54,28 @@ fn bad_arguments_are_one_clear_error() {
     let cases: [(&[&str], &str); 4] = [
         (&["env", "rollout", "--task", "nope"], "unknown task `nope`"),
         (
-            &["env", "rollout", "--episode", r#"{"label":5,"row":0,"col":0,"start":[0,0]}"#],
+            &[
+                "env",
+                "rollout",
+                "--episode",
+                r#"{"label":5,"row":0,"col":0,"start":[0,0]}"#,
+            ],
             "label 5",
         ),
-        (&["env", "rollout", "--actions", "[[1,2,3]]"], "action 0 has 3 values"),
         (
-            &["replay", "--samples-per-insert", "4", "--error-buffer", "1", "--listen", "tcp/127.0.0.1:1"],
+            &["env", "rollout", "--actions", "[[1,2,3]]"],
+            "action 0 has 3 values",
+        ),
+        (
+            &[
+                "replay",
+                "--samples-per-insert",
+                "4",
+                "--error-buffer",
+                "1",
+                "--listen",
+                "tcp/127.0.0.1:1",
+            ],
             "error_buffer",
         ),
     ];
@@ -73,7 +93,13 @@ fn stats_shows_a_live_table() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let replay = start_replay(dir.path(), &endpoint, "it-cli", &[]);
     let actor = start_actor(dir.path(), &endpoint, "it-cli", "a1", &["--envs", "2"]);
-    wait_stats(&endpoint, "it-cli", Duration::from_secs(30), "episodes", |s| s.episodes_stored > 0);
+    wait_stats(
+        &endpoint,
+        "it-cli",
+        Duration::from_secs(30),
+        "episodes",
+        |s| s.episodes_stored > 0,
+    );
     let mut live = tap()
         .args(["stats", "--run", "it-cli", "--connect", &endpoint])
         .stdout(Stdio::piped())
@@ -83,15 +109,31 @@ fn stats_shows_a_live_table() {
     std::thread::sleep(Duration::from_millis(1500));
     live.kill().unwrap();
     let mut text = String::new();
-    live.stdout.take().unwrap().read_to_string(&mut text).unwrap();
+    live.stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut text)
+        .unwrap();
     let _ = live.wait();
-    assert!(text.matches("inserts/s").count() >= 3, "one table per snapshot:\n{text}");
+    assert!(
+        text.matches("inserts/s").count() >= 3,
+        "one table per snapshot:\n{text}"
+    );
     assert!(text.contains("a1") && text.contains("yes"), "{text}");
     assert!(actor.terminate().success());
     assert!(replay.terminate().success());
     // Without a replay, stats says so instead of hanging.
     let out = tap()
-        .args(["stats", "--once", "--timeout", "1", "--run", "it-cli", "--connect", &endpoint])
+        .args([
+            "stats",
+            "--once",
+            "--timeout",
+            "1",
+            "--run",
+            "it-cli",
+            "--connect",
+            &endpoint,
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());

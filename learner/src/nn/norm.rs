@@ -91,10 +91,7 @@ impl BatchRenorm {
         }
         let mean = x.mean_dim(0, false, Kind::Float);
         let var = x.var_dim(0, false, false);
-        let warm = self
-            .config
-            .warmup_steps
-            .is_some_and(|w| self.steps() >= w);
+        let warm = self.config.warmup_steps.is_some_and(|w| self.steps() >= w);
         let (mu, v) = if warm {
             let sigma_ra = (&self.running_var + eps).sqrt();
             let sigma_b = (&var + eps).sqrt();
@@ -154,7 +151,11 @@ mod tests {
         close(&values(&bn.running_var), &[1.025], 1e-7);
         assert_eq!(bn.steps(), 1);
         let y = bn.forward(&Tensor::from_slice(&[2f32]).view([1, 1]), false);
-        close(&values(&y), &[(2.0 - 0.03) / (1.025f64 + 1e-3).sqrt()], 1e-6);
+        close(
+            &values(&y),
+            &[(2.0 - 0.03) / (1.025f64 + 1e-3).sqrt()],
+            1e-6,
+        );
         // Eval mode leaves the statistics alone.
         close(&values(&bn.running_mean), &[0.03], 1e-7);
     }
@@ -209,7 +210,10 @@ mod tests {
         let v = 100.0 / (r * r);
         close(
             &values(&y),
-            &[(90.0 - mu) / (v + eps as f64).sqrt(), (110.0 - mu) / (v + eps).sqrt()],
+            &[
+                (90.0 - mu) / (v + eps).sqrt(),
+                (110.0 - mu) / (v + eps).sqrt(),
+            ],
             1e-4,
         );
     }

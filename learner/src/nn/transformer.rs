@@ -11,7 +11,7 @@
 //! step of every sequence from a key/value cache, so acting costs one step of compute per step;
 //! it equals the full forward pass in eval mode (tested).
 
-use tch::nn::{self, Module};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 /// Sizes of the transformer.
@@ -131,9 +131,10 @@ impl Transformer {
         &self.config
     }
 
-    fn embed(&self, x: &Tensor, positions: &Tensor, train: bool) -> Tensor {
+    /// `Dense(x) * sqrt(d) + pe`, then dropout; `pe` broadcasts against `[B, T, d]`.
+    fn embed(&self, x: &Tensor, pe: &Tensor, train: bool) -> Tensor {
         let d = self.config.width;
-        let h = x.apply(&self.input) * (d as f64).sqrt() + self.position.index_select(0, positions);
+        let h = x.apply(&self.input) * (d as f64).sqrt() + pe;
         h.dropout(self.config.dropout, train)
     }
 
@@ -155,8 +156,7 @@ impl Transformer {
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
         let (b, t, _) = x.size3().expect("[B, T, E]");
         let device = x.device();
-        let positions = Tensor::arange(t, (Kind::Int64, device));
-        let mut h = self.embed(x, &positions, train);
+        let mut h = self.embed(x, &self.position.narrow(0, 0, t), train);
         // true above the diagonal: step i must not see step j > i.
         let future = Tensor::ones([t, t], (Kind::Bool, device)).triu(1);
         let scale = 1.0 / ((self.config.width / self.config.heads) as f64).sqrt();
@@ -208,14 +208,17 @@ impl Transformer {
             "a sequence is longer than max_steps = {max}"
         );
         let positions = Tensor::from_slice(&cache.lengths).to_device(device);
-        let mut h = self.embed(&x.unsqueeze(1), &positions, false).view([b, 1, -1]);
+        let pe = self.position.index_select(0, &positions).unsqueeze(1);
+        let mut h = self.embed(&x.unsqueeze(1), &pe, false);
         // Slot t of sequence i is visible when t <= length_i.
         let visible = Tensor::arange(max, (Kind::Int64, device))
             .view([1, 1, 1, max])
             .le_tensor(&positions.view([b, 1, 1, 1]));
         let heads = self.config.heads;
         let dh = self.config.width / heads;
-        let index = positions.view([b, 1, 1, 1]).expand([b, heads, 1, dh], false);
+        let index = positions
+            .view([b, 1, 1, 1])
+            .expand([b, heads, 1, dh], false);
         let scale = 1.0 / (dh as f64).sqrt();
         for (l, block) in self.blocks.iter().enumerate() {
             let qkv = h.apply(&block.ln1).apply(&block.qkv).chunk(3, -1);
@@ -272,7 +275,7 @@ mod tests {
         let x = Tensor::randn([2, 6, 5], (Kind::Float, Device::Cpu));
         let y = net.forward(&x, false);
         assert_eq!(y.size(), [2, 6, 16]);
-        let mut changed = x.copy();
+        let changed = x.copy();
         let _ = changed.narrow(1, 4, 2).fill_(7.0);
         let y2 = net.forward(&changed, false);
         assert!(max_abs(&(y.narrow(1, 0, 4) - y2.narrow(1, 0, 4))) < 1e-6);
@@ -294,11 +297,17 @@ mod tests {
         // Sequences at different lengths in one batch: restart sequence 1 only.
         let seq = x.get(0);
         let mut cache = net.cache(2, Device::Cpu);
-        net.step(&Tensor::stack(&[seq.get(0), seq.get(0)], 0), &mut cache);
+        let _ = net.step(&Tensor::stack(&[seq.get(0), seq.get(0)], 0), &mut cache);
         cache.reset(1);
         let y = net.step(&Tensor::stack(&[seq.get(1), seq.get(0)], 0), &mut cache);
-        assert!(max_abs(&(y.get(0) - full.get(0).get(1))) < 1e-5, "sequence 0 at step 1");
-        assert!(max_abs(&(y.get(1) - full.get(0).get(0))) < 1e-5, "sequence 1 at step 0");
+        assert!(
+            max_abs(&(y.get(0) - full.get(0).get(1))) < 1e-5,
+            "sequence 0 at step 1"
+        );
+        assert!(
+            max_abs(&(y.get(1) - full.get(0).get(0))) < 1e-5,
+            "sequence 1 at step 0"
+        );
         assert_eq!((cache.len(0), cache.len(1)), (2, 1));
     }
 
