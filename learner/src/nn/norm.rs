@@ -205,7 +205,7 @@ mod tests {
         // Running stats (0, 1); a batch with mean 100 and std 10: d clips at 5, r at 3.
         let x = Tensor::from_slice(&[90f32, 110.0]).view([2, 1]);
         let y = brn.forward(&x, true);
-        let (eps, r, d) = (1e-3, 3.0, 5.0);
+        let (eps, r, d) = (1e-3f64, 3.0, 5.0);
         let mu = 100.0 - d * 10.0 / r;
         let v = 100.0 / (r * r);
         close(
