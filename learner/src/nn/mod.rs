@@ -1,6 +1,8 @@
 //! Network building blocks, each a plain struct of tensors whose constructor names its
 //! parameters under a `VarStore` path, so the same code initialises or loads weights.
 
+pub mod critic;
 pub mod norm;
 pub mod tanh_gaussian;
 pub mod transformer;
+pub mod vit;

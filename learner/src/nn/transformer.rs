@@ -59,14 +59,90 @@ pub fn sinusoidal_encoding(max_steps: i64, width: i64, device: Device) -> Tensor
         .to_device(device)
 }
 
+/// One pre-LayerNorm block: multi-head self-attention and an MLP, each with a residual.
 #[derive(Debug)]
-struct Block {
+pub struct Block {
     ln1: nn::LayerNorm,
     qkv: nn::Linear,
     proj: nn::Linear,
     ln2: nn::LayerNorm,
     fc1: nn::Linear,
     fc2: nn::Linear,
+    width: i64,
+    heads: i64,
+    dropout: f64,
+}
+
+impl Block {
+    /// A block of `width` channels, `heads` heads and an MLP of `mlp_width`, under `path`.
+    pub fn new(path: &nn::Path, width: i64, heads: i64, mlp_width: i64, dropout: f64) -> Self {
+        assert_eq!(width % heads, 0, "width must be a multiple of heads");
+        Self {
+            ln1: nn::layer_norm(path / "ln1", vec![width], Default::default()),
+            qkv: nn::linear(path / "qkv", width, 3 * width, Default::default()),
+            proj: nn::linear(path / "proj", width, width, Default::default()),
+            ln2: nn::layer_norm(path / "ln2", vec![width], Default::default()),
+            fc1: nn::linear(path / "fc1", width, mlp_width, Default::default()),
+            fc2: nn::linear(path / "fc2", mlp_width, width, Default::default()),
+            width,
+            heads,
+            dropout,
+        }
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Tensor {
+        let (b, t, _) = x.size3().expect("[B, T, d]");
+        x.view([b, t, self.heads, self.width / self.heads])
+            .transpose(1, 2)
+    }
+
+    fn merge_heads(&self, x: &Tensor) -> Tensor {
+        let (b, _, t, _) = x.size4().expect("[B, H, T, dh]");
+        x.transpose(1, 2).contiguous().view([b, t, self.width])
+    }
+
+    fn qkv(&self, h: &Tensor) -> (Tensor, Tensor, Tensor) {
+        let qkv = h.apply(&self.ln1).apply(&self.qkv).chunk(3, -1);
+        (
+            self.split_heads(&qkv[0]),
+            self.split_heads(&qkv[1]),
+            self.split_heads(&qkv[2]),
+        )
+    }
+
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        blocked: Option<&Tensor>,
+        train: bool,
+    ) -> Tensor {
+        let scale = 1.0 / ((self.width / self.heads) as f64).sqrt();
+        let mut scores = q.matmul(&k.transpose(-2, -1)) * scale;
+        if let Some(blocked) = blocked {
+            scores = scores.masked_fill(blocked, f64::NEG_INFINITY);
+        }
+        let att = scores.softmax(-1, Kind::Float).dropout(self.dropout, train);
+        self.merge_heads(&att.matmul(v))
+            .apply(&self.proj)
+            .dropout(self.dropout, train)
+    }
+
+    fn mlp(&self, h: &Tensor, train: bool) -> Tensor {
+        h.apply(&self.ln2)
+            .apply(&self.fc1)
+            .gelu("none")
+            .apply(&self.fc2)
+            .dropout(self.dropout, train)
+    }
+
+    /// `h: [B, T, width]`; `blocked: [T, T]` true where attention is not allowed (None: all).
+    pub fn forward(&self, h: &Tensor, blocked: Option<&Tensor>, train: bool) -> Tensor {
+        let (q, k, v) = self.qkv(h);
+        let h = h + self.attend(&q, &k, &v, blocked, train);
+        &h + self.mlp(&h, train)
+    }
 }
 
 /// Keys and values of every block for a batch of sequences being acted on.
@@ -107,14 +183,7 @@ impl Transformer {
         let blocks = (0..config.layers)
             .map(|l| {
                 let p = path / format!("block{l}");
-                Block {
-                    ln1: nn::layer_norm(&p / "ln1", vec![d], Default::default()),
-                    qkv: nn::linear(&p / "qkv", d, 3 * d, Default::default()),
-                    proj: nn::linear(&p / "proj", d, d, Default::default()),
-                    ln2: nn::layer_norm(&p / "ln2", vec![d], Default::default()),
-                    fc1: nn::linear(&p / "fc1", d, config.mlp_width, Default::default()),
-                    fc2: nn::linear(&p / "fc2", config.mlp_width, d, Default::default()),
-                }
+                Block::new(&p, d, config.heads, config.mlp_width, config.dropout)
             })
             .collect();
         Self {
@@ -138,48 +207,14 @@ impl Transformer {
         h.dropout(self.config.dropout, train)
     }
 
-    fn split_heads(&self, x: &Tensor) -> Tensor {
-        let (b, t, _) = x.size3().expect("[B, T, d]");
-        let h = self.config.heads;
-        x.view([b, t, h, self.config.width / h]).transpose(1, 2)
-    }
-
-    fn mlp(&self, block: &Block, h: &Tensor, train: bool) -> Tensor {
-        h.apply(&block.ln2)
-            .apply(&block.fc1)
-            .gelu("none")
-            .apply(&block.fc2)
-            .dropout(self.config.dropout, train)
-    }
-
     /// All steps of `x: [B, T, E]` at once (training, evaluation of whole episodes).
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
-        let (b, t, _) = x.size3().expect("[B, T, E]");
-        let device = x.device();
+        let (_, t, _) = x.size3().expect("[B, T, E]");
         let mut h = self.embed(x, &self.position.narrow(0, 0, t), train);
         // true above the diagonal: step i must not see step j > i.
-        let future = Tensor::ones([t, t], (Kind::Bool, device)).triu(1);
-        let scale = 1.0 / ((self.config.width / self.config.heads) as f64).sqrt();
+        let future = Tensor::ones([t, t], (Kind::Bool, x.device())).triu(1);
         for block in &self.blocks {
-            let qkv = h.apply(&block.ln1).apply(&block.qkv).chunk(3, -1);
-            let (q, k, v) = (
-                self.split_heads(&qkv[0]),
-                self.split_heads(&qkv[1]),
-                self.split_heads(&qkv[2]),
-            );
-            let att = (q.matmul(&k.transpose(-2, -1)) * scale)
-                .masked_fill(&future, f64::NEG_INFINITY)
-                .softmax(-1, Kind::Float)
-                .dropout(self.config.dropout, train);
-            let y = att
-                .matmul(&v)
-                .transpose(1, 2)
-                .contiguous()
-                .view([b, t, self.config.width])
-                .apply(&block.proj)
-                .dropout(self.config.dropout, train);
-            h = &h + y;
-            h = &h + self.mlp(block, &h, train);
+            h = block.forward(&h, Some(&future), train);
         }
         h.apply(&self.ln_out)
     }
@@ -219,27 +254,13 @@ impl Transformer {
         let index = positions
             .view([b, 1, 1, 1])
             .expand([b, heads, 1, dh], false);
-        let scale = 1.0 / (dh as f64).sqrt();
+        let hidden = visible.logical_not();
         for (l, block) in self.blocks.iter().enumerate() {
-            let qkv = h.apply(&block.ln1).apply(&block.qkv).chunk(3, -1);
-            let (q, k, v) = (
-                self.split_heads(&qkv[0]),
-                self.split_heads(&qkv[1]),
-                self.split_heads(&qkv[2]),
-            );
+            let (q, k, v) = block.qkv(&h);
             let _ = cache.keys[l].scatter_(2, &index, &k);
             let _ = cache.values[l].scatter_(2, &index, &v);
-            let att = (q.matmul(&cache.keys[l].transpose(-2, -1)) * scale)
-                .masked_fill(&visible.logical_not(), f64::NEG_INFINITY)
-                .softmax(-1, Kind::Float);
-            let y = att
-                .matmul(&cache.values[l])
-                .transpose(1, 2)
-                .contiguous()
-                .view([b, 1, self.config.width])
-                .apply(&block.proj);
-            h = &h + y;
-            h = &h + self.mlp(block, &h, false);
+            h = &h + block.attend(&q, &cache.keys[l], &cache.values[l], Some(&hidden), false);
+            h = &h + block.mlp(&h, false);
         }
         for l in cache.lengths.iter_mut() {
             *l += 1;

@@ -1,0 +1,156 @@
+//! The vision transformer for tactile images (`NOTES.md`, "ViT for tactile images"): 32x32 RGB
+//! input, 8x8 patches (16 of them), width 32, 4 blocks of 8 heads with MLP 32, a CLS token and
+//! learned position embeddings; the CLS output is the image embedding.
+//!
+//! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
+
+use super::transformer::Block;
+use tch::{nn, Kind, Tensor};
+
+/// Sizes of the ViT.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VitConfig {
+    /// Image side (32).
+    pub image: i64,
+    /// Channels (3).
+    pub channels: i64,
+    /// Patch side (8).
+    pub patch: i64,
+    /// Width (32).
+    pub width: i64,
+    /// Blocks (4).
+    pub layers: i64,
+    /// Heads (8).
+    pub heads: i64,
+    /// MLP width (32).
+    pub mlp_width: i64,
+    /// Dropout.
+    pub dropout: f64,
+}
+
+impl Default for VitConfig {
+    fn default() -> Self {
+        Self {
+            image: 32,
+            channels: 3,
+            patch: 8,
+            width: 32,
+            layers: 4,
+            heads: 8,
+            mlp_width: 32,
+            dropout: 0.1,
+        }
+    }
+}
+
+/// The image encoder.
+#[derive(Debug)]
+pub struct Vit {
+    config: VitConfig,
+    patch_embed: nn::Linear,
+    cls: Tensor,
+    position: Tensor,
+    blocks: Vec<Block>,
+    ln_out: nn::LayerNorm,
+}
+
+impl Vit {
+    /// A ViT under `path`.
+    pub fn new(path: &nn::Path, config: VitConfig) -> Self {
+        let per_side = config.image / config.patch;
+        let patch_values = config.patch * config.patch * config.channels;
+        let tokens = per_side * per_side + 1;
+        Self {
+            config,
+            patch_embed: nn::linear(
+                path / "patch",
+                patch_values,
+                config.width,
+                Default::default(),
+            ),
+            cls: path.var(
+                "cls",
+                &[1, 1, config.width],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
+            position: path.var(
+                "position",
+                &[1, tokens, config.width],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
+            blocks: (0..config.layers)
+                .map(|l| {
+                    Block::new(
+                        &(path / format!("block{l}")),
+                        config.width,
+                        config.heads,
+                        config.mlp_width,
+                        config.dropout,
+                    )
+                })
+                .collect(),
+            ln_out: nn::layer_norm(path / "ln_out", vec![config.width], Default::default()),
+        }
+    }
+
+    /// Embedding width.
+    pub fn width(&self) -> i64 {
+        self.config.width
+    }
+
+    /// `[N, H, W, C]` images to `[N, width]` CLS embeddings.
+    pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
+        let c = self.config;
+        let n = images.size()[0];
+        let per_side = c.image / c.patch;
+        // [N, H, W, C] -> [N, ph, p, pw, p, C] -> [N, ph, pw, p, p, C] -> [N, patches, p*p*C]
+        let patches = images
+            .to_kind(Kind::Float)
+            .view([n, per_side, c.patch, per_side, c.patch, c.channels])
+            .permute([0, 1, 3, 2, 4, 5])
+            .contiguous()
+            .view([n, per_side * per_side, c.patch * c.patch * c.channels]);
+        let tokens = Tensor::cat(
+            &[
+                self.cls.expand([n, 1, c.width], false),
+                patches.apply(&self.patch_embed),
+            ],
+            1,
+        ) + &self.position;
+        let mut h = tokens.dropout(c.dropout, train);
+        for block in &self.blocks {
+            h = block.forward(&h, None, train);
+        }
+        h.apply(&self.ln_out).select(1, 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn embeds_images_and_sees_every_patch() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let vit = Vit::new(&vs.root(), VitConfig::default());
+        let images = Tensor::rand([3, 32, 32, 3], (Kind::Float, Device::Cpu));
+        let e = vit.forward(&images, false);
+        assert_eq!(e.size(), [3, 32]);
+        // Changing only the bottom-right patch changes the embedding.
+        let changed = images.copy();
+        let _ = changed.narrow(1, 24, 8).narrow(2, 24, 8).fill_(0.0);
+        let e2 = vit.forward(&changed, false);
+        assert!((e.get(0) - e2.get(0)).abs().max().double_value(&[]) > 1e-5);
+        // Images are independent of each other in eval mode.
+        let e3 = vit.forward(&images.narrow(0, 1, 1), false);
+        assert!((e3.get(0) - e.get(1)).abs().max().double_value(&[]) < 1e-5);
+    }
+}
