@@ -1,0 +1,406 @@
+//! The TAP network, defined once: the per-step observation embedding, the shared causal
+//! transformer, and the heads (`NOTES.md`, "Agent").
+//!
+//! ```text
+//! e_t = concat over fields, in the task's key order: flatten(o_t^k) if it has < 101 values,
+//!       else ViT(o_t^k)                                       (u8 images are scaled to [0, 1])
+//! h_t = Transformer(e_0..e_t)                                 (causal)
+//! actor:     mean_t = Dense(h_t),  log_std_t = bound(Dense(h_t))   (tanh-Gaussian)
+//! predictor: p_t = Dense(h_t)
+//! critics:   Q_k(h_t, a_t), k = 1, 2                          (see `critic`)
+//! ```
+//! Parameters live under `encoder/`, `backbone/`, `actor/`, `predictor/` and `critic/` in one
+//! `VarStore`; [`TapNetwork::export_weights`] ships everything but the critics to the actors.
+
+use super::critic::TwinCritic;
+use super::norm::RenormConfig;
+use super::transformer::{KvCache, Transformer, TransformerConfig};
+use super::vit::{Vit, VitConfig};
+use tap_proto::{NamedTensor, Weights};
+use tch::{nn, Device, Kind, Tensor};
+
+/// Fields with fewer values than this are flattened; larger ones are images for the ViT.
+pub const FLATTEN_BELOW: i64 = 101;
+
+/// One observation field as the network sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsField {
+    /// Field name.
+    pub name: String,
+    /// Per-step shape.
+    pub shape: Vec<i64>,
+    /// Stored as u8 (0..=255 for 0..=1).
+    pub is_u8: bool,
+}
+
+impl ObsField {
+    /// Values per step.
+    pub fn len(&self) -> i64 {
+        self.shape.iter().product()
+    }
+
+    /// Whether the field holds no value.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Everything that fixes the network's shape.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NetworkSpec {
+    /// Observation fields, in the task's key order.
+    pub fields: Vec<ObsField>,
+    /// Action values.
+    pub action_dim: i64,
+    /// Prediction values (classes or regression dims).
+    pub prediction_dim: i64,
+    /// The transformer (its `max_steps` must cover the episode's observations).
+    pub transformer: TransformerConfig,
+    /// The image encoder.
+    pub vit: VitConfig,
+    /// The critics' normalisation.
+    pub critic_norm: RenormConfig,
+}
+
+impl NetworkSpec {
+    /// Identifies the architecture in [`Weights`], so actors refuse weights they cannot load.
+    pub fn architecture(&self) -> String {
+        let fields: Vec<String> = self
+            .fields
+            .iter()
+            .map(|f| {
+                let dims: Vec<String> = f.shape.iter().map(|d| d.to_string()).collect();
+                format!("{}:{}", f.name, dims.join("x"))
+            })
+            .collect();
+        let t = &self.transformer;
+        format!(
+            "tap/{}/d{}l{}h{}m{}/a{}p{}",
+            fields.join(","),
+            t.width,
+            t.layers,
+            t.heads,
+            t.mlp_width,
+            self.action_dim,
+            self.prediction_dim
+        )
+    }
+}
+
+#[derive(Debug)]
+enum FieldEncoder {
+    Flatten,
+    Image(Vit),
+}
+
+/// The network.
+#[derive(Debug)]
+pub struct TapNetwork {
+    spec: NetworkSpec,
+    encoders: Vec<FieldEncoder>,
+    /// The shared causal transformer.
+    pub backbone: Transformer,
+    actor_mean: nn::Linear,
+    actor_log_std: nn::Linear,
+    predictor: nn::Linear,
+    /// The twin critics.
+    pub critic: TwinCritic,
+}
+
+/// Path prefixes of the parameters the actors need.
+const ACTOR_SIDE: [&str; 4] = ["encoder", "backbone", "actor", "predictor"];
+
+impl TapNetwork {
+    /// A network for `spec` with its parameters in `vs`.
+    pub fn new(vs: &nn::VarStore, spec: NetworkSpec) -> Self {
+        let root = vs.root();
+        let mut embedding = 0;
+        let encoders = spec
+            .fields
+            .iter()
+            .map(|f| {
+                if f.len() < FLATTEN_BELOW {
+                    embedding += f.len();
+                    FieldEncoder::Flatten
+                } else {
+                    let vit = Vit::new(&(&root / "encoder" / f.name.as_str()), spec.vit);
+                    embedding += vit.width();
+                    FieldEncoder::Image(vit)
+                }
+            })
+            .collect();
+        let d = spec.transformer.width;
+        let a = spec.action_dim;
+        Self {
+            backbone: Transformer::new(&(&root / "backbone"), embedding, spec.transformer),
+            actor_mean: nn::linear(&root / "actor" / "mean", d, a, Default::default()),
+            actor_log_std: nn::linear(&root / "actor" / "log_std", d, a, Default::default()),
+            predictor: nn::linear(
+                &root / "predictor",
+                d,
+                spec.prediction_dim,
+                Default::default(),
+            ),
+            critic: TwinCritic::new(&(&root / "critic"), d, a, spec.critic_norm),
+            encoders,
+            spec,
+        }
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &NetworkSpec {
+        &self.spec
+    }
+
+    /// Per-step embeddings `[B, T, E]` of `fields[k]: [B, T, shape_k...]` (u8 or float).
+    pub fn embed(&self, fields: &[Tensor], train: bool) -> Tensor {
+        let parts: Vec<Tensor> = self
+            .spec
+            .fields
+            .iter()
+            .zip(&self.encoders)
+            .zip(fields)
+            .map(|((field, encoder), x)| {
+                let size = x.size();
+                let (b, t) = (size[0], size[1]);
+                let mut x = x.to_kind(Kind::Float);
+                if field.is_u8 {
+                    x = x / 255.0;
+                }
+                match encoder {
+                    FieldEncoder::Flatten => x.view([b, t, field.len()]),
+                    FieldEncoder::Image(vit) => {
+                        let mut shape = vec![b * t];
+                        shape.extend_from_slice(&field.shape);
+                        vit.forward(&x.view(shape.as_slice()), train)
+                            .view([b, t, vit.width()])
+                    }
+                }
+            })
+            .collect();
+        Tensor::cat(&parts, -1)
+    }
+
+    /// Backbone features `[B, T, d]` of whole episodes.
+    pub fn features(&self, fields: &[Tensor], train: bool) -> Tensor {
+        self.backbone.forward(&self.embed(fields, train), train)
+    }
+
+    /// The actor head: `(mean, log_std)`, each `[..., A]`, log-std bounded to [-5, 2].
+    pub fn policy(&self, h: &Tensor) -> (Tensor, Tensor) {
+        (
+            h.apply(&self.actor_mean),
+            super::tanh_gaussian::bound_log_std(&h.apply(&self.actor_log_std)),
+        )
+    }
+
+    /// The predictor head: `[..., P]` logits or regression values.
+    pub fn predict(&self, h: &Tensor) -> Tensor {
+        h.apply(&self.predictor)
+    }
+
+    /// One acting step for `B` sequences: `fields[k]: [B, shape_k...]` is each sequence's newest
+    /// observation. Returns backbone features `[B, d]`.
+    pub fn step(&self, fields: &[Tensor], cache: &mut KvCache) -> Tensor {
+        let _guard = tch::no_grad_guard();
+        let with_time: Vec<Tensor> = fields.iter().map(|f| f.unsqueeze(1)).collect();
+        let e = self.embed(&with_time, false);
+        self.backbone.step(&e.squeeze_dim(1), cache)
+    }
+
+    /// The actor-side parameters (everything but the critics) as versioned weights.
+    pub fn export_weights(vs: &nn::VarStore, spec: &NetworkSpec, version: u64) -> Weights {
+        let mut variables: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(name, _)| ACTOR_SIDE.iter().any(|p| name.starts_with(p)))
+            .collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        let tensors = variables
+            .into_iter()
+            .map(|(name, t)| {
+                let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float);
+                NamedTensor {
+                    name,
+                    shape: t.size().iter().map(|&d| d as u32).collect(),
+                    data: Vec::<f32>::try_from(t.flatten(0, -1)).unwrap_or_default(),
+                }
+            })
+            .collect();
+        Weights {
+            version,
+            architecture: spec.architecture(),
+            tensors,
+        }
+    }
+
+    /// Loads weights made by [`TapNetwork::export_weights`] for the same architecture; every
+    /// actor-side parameter must be present with its shape, or nothing is changed.
+    pub fn import_weights(
+        vs: &nn::VarStore,
+        spec: &NetworkSpec,
+        weights: &Weights,
+    ) -> Result<(), String> {
+        if weights.architecture != spec.architecture() {
+            return Err(format!(
+                "weights for `{}`, this network is `{}`",
+                weights.architecture,
+                spec.architecture()
+            ));
+        }
+        let by_name: std::collections::HashMap<&str, &NamedTensor> = weights
+            .tensors
+            .iter()
+            .map(|t| (t.name.as_str(), t))
+            .collect();
+        let variables = vs.variables();
+        let mut updates = Vec::new();
+        for (name, var) in &variables {
+            if !ACTOR_SIDE.iter().any(|p| name.starts_with(p)) {
+                continue;
+            }
+            let t = by_name
+                .get(name.as_str())
+                .ok_or_else(|| format!("weights lack `{name}`"))?;
+            let shape: Vec<i64> = t.shape.iter().map(|&d| i64::from(d)).collect();
+            if shape != var.size() {
+                return Err(format!(
+                    "`{name}` has shape {shape:?}, expected {:?}",
+                    var.size()
+                ));
+            }
+            updates.push((var, Tensor::from_slice(&t.data).view(shape.as_slice())));
+        }
+        tch::no_grad(|| {
+            for (var, value) in updates {
+                let mut var = var.shallow_clone();
+                var.copy_(&value.to_device(var.device()));
+            }
+        });
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn circle_square_spec() -> NetworkSpec {
+        NetworkSpec {
+            fields: vec![
+                ObsField {
+                    name: "glimpse".into(),
+                    shape: vec![5, 5, 1],
+                    is_u8: false,
+                },
+                ObsField {
+                    name: "glimpse_pos".into(),
+                    shape: vec![2],
+                    is_u8: false,
+                },
+                ObsField {
+                    name: "time_step".into(),
+                    shape: vec![1],
+                    is_u8: false,
+                },
+            ],
+            action_dim: 2,
+            prediction_dim: 2,
+            transformer: TransformerConfig {
+                max_steps: 17,
+                ..TransformerConfig::default()
+            },
+            vit: VitConfig::default(),
+            critic_norm: RenormConfig::batch_norm(),
+        }
+    }
+
+    fn episode_fields(b: i64, t: i64) -> Vec<Tensor> {
+        let opts = (Kind::Float, Device::Cpu);
+        vec![
+            Tensor::rand([b, t, 5, 5, 1], opts),
+            Tensor::rand([b, t, 2], opts) * 2 - 1,
+            Tensor::rand([b, t, 1], opts),
+        ]
+    }
+
+    #[test]
+    fn shapes_and_incremental_acting() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TapNetwork::new(&vs, circle_square_spec());
+        let fields = episode_fields(3, 17);
+        let h = net.features(&fields, false);
+        assert_eq!(h.size(), [3, 17, 128]);
+        let (mean, log_std) = net.policy(&h);
+        assert_eq!(mean.size(), [3, 17, 2]);
+        assert!(log_std.max().double_value(&[]) <= 2.0 && log_std.min().double_value(&[]) >= -5.0);
+        assert_eq!(net.predict(&h).size(), [3, 17, 2]);
+        let mut cache = net.backbone.cache(3, Device::Cpu);
+        for t in 0..17 {
+            let now: Vec<Tensor> = fields.iter().map(|f| f.select(1, t)).collect();
+            let step = net.step(&now, &mut cache);
+            let gap = (step - h.select(1, t)).abs().max().double_value(&[]);
+            assert!(gap < 1e-4, "step {t}: {gap}");
+        }
+    }
+
+    #[test]
+    fn tactile_images_go_through_the_vit() {
+        tch::manual_seed(1);
+        let mut spec = circle_square_spec();
+        spec.fields[0] = ObsField {
+            name: "sensor_img".into(),
+            shape: vec![32, 32, 3],
+            is_u8: true,
+        };
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TapNetwork::new(&vs, spec);
+        let images = Tensor::randint(256, [2, 4, 32, 32, 3], (Kind::Uint8, Device::Cpu));
+        let mut fields = episode_fields(2, 4);
+        fields[0] = images;
+        assert_eq!(net.features(&fields, true).size(), [2, 4, 128]);
+        assert!(vs
+            .variables()
+            .keys()
+            .any(|k| k.starts_with("encoder.sensor_img")));
+    }
+
+    #[test]
+    fn exported_weights_reproduce_the_policy() {
+        tch::manual_seed(2);
+        let spec = circle_square_spec();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TapNetwork::new(&vs, spec.clone());
+        tch::manual_seed(3);
+        let vs2 = nn::VarStore::new(Device::Cpu);
+        let other = TapNetwork::new(&vs2, spec.clone());
+        let fields = episode_fields(2, 9);
+        let before = other.features(&fields, false);
+        let weights = TapNetwork::export_weights(&vs, &spec, 7);
+        assert_eq!(weights.version, 7);
+        assert!(weights
+            .tensors
+            .iter()
+            .all(|t| !t.name.starts_with("critic")));
+        // The message is valid on the wire.
+        let bytes = tap_proto::encode(&weights);
+        let weights: Weights = tap_proto::decode(&bytes, tap_proto::MAX_MESSAGE_BYTES).unwrap();
+        TapNetwork::import_weights(&vs2, &spec, &weights).unwrap();
+        let (h1, h2) = (net.features(&fields, false), other.features(&fields, false));
+        assert!((&h1 - &h2).abs().max().double_value(&[]) < 1e-6);
+        assert!((&before - &h2).abs().max().double_value(&[]) > 1e-3);
+        let (m1, _) = net.policy(&h1);
+        let (m2, _) = other.policy(&h2);
+        assert!((m1 - m2).abs().max().double_value(&[]) < 1e-6);
+        // Weights of another architecture are refused, and nothing changes.
+        let mut wrong = weights.clone();
+        wrong.architecture = "tap/other".into();
+        assert!(TapNetwork::import_weights(&vs2, &spec, &wrong).is_err());
+        let mut missing = weights;
+        missing.tensors.pop();
+        assert!(TapNetwork::import_weights(&vs2, &spec, &missing)
+            .unwrap_err()
+            .contains("lack"));
+    }
+}
