@@ -90,7 +90,7 @@ impl NetworkSpec {
 #[derive(Debug)]
 enum FieldEncoder {
     Flatten,
-    Image(Vit),
+    Image(Box<Vit>),
 }
 
 /// The network.
@@ -125,7 +125,7 @@ impl TapNetwork {
                 } else {
                     let vit = Vit::new(&(&root / "encoder" / f.name.as_str()), spec.vit);
                     embedding += vit.width();
-                    FieldEncoder::Image(vit)
+                    FieldEncoder::Image(Box::new(vit))
                 }
             })
             .collect();
@@ -165,7 +165,7 @@ impl TapNetwork {
                 let (b, t) = (size[0], size[1]);
                 let mut x = x.to_kind(Kind::Float);
                 if field.is_u8 {
-                    x = x / 255.0;
+                    x /= 255.0;
                 }
                 match encoder {
                     FieldEncoder::Flatten => x.view([b, t, field.len()]),
