@@ -11,7 +11,7 @@
 //! `Norm` is [`BatchRenorm`]: plain batch normalisation for CrossQ, Batch Renormalization for SAC.
 //! Inputs are `[N, features]` (the caller flattens batch and time); the output is `[N]`.
 
-use super::norm::{BatchRenorm, RenormConfig};
+use crate::nn::norm::{BatchRenorm, RenormConfig};
 use tch::{nn, Tensor};
 
 /// Hidden width of each critic.

@@ -12,10 +12,10 @@
 //! Parameters live under `encoder/`, `backbone/`, `actor/`, `predictor/` and `critic/` in one
 //! `VarStore`; [`TapNetwork::export_weights`] ships everything but the critics to the actors.
 
-use super::critic::TwinCritic;
-use super::norm::RenormConfig;
-use super::transformer::{KvCache, Transformer, TransformerConfig};
-use super::vit::{Vit, VitConfig};
+use crate::nn::critic::TwinCritic;
+use crate::nn::norm::RenormConfig;
+use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
+use crate::nn::vit::{Vit, VitConfig};
 use tap_proto::{NamedTensor, Weights};
 use tch::{nn, Device, Kind, Tensor};
 

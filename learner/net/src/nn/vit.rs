@@ -4,7 +4,7 @@
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
-use super::transformer::Block;
+use crate::nn::transformer::Block;
 use tch::{nn, Kind, Tensor};
 
 /// Sizes of the ViT.

@@ -1,0 +1,8 @@
+//! The TAP network, defined once: the learner trains it, actors run it for inference.
+//!
+//! # Layout
+//! - [`device`]: choosing where tensors live (`--device auto|cpu|cuda[:N]`).
+//! - [`nn`]: the building blocks (normalisation layers, the tanh-Gaussian head, the causal
+//!   transformer, the ViT, the critics) and [`nn::network::TapNetwork`], which assembles them.
+pub mod device;
+pub mod nn;
