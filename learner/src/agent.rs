@@ -1,0 +1,467 @@
+//! TAP-CrossQ, TAP-SAC and TAP-RND: one update of the network from one batch of whole episodes.
+//!
+//! Notation: `h_t` backbone features after `o_0..o_t`, `a_t` the stored action, `y_t` the
+//! target, `l_t = loss(pred(h_t), y_t)` the prediction loss (cross-entropy or MSE).
+//!
+//! Reward, recomputed at replay time with the *current* predictor (paper, Sec. III; NOTES
+//! "Reward at replay time"):
+//! ```text
+//! r_t = base_reward_t - sg(l_t)
+//! ```
+//! Critic (paper eq. for L_critic; twin Q, entropy-regularised target):
+//! ```text
+//! a'_{t+1} ~ pi(. | h_{t+1}),   target_t = r_t + gamma (1 - done_t) sg( min_k Q'_k(h_{t+1}, a'_{t+1}) - alpha log pi(a'_{t+1}) )
+//! L_critic = 0.5 * sum_k mean_t (Q_k(h_t, a_t) - target_t)^2
+//! ```
+//! with `Q' = Q` evaluated in the *same* train-mode pass over the concatenation of
+//! `(h_t, a_t)` and `(h_{t+1}, a'_{t+1})` for CrossQ (no target network, batch normalisation sees
+//! both), and `Q'` a Polyak-averaged target network (tau 0.005, Batch Renormalization) for SAC.
+//! Actor (every `policy_delay` critic steps), with the critic's input features stop-gradient:
+//! ```text
+//! a_t ~ pi(. | h_t),   L_actor = mean_t [ alpha log pi(a_t) - min_k Q_k(sg(h_t), a_t) ] + w_pred mean_t l_t
+//! L_alpha = -mean_t log_alpha (log pi(a_t) + target_entropy),   target_entropy = -dim(A)
+//! ```
+//! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
+//! only enters as a next state. The shared encoder and backbone are updated by both the critic
+//! and the actor optimiser (NOTES). TAP-RND runs the SAC update while its actors act at random.
+
+use crate::batch::{BatchTargets, EpisodeBatch};
+use crate::optim::{linear_ramp, warmup_cosine, AdamW, AdamWConfig};
+use std::collections::{BTreeMap, HashMap};
+use tap_net::nn::network::{NetworkSpec, TapNetwork};
+use tap_net::nn::tanh_gaussian;
+use tch::{nn, Device, Kind, Tensor};
+
+/// Which algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// TAP-CrossQ: no target networks, joint critic pass, batch normalisation.
+    CrossQ,
+    /// TAP-SAC: target networks, Batch Renormalization.
+    Sac,
+    /// Random actions, perception trained as in TAP-SAC.
+    Rnd,
+}
+
+/// How the learning rates evolve over training.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// Constant.
+    Constant,
+    /// Linear warm-up over the fraction given, then cosine decay.
+    WarmupCosine {
+        /// Warm-up fraction of training.
+        warmup: f64,
+    },
+}
+
+/// Hyperparameters of the update.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AgentConfig {
+    /// The algorithm.
+    pub algorithm: Algorithm,
+    /// Discount.
+    pub gamma: f64,
+    /// Actor (and predictor) learning rate.
+    pub lr_actor: f64,
+    /// Critic learning rate.
+    pub lr_critic: f64,
+    /// Temperature learning rate.
+    pub lr_alpha: f64,
+    /// Learning-rate schedule (applies to all three).
+    pub lr_schedule: LrSchedule,
+    /// Critic updates per round of actor updates.
+    pub policy_delay: u64,
+    /// Actor updates in each round.
+    pub policy_updates: u64,
+    /// Target-network Polyak rate (SAC, RND).
+    pub tau: f64,
+    /// Weight of the prediction loss in the actor loss.
+    pub prediction_loss_weight: f64,
+    /// Divide the cross-entropy by ln(K) (ap-gym 0.5.0's image tasks; off for the paper's numbers).
+    pub normalize_cross_entropy: bool,
+    /// Initial log temperature.
+    pub initial_log_alpha: f64,
+    /// The optimiser.
+    pub adamw: AdamWConfig,
+}
+
+/// One update's numbers, by metric name.
+pub type Metrics = BTreeMap<&'static str, f64>;
+
+/// The learner's trainable state.
+pub struct Agent {
+    /// The online network's parameters.
+    pub vs: nn::VarStore,
+    /// The online network.
+    pub net: TapNetwork,
+    target: Option<(nn::VarStore, TapNetwork)>,
+    log_alpha: Tensor,
+    actor_opt: AdamW,
+    critic_opt: AdamW,
+    alpha_opt: AdamW,
+    config: AgentConfig,
+    critic_updates: u64,
+    actor_updates: u64,
+    target_entropy: f64,
+}
+
+fn params_with(vs: &nn::VarStore, prefixes: &[&str]) -> Vec<Tensor> {
+    let mut vars: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(name, t)| t.requires_grad() && prefixes.iter().any(|p| name.starts_with(p)))
+        .collect();
+    // A fixed order, so the optimiser state lines up with the parameters after a restart.
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars.into_iter().map(|(_, t)| t).collect()
+}
+
+/// Per-transition prediction loss `[B, T]` of predictions `[B, T, P]`.
+pub fn prediction_loss(pred: &Tensor, targets: &BatchTargets, normalize: bool) -> Tensor {
+    match targets {
+        BatchTargets::Class(labels) => {
+            let k = pred.size()[2];
+            let log_p = pred.log_softmax(-1, Kind::Float);
+            let nll = -log_p
+                .gather(-1, &labels.unsqueeze(-1), false)
+                .squeeze_dim(-1);
+            if normalize {
+                nll / (k as f64).ln()
+            } else {
+                nll
+            }
+        }
+        BatchTargets::Values(values) => (pred - values).square().mean_dim(-1, false, Kind::Float),
+    }
+}
+
+/// The reward at replay time: `r_t = base_reward_t - sg(l_t)`.
+pub fn recompute_rewards(base_rewards: &Tensor, prediction_loss: &Tensor) -> Tensor {
+    base_rewards - prediction_loss.detach()
+}
+
+fn masked_mean(x: &Tensor, valid: &Tensor) -> Tensor {
+    (x * valid).sum(Kind::Float) / valid.sum(Kind::Float).clamp_min(1.0)
+}
+
+impl Agent {
+    /// A fresh agent for `spec` on `device`, initialised from `seed`.
+    pub fn new(spec: NetworkSpec, config: AgentConfig, device: Device, seed: i64) -> Self {
+        tch::manual_seed(seed);
+        let vs = nn::VarStore::new(device);
+        let net = TapNetwork::new(&vs, spec.clone());
+        let target = match config.algorithm {
+            Algorithm::CrossQ => None,
+            Algorithm::Sac | Algorithm::Rnd => {
+                let mut tvs = nn::VarStore::new(device);
+                let tnet = TapNetwork::new(&tvs, spec.clone());
+                tvs.copy(&vs)
+                    .expect("a target network of the same architecture");
+                tvs.freeze();
+                Some((tvs, tnet))
+            }
+        };
+        let log_alpha = Tensor::from_slice(&[config.initial_log_alpha as f32])
+            .to_device(device)
+            .set_requires_grad(true);
+        let actor_opt = AdamW::new(
+            params_with(&vs, &["encoder", "backbone", "actor", "predictor"]),
+            config.adamw,
+        );
+        let critic_opt = AdamW::new(
+            params_with(&vs, &["encoder", "backbone", "critic"]),
+            config.adamw,
+        );
+        let alpha_opt = AdamW::new(
+            vec![log_alpha.shallow_clone()],
+            AdamWConfig {
+                weight_decay: 0.0,
+                ..config.adamw
+            },
+        );
+        Self {
+            target_entropy: -(spec.action_dim as f64),
+            vs,
+            net,
+            target,
+            log_alpha,
+            actor_opt,
+            critic_opt,
+            alpha_opt,
+            config,
+            critic_updates: 0,
+            actor_updates: 0,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    /// The temperature.
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
+    }
+
+    /// Critic updates so far.
+    pub fn updates(&self) -> u64 {
+        self.critic_updates
+    }
+
+    fn lr(&self, peak: f64, progress: f64) -> f64 {
+        match self.config.lr_schedule {
+            LrSchedule::Constant => peak,
+            LrSchedule::WarmupCosine { warmup } => warmup_cosine(peak, warmup, progress),
+        }
+    }
+
+    fn zero_all_grads(&mut self) {
+        self.actor_opt.zero_grad();
+        self.critic_opt.zero_grad();
+        self.alpha_opt.zero_grad();
+    }
+
+    /// One critic update (and, every `policy_delay`, actor and temperature updates) from
+    /// `batch`; `progress` in [0, 1] drives the learning-rate schedule.
+    pub fn update(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let mut metrics = self.critic_step(batch, progress);
+        self.critic_updates += 1;
+        if self
+            .critic_updates
+            .is_multiple_of(self.config.policy_delay.max(1))
+        {
+            for _ in 0..self.config.policy_updates.max(1) {
+                metrics.extend(self.actor_step(batch, progress));
+                self.actor_updates += 1;
+            }
+        }
+        metrics
+    }
+
+    fn critic_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let t = batch.steps();
+        let (b, a) = (batch.len(), batch.actions.size()[2]);
+        let n = b * t;
+        let h = self.net.features(&batch.fields, true);
+        let h_now = h.narrow(1, 0, t);
+        let h_next = h.narrow(1, 1, t).detach();
+        let pred_loss = prediction_loss(
+            &self.net.predict(&h_now),
+            &batch.targets,
+            self.config.normalize_cross_entropy,
+        );
+        let rewards = recompute_rewards(&batch.base_rewards, &pred_loss).view([n]);
+        let alpha = self.log_alpha.exp().detach();
+        let (next_action, next_log_pi) = tch::no_grad(|| {
+            let (mean, log_std) = self.net.policy(&h_next);
+            tanh_gaussian::sample(&mean, &log_std)
+        });
+        let flat = |x: &Tensor, w: i64| x.reshape([n, w]);
+        let d = h.size()[2];
+        let (q_now, q_next) = match &mut self.target {
+            None => joint_q(
+                &mut self.net.critic,
+                (&flat(&h_now, d), &flat(&batch.actions, a)),
+                (&flat(&h_next, d), &flat(&next_action, a)),
+            ),
+            Some((_, target)) => {
+                let q_next = tch::no_grad(|| {
+                    let h_target = target.features(&batch.fields, false).narrow(1, 1, t);
+                    target
+                        .critic
+                        .forward(&flat(&h_target, d), &flat(&next_action, a), false)
+                });
+                let q_now =
+                    self.net
+                        .critic
+                        .forward(&flat(&h_now, d), &flat(&batch.actions, a), true);
+                (q_now, q_next)
+            }
+        };
+        let not_done = (-&batch.terminated + 1.0).view([n]);
+        let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi.view([n]);
+        let target = (&rewards + not_done * self.config.gamma * soft_next).detach();
+        let valid = batch.valid.view([n]);
+        let critic_loss = (masked_mean(&(q_now.get(0) - &target).square(), &valid)
+            + masked_mean(&(q_now.get(1) - &target).square(), &valid))
+            * 0.5;
+        self.zero_all_grads();
+        critic_loss.backward();
+        let lr = self.lr(self.config.lr_critic, progress);
+        self.critic_opt.step(lr);
+        if let Some((tvs, _)) = &mut self.target {
+            polyak(tvs, &self.vs, self.config.tau);
+        }
+        let mut m = Metrics::new();
+        m.insert("losses/critic", critic_loss.double_value(&[]));
+        m.insert(
+            "losses/prediction",
+            masked_mean(&pred_loss, &batch.valid).double_value(&[]),
+        );
+        m.insert(
+            "values/q",
+            masked_mean(&q_now.get(0).detach(), &valid).double_value(&[]),
+        );
+        m.insert(
+            "values/reward",
+            masked_mean(&rewards, &valid).double_value(&[]),
+        );
+        m.insert("charts/lr_critic", lr);
+        m
+    }
+
+    fn actor_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let t = batch.steps();
+        let (b, a) = (batch.len(), batch.actions.size()[2]);
+        let n = b * t;
+        let d = self.net.spec().transformer.width;
+        let h = self.net.features(&batch.fields, true);
+        let h_now = h.narrow(1, 0, t);
+        let (mean, log_std) = self.net.policy(&h_now);
+        let (action, log_pi) = tanh_gaussian::sample(&mean, &log_std);
+        let q = self.net.critic.forward(
+            &h_now.detach().reshape([n, d]),
+            &action.reshape([n, a]),
+            false,
+        );
+        let min_q = q.min_dim(0, false).0.view([b, t]);
+        let alpha = self.log_alpha.exp().detach();
+        let pred = self.net.predict(&h_now);
+        let pred_loss = prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy);
+        let policy_loss = masked_mean(&(&alpha * &log_pi - min_q), &batch.valid);
+        let pred_term = masked_mean(&pred_loss, &batch.valid);
+        let actor_loss = &policy_loss + &pred_term * self.config.prediction_loss_weight;
+        self.zero_all_grads();
+        actor_loss.backward();
+        let lr = self.lr(self.config.lr_actor, progress);
+        self.actor_opt.step(lr);
+        let alpha_loss = -masked_mean(
+            &(&self.log_alpha * (log_pi.detach() + self.target_entropy)),
+            &batch.valid,
+        );
+        self.alpha_opt.zero_grad();
+        alpha_loss.backward();
+        self.alpha_opt.step(self.lr(self.config.lr_alpha, progress));
+        let mut m = Metrics::new();
+        m.insert("losses/actor", policy_loss.double_value(&[]));
+        m.insert("losses/alpha", alpha_loss.double_value(&[]));
+        m.insert("charts/alpha", self.alpha());
+        m.insert(
+            "charts/entropy",
+            -masked_mean(&log_pi.detach(), &batch.valid).double_value(&[]),
+        );
+        m.insert("charts/lr_actor", lr);
+        if let BatchTargets::Class(labels) = &batch.targets {
+            let correct = pred
+                .argmax(-1, false)
+                .eq_tensor(labels)
+                .to_kind(Kind::Float);
+            m.insert(
+                "train/accuracy",
+                masked_mean(&correct, &batch.valid).double_value(&[]),
+            );
+        }
+        m
+    }
+
+    /// Everything a checkpoint must hold to resume bit for bit, as named tensors.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> = self
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(k, v)| (format!("net.{k}"), v))
+            .collect();
+        if let Some((tvs, _)) = &self.target {
+            out.extend(
+                tvs.variables()
+                    .into_iter()
+                    .map(|(k, v)| (format!("target.{k}"), v)),
+            );
+        }
+        out.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
+        out.extend(self.actor_opt.state("opt.actor"));
+        out.extend(self.critic_opt.state("opt.critic"));
+        out.extend(self.alpha_opt.state("opt.alpha"));
+        out.push((
+            "counters".into(),
+            Tensor::from_slice(&[self.critic_updates as i64, self.actor_updates as i64]),
+        ));
+        out
+    }
+
+    /// Restores a state made by [`Agent::state`] for the same spec and configuration.
+    pub fn load_state(&mut self, state: Vec<(String, Tensor)>) -> Result<(), String> {
+        let map: HashMap<String, Tensor> = state.into_iter().collect();
+        let load_vs = |vs: &nn::VarStore, prefix: &str| -> Result<(), String> {
+            tch::no_grad(|| {
+                for (name, mut var) in vs.variables() {
+                    let saved = map
+                        .get(&format!("{prefix}.{name}"))
+                        .ok_or_else(|| format!("checkpoint lacks `{prefix}.{name}`"))?;
+                    if saved.size() != var.size() {
+                        return Err(format!("`{name}` has another shape in the checkpoint"));
+                    }
+                    var.copy_(&saved.to_device(var.device()));
+                }
+                Ok(())
+            })
+        };
+        load_vs(&self.vs, "net")?;
+        if let Some((tvs, _)) = &self.target {
+            load_vs(tvs, "target")?;
+        }
+        let saved_alpha = map.get("log_alpha").ok_or("checkpoint lacks `log_alpha`")?;
+        tch::no_grad(|| {
+            self.log_alpha
+                .copy_(&saved_alpha.to_device(self.log_alpha.device()))
+        });
+        self.actor_opt.load_state("opt.actor", &map)?;
+        self.critic_opt.load_state("opt.critic", &map)?;
+        self.alpha_opt.load_state("opt.alpha", &map)?;
+        let counters = map.get("counters").ok_or("checkpoint lacks `counters`")?;
+        self.critic_updates = counters.int64_value(&[0]) as u64;
+        self.actor_updates = counters.int64_value(&[1]) as u64;
+        Ok(())
+    }
+}
+
+/// CrossQ's critic pass: one train-mode forward over the concatenation of the current pairs
+/// `(s, a)` and the next pairs `(s', a')`, so batch normalisation normalises both with the same
+/// statistics; returns `(Q(s, a), sg(Q(s', a')))`, each `[2, N]`.
+pub fn joint_q(
+    critic: &mut tap_net::nn::critic::TwinCritic,
+    now: (&Tensor, &Tensor),
+    next: (&Tensor, &Tensor),
+) -> (Tensor, Tensor) {
+    let n = now.0.size()[0];
+    let states = Tensor::cat(&[now.0, next.0], 0);
+    let actions = Tensor::cat(&[now.1, next.1], 0);
+    let q = critic.forward(&states, &actions, true);
+    (q.narrow(1, 0, n), q.narrow(1, n, n).detach())
+}
+
+/// `target <- tau * online + (1 - tau) * target`, every variable (running statistics included).
+fn polyak(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
+    let online = online.variables();
+    tch::no_grad(|| {
+        for (name, mut t) in target.variables() {
+            if let Some(o) = online.get(&name) {
+                t.copy_(&(&t * (1.0 - tau) + o * tau));
+            }
+        }
+    });
+}
+
+/// The UTD (critic updates per env step) at `progress` for `algorithm` (NOTES: CrossQ 3.5 from
+/// 0.25 over 45%, SAC 1.5 from 0.25 over 40%).
+pub fn utd(algorithm: Algorithm, progress: f64) -> f64 {
+    match algorithm {
+        Algorithm::CrossQ => linear_ramp(0.25, 3.5, 0.45, progress),
+        Algorithm::Sac | Algorithm::Rnd => linear_ramp(0.25, 1.5, 0.40, progress),
+    }
+}

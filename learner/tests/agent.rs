@@ -1,0 +1,301 @@
+//! The update math on tiny batches: rewards, the CrossQ joint pass, where gradients go,
+//! checkpoints, and that perception learns.
+
+use std::collections::BTreeMap;
+use tap_learner::agent::*;
+use tap_learner::batch::{BatchTargets, EpisodeBatch};
+use tap_learner::optim::AdamWConfig;
+use tap_net::nn::critic::TwinCritic;
+use tap_net::nn::network::{NetworkSpec, ObsField};
+use tap_net::nn::norm::RenormConfig;
+use tap_net::nn::transformer::TransformerConfig;
+use tap_net::nn::vit::VitConfig;
+use tap_proto::{Episode, ObsColumn, ObsData, Targets};
+use tch::{nn, Device, Kind, Tensor};
+
+/// libtorch's random generator is global to the process: tests that seed it and compare
+/// random draws must not interleave with each other.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn spec(norm: RenormConfig) -> NetworkSpec {
+    NetworkSpec {
+        fields: vec![
+            ObsField {
+                name: "glimpse".into(),
+                shape: vec![5, 5, 1],
+                is_u8: false,
+            },
+            ObsField {
+                name: "time_step".into(),
+                shape: vec![1],
+                is_u8: false,
+            },
+        ],
+        action_dim: 2,
+        prediction_dim: 2,
+        transformer: TransformerConfig {
+            width: 32,
+            layers: 1,
+            heads: 4,
+            mlp_width: 16,
+            dropout: 0.0,
+            max_steps: 9,
+        },
+        vit: VitConfig::default(),
+        critic_norm: norm,
+    }
+}
+
+fn config(algorithm: Algorithm) -> AgentConfig {
+    AgentConfig {
+        algorithm,
+        gamma: 0.99,
+        lr_actor: 1e-3,
+        lr_critic: 1e-3,
+        lr_alpha: 1e-3,
+        lr_schedule: LrSchedule::Constant,
+        policy_delay: 1,
+        policy_updates: 1,
+        tau: 0.005,
+        prediction_loss_weight: 1.0,
+        normalize_cross_entropy: false,
+        initial_log_alpha: 0.0,
+        adamw: AdamWConfig::default(),
+    }
+}
+
+/// An episode whose glimpses say its label (all 1 for label 1, all 0 for label 0) from step 2 on.
+fn episode(id: u64, label: u32) -> Episode {
+    let t = 8usize;
+    let glimpse: Vec<f32> = (0..=t)
+        .flat_map(|s| std::iter::repeat_n(if s >= 2 { label as f32 } else { 0.5 }, 25))
+        .collect();
+    Episode {
+        actor_id: "a".into(),
+        episode_id: id,
+        policy_version: 0,
+        task: "test".into(),
+        steps: t as u32,
+        observations: vec![
+            ObsColumn {
+                name: "glimpse".into(),
+                shape: vec![5, 5, 1],
+                data: ObsData::F32(glimpse),
+            },
+            ObsColumn {
+                name: "time_step".into(),
+                shape: vec![1],
+                data: ObsData::F32((0..=t).map(|s| s as f32 / 4.0 - 1.0).collect()),
+            },
+        ],
+        action_dim: 2,
+        actions: (0..t * 2)
+            .map(|i| ((i * 7 % 11) as f32 / 5.5) - 1.0)
+            .collect(),
+        base_rewards: vec![-1e-3; t],
+        targets: Targets::Class {
+            num_classes: 2,
+            labels: vec![label; t],
+        },
+        terminated: (0..t).map(|i| i + 1 == t).collect(),
+        prediction_dim: 0,
+        predictions: vec![],
+    }
+}
+
+fn batch(seed: u64) -> EpisodeBatch {
+    let episodes: Vec<Episode> = (0..8)
+        .map(|i| episode(seed * 8 + i, ((seed + i) % 2) as u32))
+        .collect();
+    EpisodeBatch::from_episodes(&episodes, Device::Cpu).unwrap()
+}
+
+fn snapshot(vs: &nn::VarStore, prefix: &str) -> BTreeMap<String, Tensor> {
+    vs.variables()
+        .into_iter()
+        .filter(|(k, _)| k.starts_with(prefix))
+        .map(|(k, v)| (k, v.detach().copy()))
+        .collect()
+}
+
+fn changed(before: &BTreeMap<String, Tensor>, vs: &nn::VarStore) -> bool {
+    let now = vs.variables();
+    before
+        .iter()
+        .any(|(k, v)| (v - &now[k]).abs().max().double_value(&[]) > 0.0)
+}
+
+#[test]
+fn rewards_are_base_minus_the_current_prediction_loss() {
+    let _serial = serial();
+    // Logits (0, ln 3) for label 1: p = 3/4, cross-entropy ln(4/3).
+    let logits = Tensor::from_slice(&[0.0f32, 3f32.ln()]).view([1, 1, 2]);
+    let targets = BatchTargets::Class(Tensor::from_slice(&[1i64]).view([1, 1]));
+    let loss = prediction_loss(&logits, &targets, false);
+    assert!((loss.double_value(&[0, 0]) - (4.0f64 / 3.0).ln()).abs() < 1e-6);
+    let normalized = prediction_loss(&logits, &targets, true);
+    assert!((normalized.double_value(&[0, 0]) - (4.0f64 / 3.0).ln() / 2f64.ln()).abs() < 1e-6);
+    let base = Tensor::from_slice(&[-0.002f32]).view([1, 1]);
+    let r = recompute_rewards(&base, &loss.set_requires_grad(true));
+    assert!((r.double_value(&[0, 0]) - (-0.002 - (4.0f64 / 3.0).ln())).abs() < 1e-6);
+    assert!(!r.requires_grad(), "the reward is stop-gradient");
+    // Regression: mean squared error over the values.
+    let pred = Tensor::from_slice(&[1.0f32, 2.0]).view([1, 1, 2]);
+    let values = BatchTargets::Values(Tensor::from_slice(&[0.0f32, 0.0]).view([1, 1, 2]));
+    assert!((prediction_loss(&pred, &values, false).double_value(&[0, 0]) - 2.5).abs() < 1e-6);
+}
+
+#[test]
+fn crossq_joint_pass_shares_batch_statistics() {
+    let _serial = serial();
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let mut critic = TwinCritic::new(&vs.root(), 4, 2, RenormConfig::batch_norm());
+    let opts = (Kind::Float, Device::Cpu);
+    let (s, a) = (Tensor::randn([6, 4], opts), Tensor::randn([6, 2], opts));
+    let (s2, a2) = (
+        Tensor::randn([6, 4], opts) + 3.0,
+        Tensor::randn([6, 2], opts),
+    );
+    let (q_now, q_next) = joint_q(&mut critic, (&s, &a), (&s2, &a2));
+    assert_eq!((q_now.size(), q_next.size()), (vec![2, 6], vec![2, 6]));
+    assert!(!q_next.requires_grad() && q_now.requires_grad());
+    // The same as one pass over the concatenation ...
+    let vs2 = nn::VarStore::new(Device::Cpu);
+    let mut copy = TwinCritic::new(&vs2.root(), 4, 2, RenormConfig::batch_norm());
+    let mut vs2 = vs2;
+    let fresh = nn::VarStore::new(Device::Cpu);
+    let mut fresh_critic = TwinCritic::new(&fresh.root(), 4, 2, RenormConfig::batch_norm());
+    vs2.copy(&fresh).unwrap();
+    let joint = copy.forward(
+        &Tensor::cat(&[&s, &s2], 0),
+        &Tensor::cat(&[&a, &a2], 0),
+        true,
+    );
+    // ... and not the same as two separate passes (batch normalisation saw both halves).
+    let separate = fresh_critic.forward(&s, &a, true);
+    assert!(
+        (joint.narrow(1, 0, 6) - separate)
+            .abs()
+            .max()
+            .double_value(&[])
+            > 1e-3
+    );
+}
+
+#[test]
+fn gradients_reach_the_backbone_from_both_losses() {
+    let _serial = serial();
+    for algorithm in [Algorithm::CrossQ, Algorithm::Sac] {
+        let norm = match algorithm {
+            Algorithm::CrossQ => RenormConfig::batch_norm(),
+            _ => RenormConfig::batch_renorm(),
+        };
+        let mut cfg = config(algorithm);
+        cfg.policy_delay = 1000; // critic only at first
+        let mut agent = Agent::new(spec(norm), cfg, Device::Cpu, 1);
+        let b = batch(0);
+        let backbone = snapshot(&agent.vs, "backbone");
+        let heads = snapshot(&agent.vs, "predictor");
+        let critic = snapshot(&agent.vs, "critic");
+        agent.update(&b, 0.0);
+        assert!(
+            changed(&backbone, &agent.vs),
+            "{algorithm:?}: critic loss moves the backbone"
+        );
+        assert!(changed(&critic, &agent.vs));
+        assert!(
+            !changed(&heads, &agent.vs),
+            "the critic step leaves the predictor alone"
+        );
+
+        let mut cfg = config(algorithm);
+        cfg.policy_delay = 1;
+        cfg.lr_critic = 0.0;
+        let mut agent = Agent::new(spec(norm), cfg, Device::Cpu, 1);
+        agent.update(&b, 0.0); // critic step with lr 0 (changes only statistics), then actor step
+        let backbone = snapshot(&agent.vs, "backbone");
+        let heads = snapshot(&agent.vs, "predictor");
+        let critic_weights: BTreeMap<_, _> = snapshot(&agent.vs, "critic")
+            .into_iter()
+            .filter(|(k, _)| !k.contains("running") && !k.contains("steps"))
+            .collect();
+        agent.update(&b, 0.0);
+        assert!(
+            changed(&backbone, &agent.vs),
+            "{algorithm:?}: actor + prediction loss move it"
+        );
+        assert!(
+            changed(&heads, &agent.vs),
+            "the prediction loss trains the predictor"
+        );
+        assert!(
+            !changed(&critic_weights, &agent.vs),
+            "the actor step leaves the critic alone"
+        );
+    }
+}
+
+#[test]
+fn checkpoints_restore_identical_outputs_and_updates() {
+    let _serial = serial();
+    let mut a = Agent::new(
+        spec(RenormConfig::batch_renorm()),
+        config(Algorithm::Sac),
+        Device::Cpu,
+        3,
+    );
+    for i in 0..3 {
+        a.update(&batch(i), 0.1);
+    }
+    let state: Vec<(String, Tensor)> = a.state().into_iter().map(|(k, v)| (k, v.copy())).collect();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("agent.ot");
+    Tensor::save_multi(&state, &file).unwrap();
+    let loaded = Tensor::load_multi(&file).unwrap();
+    let mut b = Agent::new(
+        spec(RenormConfig::batch_renorm()),
+        config(Algorithm::Sac),
+        Device::Cpu,
+        99,
+    );
+    b.load_state(loaded).unwrap();
+    assert_eq!(b.updates(), 3);
+    assert_eq!(a.alpha(), b.alpha());
+    let probe = batch(7);
+    let fa = a.net.features(&probe.fields, false);
+    let fb = b.net.features(&probe.fields, false);
+    assert_eq!((&fa - &fb).abs().max().double_value(&[]), 0.0);
+    // The next update, from the same random state, is identical too.
+    tch::manual_seed(5);
+    let ma = a.update(&probe, 0.2);
+    tch::manual_seed(5);
+    let mb = b.update(&probe, 0.2);
+    assert_eq!(ma, mb);
+    let fa = a.net.features(&probe.fields, false);
+    let fb = b.net.features(&probe.fields, false);
+    assert_eq!((fa - fb).abs().max().double_value(&[]), 0.0);
+}
+
+#[test]
+fn perception_learns_on_an_easy_task() {
+    let _serial = serial();
+    let mut agent = Agent::new(
+        spec(RenormConfig::batch_norm()),
+        config(Algorithm::CrossQ),
+        Device::Cpu,
+        4,
+    );
+    let first = agent.update(&batch(0), 0.0)["losses/prediction"];
+    let mut last = BTreeMap::new();
+    for i in 0..150 {
+        last = agent.update(&batch(i % 10), 0.0);
+    }
+    assert!(first > 0.6, "starts near chance: {first}");
+    assert!(last["losses/prediction"] < 0.3, "{first} -> {:?}", last);
+    assert!(last["train/accuracy"] > 0.7, "{last:?}");
+}
