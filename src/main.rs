@@ -2,6 +2,7 @@
 //! sets up logging and a tokio runtime, and calls into the role crates; no role logic lives here.
 
 mod cli;
+mod config;
 
 use clap::Parser;
 

@@ -5,6 +5,7 @@
 //!   stepping with next-step auto-reset), the task registry, and the tasks themselves.
 //! - [`policy`]: the [`policy::Policy`] interface the acting loop queries, and the uniform-random
 //!   policy used until learned weights exist.
+//! - [`network_policy`]: the TAP network (`tap-net`) as a policy, with incremental inference.
 //! - [`recorder`]: turns a stream of steps into whole [`tap_proto::Episode`]s.
 //! - [`acting`]: the actor process: steps N environments, publishes each finished episode once,
 //!   follows the replay's rate-limiter gate, applies weights broadcast by the learner.
@@ -16,5 +17,7 @@
 
 pub mod acting;
 pub mod env;
+pub mod evaluation;
+pub mod network_policy;
 pub mod policy;
 pub mod recorder;

@@ -37,6 +37,11 @@ pub struct RandomPolicy {
 impl RandomPolicy {
     /// A random policy for `spec`, reproducible from `seed`.
     pub fn new(_spec: &EnvSpec, seed: u64) -> Self {
+        Self::with_seed(seed)
+    }
+
+    /// A random policy reproducible from `seed`.
+    pub fn with_seed(seed: u64) -> Self {
         Self {
             rng: Pcg64::new(0x5eed_0000_u128 ^ u128::from(seed), 0x0ac7),
         }

@@ -26,7 +26,7 @@
 //! and the actor optimiser (NOTES). TAP-RND runs the SAC update while its actors act at random.
 
 use crate::batch::{BatchTargets, EpisodeBatch};
-use crate::optim::{linear_ramp, warmup_cosine, AdamW, AdamWConfig};
+use crate::optim::{warmup_cosine, AdamW, AdamWConfig};
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
 use tap_net::nn::tanh_gaussian;
@@ -455,13 +455,4 @@ fn polyak(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
             }
         }
     });
-}
-
-/// The UTD (critic updates per env step) at `progress` for `algorithm` (NOTES: CrossQ 3.5 from
-/// 0.25 over 45%, SAC 1.5 from 0.25 over 40%).
-pub fn utd(algorithm: Algorithm, progress: f64) -> f64 {
-    match algorithm {
-        Algorithm::CrossQ => linear_ramp(0.25, 3.5, 0.45, progress),
-        Algorithm::Sac | Algorithm::Rnd => linear_ramp(0.25, 1.5, 0.40, progress),
-    }
 }

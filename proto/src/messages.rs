@@ -261,3 +261,28 @@ pub enum AdmitReply {
     /// This many inserts are reserved for the actor (0: none allowed within the wait).
     Granted(u32),
 }
+
+/// The result of evaluating a policy on a task's evaluation split (JSON on `tap/<run>/eval`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Task id.
+    pub task: String,
+    /// Weights version evaluated.
+    pub policy_version: u64,
+    /// Episodes evaluated.
+    pub episodes: u64,
+    /// Classification: accuracy averaged over all steps.
+    pub avg_accuracy: Option<f64>,
+    /// Classification: accuracy of the prediction made with the last action.
+    pub final_accuracy: Option<f64>,
+    /// Classification: accuracy per step.
+    pub per_step_accuracy: Vec<f64>,
+    /// Classification: mean probability of the correct label per step (the paper's Fig. 5).
+    pub per_step_correct_prob: Vec<f64>,
+    /// Mean prediction loss (cross-entropy or MSE) over all steps.
+    pub avg_loss: f64,
+    /// Regression: mean squared error per step.
+    pub per_step_mse: Vec<f64>,
+    /// Mean return of the base reward (the motion penalty) per episode.
+    pub avg_base_return: f64,
+}

@@ -1,0 +1,339 @@
+//! The training configuration: one TOML file per task x algorithm (`configs/`), overridable
+//! field by field with `--set section.key=value`. Unknown fields and bad values are one clear
+//! error that names the field.
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use tap_learner::agent::{Algorithm, LrSchedule};
+
+/// Everything a training run needs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Naming, seeding, placement.
+    pub run: RunSection,
+    /// The task and the acting budget.
+    pub task: TaskSection,
+    /// The learning algorithm.
+    pub agent: AgentSection,
+    /// The network's sizes.
+    #[serde(default)]
+    pub network: NetworkSection,
+    /// The replay server.
+    #[serde(default)]
+    pub replay: ReplaySection,
+    /// Evaluation.
+    #[serde(default)]
+    pub eval: EvalSection,
+}
+
+/// `[run]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Run name (key prefix `tap/<name>/`, folder `<dir>/<name>`).
+    pub name: String,
+    /// Parent folder of run folders.
+    #[serde(default = "default_dir")]
+    pub dir: PathBuf,
+    /// Seed of everything random.
+    #[serde(default)]
+    pub seed: u64,
+    /// Learner device: auto, cpu, cuda or cuda:N.
+    #[serde(default = "default_device")]
+    pub device: String,
+}
+
+/// `[task]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSection {
+    /// Task id.
+    pub id: String,
+    /// Environment steps (over all actors) to train for.
+    pub total_env_steps: u64,
+    /// Actor processes `tap train` starts.
+    #[serde(default = "one")]
+    pub actors: usize,
+    /// Environments per actor.
+    #[serde(default = "four")]
+    pub envs_per_actor: usize,
+    /// Random-action steps before learning starts (and before weights are broadcast).
+    #[serde(default = "default_learning_starts")]
+    pub learning_starts: u64,
+}
+
+/// `[agent]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSection {
+    /// crossq, sac or rnd.
+    pub algorithm: Algorithm,
+    /// Discount.
+    pub gamma: f64,
+    /// Actor and predictor learning rate.
+    pub lr_actor: f64,
+    /// Critic learning rate.
+    pub lr_critic: f64,
+    /// Temperature learning rate.
+    pub lr_alpha: f64,
+    /// Learning-rate schedule: "constant" or { warmup_cosine = { warmup = 0.15 } }.
+    pub lr_schedule: LrSchedule,
+    /// Critic updates per round of actor updates.
+    pub policy_delay: u64,
+    /// Actor updates per round.
+    pub policy_updates: u64,
+    /// Target-network Polyak rate (sac, rnd).
+    pub tau: f64,
+    /// Critic normalisation: batch_norm or batch_renorm.
+    pub critic_norm: CriticNorm,
+    /// BatchRenorm warm-up steps.
+    #[serde(default = "default_renorm_warmup")]
+    pub renorm_warmup: u64,
+    /// Weight of the prediction loss in the actor loss.
+    #[serde(default = "one_f")]
+    pub prediction_loss_weight: f64,
+    /// Divide cross-entropy by ln(K) (ap-gym 0.5.0; off reproduces the paper).
+    #[serde(default)]
+    pub normalize_cross_entropy: bool,
+    /// Episodes per batch.
+    #[serde(default = "eight")]
+    pub batch_episodes: u32,
+    /// Update-to-data ratio at the start of training (critic updates per env step).
+    pub utd_start: f64,
+    /// Update-to-data ratio after the ramp.
+    pub utd_end: f64,
+    /// Fraction of training over which the UTD ramps.
+    pub utd_ramp: f64,
+    /// Broadcast weights every this many updates.
+    #[serde(default = "default_weights_every")]
+    pub weights_every: u64,
+    /// Checkpoint every this many updates.
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every: u64,
+}
+
+/// The critics' normalisation layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticNorm {
+    /// Plain batch normalisation (CrossQ).
+    BatchNorm,
+    /// Batch Renormalization (SAC).
+    BatchRenorm,
+}
+
+/// `[network]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkSection {
+    /// Transformer width.
+    pub width: i64,
+    /// Transformer blocks.
+    pub layers: i64,
+    /// Attention heads.
+    pub heads: i64,
+    /// MLP width.
+    pub mlp_width: i64,
+    /// Dropout.
+    pub dropout: f64,
+}
+
+impl Default for NetworkSection {
+    fn default() -> Self {
+        Self {
+            width: 128,
+            layers: 3,
+            heads: 8,
+            mlp_width: 64,
+            dropout: 0.1,
+        }
+    }
+}
+
+/// `[replay]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplaySection {
+    /// Transitions stored (the paper's runs never overwrite).
+    pub capacity: u64,
+}
+
+impl Default for ReplaySection {
+    fn default() -> Self {
+        Self {
+            capacity: 10_000_000,
+        }
+    }
+}
+
+/// `[eval]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSection {
+    /// Episodes per evaluation.
+    pub episodes: u32,
+    /// Seconds between evaluations during training (at most one per weights version).
+    pub every_s: f64,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self {
+            episodes: 128,
+            every_s: 30.0,
+        }
+    }
+}
+
+fn default_dir() -> PathBuf {
+    PathBuf::from("runs")
+}
+fn default_device() -> String {
+    "auto".into()
+}
+fn one() -> usize {
+    1
+}
+fn four() -> usize {
+    4
+}
+fn eight() -> u32 {
+    8
+}
+fn one_f() -> f64 {
+    1.0
+}
+fn default_learning_starts() -> u64 {
+    5000
+}
+fn default_renorm_warmup() -> u64 {
+    100_000
+}
+fn default_weights_every() -> u64 {
+    50
+}
+fn default_checkpoint_every() -> u64 {
+    5000
+}
+
+/// Parses `key.path=value` and writes it into `doc`; `value` is TOML (a bare word is a string).
+fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<()> {
+    let (path, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| anyhow!("--set {assignment}: expected section.key=value"))?;
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .map(|mut t| t.remove("v").unwrap_or(toml::Value::String(raw.into())))
+        .unwrap_or_else(|_| toml::Value::String(raw.to_owned()));
+    let mut node = doc;
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    for (i, key) in keys.iter().enumerate() {
+        let table = node
+            .as_table_mut()
+            .ok_or_else(|| anyhow!("--set {path}: `{}` is not a section", keys[..i].join(".")))?;
+        if i + 1 == keys.len() {
+            table.insert((*key).to_owned(), value);
+            return Ok(());
+        }
+        node = table
+            .entry((*key).to_owned())
+            .or_insert_with(|| toml::Value::Table(Default::default()));
+    }
+    bail!("--set {assignment}: empty key")
+}
+
+impl TrainConfig {
+    /// Reads `path`, applies `overrides`, checks the values.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading the config {}", path.display()))?;
+        Self::parse(&text, overrides).with_context(|| format!("config {}", path.display()))
+    }
+
+    /// Parses TOML text, applies `overrides`, checks the values.
+    pub fn parse(text: &str, overrides: &[String]) -> Result<Self> {
+        let mut doc: toml::Value = toml::from_str(text).map_err(|e| anyhow!("{e}"))?;
+        for o in overrides {
+            apply_override(&mut doc, o)?;
+        }
+        let config: TrainConfig = doc.try_into().map_err(|e: toml::de::Error| anyhow!("{e}"))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Range checks; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        let a = &self.agent;
+        let checks: [(&str, bool); 12] = [
+            ("agent.gamma", (0.0..=1.0).contains(&a.gamma)),
+            ("agent.lr_actor", a.lr_actor >= 0.0 && a.lr_actor.is_finite()),
+            ("agent.lr_critic", a.lr_critic >= 0.0 && a.lr_critic.is_finite()),
+            ("agent.lr_alpha", a.lr_alpha >= 0.0 && a.lr_alpha.is_finite()),
+            ("agent.tau", (0.0..=1.0).contains(&a.tau)),
+            ("agent.batch_episodes", a.batch_episodes >= 1),
+            ("agent.utd_end", a.utd_end > 0.0 && a.utd_start > 0.0),
+            ("agent.utd_ramp", (0.0..=1.0).contains(&a.utd_ramp)),
+            ("agent.weights_every", a.weights_every >= 1),
+            ("task.total_env_steps", self.task.total_env_steps >= 1),
+            ("task.actors", self.task.actors >= 1 && self.task.envs_per_actor >= 1),
+            (
+                "network.heads",
+                self.network.heads >= 1 && self.network.width % self.network.heads == 0,
+            ),
+        ];
+        if let Some((field, _)) = checks.iter().find(|(_, ok)| !ok) {
+            bail!("{field}: value out of range");
+        }
+        if let LrSchedule::WarmupCosine { warmup } = a.lr_schedule {
+            if !(0.0..1.0).contains(&warmup) {
+                bail!("agent.lr_schedule.warmup_cosine.warmup: must be in [0, 1)");
+            }
+        }
+        tap_proto::keys::RunKeys::new(&self.run.name).map_err(|e| anyhow!("run.name: {e}"))?;
+        Ok(())
+    }
+
+    /// The run's folder.
+    pub fn run_dir(&self) -> PathBuf {
+        self.run.dir.join(&self.run.name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CROSSQ: &str = include_str!("../configs/circle_square_crossq.toml");
+
+    #[test]
+    fn shipped_configs_parse() {
+        for text in [
+            CROSSQ,
+            include_str!("../configs/circle_square_sac.toml"),
+            include_str!("../configs/circle_square_rnd.toml"),
+        ] {
+            TrainConfig::parse(text, &[]).unwrap();
+        }
+    }
+
+    #[test]
+    fn overrides_and_clear_errors() {
+        let c = TrainConfig::parse(
+            CROSSQ,
+            &["task.total_env_steps=1000".into(), "agent.algorithm=sac".into(), "run.name=x".into()],
+        )
+        .unwrap();
+        assert_eq!(c.task.total_env_steps, 1000);
+        assert_eq!(c.agent.algorithm, Algorithm::Sac);
+        assert_eq!(c.run.name, "x");
+        let err = TrainConfig::parse(CROSSQ, &["agent.gama=0.9".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("gama"), "{err:#}");
+        let err = TrainConfig::parse(CROSSQ, &["agent.gamma=2".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("agent.gamma"), "{err:#}");
+        let err = TrainConfig::parse(CROSSQ, &["agent.algorithm=ppo".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("ppo"), "{err:#}");
+        let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
+    }
+}
