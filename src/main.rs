@@ -3,6 +3,7 @@
 
 mod cli;
 mod config;
+mod spec;
 
 use clap::Parser;
 

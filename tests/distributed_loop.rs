@@ -106,6 +106,7 @@ async fn sample(session: &zenoh::Session, n: u32) -> Vec<Episode> {
     let request = SampleRequest {
         batch_size: n,
         max_wait_ms: 2000,
+        samples_per_insert: None,
     };
     match tap_proto::client::sample(session, &keys, &request, Duration::from_secs(5))
         .await

@@ -53,6 +53,7 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
     let batch_of = |n: u32, wait: u32| SampleRequest {
         batch_size: n,
         max_wait_ms: wait,
+        samples_per_insert: None,
     };
     let slack = Duration::from_secs(5);
     let reply = tap_proto::client::sample(&session, &keys, &batch_of(4, 0), slack)
@@ -102,6 +103,7 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
     let wide = SampleRequest {
         batch_size: 17,
         max_wait_ms: 4000,
+        samples_per_insert: None,
     };
     let started = Instant::now();
     match tap_proto::client::sample(&session, &keys, &wide, Duration::from_secs(5))

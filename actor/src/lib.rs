@@ -18,6 +18,7 @@
 pub mod acting;
 pub mod env;
 pub mod evaluation;
+pub mod evaluator;
 pub mod network_policy;
 pub mod policy;
 pub mod recorder;

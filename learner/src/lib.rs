@@ -5,3 +5,5 @@
 pub mod agent;
 pub mod batch;
 pub mod optim;
+pub mod metrics;
+pub mod process;

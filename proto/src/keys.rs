@@ -7,6 +7,8 @@
 //! | `tap/<run>/replay/sample` | queryable: [`crate::SampleRequest`] in, [`crate::SampleReply`] out |
 //! | `tap/<run>/replay/admit` | queryable: [`crate::AdmitRequest`] in, [`crate::AdmitReply`] out |
 //! | `tap/<run>/replay/stats` | [`crate::ReplayStats`] as JSON, published and answered on `get` |
+//! | `tap/<run>/eval` | [`crate::EvalReport`] JSON from evaluation actors |
+//! | `tap/<run>/learner/status` | [`crate::LearnerStatus`] JSON |
 //! | `tap/<run>/alive/<role>/<id>` | liveliness tokens of every process |
 
 use std::fmt;
@@ -89,6 +91,16 @@ impl RunKeys {
     /// The replay's sampling queryable.
     pub fn sample(&self) -> String {
         format!("tap/{}/replay/sample", self.run)
+    }
+
+    /// Evaluation reports (JSON).
+    pub fn eval(&self) -> String {
+        format!("tap/{}/eval", self.run)
+    }
+
+    /// The learner's status (JSON).
+    pub fn learner_status(&self) -> String {
+        format!("tap/{}/learner/status", self.run)
     }
 
     /// The replay's insert-admission queryable.

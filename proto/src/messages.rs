@@ -129,6 +129,9 @@ pub struct SampleRequest {
     pub batch_size: u32,
     /// How long the replay may hold the request while the rate limiter blocks sampling.
     pub max_wait_ms: u32,
+    /// The samples-per-insert ratio the rate limiter should apply to future inserts (a
+    /// learner ramping its update-to-data ratio); `None` leaves it as it is.
+    pub samples_per_insert: Option<f64>,
 }
 
 /// The replay's answer to a [`SampleRequest`].
@@ -179,6 +182,8 @@ pub struct ReplayStats {
     pub inserts_per_s: f64,
     /// Episodes sampled per second over the last stats period.
     pub samples_per_s: f64,
+    /// Transitions (env steps) inserted per second over the last stats period.
+    pub transitions_per_s: f64,
     /// Per-actor counters, by actor id.
     pub actors: BTreeMap<String, ActorStats>,
     /// Rejected messages, by reason (see [`crate::Reject::label`]).
@@ -285,4 +290,22 @@ pub struct EvalReport {
     pub per_step_mse: Vec<f64>,
     /// Mean return of the base reward (the motion penalty) per episode.
     pub avg_base_return: f64,
+}
+
+/// The learner's progress, published as JSON on `tap/<run>/learner/status` after every batch of
+/// updates (what `tap train`'s progress bar shows).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerStatus {
+    /// Critic updates so far.
+    pub updates: u64,
+    /// Env steps the replay has received.
+    pub env_steps: u64,
+    /// Updates per second over the last period.
+    pub updates_per_s: f64,
+    /// Latest weights version broadcast.
+    pub weights_version: u64,
+    /// Latest training metrics (averages since the previous status).
+    pub metrics: std::collections::BTreeMap<String, f64>,
+    /// Whether the learner has reached its step budget.
+    pub finished: bool,
 }

@@ -160,6 +160,11 @@ impl WireMessage for SampleRequest {
                 self.batch_size
             ));
         }
+        if let Some(r) = self.samples_per_insert {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(format!("samples_per_insert = {r}: must be a positive number"));
+            }
+        }
         Ok(())
     }
 }

@@ -71,6 +71,7 @@ fn every_message_round_trips() {
     let r = SampleRequest {
         batch_size: 8,
         max_wait_ms: 500,
+        samples_per_insert: None,
     };
     assert_eq!(
         decode::<SampleRequest>(&encode(&r), MAX_MESSAGE_BYTES).unwrap(),
@@ -228,6 +229,7 @@ fn bad_weights_and_requests_are_rejected() {
     let r = SampleRequest {
         batch_size: 0,
         max_wait_ms: 0,
+        samples_per_insert: None,
     };
     assert!(matches!(
         reject_of::<SampleRequest>(&encode(&r)),

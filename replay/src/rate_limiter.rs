@@ -63,42 +63,95 @@ impl RateLimiterConfig {
     }
 }
 
-/// The limiter: its configuration and the two counters it compares.
+/// The limiter: its configuration and the counters it compares.
+///
+/// To let a learner ramp its update-to-data ratio, the ratio can change during a run
+/// ([`RateLimiter::set_ratio`]); each insert then earns the ratio in force when it happened
+/// (`credit = sum_i s_i`, which is `inserts * s` for a fixed ratio), so a change never
+/// re-prices the past. The window is centred on the credit earned by the first `m` inserts.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RateLimiter {
     config: RateLimiterConfig,
     inserts: u64,
     samples: u64,
+    credit: f64,
+    centre: Option<f64>,
+}
+
+/// The counters a checkpoint keeps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LimiterCounters {
+    /// Samples counted.
+    pub samples: u64,
+    /// Credit earned by inserts.
+    pub credit: f64,
+    /// The window's centre, once the minimum size was reached.
+    pub centre: Option<f64>,
+    /// The ratio in force.
+    pub samples_per_insert: Option<f64>,
 }
 
 impl RateLimiter {
-    /// A limiter that has seen `inserts` inserts and `samples` samples (restored counters).
-    pub fn new(config: RateLimiterConfig, inserts: u64, samples: u64) -> Self {
-        Self {
+    /// A limiter that has seen `inserts` inserts, restored from `saved` counters when there are
+    /// any (else as if the configured ratio had always held).
+    pub fn new(config: RateLimiterConfig, inserts: u64, saved: Option<LimiterCounters>) -> Self {
+        let mut limiter = Self {
             config,
             inserts,
-            samples,
+            samples: 0,
+            credit: 0.0,
+            centre: None,
+        };
+        match saved {
+            Some(c) => {
+                limiter.samples = c.samples;
+                limiter.credit = c.credit;
+                limiter.centre = c.centre;
+                if let (Some(s), Some(_)) = (c.samples_per_insert, config.samples_per_insert) {
+                    limiter.config.samples_per_insert = Some(s);
+                }
+            }
+            None => {
+                let s = config.samples_per_insert.unwrap_or(0.0);
+                limiter.credit = inserts as f64 * s;
+                if inserts >= config.min_size_to_sample {
+                    limiter.centre = Some(config.min_size_to_sample as f64 * s);
+                }
+            }
         }
+        limiter
     }
 
-    /// The configuration.
+    /// The configuration (with the ratio in force).
     pub fn config(&self) -> &RateLimiterConfig {
         &self.config
     }
 
-    fn diff(&self) -> f64 {
-        let s = self.config.samples_per_insert.unwrap_or(0.0);
-        self.inserts as f64 * s - self.samples as f64
+    /// The counters to save.
+    pub fn counters(&self) -> LimiterCounters {
+        LimiterCounters {
+            samples: self.samples,
+            credit: self.credit,
+            centre: self.centre,
+            samples_per_insert: self.config.samples_per_insert,
+        }
     }
 
-    fn window(&self) -> Option<(f64, f64)> {
-        self.config.samples_per_insert.map(|s| {
-            let centre = s * self.config.min_size_to_sample as f64;
-            (
-                centre - self.config.error_buffer,
-                centre + self.config.error_buffer,
-            )
-        })
+    /// Changes the ratio for future inserts (ignored without a ratio: `MinSize` stays `MinSize`).
+    pub fn set_ratio(&mut self, samples_per_insert: f64) -> Result<(), String> {
+        if !(samples_per_insert.is_finite() && samples_per_insert > 0.0 && samples_per_insert <= 1e7) {
+            return Err(format!("samples_per_insert = {samples_per_insert}: must be in (0, 1e7]"));
+        }
+        if self.config.samples_per_insert.is_some() {
+            self.config.samples_per_insert = Some(samples_per_insert);
+        }
+        Ok(())
+    }
+
+    /// Position in the window: `credit - centre - samples`, in [-error_buffer, error_buffer]
+    /// when the limiter holds (0 before the minimum size is reached and nothing was sampled).
+    fn relative(&self) -> f64 {
+        self.credit - self.centre.unwrap_or(self.credit) - self.samples as f64
     }
 
     /// Whether `n` episodes may be sampled from a table holding `stored` episodes.
@@ -106,18 +159,15 @@ impl RateLimiter {
         if stored < self.config.min_size_to_sample {
             return false;
         }
-        match self.window() {
+        match self.config.samples_per_insert {
             None => true,
-            Some((min_diff, _)) => self.diff() - n as f64 >= min_diff,
+            Some(_) => self.relative() - n as f64 >= -self.config.error_buffer,
         }
     }
 
     /// Whether a batch of `n` could ever be sampled (false: it is wider than the window).
     pub fn can_ever_sample(&self, n: u64) -> bool {
-        match self.window() {
-            Some((min_diff, max_diff)) => max_diff - min_diff >= n as f64,
-            None => true,
-        }
+        self.config.samples_per_insert.is_none() || 2.0 * self.config.error_buffer >= n as f64
     }
 
     /// Whether one more episode may be inserted into a table holding `stored` episodes.
@@ -129,12 +179,17 @@ impl RateLimiter {
     /// not arrived yet; `None` when there is no ratio (every insert is allowed).
     pub fn grantable(&self, stored: u64, reserved: u64, want: u64) -> Option<u64> {
         let s = self.config.samples_per_insert?;
-        let (_, max_diff) = self.window()?;
+        let min = self.config.min_size_to_sample;
+        // The centre, or where it will be once the pending inserts reach the minimum size.
+        let centre = self
+            .centre
+            .unwrap_or(self.credit + min.saturating_sub(stored) as f64 * s);
         let mut granted = 0;
         while granted < want {
             let before = reserved + granted;
-            let below_min = stored + before < self.config.min_size_to_sample;
-            if !(below_min || self.diff() + (before + 1) as f64 * s <= max_diff) {
+            let below_min = stored + before < min;
+            let after = self.credit + (before + 1) as f64 * s - centre - self.samples as f64;
+            if !(below_min || after <= self.config.error_buffer) {
                 break;
             }
             granted += 1;
@@ -142,9 +197,13 @@ impl RateLimiter {
         Some(granted)
     }
 
-    /// Counts an insert.
-    pub fn inserted(&mut self) {
+    /// Counts an insert into a table that holds `stored` episodes afterwards.
+    pub fn inserted(&mut self, stored: u64) {
         self.inserts += 1;
+        self.credit += self.config.samples_per_insert.unwrap_or(0.0);
+        if self.centre.is_none() && stored >= self.config.min_size_to_sample {
+            self.centre = Some(self.credit);
+        }
     }
 
     /// Counts `n` sampled episodes.
@@ -153,7 +212,7 @@ impl RateLimiter {
     }
 
     /// Counters `(inserts, samples)`.
-    pub fn counters(&self) -> (u64, u64) {
+    pub fn totals(&self) -> (u64, u64) {
         (self.inserts, self.samples)
     }
 
@@ -169,7 +228,7 @@ impl RateLimiter {
             samples_per_insert: self.config.samples_per_insert,
             min_size_to_sample: self.config.min_size_to_sample,
             error_buffer: self.config.error_buffer,
-            diff: self.diff(),
+            diff: self.relative(),
             can_sample: self.can_sample(1, stored),
             can_insert: self.grantable(stored, reserved_inserts, 1) != Some(0),
             waiting_samplers,
@@ -190,7 +249,7 @@ mod tests {
             error_buffer: e,
         };
         config.validate().unwrap();
-        RateLimiter::new(config, 0, 0)
+        RateLimiter::new(config, 0, None)
     }
 
     #[test]
@@ -201,7 +260,7 @@ mod tests {
                 ..Default::default()
             },
             0,
-            0,
+            None,
         );
         assert!(!l.can_sample(1, 2));
         assert!(l.can_sample(100, 3));
@@ -215,13 +274,13 @@ mod tests {
         for stored in 0..2 {
             assert!(!l.can_sample(1, stored));
             assert!(l.can_insert(stored));
-            l.inserted();
+            l.inserted(stored + 1);
         }
         // diff = 4: two more inserts allowed (diff 6, 8), then closed.
         assert!(l.can_insert(2));
-        l.inserted();
+        l.inserted(3);
         assert!(l.can_insert(3));
-        l.inserted();
+        l.inserted(4);
         assert!(!l.can_insert(4), "diff 8 + 2 > 8");
         // Sampling may take diff down to 0: 8 samples, not 9.
         assert!(l.can_sample(8, 4));
@@ -229,10 +288,11 @@ mod tests {
         l.sampled(8);
         assert!(!l.can_sample(1, 4), "would over-sample");
         assert!(l.can_insert(4));
-        l.inserted();
+        l.inserted(5);
         assert!(l.can_sample(2, 5));
-        assert_eq!(l.counters(), (5, 8));
-        assert_eq!(l.state(5, 0, 0, 0).diff, 2.0);
+        assert_eq!(l.totals(), (5, 8));
+        // Reverb's diff 2 * 5 - 8 = 2, relative to the window centre 2 * 2 = 4.
+        assert_eq!(l.state(5, 0, 0, 0).diff, -2.0);
     }
 
     #[test]
@@ -243,14 +303,35 @@ mod tests {
         assert_eq!(l.grantable(0, 0, 10), Some(4));
         assert_eq!(l.grantable(0, 3, 10), Some(1));
         assert_eq!(l.grantable(0, 4, 10), Some(0));
-        for _ in 0..4 {
-            l.inserted();
+        for stored in 1..=4 {
+            l.inserted(stored);
         }
         assert_eq!(l.grantable(4, 0, 10), Some(0));
         l.sampled(4);
         assert_eq!(l.grantable(4, 0, 10), Some(2));
-        let unlimited = RateLimiter::new(RateLimiterConfig::default(), 0, 0);
+        let unlimited = RateLimiter::new(RateLimiterConfig::default(), 0, None);
         assert_eq!(unlimited.grantable(0, 0, 10), None);
+    }
+
+    #[test]
+    fn a_new_ratio_prices_only_future_inserts() {
+        let mut l = ratio(1.0, 1, 4.0);
+        l.inserted(1); // reaches the minimum size: centre 1
+        for stored in 2..=5 {
+            l.inserted(stored); // relative 4
+        }
+        assert!(!l.can_insert(5));
+        l.sampled(4); // relative 0
+        l.set_ratio(4.0).unwrap();
+        // The old inserts keep their price: one insert at 4 fits (relative 4), a second would not.
+        assert_eq!(l.grantable(5, 0, 10), Some(1));
+        l.inserted(6);
+        assert!(l.can_sample(8, 6));
+        assert!(!l.can_sample(9, 6));
+        assert!(l.set_ratio(f64::NAN).is_err());
+        let saved = l.counters();
+        let restored = RateLimiter::new(*l.config(), 6, Some(saved));
+        assert_eq!(restored, l);
     }
 
     #[test]

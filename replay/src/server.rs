@@ -105,8 +105,8 @@ struct Core {
     inserts_without_grant: u64,
     restored_episodes: u64,
     last_checkpoint_ms: u64,
-    rate_window: (Instant, u64, u64),
-    rates: (f64, f64),
+    rate_window: (Instant, u64, u64, u64),
+    rates: (f64, f64, f64),
 }
 
 impl Core {
@@ -148,7 +148,7 @@ impl Core {
         let limiter = RateLimiter::new(
             config.rate_limiter,
             episodes_inserted,
-            restored.state.episodes_sampled,
+            restored.state.limiter,
         );
         if restored_episodes > 0 {
             tracing::info!(
@@ -176,8 +176,8 @@ impl Core {
             inserts_without_grant: 0,
             restored_episodes: table_len_restored,
             last_checkpoint_ms: 0,
-            rate_window: (Instant::now(), episodes_inserted, 0),
-            rates: (0.0, 0.0),
+            rate_window: (Instant::now(), episodes_inserted, 0, transitions),
+            rates: (0.0, 0.0, 0.0),
         })
     }
 
@@ -228,7 +228,7 @@ impl Core {
         actor.last_insert_unix_ms = now_ms();
         self.episodes_inserted += 1;
         self.transitions_inserted += stored.steps;
-        self.limiter.inserted();
+        self.limiter.inserted(self.table.len() + 1);
         for old in self.table.insert(stored) {
             self.dead_records += 1;
             self.episodes_evicted += 1;
@@ -250,23 +250,26 @@ impl Core {
 
     fn checkpoint(&mut self) -> Result<()> {
         self.state.saved_unix_ms = now_ms();
+        self.state.limiter = Some(self.limiter.counters());
         self.log.checkpoint(&self.state)?;
         self.last_checkpoint_ms = self.state.saved_unix_ms;
         Ok(())
     }
 
     fn stats(&mut self, run: &str, started: Instant, dir: &str) -> ReplayStats {
-        let (t0, inserts0, samples0) = self.rate_window;
+        let (t0, inserts0, samples0, transitions0) = self.rate_window;
         let dt = t0.elapsed().as_secs_f64();
         if dt >= 0.5 {
             self.rates = (
                 (self.episodes_inserted - inserts0) as f64 / dt,
                 (self.state.episodes_sampled - samples0) as f64 / dt,
+                (self.transitions_inserted - transitions0) as f64 / dt,
             );
             self.rate_window = (
                 Instant::now(),
                 self.episodes_inserted,
                 self.state.episodes_sampled,
+                self.transitions_inserted,
             );
         }
         ReplayStats {
@@ -284,6 +287,7 @@ impl Core {
             sample_batches: self.state.sample_batches,
             inserts_per_s: self.rates.0,
             samples_per_s: self.rates.1,
+            transitions_per_s: self.rates.2,
             actors: self.actors.clone(),
             rejected: self.rejects.counts().clone(),
             rejected_total: self.rejects.total(),
@@ -364,6 +368,12 @@ impl Shared {
     /// Serves one sample request, waiting on the limiter up to the request's deadline.
     async fn sample(&self, request: SampleRequest) -> Vec<u8> {
         let n = u64::from(request.batch_size);
+        if let Some(ratio) = request.samples_per_insert {
+            // The learner's UTD schedule sets the ratio for the inserts to come.
+            if let Err(e) = self.core().limiter.set_ratio(ratio) {
+                return encode(&SampleReply::NotReady { reason: e });
+            }
+        }
         let wait = Duration::from_millis(u64::from(request.max_wait_ms)).min(MAX_SAMPLE_WAIT);
         let deadline = tokio::time::Instant::now() + wait;
         let mut counted_wait = false;

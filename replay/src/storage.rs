@@ -60,6 +60,9 @@ pub struct ReplayState {
     pub sample_batches: u64,
     /// When this state was written (ms since the Unix epoch).
     pub saved_unix_ms: u64,
+    /// The rate limiter's counters.
+    #[serde(default)]
+    pub limiter: Option<crate::rate_limiter::LimiterCounters>,
 }
 
 /// Storage errors, with the file they concern.

@@ -26,6 +26,7 @@ fn appended_episodes_come_back_after_reopening() {
         episodes_sampled: 40,
         sample_batches: 5,
         saved_unix_ms: 1,
+        limiter: None,
     };
     log.checkpoint(&state).unwrap();
     log.append(&stored("b", 0, 3).frame).unwrap();

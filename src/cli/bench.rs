@@ -120,6 +120,7 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     let probe = SampleRequest {
         batch_size: 1,
         max_wait_ms: 0,
+        samples_per_insert: None,
     };
     let slack = Duration::from_secs(5);
     // Wait until the server answers.
@@ -175,6 +176,7 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     let request = SampleRequest {
         batch_size: args.batch,
         max_wait_ms: 1000,
+        samples_per_insert: None,
     };
     for concurrency in [1usize, 4] {
         let started = Instant::now();

@@ -3,9 +3,13 @@
 mod actor;
 mod bench;
 mod env;
+mod eval;
+mod learner;
 mod replay;
 mod router;
+mod run_parts;
 mod stats;
+mod train;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -23,6 +27,12 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train on the embedded default: replay, learner, actors and evaluator in one command.
+    Train(train::TrainArgs),
+    /// Run the learner alone, against a replay server.
+    Learner(learner::LearnerArgs),
+    /// Evaluate a run's checkpoint on the evaluation split.
+    Eval(eval::EvalArgs),
     /// Run a replay server (the run's zenoh router when it listens).
     Replay(replay::ReplayArgs),
     /// Run an actor: step environments, publish episodes, follow the learner's weights.
@@ -59,6 +69,9 @@ pub fn init_tracing(verbose: u8) {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Env(cmd) => env::run(cmd),
+        Command::Eval(args) => eval::run(args),
+        Command::Train(args) => runtime()?.block_on(train::run(args)),
+        Command::Learner(args) => runtime()?.block_on(learner::run(args)),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),

@@ -1,0 +1,309 @@
+//! The learner process: samples whole-episode batches from the replay, paces its updates to the
+//! UTD schedule, broadcasts versioned weights, logs metrics, checkpoints and resumes.
+//!
+//! Pacing is the replay's rate limiter's job (Reverb's design): every sample request carries the
+//! samples-per-insert ratio of the UTD schedule at the current progress `p` (env steps seen /
+//! `total_env_steps`), `ratio = utd(p) * steps_per_episode * batch_episodes`, which the replay
+//! applies to the inserts that follow; the learner updates on every batch it is given and the
+//! limiter holds actors and learner to the schedule. The replay's minimum size is the
+//! `learning_starts` env steps; the first weights go out with the first update, so actors act at
+//! random before (NOTES: 5,000 random-action steps).
+
+use crate::agent::{Agent, AgentConfig};
+use crate::batch::EpisodeBatch;
+use crate::metrics::MetricsLog;
+use crate::optim::linear_ramp;
+use anyhow::{anyhow, Context, Result};
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tap_net::nn::network::{NetworkSpec, TapNetwork};
+use tap_proto::keys::{Role, RunKeys};
+use tap_proto::{client, encode, EvalReport, LearnerStatus, SampleReply, SampleRequest};
+use tch::{Device, Tensor};
+use zenoh::qos::CongestionControl;
+
+/// How the learner runs.
+#[derive(Clone, Debug)]
+pub struct LearnerConfig {
+    /// Run name.
+    pub run: String,
+    /// Folder for checkpoints and metrics.
+    pub dir: PathBuf,
+    /// The network.
+    pub spec: NetworkSpec,
+    /// The update's hyperparameters.
+    pub agent: AgentConfig,
+    /// Device.
+    pub device: Device,
+    /// Seed.
+    pub seed: u64,
+    /// Episodes per batch.
+    pub batch_episodes: u32,
+    /// Env steps before learning starts (the replay's minimum size enforces it; the learner
+    /// also skips batches before it).
+    pub learning_starts: u64,
+    /// Transitions per episode (for the samples-per-insert ratio).
+    pub steps_per_episode: u64,
+    /// Env steps to train for.
+    pub total_env_steps: u64,
+    /// UTD at the start, after the ramp, and the ramp's fraction of training.
+    pub utd: (f64, f64, f64),
+    /// Broadcast weights every this many updates.
+    pub weights_every: u64,
+    /// Checkpoint every this many updates.
+    pub checkpoint_every: u64,
+}
+
+/// What the learner did.
+#[derive(Clone, Debug, Default)]
+pub struct LearnerReport {
+    /// Critic updates, all time (resumed ones included).
+    pub updates: u64,
+    /// Env steps seen.
+    pub env_steps: u64,
+    /// Latest weights version.
+    pub weights_version: u64,
+    /// Latest evaluation received.
+    pub last_eval: Option<EvalReport>,
+}
+
+/// Counters saved beside the agent's tensors.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+struct Progress {
+    env_steps: u64,
+    weights_version: u64,
+}
+
+fn checkpoint_paths(dir: &Path) -> (PathBuf, PathBuf) {
+    (dir.join("checkpoint").join("agent.ot"), dir.join("checkpoint").join("progress.json"))
+}
+
+/// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
+/// and the counters last, so a crash leaves the previous checkpoint or the new one.
+fn save_checkpoint(dir: &Path, agent: &Agent, progress: &Progress) -> Result<()> {
+    let (tensors, counters) = checkpoint_paths(dir);
+    let folder = tensors.parent().unwrap_or(dir);
+    std::fs::create_dir_all(folder).with_context(|| format!("creating {}", folder.display()))?;
+    let tmp = folder.join("agent.tmp.ot");
+    let state: Vec<(String, Tensor)> = agent.state();
+    Tensor::save_multi(&state, &tmp).map_err(|e| anyhow!("saving {}: {e}", tmp.display()))?;
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
+    std::fs::rename(&tmp, &tensors)?;
+    let json = serde_json::to_vec_pretty(progress)?;
+    let tmp = folder.join("progress.json.tmp");
+    std::fs::write(&tmp, json)?;
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
+    std::fs::rename(&tmp, &counters)?;
+    Ok(())
+}
+
+/// Loads the run's checkpoint into `agent`, if there is one.
+fn load_checkpoint(dir: &Path, agent: &mut Agent) -> Result<Option<Progress>> {
+    let (tensors, counters) = checkpoint_paths(dir);
+    if !tensors.exists() || !counters.exists() {
+        return Ok(None);
+    }
+    let state = Tensor::load_multi_with_device(&tensors, agent.vs.device())
+        .map_err(|e| anyhow!("reading {}: {e}", tensors.display()))?;
+    agent
+        .load_state(state)
+        .map_err(|e| anyhow!("{}: {e}", tensors.display()))?;
+    let progress: Progress = serde_json::from_slice(&std::fs::read(&counters)?)
+        .with_context(|| format!("reading {}", counters.display()))?;
+    Ok(Some(progress))
+}
+
+/// Loads only the network of a run's checkpoint (for evaluation).
+pub fn load_network(dir: &Path, spec: &NetworkSpec, config: &AgentConfig, device: Device) -> Result<Agent> {
+    let mut agent = Agent::new(spec.clone(), config.clone(), device, 0);
+    match load_checkpoint(dir, &mut agent)? {
+        Some(_) => Ok(agent),
+        None => Err(anyhow!("no checkpoint under {}", dir.join("checkpoint").display())),
+    }
+}
+
+/// Averages of metrics since the last flush.
+#[derive(Default)]
+struct Averages(BTreeMap<&'static str, (f64, u64)>);
+
+impl Averages {
+    fn add(&mut self, m: &crate::agent::Metrics) {
+        for (k, v) in m {
+            let e = self.0.entry(k).or_default();
+            e.0 += v;
+            e.1 += 1;
+        }
+    }
+
+    fn take(&mut self) -> BTreeMap<String, f64> {
+        std::mem::take(&mut self.0)
+            .into_iter()
+            .map(|(k, (s, n))| (k.to_owned(), s / n.max(1) as f64))
+            .collect()
+    }
+}
+
+/// Runs the learner until its env-step budget is spent or `shutdown` resolves.
+pub async fn run(
+    config: LearnerConfig,
+    session: zenoh::Session,
+    shutdown: impl Future<Output = ()>,
+) -> Result<LearnerReport> {
+    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
+    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let mut agent = Agent::new(
+        config.spec.clone(),
+        config.agent.clone(),
+        config.device,
+        config.seed as i64,
+    );
+    let mut progress = match load_checkpoint(&config.dir, &mut agent)? {
+        Some(p) => {
+            tracing::info!(updates = agent.updates(), env_steps = p.env_steps, "resumed from checkpoint");
+            p
+        }
+        None => Progress::default(),
+    };
+    let mut log = MetricsLog::open(&config.dir).context("opening the metrics files")?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Learner, "learner"))
+        .await
+        .map_err(zerr("declaring the liveliness token"))?;
+    let weights_pub = session
+        .declare_publisher(keys.weights())
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(zerr("declaring the weights publisher"))?;
+    let status_pub = session
+        .declare_publisher(keys.learner_status())
+        .await
+        .map_err(zerr("declaring the status publisher"))?;
+    let evals = session
+        .declare_subscriber(keys.eval())
+        .await
+        .map_err(zerr("subscribing to evaluations"))?;
+    let mut last_eval = None;
+    let slack = Duration::from_secs(5);
+    let (utd0, utd1, ramp) = config.utd;
+    let ratio = |env_steps: u64| {
+        let p = (env_steps as f64 / config.total_env_steps as f64).min(1.0);
+        linear_ramp(utd0, utd1, ramp, p) * (config.steps_per_episode * u64::from(config.batch_episodes)) as f64
+    };
+    let mut averages = Averages::default();
+    let mut status_at = Instant::now();
+    let mut updates_at_status = agent.updates();
+    let mut updates_per_s = 0.0;
+    tokio::pin!(shutdown);
+    if progress.weights_version > 0 {
+        // After a restart actors may hold older weights: send the restored ones at once.
+        progress.weights_version += 1;
+        let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+        weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+    }
+    while progress.env_steps < config.total_env_steps {
+        let request = SampleRequest {
+            batch_size: config.batch_episodes,
+            max_wait_ms: 1000,
+            samples_per_insert: Some(ratio(progress.env_steps)),
+        };
+        let reply = tokio::select! {
+            _ = &mut shutdown => break,
+            r = client::sample(&session, &keys, &request, slack) => r,
+        };
+        let episodes = match reply {
+            Ok(SampleReply::Batch { episodes, transitions_inserted }) => {
+                progress.env_steps = progress.env_steps.max(transitions_inserted);
+                episodes
+            }
+            Ok(SampleReply::NotReady { .. }) => continue,
+            Err(e) => {
+                tracing::debug!("sampling: {e}");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+        };
+        if progress.env_steps < config.learning_starts {
+            continue;
+        }
+        let batch = EpisodeBatch::from_episodes(&episodes, config.device)
+            .map_err(|e| anyhow!("building a batch: {e}"))?;
+        let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
+        // Updates run on this thread: libtorch uses its own thread pool inside each call.
+        let metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
+        averages.add(&metrics);
+        let updates = agent.updates();
+        if progress.weights_version == 0 || updates.is_multiple_of(config.weights_every) {
+            progress.weights_version += 1;
+            let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+            weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+        }
+        if updates.is_multiple_of(config.checkpoint_every) {
+            tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
+        }
+        while let Ok(Some(sample)) = evals.try_recv() {
+            if let Ok(report) = serde_json::from_slice::<EvalReport>(&sample.payload().to_bytes()) {
+                write_eval(&mut log, progress.env_steps, updates, &report)?;
+                last_eval = Some(report);
+            }
+        }
+        if status_at.elapsed() >= Duration::from_secs(1) {
+            updates_per_s = (updates - updates_at_status) as f64 / status_at.elapsed().as_secs_f64();
+            status_at = Instant::now();
+            updates_at_status = updates;
+            let mut metrics = averages.take();
+            metrics.insert("charts/updates_per_s".into(), updates_per_s);
+            for (k, v) in &metrics {
+                log.write(progress.env_steps, updates, k, *v)?;
+            }
+            log.flush()?;
+            let status = LearnerStatus {
+                updates,
+                env_steps: progress.env_steps,
+                updates_per_s,
+                weights_version: progress.weights_version,
+                metrics,
+                finished: false,
+            };
+            let _ = status_pub.put(serde_json::to_vec(&status)?).await;
+        }
+    }
+    save_checkpoint(&config.dir, &agent, &progress)?;
+    // Final weights, so evaluation sees the last update.
+    progress.weights_version += 1;
+    let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+    weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+    save_checkpoint(&config.dir, &agent, &progress)?;
+    let finished = progress.env_steps >= config.total_env_steps;
+    let status = LearnerStatus {
+        updates: agent.updates(),
+        env_steps: progress.env_steps,
+        updates_per_s,
+        weights_version: progress.weights_version,
+        metrics: averages.take(),
+        finished,
+    };
+    let _ = status_pub.put(serde_json::to_vec(&status)?).await;
+    log.flush()?;
+    Ok(LearnerReport {
+        updates: agent.updates(),
+        env_steps: progress.env_steps,
+        weights_version: progress.weights_version,
+        last_eval,
+    })
+}
+
+/// Writes an evaluation report into the metrics.
+pub fn write_eval(log: &mut MetricsLog, env_steps: u64, updates: u64, r: &EvalReport) -> Result<()> {
+    if let Some(v) = r.avg_accuracy {
+        log.write(env_steps, updates, "eval/avg_accuracy", v)?;
+    }
+    if let Some(v) = r.final_accuracy {
+        log.write(env_steps, updates, "eval/final_accuracy", v)?;
+    }
+    log.write(env_steps, updates, "eval/avg_loss", r.avg_loss)?;
+    log.write(env_steps, updates, "eval/policy_version", r.policy_version as f64)?;
+    Ok(())
+}

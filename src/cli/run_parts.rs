@@ -1,0 +1,269 @@
+//! Building each role of a training run from its configuration, shared by `tap train` (all
+//! roles in one process, each with its own zenoh session) and the one-role subcommands.
+
+use crate::config::TrainConfig;
+use crate::spec::{agent_config, network_spec};
+use anyhow::{anyhow, Context, Result};
+use std::future::Future;
+use std::time::Duration;
+use tap_actor::acting::{self, ActorConfig};
+use tap_actor::env::{registry, EnvSpec, Split};
+use tap_actor::evaluator::{self, EvaluatorConfig};
+use tap_actor::network_policy::{ActionMode, NetworkPolicy};
+use tap_actor::policy::{Policy, RandomPolicy};
+use tap_learner::agent::Algorithm;
+use tap_learner::process::{LearnerConfig, LearnerReport};
+use tap_proto::ZenohArgs;
+use tap_replay::rate_limiter::RateLimiterConfig;
+use tap_replay::server::ReplayConfig;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+/// The task's spec.
+pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
+    Ok(registry::make(&config.task.id, Split::Train)?.spec().clone())
+}
+
+/// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
+pub fn prepare_run_dir(config: &TrainConfig) -> Result<()> {
+    let dir = config.run_dir();
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let text = toml::to_string_pretty(config).context("writing the configuration")?;
+    std::fs::write(dir.join("config.toml"), text).context("writing config.toml")?;
+    Ok(())
+}
+
+/// The replay server of a run: a samples-per-insert limiter whose ratio the learner's UTD
+/// schedule moves, a minimum size of `learning_starts` env steps, and an error buffer of two
+/// rounds of episodes from every environment at the final ratio.
+pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
+    let env = env_spec(config)?;
+    let a = &config.agent;
+    let per_episode = f64::from(env.step_limit) * f64::from(a.batch_episodes);
+    let final_ratio = a.utd_end.max(a.utd_start) * per_episode;
+    let envs = (config.task.actors * config.task.envs_per_actor) as f64;
+    let rate_limiter = RateLimiterConfig {
+        samples_per_insert: Some(a.utd_start * per_episode),
+        min_size_to_sample: config.task.learning_starts.div_ceil(u64::from(env.step_limit)).max(1),
+        error_buffer: final_ratio * (2.0 * envs).max(2.0) + f64::from(a.batch_episodes),
+    };
+    Ok(ReplayConfig {
+        run: config.run.name.clone(),
+        id: "replay".into(),
+        dir: config.run_dir().join("replay"),
+        capacity_transitions: config.replay.capacity,
+        rate_limiter,
+        checkpoint_every: Duration::from_secs(10),
+        stats_every: Duration::from_secs(1),
+        max_message_bytes: 64 << 20,
+        seed: config.run.seed,
+    })
+}
+
+/// The learner of a run.
+pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
+    let env = env_spec(config)?;
+    let a = &config.agent;
+    Ok(LearnerConfig {
+        run: config.run.name.clone(),
+        dir: config.run_dir(),
+        spec: network_spec(config, &env),
+        agent: agent_config(config),
+        device: tap_net::device::parse_device(&config.run.device)
+            .map_err(|e| anyhow!("run.device: {e}"))?,
+        seed: config.run.seed,
+        batch_episodes: a.batch_episodes,
+        learning_starts: config.task.learning_starts,
+        steps_per_episode: u64::from(env.step_limit),
+        total_env_steps: config.task.total_env_steps,
+        utd: (a.utd_start, a.utd_end, a.utd_ramp),
+        weights_every: a.weights_every,
+        checkpoint_every: a.checkpoint_every,
+    })
+}
+
+/// The acting policy of actor `index`: the network (random until weights arrive), or uniform
+/// random actions for TAP-RND.
+pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<dyn Policy>> {
+    let env = env_spec(config)?;
+    Ok(match config.agent.algorithm {
+        Algorithm::Rnd => Box::new(RandomWithPredictions::new(config, &env, envs, seed)),
+        Algorithm::CrossQ | Algorithm::Sac => Box::new(NetworkPolicy::new(
+            network_spec(config, &env),
+            envs,
+            ActionMode::Stochastic,
+            tch::Device::Cpu,
+            seed,
+        )),
+    })
+}
+
+/// TAP-RND's actor: random actions, but the network still predicts at every step (so its
+/// accuracy during training is reported like the others').
+struct RandomWithPredictions {
+    net: NetworkPolicy,
+    random: RandomPolicy,
+}
+
+impl RandomWithPredictions {
+    fn new(config: &TrainConfig, env: &EnvSpec, envs: usize, seed: u64) -> Self {
+        Self {
+            net: NetworkPolicy::new(
+                network_spec(config, env),
+                envs,
+                ActionMode::Deterministic,
+                tch::Device::Cpu,
+                seed,
+            ),
+            random: RandomPolicy::with_seed(seed),
+        }
+    }
+}
+
+impl Policy for RandomWithPredictions {
+    fn version(&self) -> u64 {
+        self.net.version()
+    }
+    fn prediction_dim(&self) -> usize {
+        self.net.prediction_dim()
+    }
+    fn begin_episode(&mut self, env: usize) {
+        self.net.begin_episode(env);
+    }
+    fn act(&mut self, obs: &[tap_actor::env::Observation], actions: &mut [f32], predictions: &mut [f32]) {
+        self.net.act(obs, actions, predictions);
+        self.random.act(obs, actions, &mut []);
+    }
+    fn apply_weights(&mut self, weights: &tap_proto::Weights) -> Result<(), String> {
+        self.net.apply_weights(weights)
+    }
+}
+
+/// The deterministic evaluation policy.
+pub fn eval_policy(config: &TrainConfig, envs: usize) -> Result<Box<dyn Policy>> {
+    let env = env_spec(config)?;
+    Ok(Box::new(NetworkPolicy::new(
+        network_spec(config, &env),
+        envs,
+        ActionMode::Deterministic,
+        tch::Device::Cpu,
+        config.run.seed,
+    )))
+}
+
+/// The evaluator of a run.
+pub fn evaluator_config(config: &TrainConfig) -> EvaluatorConfig {
+    EvaluatorConfig {
+        run: config.run.name.clone(),
+        task: config.task.id.clone(),
+        envs: 16,
+        episodes: config.eval.episodes as usize,
+        every: Duration::from_secs_f64(config.eval.every_s.max(0.0)),
+        seed: config.run.seed ^ 0xe7a1,
+    }
+}
+
+/// Resolves once `rx` carries `true`.
+pub fn stopped(mut rx: watch::Receiver<bool>) -> impl Future<Output = ()> {
+    async move {
+        let _ = rx.wait_for(|&stop| stop).await;
+    }
+}
+
+/// Every role of a run, running as tasks.
+pub struct Parts {
+    /// The learner (its end ends the run); taken by the caller to wait on it.
+    pub learner: Option<JoinHandle<Result<LearnerReport>>>,
+    /// Stops the learner early (it checkpoints first).
+    pub stop_learner: watch::Sender<bool>,
+    stop_rest: watch::Sender<bool>,
+    actors: Vec<JoinHandle<Result<acting::ActorReport>>>,
+    evaluator: JoinHandle<Result<Vec<tap_proto::EvalReport>>>,
+    replay: JoinHandle<Result<()>>,
+    sessions: Vec<zenoh::Session>,
+}
+
+impl Parts {
+    /// Starts replay (listening as `rendezvous`), learner, actors and evaluator (connecting as
+    /// `member`), each on its own zenoh session.
+    pub async fn start(config: &TrainConfig, rendezvous: &ZenohArgs, member: &ZenohArgs) -> Result<Self> {
+        let (stop_rest, rest_rx) = watch::channel(false);
+        let (stop_learner, learner_rx) = watch::channel(false);
+        let open = |args: &ZenohArgs, mode: &'static str| {
+            let args = args.clone();
+            async move { args.open(mode).await.context("opening a zenoh session") }
+        };
+        let replay_session = open(rendezvous, tap_proto::net::RENDEZVOUS_MODE).await?;
+        let replay = tokio::spawn(tap_replay::server::run(
+            replay_config(config)?,
+            replay_session.clone(),
+            stopped(rest_rx.clone()),
+        ));
+        let mut sessions = vec![replay_session];
+        let mut actors = Vec::new();
+        for i in 0..config.task.actors {
+            let session = open(member, tap_proto::net::MEMBER_MODE).await?;
+            let envs = config.task.envs_per_actor;
+            let seed = config.run.seed.wrapping_mul(1000).wrapping_add(i as u64);
+            let actor = ActorConfig {
+                run: config.run.name.clone(),
+                actor_id: format!("actor-{i}"),
+                task: config.task.id.clone(),
+                num_envs: envs,
+                seed,
+                max_episodes: None,
+                backlog: 64,
+                follow_rate_limiter: true,
+            };
+            let policy = actor_policy(config, envs, seed)?;
+            actors.push(tokio::spawn(acting::run(actor, session.clone(), policy, stopped(rest_rx.clone()))));
+            sessions.push(session);
+        }
+        let session = open(member, tap_proto::net::MEMBER_MODE).await?;
+        let eval_config = evaluator_config(config);
+        let evaluator = tokio::spawn(evaluator::run(
+            eval_config.clone(),
+            session.clone(),
+            eval_policy(config, eval_config.envs)?,
+            stopped(rest_rx.clone()),
+        ));
+        sessions.push(session);
+        let session = open(member, tap_proto::net::MEMBER_MODE).await?;
+        let learner = tokio::spawn(tap_learner::process::run(
+            learner_config(config)?,
+            session.clone(),
+            stopped(learner_rx),
+        ));
+        sessions.push(session);
+        Ok(Self {
+            learner: Some(learner),
+            stop_learner,
+            stop_rest,
+            actors,
+            evaluator,
+            replay,
+            sessions,
+        })
+    }
+
+    /// Stops actors, evaluator and replay (after the learner has ended) and closes the sessions.
+    pub async fn stop_all(self) {
+        self.stop_rest.send_replace(true);
+        for a in self.actors {
+            match a.await {
+                Ok(Ok(r)) => tracing::info!(env_steps = r.env_steps, episodes = r.episodes_published, "actor stopped"),
+                Ok(Err(e)) => tracing::error!("actor: {e:#}"),
+                Err(e) => tracing::error!("actor task: {e}"),
+            }
+        }
+        if let Ok(Err(e)) = self.evaluator.await {
+            tracing::error!("evaluator: {e:#}");
+        }
+        if let Ok(Err(e)) = self.replay.await {
+            tracing::error!("replay: {e:#}");
+        }
+        for s in self.sessions {
+            let _ = s.close().await;
+        }
+    }
+}

@@ -1,0 +1,69 @@
+//! Turning a training configuration and a task's spec into the network's and the update's
+//! settings, in one place, so learner, actors and evaluation build the same network.
+
+use crate::config::{CriticNorm, TrainConfig};
+use tap_actor::env::{EnvSpec, FieldKind};
+use tap_learner::agent::AgentConfig;
+use tap_learner::optim::AdamWConfig;
+use tap_net::nn::network::{NetworkSpec, ObsField};
+use tap_net::nn::norm::RenormConfig;
+use tap_net::nn::transformer::TransformerConfig;
+use tap_net::nn::vit::VitConfig;
+
+/// The network for `env` under `config`.
+pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
+    let n = &config.network;
+    NetworkSpec {
+        fields: env
+            .observation
+            .iter()
+            .map(|f| ObsField {
+                name: f.name.clone(),
+                shape: f.shape.iter().map(|&d| d as i64).collect(),
+                is_u8: f.kind == FieldKind::U8,
+            })
+            .collect(),
+        action_dim: env.action_dim as i64,
+        prediction_dim: env.prediction.dim() as i64,
+        transformer: TransformerConfig {
+            width: n.width,
+            layers: n.layers,
+            heads: n.heads,
+            mlp_width: n.mlp_width,
+            dropout: n.dropout,
+            // o_0..o_T
+            max_steps: i64::from(env.step_limit) + 1,
+        },
+        vit: VitConfig {
+            dropout: n.dropout,
+            ..VitConfig::default()
+        },
+        critic_norm: match config.agent.critic_norm {
+            CriticNorm::BatchNorm => RenormConfig::batch_norm(),
+            CriticNorm::BatchRenorm => RenormConfig {
+                warmup_steps: Some(config.agent.renorm_warmup),
+                ..RenormConfig::batch_renorm()
+            },
+        },
+    }
+}
+
+/// The update's settings under `config`.
+pub fn agent_config(config: &TrainConfig) -> AgentConfig {
+    let a = &config.agent;
+    AgentConfig {
+        algorithm: a.algorithm,
+        gamma: a.gamma,
+        lr_actor: a.lr_actor,
+        lr_critic: a.lr_critic,
+        lr_alpha: a.lr_alpha,
+        lr_schedule: a.lr_schedule,
+        policy_delay: a.policy_delay,
+        policy_updates: a.policy_updates,
+        tau: a.tau,
+        prediction_loss_weight: a.prediction_loss_weight,
+        normalize_cross_entropy: a.normalize_cross_entropy,
+        initial_log_alpha: 0.0,
+        adamw: AdamWConfig::default(),
+    }
+}
