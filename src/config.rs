@@ -257,7 +257,9 @@ impl TrainConfig {
         for o in overrides {
             apply_override(&mut doc, o)?;
         }
-        let config: TrainConfig = doc.try_into().map_err(|e: toml::de::Error| anyhow!("{e}"))?;
+        let config: TrainConfig = doc
+            .try_into()
+            .map_err(|e: toml::de::Error| anyhow!("{e}"))?;
         config.validate()?;
         Ok(config)
     }
@@ -267,16 +269,28 @@ impl TrainConfig {
         let a = &self.agent;
         let checks: [(&str, bool); 12] = [
             ("agent.gamma", (0.0..=1.0).contains(&a.gamma)),
-            ("agent.lr_actor", a.lr_actor >= 0.0 && a.lr_actor.is_finite()),
-            ("agent.lr_critic", a.lr_critic >= 0.0 && a.lr_critic.is_finite()),
-            ("agent.lr_alpha", a.lr_alpha >= 0.0 && a.lr_alpha.is_finite()),
+            (
+                "agent.lr_actor",
+                a.lr_actor >= 0.0 && a.lr_actor.is_finite(),
+            ),
+            (
+                "agent.lr_critic",
+                a.lr_critic >= 0.0 && a.lr_critic.is_finite(),
+            ),
+            (
+                "agent.lr_alpha",
+                a.lr_alpha >= 0.0 && a.lr_alpha.is_finite(),
+            ),
             ("agent.tau", (0.0..=1.0).contains(&a.tau)),
             ("agent.batch_episodes", a.batch_episodes >= 1),
             ("agent.utd_end", a.utd_end > 0.0 && a.utd_start > 0.0),
             ("agent.utd_ramp", (0.0..=1.0).contains(&a.utd_ramp)),
             ("agent.weights_every", a.weights_every >= 1),
             ("task.total_env_steps", self.task.total_env_steps >= 1),
-            ("task.actors", self.task.actors >= 1 && self.task.envs_per_actor >= 1),
+            (
+                "task.actors",
+                self.task.actors >= 1 && self.task.envs_per_actor >= 1,
+            ),
             (
                 "network.heads",
                 self.network.heads >= 1 && self.network.width % self.network.heads == 0,
@@ -321,7 +335,11 @@ mod tests {
     fn overrides_and_clear_errors() {
         let c = TrainConfig::parse(
             CROSSQ,
-            &["task.total_env_steps=1000".into(), "agent.algorithm=sac".into(), "run.name=x".into()],
+            &[
+                "task.total_env_steps=1000".into(),
+                "agent.algorithm=sac".into(),
+                "run.name=x".into(),
+            ],
         )
         .unwrap();
         assert_eq!(c.task.total_env_steps, 1000);

@@ -97,7 +97,9 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
                 Targets::Class { labels, .. } => {
                     let label = labels[t] as usize;
                     let lp = log_softmax(pred);
-                    let best = (0..p).max_by(|&i, &j| pred[i].total_cmp(&pred[j])).unwrap_or(0);
+                    let best = (0..p)
+                        .max_by(|&i, &j| pred[i].total_cmp(&pred[j]))
+                        .unwrap_or(0);
                     correct[t] += f64::from(u8::from(best == label));
                     prob[t] += lp[label].exp();
                     loss_sum -= lp[label];
@@ -115,9 +117,8 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
             loss_n += 1.0;
         }
     }
-    let per_step = |v: &[f64]| -> Vec<f64> {
-        v.iter().zip(&count).map(|(x, n)| x / n.max(1.0)).collect()
-    };
+    let per_step =
+        |v: &[f64]| -> Vec<f64> { v.iter().zip(&count).map(|(x, n)| x / n.max(1.0)).collect() };
     report.avg_base_return /= (episodes.len() as f64).max(1.0);
     report.avg_loss = loss_sum / loss_n.max(1.0);
     match episodes.first().map(|e| &e.targets) {

@@ -37,7 +37,13 @@ pub struct NetworkPolicy {
 
 impl NetworkPolicy {
     /// A policy for `envs` environments; random actions until weights are applied.
-    pub fn new(spec: NetworkSpec, envs: usize, mode: ActionMode, device: Device, seed: u64) -> Self {
+    pub fn new(
+        spec: NetworkSpec,
+        envs: usize,
+        mode: ActionMode,
+        device: Device,
+        seed: u64,
+    ) -> Self {
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec);
         let cache = net.backbone.cache(envs as i64, device);

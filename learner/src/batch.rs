@@ -184,6 +184,43 @@ impl EpisodeBatch {
         })
     }
 
+    /// Checks that the batch fits `spec` (fields, action size, episode length), so episodes of
+    /// another task are refused with a message instead of failing inside the network.
+    pub fn check_fits(&self, spec: &tap_net::nn::network::NetworkSpec) -> Result<(), BatchError> {
+        if self.fields.len() != spec.fields.len() {
+            return Err(BatchError(format!(
+                "{} observation fields, the network takes {}",
+                self.fields.len(),
+                spec.fields.len()
+            )));
+        }
+        for (t, f) in self.fields.iter().zip(&spec.fields) {
+            if t.size()[2..] != f.shape[..] {
+                return Err(BatchError(format!(
+                    "field `{}` has shape {:?}, the network takes {:?}",
+                    f.name,
+                    &t.size()[2..],
+                    f.shape
+                )));
+            }
+        }
+        if self.actions.size()[2] != spec.action_dim {
+            return Err(BatchError(format!(
+                "actions of {} values, the network takes {}",
+                self.actions.size()[2],
+                spec.action_dim
+            )));
+        }
+        if self.steps() + 1 > spec.transformer.max_steps {
+            return Err(BatchError(format!(
+                "episodes of {} steps, the network takes at most {}",
+                self.steps(),
+                spec.transformer.max_steps - 1
+            )));
+        }
+        Ok(())
+    }
+
     /// Episodes in the batch.
     pub fn len(&self) -> i64 {
         self.actions.size()[0]

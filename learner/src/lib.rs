@@ -4,6 +4,6 @@
 
 pub mod agent;
 pub mod batch;
-pub mod optim;
 pub mod metrics;
+pub mod optim;
 pub mod process;

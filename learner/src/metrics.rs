@@ -17,7 +17,11 @@ fn crc32c(bytes: &[u8]) -> u32 {
     for &b in bytes {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0x82f6_3b78 } else { crc >> 1 };
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0x82f6_3b78
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -60,7 +64,11 @@ impl EventWriter {
             .map(|d| d.as_secs())
             .unwrap_or(0);
         let host = std::fs::read_to_string("/etc/hostname").unwrap_or_else(|_| "host".into());
-        let name = format!("events.out.tfevents.{now}.{}.{}", host.trim(), std::process::id());
+        let name = format!(
+            "events.out.tfevents.{now}.{}.{}",
+            host.trim(),
+            std::process::id()
+        );
         let mut w = Self {
             out: BufWriter::new(File::create(dir.join(name))?),
         };
@@ -140,7 +148,13 @@ impl MetricsLog {
     }
 
     /// Writes one value (x axis: env steps).
-    pub fn write(&mut self, env_steps: u64, updates: u64, name: &str, value: f64) -> io::Result<()> {
+    pub fn write(
+        &mut self,
+        env_steps: u64,
+        updates: u64,
+        name: &str,
+        value: f64,
+    ) -> io::Result<()> {
         writeln!(
             self.csv,
             "{:.3},{env_steps},{updates},{name},{value}",
@@ -173,8 +187,16 @@ mod tests {
         log.write(100, 3, "losses/critic", 0.5).unwrap();
         log.flush().unwrap();
         let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
-        assert!(csv.lines().nth(1).unwrap().ends_with(",100,3,losses/critic,0.5"));
-        let tb = std::fs::read_dir(dir.path().join("tensorboard")).unwrap().next().unwrap().unwrap();
+        assert!(csv
+            .lines()
+            .nth(1)
+            .unwrap()
+            .ends_with(",100,3,losses/critic,0.5"));
+        let tb = std::fs::read_dir(dir.path().join("tensorboard"))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap();
         let bytes = std::fs::read(tb.path()).unwrap();
         // Walk the records and check both CRCs of each.
         let mut at = 0;

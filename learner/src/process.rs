@@ -77,7 +77,10 @@ struct Progress {
 }
 
 fn checkpoint_paths(dir: &Path) -> (PathBuf, PathBuf) {
-    (dir.join("checkpoint").join("agent.ot"), dir.join("checkpoint").join("progress.json"))
+    (
+        dir.join("checkpoint").join("agent.ot"),
+        dir.join("checkpoint").join("progress.json"),
+    )
 }
 
 /// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
@@ -116,11 +119,19 @@ fn load_checkpoint(dir: &Path, agent: &mut Agent) -> Result<Option<Progress>> {
 }
 
 /// Loads only the network of a run's checkpoint (for evaluation).
-pub fn load_network(dir: &Path, spec: &NetworkSpec, config: &AgentConfig, device: Device) -> Result<Agent> {
+pub fn load_network(
+    dir: &Path,
+    spec: &NetworkSpec,
+    config: &AgentConfig,
+    device: Device,
+) -> Result<Agent> {
     let mut agent = Agent::new(spec.clone(), config.clone(), device, 0);
     match load_checkpoint(dir, &mut agent)? {
         Some(_) => Ok(agent),
-        None => Err(anyhow!("no checkpoint under {}", dir.join("checkpoint").display())),
+        None => Err(anyhow!(
+            "no checkpoint under {}",
+            dir.join("checkpoint").display()
+        )),
     }
 }
 
@@ -161,7 +172,11 @@ pub async fn run(
     );
     let mut progress = match load_checkpoint(&config.dir, &mut agent)? {
         Some(p) => {
-            tracing::info!(updates = agent.updates(), env_steps = p.env_steps, "resumed from checkpoint");
+            tracing::info!(
+                updates = agent.updates(),
+                env_steps = p.env_steps,
+                "resumed from checkpoint"
+            );
             p
         }
         None => Progress::default(),
@@ -190,7 +205,8 @@ pub async fn run(
     let (utd0, utd1, ramp) = config.utd;
     let ratio = |env_steps: u64| {
         let p = (env_steps as f64 / config.total_env_steps as f64).min(1.0);
-        linear_ramp(utd0, utd1, ramp, p) * (config.steps_per_episode * u64::from(config.batch_episodes)) as f64
+        linear_ramp(utd0, utd1, ramp, p)
+            * (config.steps_per_episode * u64::from(config.batch_episodes)) as f64
     };
     let mut averages = Averages::default();
     let mut status_at = Instant::now();
@@ -201,7 +217,10 @@ pub async fn run(
         // After a restart actors may hold older weights: send the restored ones at once.
         progress.weights_version += 1;
         let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
-        weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+        weights_pub
+            .put(encode(&w))
+            .await
+            .map_err(zerr("publishing weights"))?;
     }
     while progress.env_steps < config.total_env_steps {
         let request = SampleRequest {
@@ -214,7 +233,10 @@ pub async fn run(
             r = client::sample(&session, &keys, &request, slack) => r,
         };
         let episodes = match reply {
-            Ok(SampleReply::Batch { episodes, transitions_inserted }) => {
+            Ok(SampleReply::Batch {
+                episodes,
+                transitions_inserted,
+            }) => {
                 progress.env_steps = progress.env_steps.max(transitions_inserted);
                 episodes
             }
@@ -228,8 +250,15 @@ pub async fn run(
         if progress.env_steps < config.learning_starts {
             continue;
         }
-        let batch = EpisodeBatch::from_episodes(&episodes, config.device)
-            .map_err(|e| anyhow!("building a batch: {e}"))?;
+        let batch = match EpisodeBatch::from_episodes(&episodes, config.device)
+            .and_then(|b| b.check_fits(&config.spec).map(|()| b))
+        {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::warn!("skipping a batch the network cannot take: {e}");
+                continue;
+            }
+        };
         let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
         // Updates run on this thread: libtorch uses its own thread pool inside each call.
         let metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
@@ -238,7 +267,10 @@ pub async fn run(
         if progress.weights_version == 0 || updates.is_multiple_of(config.weights_every) {
             progress.weights_version += 1;
             let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
-            weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+            weights_pub
+                .put(encode(&w))
+                .await
+                .map_err(zerr("publishing weights"))?;
         }
         if updates.is_multiple_of(config.checkpoint_every) {
             tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
@@ -250,7 +282,8 @@ pub async fn run(
             }
         }
         if status_at.elapsed() >= Duration::from_secs(1) {
-            updates_per_s = (updates - updates_at_status) as f64 / status_at.elapsed().as_secs_f64();
+            updates_per_s =
+                (updates - updates_at_status) as f64 / status_at.elapsed().as_secs_f64();
             status_at = Instant::now();
             updates_at_status = updates;
             let mut metrics = averages.take();
@@ -274,7 +307,10 @@ pub async fn run(
     // Final weights, so evaluation sees the last update.
     progress.weights_version += 1;
     let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
-    weights_pub.put(encode(&w)).await.map_err(zerr("publishing weights"))?;
+    weights_pub
+        .put(encode(&w))
+        .await
+        .map_err(zerr("publishing weights"))?;
     save_checkpoint(&config.dir, &agent, &progress)?;
     let finished = progress.env_steps >= config.total_env_steps;
     let status = LearnerStatus {
@@ -296,7 +332,12 @@ pub async fn run(
 }
 
 /// Writes an evaluation report into the metrics.
-pub fn write_eval(log: &mut MetricsLog, env_steps: u64, updates: u64, r: &EvalReport) -> Result<()> {
+pub fn write_eval(
+    log: &mut MetricsLog,
+    env_steps: u64,
+    updates: u64,
+    r: &EvalReport,
+) -> Result<()> {
     if let Some(v) = r.avg_accuracy {
         log.write(env_steps, updates, "eval/avg_accuracy", v)?;
     }
@@ -304,6 +345,11 @@ pub fn write_eval(log: &mut MetricsLog, env_steps: u64, updates: u64, r: &EvalRe
         log.write(env_steps, updates, "eval/final_accuracy", v)?;
     }
     log.write(env_steps, updates, "eval/avg_loss", r.avg_loss)?;
-    log.write(env_steps, updates, "eval/policy_version", r.policy_version as f64)?;
+    log.write(
+        env_steps,
+        updates,
+        "eval/policy_version",
+        r.policy_version as f64,
+    )?;
     Ok(())
 }

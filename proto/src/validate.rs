@@ -162,7 +162,9 @@ impl WireMessage for SampleRequest {
         }
         if let Some(r) = self.samples_per_insert {
             if !(r.is_finite() && r > 0.0) {
-                return Err(format!("samples_per_insert = {r}: must be a positive number"));
+                return Err(format!(
+                    "samples_per_insert = {r}: must be a positive number"
+                ));
             }
         }
         Ok(())

@@ -139,8 +139,13 @@ impl RateLimiter {
 
     /// Changes the ratio for future inserts (ignored without a ratio: `MinSize` stays `MinSize`).
     pub fn set_ratio(&mut self, samples_per_insert: f64) -> Result<(), String> {
-        if !(samples_per_insert.is_finite() && samples_per_insert > 0.0 && samples_per_insert <= 1e7) {
-            return Err(format!("samples_per_insert = {samples_per_insert}: must be in (0, 1e7]"));
+        if !(samples_per_insert.is_finite()
+            && samples_per_insert > 0.0
+            && samples_per_insert <= 1e7)
+        {
+            return Err(format!(
+                "samples_per_insert = {samples_per_insert}: must be in (0, 1e7]"
+            ));
         }
         if self.config.samples_per_insert.is_some() {
             self.config.samples_per_insert = Some(samples_per_insert);

@@ -37,6 +37,13 @@ pub struct ActorArgs {
     /// Publish even while the replay's rate limiter closes its insert gate.
     #[arg(long)]
     ignore_rate_limiter: bool,
+    /// A training configuration: act with its network (random until the learner's first
+    /// weights arrive); its run name and task replace --run and --task.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// Override a configuration field.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 pub async fn run(args: ActorArgs) -> Result<()> {
@@ -44,11 +51,20 @@ pub async fn run(args: ActorArgs) -> Result<()> {
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());
     }
-    let spec = registry::make(&args.task, Split::Train)?.spec().clone();
+    let train = args
+        .config
+        .as_ref()
+        .map(|path| crate::config::TrainConfig::load(path, &args.set))
+        .transpose()?;
+    let (run, task) = match &train {
+        Some(t) => (t.run.name.clone(), t.task.id.clone()),
+        None => (args.run, args.task),
+    };
+    let spec = registry::make(&task, Split::Train)?.spec().clone();
     let config = ActorConfig {
-        run: args.run,
+        run,
         actor_id: args.id.unwrap_or_else(acting::default_actor_id),
-        task: args.task,
+        task,
         num_envs: args.envs,
         seed: args.seed,
         max_episodes: args.max_episodes,
@@ -56,7 +72,10 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         follow_rate_limiter: !args.ignore_rate_limiter,
     };
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;
-    let policy = Box::new(RandomPolicy::new(&spec, args.seed));
+    let policy: Box<dyn tap_actor::policy::Policy> = match &train {
+        Some(t) => super::run_parts::actor_policy(t, args.envs, args.seed)?,
+        None => Box::new(RandomPolicy::new(&spec, args.seed)),
+    };
     let report = acting::run(config, session.clone(), policy, super::shutdown_signal()).await;
     let _ = session.close().await;
     let report = report?;

@@ -15,6 +15,24 @@ pub enum BenchCommand {
     Env(EnvBenchArgs),
     /// Replay insert and sample throughput over loopback zenoh (in-process server and client).
     Replay(ReplayBenchArgs),
+    /// Learner updates/s for a config, on batches of real episodes of its task.
+    Learner(LearnerBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct LearnerBenchArgs {
+    /// The training configuration.
+    #[arg(long, default_value = "configs/circle_square_crossq.toml")]
+    config: std::path::PathBuf,
+    /// Override a configuration field.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Updates to time (after 20 warm-up updates).
+    #[arg(long, default_value_t = 200)]
+    updates: u64,
+    /// libtorch intra-op threads (default: libtorch's choice).
+    #[arg(long)]
+    threads: Option<i32>,
 }
 
 #[derive(Args, Debug)]
@@ -53,6 +71,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),
         BenchCommand::Replay(args) => super::runtime()?.block_on(bench_replay(args)),
+        BenchCommand::Learner(args) => bench_learner(args),
     }
 }
 
@@ -213,6 +232,80 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     let _ = stop_tx.send(());
     server.await??;
     let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
+    use tap_actor::recorder::EpisodeRecorder;
+    let config = crate::config::TrainConfig::load(&args.config, &args.set)?;
+    if let Some(t) = args.threads {
+        tch::set_num_threads(t);
+    }
+    let lc = super::run_parts::learner_config(&config)?;
+    // Real episodes of the task with random actions.
+    let envs = (0..8)
+        .map(|_| registry::make(&config.task.id, Split::Train))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut venv = VectorEnv::new(envs, 3)?;
+    let spec = venv.spec().clone();
+    let mut recorders: Vec<_> = (0..8)
+        .map(|_| EpisodeRecorder::new(&spec, "bench", 0))
+        .collect();
+    let mut rng = Pcg64::new(4, 4);
+    let mut episodes = Vec::new();
+    let mut events = venv.reset().to_vec();
+    let mut actions = vec![0f32; 8 * spec.action_dim];
+    while episodes.len() < 64 {
+        for (i, e) in events.iter().enumerate() {
+            if *e == tap_actor::env::EnvEvent::Reset {
+                recorders[i].record(e, &[], &[], 0, &venv.observations()[i], 0);
+            }
+        }
+        for x in actions.iter_mut() {
+            *x = rng.gen_range(-1.0..=1.0);
+        }
+        events = venv.step(&actions).to_vec();
+        let a = spec.action_dim;
+        for (i, e) in events.iter().enumerate() {
+            if let Some(ep) = recorders[i].record(
+                e,
+                &actions[i * a..(i + 1) * a],
+                &[],
+                0,
+                &venv.observations()[i],
+                0,
+            ) {
+                episodes.push(ep);
+            }
+        }
+    }
+    let batches: Vec<_> = episodes
+        .chunks(lc.batch_episodes as usize)
+        .filter(|c| c.len() == lc.batch_episodes as usize)
+        .map(|c| tap_learner::batch::EpisodeBatch::from_episodes(c, lc.device))
+        .collect::<Result<_, _>>()?;
+    let mut agent = tap_learner::agent::Agent::new(lc.spec.clone(), lc.agent.clone(), lc.device, 0);
+    for i in 0..20 {
+        agent.update(&batches[i % batches.len()], 0.5);
+    }
+    let started = Instant::now();
+    for i in 0..args.updates {
+        agent.update(&batches[i as usize % batches.len()], 0.5);
+    }
+    let dt = started.elapsed().as_secs_f64();
+    println!(
+        "{} ({:?}), batch {} episodes x {} steps, device {:?}, {} torch threads: {:.1} updates/s ({:.2} ms per update, policy every {} critic updates x {})",
+        args.config.display(),
+        lc.agent.algorithm,
+        lc.batch_episodes,
+        spec.step_limit,
+        lc.device,
+        tch::get_num_threads(),
+        args.updates as f64 / dt,
+        dt * 1e3 / args.updates as f64,
+        lc.agent.policy_delay,
+        lc.agent.policy_updates,
+    );
     Ok(())
 }
 

@@ -33,7 +33,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
 pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Result<()> {
     let env = run_parts::env_spec(config)?;
     let spec = network_spec(config, &env);
-    let agent = tap_learner::process::load_network(run_dir, &spec, &agent_config(config), tch::Device::Cpu)?;
+    let agent = tap_learner::process::load_network(
+        run_dir,
+        &spec,
+        &agent_config(config),
+        tch::Device::Cpu,
+    )?;
     let counters = std::fs::read_to_string(run_dir.join("checkpoint").join("progress.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
@@ -49,7 +54,8 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
         .apply_weights(&weights)
         .map_err(|e| anyhow::anyhow!(e))?;
     let seed = run_parts::evaluator_config(config).seed;
-    let (report, _) = tap_actor::evaluation::evaluate(policy.as_mut(), &config.task.id, envs, episodes, seed)?;
+    let (report, _) =
+        tap_actor::evaluation::evaluate(policy.as_mut(), &config.task.id, envs, episodes, seed)?;
     println!(
         "evaluation of {} ({} episodes, weights v{}, {} updates)",
         run_dir.display(),
@@ -58,7 +64,10 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
         agent.updates()
     );
     if let (Some(avg), Some(fin)) = (report.avg_accuracy, report.final_accuracy) {
-        println!("  average accuracy {avg:.4}   final accuracy {fin:.4}   mean loss {:.4}", report.avg_loss);
+        println!(
+            "  average accuracy {avg:.4}   final accuracy {fin:.4}   mean loss {:.4}",
+            report.avg_loss
+        );
         println!("  {:>4}  {:>9}  {:>12}", "step", "accuracy", "p(correct)");
         for (t, (a, p)) in report
             .per_step_accuracy
@@ -72,9 +81,13 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
         println!("  mean squared error {:.5}", report.avg_loss);
     }
     let csv_path = run_dir.join("eval.csv");
-    let mut csv = std::fs::File::create(&csv_path).with_context(|| format!("writing {}", csv_path.display()))?;
+    let mut csv = std::fs::File::create(&csv_path)
+        .with_context(|| format!("writing {}", csv_path.display()))?;
     writeln!(csv, "step,accuracy,correct_prob,mse")?;
-    let steps = report.per_step_accuracy.len().max(report.per_step_mse.len());
+    let steps = report
+        .per_step_accuracy
+        .len()
+        .max(report.per_step_mse.len());
     for t in 0..steps {
         let get = |v: &Vec<f64>| v.get(t).map_or(String::new(), |x| x.to_string());
         writeln!(
@@ -86,7 +99,10 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
             get(&report.per_step_mse)
         )?;
     }
-    std::fs::write(run_dir.join("eval.json"), serde_json::to_vec_pretty(&report)?)?;
+    std::fs::write(
+        run_dir.join("eval.json"),
+        serde_json::to_vec_pretty(&report)?,
+    )?;
     println!("  written to {}", csv_path.display());
     Ok(())
 }

@@ -4,7 +4,6 @@
 use crate::config::TrainConfig;
 use crate::spec::{agent_config, network_spec};
 use anyhow::{anyhow, Context, Result};
-use std::future::Future;
 use std::time::Duration;
 use tap_actor::acting::{self, ActorConfig};
 use tap_actor::env::{registry, EnvSpec, Split};
@@ -21,7 +20,9 @@ use tokio::task::JoinHandle;
 
 /// The task's spec.
 pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
-    Ok(registry::make(&config.task.id, Split::Train)?.spec().clone())
+    Ok(registry::make(&config.task.id, Split::Train)?
+        .spec()
+        .clone())
 }
 
 /// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
@@ -44,7 +45,11 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     let envs = (config.task.actors * config.task.envs_per_actor) as f64;
     let rate_limiter = RateLimiterConfig {
         samples_per_insert: Some(a.utd_start * per_episode),
-        min_size_to_sample: config.task.learning_starts.div_ceil(u64::from(env.step_limit)).max(1),
+        min_size_to_sample: config
+            .task
+            .learning_starts
+            .div_ceil(u64::from(env.step_limit))
+            .max(1),
         error_buffer: final_ratio * (2.0 * envs).max(2.0) + f64::from(a.batch_episodes),
     };
     Ok(ReplayConfig {
@@ -130,7 +135,12 @@ impl Policy for RandomWithPredictions {
     fn begin_episode(&mut self, env: usize) {
         self.net.begin_episode(env);
     }
-    fn act(&mut self, obs: &[tap_actor::env::Observation], actions: &mut [f32], predictions: &mut [f32]) {
+    fn act(
+        &mut self,
+        obs: &[tap_actor::env::Observation],
+        actions: &mut [f32],
+        predictions: &mut [f32],
+    ) {
         self.net.act(obs, actions, predictions);
         self.random.act(obs, actions, &mut []);
     }
@@ -164,10 +174,8 @@ pub fn evaluator_config(config: &TrainConfig) -> EvaluatorConfig {
 }
 
 /// Resolves once `rx` carries `true`.
-pub fn stopped(mut rx: watch::Receiver<bool>) -> impl Future<Output = ()> {
-    async move {
-        let _ = rx.wait_for(|&stop| stop).await;
-    }
+pub async fn stopped(mut rx: watch::Receiver<bool>) {
+    let _ = rx.wait_for(|&stop| stop).await;
 }
 
 /// Every role of a run, running as tasks.
@@ -186,7 +194,11 @@ pub struct Parts {
 impl Parts {
     /// Starts replay (listening as `rendezvous`), learner, actors and evaluator (connecting as
     /// `member`), each on its own zenoh session.
-    pub async fn start(config: &TrainConfig, rendezvous: &ZenohArgs, member: &ZenohArgs) -> Result<Self> {
+    pub async fn start(
+        config: &TrainConfig,
+        rendezvous: &ZenohArgs,
+        member: &ZenohArgs,
+    ) -> Result<Self> {
         let (stop_rest, rest_rx) = watch::channel(false);
         let (stop_learner, learner_rx) = watch::channel(false);
         let open = |args: &ZenohArgs, mode: &'static str| {
@@ -216,7 +228,12 @@ impl Parts {
                 follow_rate_limiter: true,
             };
             let policy = actor_policy(config, envs, seed)?;
-            actors.push(tokio::spawn(acting::run(actor, session.clone(), policy, stopped(rest_rx.clone()))));
+            actors.push(tokio::spawn(acting::run(
+                actor,
+                session.clone(),
+                policy,
+                stopped(rest_rx.clone()),
+            )));
             sessions.push(session);
         }
         let session = open(member, tap_proto::net::MEMBER_MODE).await?;
@@ -251,7 +268,11 @@ impl Parts {
         self.stop_rest.send_replace(true);
         for a in self.actors {
             match a.await {
-                Ok(Ok(r)) => tracing::info!(env_steps = r.env_steps, episodes = r.episodes_published, "actor stopped"),
+                Ok(Ok(r)) => tracing::info!(
+                    env_steps = r.env_steps,
+                    episodes = r.episodes_published,
+                    "actor stopped"
+                ),
                 Ok(Err(e)) => tracing::error!("actor: {e:#}"),
                 Err(e) => tracing::error!("actor task: {e}"),
             }

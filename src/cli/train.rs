@@ -32,7 +32,9 @@ pub struct TrainArgs {
 pub async fn run(args: TrainArgs) -> Result<()> {
     let config = TrainConfig::load(&args.config, &args.set)?;
     let port = if args.port == 0 {
-        std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port()
+        std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port()
     } else {
         args.port
     };
@@ -41,7 +43,12 @@ pub async fn run(args: TrainArgs) -> Result<()> {
     run_parts::prepare_run_dir(&config)?;
     tracing::info!(run = %config.run.name, dir = %run_dir.display(), %endpoint, "training");
 
-    let mut parts = Parts::start(&config, &ZenohArgs::listen_on(&endpoint), &ZenohArgs::connect_to(&endpoint)).await?;
+    let mut parts = Parts::start(
+        &config,
+        &ZenohArgs::listen_on(&endpoint),
+        &ZenohArgs::connect_to(&endpoint),
+    )
+    .await?;
     let watcher = ZenohArgs::connect_to(&endpoint)
         .open(tap_proto::net::MEMBER_MODE)
         .await?;

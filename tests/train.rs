@@ -1,0 +1,121 @@
+//! `tap train` end to end through real zenoh sessions: a short CrossQ run on CircleSquare with a
+//! small network must run, checkpoint, evaluate, and its prediction loss must fall. (At this
+//! budget the loss falls from the untrained network's to about chance, ln 2; learning beyond
+//! chance on CircleSquare takes tens of thousands of env steps, too long for a test. The update
+//! itself is shown to learn in `learner/tests/agent.rs`.)
+
+mod common;
+
+use common::*;
+use std::time::Duration;
+
+fn metric(csv: &str, name: &str) -> Vec<f64> {
+    csv.lines()
+        .filter_map(|l| {
+            let cols: Vec<&str> = l.split(',').collect();
+            (cols.len() == 5 && cols[3] == name).then(|| cols[4].parse().ok())?
+        })
+        .collect()
+}
+
+#[test]
+fn a_short_training_run_learns_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/circle_square_crossq.toml"
+    );
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+    let sets = [
+        "run.name=it-train",
+        &format!("run.dir=\"{runs}\""),
+        "run.device=\"cpu\"",
+        "task.total_env_steps=6000",
+        "task.learning_starts=800",
+        "task.envs_per_actor=8",
+        "agent.utd_start=0.4",
+        "agent.utd_end=0.4",
+        "network.width=32",
+        "network.layers=1",
+        "network.heads=4",
+        "network.mlp_width=32",
+        "network.dropout=0.0",
+        "agent.lr_actor=1e-3",
+        "agent.lr_critic=3e-4",
+        "eval.episodes=64",
+        "eval.every_s=1.0",
+    ];
+    let mut args = vec!["train", "--config", config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let train = Proc::spawn("train", dir.path(), &args);
+    let status = train.wait(Duration::from_secs(900));
+    let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
+    assert!(status.success(), "tap train failed:\n{log}");
+
+    let run = dir.path().join("runs").join("it-train");
+    for file in [
+        "config.toml",
+        "metrics.csv",
+        "eval.csv",
+        "eval.json",
+        "checkpoint/agent.ot",
+        "checkpoint/progress.json",
+    ] {
+        assert!(run.join(file).exists(), "{file} missing");
+    }
+    assert!(std::fs::read_dir(run.join("tensorboard")).unwrap().count() >= 1);
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let loss = metric(&csv, "losses/prediction");
+    assert!(loss.len() >= 4, "too few logged updates:\n{csv}");
+    let n = loss.len();
+    let early = loss[..2].iter().sum::<f64>() / 2.0;
+    let late = loss[n - 3..].iter().sum::<f64>() / 3.0;
+    assert!(
+        late < early - 0.03,
+        "prediction loss {early:.3} -> {late:.3}"
+    );
+    assert!(
+        late < 0.75,
+        "about chance (ln 2 = 0.693) or better: {late:.3}"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 64);
+    assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
+    let evals = metric(&csv, "eval/avg_accuracy");
+    assert!(
+        !evals.is_empty(),
+        "evaluations during training reach the metrics"
+    );
+
+    // `tap eval` on the run folder reproduces the final table.
+    let out = tap()
+        .args([
+            "eval",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--episodes",
+            "64",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("average accuracy") && text.contains("p(correct)"),
+        "{text}"
+    );
+    let again: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(
+        again["avg_accuracy"], eval["avg_accuracy"],
+        "deterministic evaluation"
+    );
+}
