@@ -215,10 +215,9 @@ pub async fn run(
     tokio::pin!(shutdown);
     if progress.weights_version > 0 {
         // After a restart actors may hold older weights: send the restored ones at once.
-        progress.weights_version += 1;
-        let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+        let weights = next_weights(&agent, &config.spec, &mut progress);
         weights_pub
-            .put(encode(&w))
+            .put(weights)
             .await
             .map_err(zerr("publishing weights"))?;
     }
@@ -265,10 +264,9 @@ pub async fn run(
         averages.add(&metrics);
         let updates = agent.updates();
         if progress.weights_version == 0 || updates.is_multiple_of(config.weights_every) {
-            progress.weights_version += 1;
-            let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+            let weights = next_weights(&agent, &config.spec, &mut progress);
             weights_pub
-                .put(encode(&w))
+                .put(weights)
                 .await
                 .map_err(zerr("publishing weights"))?;
         }
@@ -305,10 +303,9 @@ pub async fn run(
     }
     save_checkpoint(&config.dir, &agent, &progress)?;
     // Final weights, so evaluation sees the last update.
-    progress.weights_version += 1;
-    let w = TapNetwork::export_weights(&agent.vs, &config.spec, progress.weights_version);
+    let weights = next_weights(&agent, &config.spec, &mut progress);
     weights_pub
-        .put(encode(&w))
+        .put(weights)
         .await
         .map_err(zerr("publishing weights"))?;
     save_checkpoint(&config.dir, &agent, &progress)?;
@@ -329,6 +326,17 @@ pub async fn run(
         weights_version: progress.weights_version,
         last_eval,
     })
+}
+
+/// The next weights version, encoded for the broadcast (synchronous: the agent is not `Sync`, so
+/// it must not be held across an await).
+fn next_weights(agent: &Agent, spec: &NetworkSpec, progress: &mut Progress) -> Vec<u8> {
+    progress.weights_version += 1;
+    encode(&TapNetwork::export_weights(
+        &agent.vs,
+        spec,
+        progress.weights_version,
+    ))
 }
 
 /// Writes an evaluation report into the metrics.
