@@ -337,7 +337,7 @@ fn step_loop(
                     Ok(()) => {
                         applied_version = w.version;
                         shared.weights_applied.fetch_add(1, Ordering::Relaxed);
-                        tracing::info!(version = w.version, "applied new weights");
+                        tracing::debug!(version = w.version, "applied new weights");
                     }
                     Err(e) => {
                         shared.weights_refused.fetch_add(1, Ordering::Relaxed);
