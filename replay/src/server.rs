@@ -462,6 +462,50 @@ impl Shared {
     }
 }
 
+/// Declares a queryable on `key` whose queries carry a `Req`: each query is decoded on its own
+/// task and answered with what `handle` returns; a request that does not decode is counted and
+/// answered with an error. Replies travel with the query's congestion control (clients ask Block).
+async fn serve_requests<Req, F, Fut>(
+    session: &zenoh::Session,
+    key: String,
+    shared: &Arc<Shared>,
+    handle: F,
+) -> Result<zenoh::query::Queryable<()>>
+where
+    Req: tap_proto::WireMessage + Send + 'static,
+    F: Fn(Arc<Shared>, Req) -> Fut + Send + Sync + 'static,
+    Fut: Future<Output = Vec<u8>> + Send + 'static,
+{
+    let shared = shared.clone();
+    let runtime = tokio::runtime::Handle::current();
+    let topic = key.clone();
+    let handle = Arc::new(handle);
+    session
+        .declare_queryable(&key)
+        .callback(move |query| {
+            let (shared, topic, handle) = (shared.clone(), topic.clone(), handle.clone());
+            runtime.spawn(async move {
+                let request = match query.payload() {
+                    Some(bytes) => decode::<Req>(&bytes.to_bytes(), 1 << 16),
+                    None => Err(tap_proto::Reject::NotTap),
+                };
+                let reply = match request {
+                    Ok(request) => handle(shared, request).await,
+                    Err(reject) => {
+                        shared.reject(&topic, &reject);
+                        let _ = query.reply_err(reject.to_string()).await;
+                        return;
+                    }
+                };
+                if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
+                    tracing::warn!(topic, "sending a reply failed: {e}");
+                }
+            });
+        })
+        .await
+        .map_err(|e| anyhow!("declaring the queryable on {key}: {e}"))
+}
+
 /// Runs the replay server until `shutdown` resolves, then writes a final checkpoint.
 pub async fn run(
     config: ReplayConfig,
@@ -501,69 +545,20 @@ pub async fn run(
         })
     };
 
-    let sample_topic = keys.sample();
-    let _sampler = {
-        let shared = shared.clone();
-        let runtime = runtime.clone();
-        session
-            .declare_queryable(&sample_topic)
-            .callback(move |query| {
-                let shared = shared.clone();
-                runtime.spawn(async move {
-                    let topic = shared.keys.sample();
-                    let payload = query.payload().map(|p| p.to_bytes().into_owned());
-                    let request = match payload {
-                        Some(bytes) => decode::<SampleRequest>(&bytes, 1 << 16),
-                        None => Err(tap_proto::Reject::NotTap),
-                    };
-                    let reply = match request {
-                        Ok(request) => shared.sample(request).await,
-                        Err(reject) => {
-                            shared.reject(&topic, &reject);
-                            let _ = query.reply_err(reject.to_string()).await;
-                            return;
-                        }
-                    };
-                    // Replies travel with the query's congestion control (the learner asks Block).
-                    if let Err(e) = query.reply(query.key_expr().clone(), reply).await {
-                        tracing::warn!("sending a sample reply failed: {e}");
-                    }
-                });
-            })
-            .await
-            .map_err(zerr("declaring the sample queryable"))?
-    };
-
-    let admit_topic = keys.admit();
-    let _admitter = {
-        let shared = shared.clone();
-        let runtime = runtime.clone();
-        session
-            .declare_queryable(&admit_topic)
-            .callback(move |query| {
-                let shared = shared.clone();
-                runtime.spawn(async move {
-                    let payload = query.payload().map(|p| p.to_bytes().into_owned());
-                    let request = match payload {
-                        Some(bytes) => decode::<AdmitRequest>(&bytes, 1 << 16),
-                        None => Err(tap_proto::Reject::NotTap),
-                    };
-                    let reply = match request {
-                        Ok(request) => shared.admit(request).await,
-                        Err(reject) => {
-                            shared.reject(&shared.keys.admit(), &reject);
-                            let _ = query.reply_err(reject.to_string()).await;
-                            return;
-                        }
-                    };
-                    if let Err(e) = query.reply(query.key_expr().clone(), encode(&reply)).await {
-                        tracing::warn!("sending an admission reply failed: {e}");
-                    }
-                });
-            })
-            .await
-            .map_err(zerr("declaring the admission queryable"))?
-    };
+    let _sampler = serve_requests(
+        &session,
+        keys.sample(),
+        &shared,
+        |shared, request| async move { shared.sample(request).await },
+    )
+    .await?;
+    let _admitter = serve_requests(
+        &session,
+        keys.admit(),
+        &shared,
+        |shared, request| async move { encode(&shared.admit(request).await) },
+    )
+    .await?;
 
     let stats_publisher = session
         .declare_publisher(keys.stats())
