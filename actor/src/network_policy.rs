@@ -68,25 +68,24 @@ impl NetworkPolicy {
             .map(|(k, field)| {
                 let mut shape = vec![n];
                 shape.extend_from_slice(&field.shape);
+                // One copy of each env's row into a batch buffer (this runs every env step).
                 let t = match &obs[0].fields[k] {
                     FieldData::F32(_) => {
-                        let all: Vec<f32> = obs
-                            .iter()
-                            .flat_map(|o| match &o.fields[k] {
-                                FieldData::F32(v) => v.clone(),
-                                FieldData::U8(_) => Vec::new(),
-                            })
-                            .collect();
+                        let mut all = Vec::with_capacity(obs.len() * field.len() as usize);
+                        for o in obs {
+                            if let FieldData::F32(v) = &o.fields[k] {
+                                all.extend_from_slice(v);
+                            }
+                        }
                         Tensor::from_slice(&all)
                     }
                     FieldData::U8(_) => {
-                        let all: Vec<u8> = obs
-                            .iter()
-                            .flat_map(|o| match &o.fields[k] {
-                                FieldData::U8(v) => v.clone(),
-                                FieldData::F32(_) => Vec::new(),
-                            })
-                            .collect();
+                        let mut all = Vec::with_capacity(obs.len() * field.len() as usize);
+                        for o in obs {
+                            if let FieldData::U8(v) = &o.fields[k] {
+                                all.extend_from_slice(v);
+                            }
+                        }
                         Tensor::from_slice(&all)
                     }
                 };
