@@ -233,10 +233,13 @@ pub async fn run(
                 break;
             }
             if !announced_wait {
-                tracing::info!(
-                    replay_alive = alive,
-                    "holding episodes until the replay admits them"
-                );
+                // A missing replay is news; the rate limiter holding an episode is the normal
+                // pace of training and would log once per episode.
+                if alive {
+                    tracing::debug!("holding episodes until the replay's rate limiter admits them");
+                } else {
+                    tracing::info!("holding episodes until a replay server is alive");
+                }
                 announced_wait = true;
             }
             if !alive {

@@ -26,6 +26,7 @@
 //! and the actor optimiser (NOTES). TAP-RND runs the SAC update while its actors act at random.
 
 use crate::batch::{BatchTargets, EpisodeBatch};
+use crate::flat::FlatParams;
 use crate::optim::{warmup_cosine, AdamW, AdamWConfig};
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
@@ -97,7 +98,9 @@ pub struct Agent {
     pub vs: nn::VarStore,
     /// The online network.
     pub net: TapNetwork,
-    target: Option<(nn::VarStore, TapNetwork)>,
+    /// The online parameters and gradients, laid out critic | encoder+backbone | actor+predictor.
+    flat: FlatParams,
+    target: Option<Target>,
     log_alpha: Tensor,
     actor_opt: AdamW,
     critic_opt: AdamW,
@@ -108,15 +111,21 @@ pub struct Agent {
     target_entropy: f64,
 }
 
-fn params_with(vs: &nn::VarStore, prefixes: &[&str]) -> Vec<Tensor> {
-    let mut vars: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .filter(|(name, t)| t.requires_grad() && prefixes.iter().any(|p| name.starts_with(p)))
-        .collect();
-    // A fixed order, so the optimiser state lines up with the parameters after a restart.
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    vars.into_iter().map(|(_, t)| t).collect()
+/// The parameter groups of the flat layout, in order: the critic optimiser owns groups 0..=1,
+/// the actor optimiser groups 1..=2, so each is one contiguous slice and both update the shared
+/// encoder and backbone (NOTES "The shared encoder is updated by both ... optimisers").
+const GROUPS: [&[&str]; 3] = [
+    &["critic"],
+    &["encoder", "backbone"],
+    &["actor", "predictor"],
+];
+
+/// SAC's target network: its own parameters in the same flat layout, so Polyak averaging is one
+/// op over the trainable values, plus the running statistics.
+struct Target {
+    vs: nn::VarStore,
+    net: TapNetwork,
+    flat: FlatParams,
 }
 
 /// Per-transition prediction loss `[B, T]` of predictions `[B, T, P]`.
@@ -153,30 +162,34 @@ impl Agent {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec.clone());
+        let flat = FlatParams::new(&vs, &GROUPS, true).expect("every parameter in a group");
         let target = match config.algorithm {
             Algorithm::CrossQ => None,
             Algorithm::Sac | Algorithm::Rnd => {
                 let mut tvs = nn::VarStore::new(device);
                 let tnet = TapNetwork::new(&tvs, spec.clone());
+                let tflat = FlatParams::new(&tvs, &GROUPS, false).expect("the same layout");
                 tvs.copy(&vs)
                     .expect("a target network of the same architecture");
                 tvs.freeze();
-                Some((tvs, tnet))
+                Some(Target {
+                    vs: tvs,
+                    net: tnet,
+                    flat: tflat,
+                })
             }
         };
         let log_alpha = Tensor::from_slice(&[config.initial_log_alpha as f32])
             .to_device(device)
             .set_requires_grad(true);
-        let actor_opt = AdamW::new(
-            params_with(&vs, &["encoder", "backbone", "actor", "predictor"]),
-            config.adamw,
-        );
-        let critic_opt = AdamW::new(
-            params_with(&vs, &["encoder", "backbone", "critic"]),
-            config.adamw,
-        );
+        (log_alpha.shallow_clone() * 0.0).backward(); // defines its gradient tensor
+        let (critic_values, critic_grads) = flat.span(0, 1);
+        let critic_opt = AdamW::new(critic_values, critic_grads, config.adamw);
+        let (actor_values, actor_grads) = flat.span(1, 2);
+        let actor_opt = AdamW::new(actor_values, actor_grads, config.adamw);
         let alpha_opt = AdamW::new(
-            vec![log_alpha.shallow_clone()],
+            log_alpha.shallow_clone(),
+            log_alpha.grad(),
             AdamWConfig {
                 weight_decay: 0.0,
                 ..config.adamw
@@ -186,6 +199,7 @@ impl Agent {
             target_entropy: -(spec.action_dim as f64),
             vs,
             net,
+            flat,
             target,
             log_alpha,
             actor_opt,
@@ -220,9 +234,12 @@ impl Agent {
     }
 
     fn zero_all_grads(&mut self) {
-        self.actor_opt.zero_grad();
-        self.critic_opt.zero_grad();
-        self.alpha_opt.zero_grad();
+        self.flat.zero_grad();
+        self.zero_alpha_grad();
+    }
+
+    fn zero_alpha_grad(&mut self) {
+        let _ = self.log_alpha.grad().zero_();
     }
 
     /// One critic update (and, every `policy_delay`, actor and temperature updates) from
@@ -268,7 +285,7 @@ impl Agent {
                 (&flat(&h_now, d), &flat(&batch.actions, a)),
                 (&flat(&h_next, d), &flat(&next_action, a)),
             ),
-            Some((_, target)) => {
+            Some(Target { net: target, .. }) => {
                 let q_next = tch::no_grad(|| {
                     let h_target = target.features(&batch.fields, false).narrow(1, 1, t);
                     target
@@ -293,8 +310,8 @@ impl Agent {
         critic_loss.backward();
         let lr = self.lr(self.config.lr_critic, progress);
         self.critic_opt.step(lr);
-        if let Some((tvs, _)) = &mut self.target {
-            polyak(tvs, &self.vs, self.config.tau);
+        if let Some(target) = &mut self.target {
+            polyak(target, &self.flat, &self.vs, self.config.tau);
         }
         let mut m = Metrics::new();
         m.insert("losses/critic", critic_loss.double_value(&[]));
@@ -343,7 +360,7 @@ impl Agent {
             &(&self.log_alpha * (log_pi.detach() + self.target_entropy)),
             &batch.valid,
         );
-        self.alpha_opt.zero_grad();
+        self.zero_alpha_grad();
         alpha_loss.backward();
         self.alpha_opt.step(self.lr(self.config.lr_alpha, progress));
         let mut m = Metrics::new();
@@ -376,9 +393,11 @@ impl Agent {
             .into_iter()
             .map(|(k, v)| (format!("net.{k}"), v))
             .collect();
-        if let Some((tvs, _)) = &self.target {
+        if let Some(target) = &self.target {
             out.extend(
-                tvs.variables()
+                target
+                    .vs
+                    .variables()
                     .into_iter()
                     .map(|(k, v)| (format!("target.{k}"), v)),
             );
@@ -412,8 +431,8 @@ impl Agent {
             })
         };
         load_vs(&self.vs, "net")?;
-        if let Some((tvs, _)) = &self.target {
-            load_vs(tvs, "target")?;
+        if let Some(target) = &self.target {
+            load_vs(&target.vs, "target")?;
         }
         let saved_alpha = map.get("log_alpha").ok_or("checkpoint lacks `log_alpha`")?;
         tch::no_grad(|| {
@@ -445,13 +464,22 @@ pub fn joint_q(
     (q.narrow(1, 0, n), q.narrow(1, n, n).detach())
 }
 
-/// `target <- tau * online + (1 - tau) * target`, every variable (running statistics included).
-fn polyak(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
+/// `target <- tau * online + (1 - tau) * target`, every variable: the trainable ones in one op
+/// over the flat layouts, then the running statistics one by one.
+fn polyak(target: &Target, online_flat: &FlatParams, online: &nn::VarStore, tau: f64) {
     let online = online.variables();
     tch::no_grad(|| {
-        for (name, mut t) in target.variables() {
+        let _ = target
+            .flat
+            .values()
+            .shallow_clone()
+            .lerp_(online_flat.values(), tau);
+        for (name, mut t) in target.vs.variables() {
+            if target.flat.contains(&name) {
+                continue;
+            }
             if let Some(o) = online.get(&name) {
-                t.copy_(&(&t * (1.0 - tau) + o * tau));
+                let _ = t.lerp_(o, tau);
             }
         }
     });

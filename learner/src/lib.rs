@@ -4,6 +4,7 @@
 
 pub mod agent;
 pub mod batch;
+pub mod flat;
 pub mod metrics;
 pub mod optim;
 pub mod process;

@@ -1,4 +1,4 @@
-//! AdamW over an explicit parameter list, with its state in plain tensors (so checkpoints hold
+//! AdamW over one flat parameter slice, with its state in plain tensors (so checkpoints hold
 //! it and a resumed run continues bit for bit), and the learning-rate and UTD schedules.
 //!
 //! AdamW (Loshchilov & Hutter; optax's `adamw` defaults b1 0.9, b2 0.999, eps 1e-8, weight decay
@@ -34,26 +34,33 @@ impl Default for AdamWConfig {
     }
 }
 
-/// The optimiser: parameters, their moment estimates and the step count.
+/// The optimiser over one flat parameter slice (see [`crate::flat`]): its moment estimates and
+/// the step count. Seven tensor ops a step, whatever the number of parameters.
 #[derive(Debug)]
 pub struct AdamW {
     config: AdamWConfig,
-    params: Vec<Tensor>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    params: Tensor,
+    grads: Tensor,
+    m: Tensor,
+    v: Tensor,
     steps: u64,
 }
 
 impl AdamW {
-    /// An optimiser over `params` (shared tensors of a `VarStore`).
-    pub fn new(params: Vec<Tensor>, config: AdamWConfig) -> Self {
-        let m = params.iter().map(|p| p.zeros_like()).collect();
-        let v = params.iter().map(|p| p.zeros_like()).collect();
+    /// An optimiser over `params`, whose gradients backward passes leave in `grads` (both flat
+    /// views of the same length that stay valid for the optimiser's life).
+    pub fn new(params: Tensor, grads: Tensor, config: AdamWConfig) -> Self {
+        assert_eq!(
+            params.size(),
+            grads.size(),
+            "parameters and gradients differ"
+        );
         Self {
+            m: params.zeros_like(),
+            v: params.zeros_like(),
             config,
             params,
-            m,
-            v,
+            grads,
             steps: 0,
         }
     }
@@ -63,14 +70,7 @@ impl AdamW {
         self.steps
     }
 
-    /// Clears the gradients of this optimiser's parameters.
-    pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            p.zero_grad();
-        }
-    }
-
-    /// One update with learning rate `lr` from the gradients now in the parameters.
+    /// One update with learning rate `lr` from the gradients now in the gradient slice.
     pub fn step(&mut self, lr: f64) {
         let c = self.config;
         self.steps += 1;
@@ -78,30 +78,29 @@ impl AdamW {
         let bias1 = 1.0 - c.beta1.powf(k);
         let bias2 = 1.0 - c.beta2.powf(k);
         tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                m.copy_(&(&*m * c.beta1 + &g * (1.0 - c.beta1)));
-                v.copy_(&(&*v * c.beta2 + g.square() * (1.0 - c.beta2)));
-                let update = (&*m / bias1) / ((&*v / bias2).sqrt() + c.eps) + &*p * c.weight_decay;
-                let _ = p.g_sub_(&(update * lr));
-            }
+            let g = &self.grads;
+            // m <- b1 m + (1 - b1) g   (lerp towards g by 1 - b1)
+            let _ = self.m.lerp_(g, 1.0 - c.beta1);
+            // v <- b2 v + (1 - b2) g^2
+            let _ = self.v.g_mul_scalar_(c.beta2);
+            let _ = self.v.addcmul_(&(g * (1.0 - c.beta2)), g);
+            // p <- p - lr wd p - lr (m / bias1) / (sqrt(v / bias2) + eps)
+            let denom = self.v.sqrt() / bias2.sqrt() + c.eps;
+            let _ = self.params.g_mul_scalar_(1.0 - lr * c.weight_decay);
+            let _ = self.params.addcdiv_(&(&self.m * (-lr / bias1)), &denom);
         });
     }
 
     /// The state as named tensors under `prefix` (for checkpoints).
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        let mut out = vec![(
-            format!("{prefix}.steps"),
-            Tensor::from_slice(&[self.steps as i64]),
-        )];
-        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
-            out.push((format!("{prefix}.m.{i}"), m.shallow_clone()));
-            out.push((format!("{prefix}.v.{i}"), v.shallow_clone()));
-        }
-        out
+        vec![
+            (
+                format!("{prefix}.steps"),
+                Tensor::from_slice(&[self.steps as i64]),
+            ),
+            (format!("{prefix}.m"), self.m.shallow_clone()),
+            (format!("{prefix}.v"), self.v.shallow_clone()),
+        ]
     }
 
     /// Restores a state made by [`AdamW::state`].
@@ -115,21 +114,21 @@ impl AdamW {
                 .get(&name)
                 .ok_or_else(|| format!("checkpoint lacks `{name}`"))
         };
-        self.steps = get(format!("{prefix}.steps"))?.int64_value(&[0]) as u64;
+        let steps = get(format!("{prefix}.steps"))?.int64_value(&[0]) as u64;
+        let (sm, sv) = (get(format!("{prefix}.m"))?, get(format!("{prefix}.v"))?);
+        if sm.size() != self.m.size() || sv.size() != self.v.size() {
+            return Err(format!(
+                "optimiser state `{prefix}` has {:?} values, this network {:?}",
+                sm.size(),
+                self.m.size()
+            ));
+        }
         tch::no_grad(|| {
-            for (i, (m, v)) in self.m.iter_mut().zip(&mut self.v).enumerate() {
-                let (sm, sv) = (
-                    get(format!("{prefix}.m.{i}"))?,
-                    get(format!("{prefix}.v.{i}"))?,
-                );
-                if sm.size() != m.size() || sv.size() != v.size() {
-                    return Err(format!("optimiser state {prefix}.{i} has another shape"));
-                }
-                m.copy_(sm);
-                v.copy_(sv);
-            }
-            Ok(())
-        })
+            self.m.copy_(sm);
+            self.v.copy_(sv);
+        });
+        self.steps = steps;
+        Ok(())
     }
 }
 
@@ -158,43 +157,73 @@ mod tests {
     use super::*;
     use tch::{Device, Kind};
 
+    /// A parameter and its gradient slot, as the flat layout hands them out.
+    fn param(values: &[f64]) -> (Tensor, Tensor) {
+        let p = Tensor::from_slice(values).to_kind(Kind::Float);
+        let g = p.zeros_like();
+        (p, g)
+    }
+
     #[test]
     fn adamw_first_step_by_hand() {
-        let p = Tensor::from_slice(&[1.0f64, -2.0]).set_requires_grad(true);
-        let mut opt = AdamW::new(vec![p.shallow_clone()], AdamWConfig::default());
-        let loss = (&p * &p).sum(Kind::Double); // gradient 2p = (2, -4)
-        loss.backward();
+        let (p, g) = param(&[1.0, -2.0]);
+        let mut opt = AdamW::new(p.shallow_clone(), g.shallow_clone(), AdamWConfig::default());
+        g.shallow_clone().copy_(&(&p * 2.0)); // the gradient of sum(p^2)
         opt.step(0.1);
         // First step: m/(1-b1) = g, v/(1-b2) = g^2, so the update is sign(g) (up to eps) + wd p.
-        let got = Vec::<f64>::try_from(p.detach()).unwrap();
+        let got = Vec::<f32>::try_from(&p).unwrap();
         let expected = [1.0 - 0.1 * (1.0 + 1e-4), -2.0 - 0.1 * (-1.0 - 2e-4)];
         for (g, e) in got.iter().zip(expected) {
-            assert!((g - e).abs() < 1e-7, "{got:?} vs {expected:?}");
+            assert!((*g as f64 - e).abs() < 1e-6, "{got:?} vs {expected:?}");
         }
         assert_eq!(opt.steps(), 1);
     }
 
     #[test]
+    fn adamw_matches_the_textbook_update_over_steps() {
+        let (p, g) = param(&[0.3, -0.7, 1.5]);
+        let mut opt = AdamW::new(p.shallow_clone(), g.shallow_clone(), AdamWConfig::default());
+        let c = AdamWConfig::default();
+        let (mut q, mut m, mut v) = ([0.3f64, -0.7, 1.5], [0.0f64; 3], [0.0f64; 3]);
+        for k in 1..=5 {
+            // gradient of sum(p^3): 3 p^2
+            g.shallow_clone().copy_(&(p.square() * 3.0));
+            opt.step(0.05);
+            for i in 0..3 {
+                let grad = 3.0 * q[i] * q[i];
+                m[i] = c.beta1 * m[i] + (1.0 - c.beta1) * grad;
+                v[i] = c.beta2 * v[i] + (1.0 - c.beta2) * grad * grad;
+                let mh = m[i] / (1.0 - c.beta1.powi(k));
+                let vh = v[i] / (1.0 - c.beta2.powi(k));
+                q[i] -= 0.05 * (mh / (vh.sqrt() + c.eps) + c.weight_decay * q[i]);
+            }
+        }
+        let got = Vec::<f32>::try_from(&p).unwrap();
+        for (g, e) in got.iter().zip(q) {
+            assert!((*g as f64 - e).abs() < 1e-5, "{got:?} vs {q:?}");
+        }
+    }
+
+    #[test]
     fn state_round_trips() {
-        let p = Tensor::randn([3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let mut opt = AdamW::new(vec![p.shallow_clone()], AdamWConfig::default());
-        (&p * 3.0).sum(Kind::Float).backward();
+        let p = Tensor::randn([3], (Kind::Float, Device::Cpu));
+        let g = Tensor::randn([3], (Kind::Float, Device::Cpu));
+        let mut opt = AdamW::new(p.shallow_clone(), g.shallow_clone(), AdamWConfig::default());
         opt.step(0.01);
         let state: std::collections::HashMap<_, _> = opt.state("actor").into_iter().collect();
-        let q = p.detach().copy().set_requires_grad(true);
-        let mut other = AdamW::new(vec![q.shallow_clone()], AdamWConfig::default());
+        let q = p.copy();
+        let mut other = AdamW::new(q.shallow_clone(), g.shallow_clone(), AdamWConfig::default());
         other.load_state("actor", &state).unwrap();
         assert_eq!(other.steps(), 1);
-        opt.zero_grad();
-        other.zero_grad();
-        (&p * 3.0).sum(Kind::Float).backward();
-        (&q * 3.0).sum(Kind::Float).backward();
         opt.step(0.01);
         other.step(0.01);
-        assert_eq!(
-            Vec::<f32>::try_from(p.detach()).unwrap(),
-            Vec::<f32>::try_from(q.detach()).unwrap()
-        );
+        assert_eq!(p, q);
+        let zeros = || Tensor::zeros([2], (Kind::Float, Device::Cpu));
+        let mut short = AdamW::new(zeros(), zeros(), AdamWConfig::default());
+        assert!(short
+            .load_state("actor", &state)
+            .unwrap_err()
+            .contains("actor"));
     }
 
     #[test]
