@@ -3,6 +3,7 @@
 
 mod cli;
 mod config;
+mod png;
 mod spec;
 
 use clap::Parser;

@@ -6,6 +6,9 @@
 //! - [`policy`]: the [`policy::Policy`] interface the acting loop queries, and the uniform-random
 //!   policy used until learned weights exist.
 //! - [`network_policy`]: the TAP network (`tap-net`) as a policy, with incremental inference.
+//! - [`sensor`]: the GelSight Mini: touch model (height fields under the footprint) and Taxim's
+//!   optical model with the real calibration.
+//! - [`data`]: the datasets behind the tactile tasks (MNIST) and where they live.
 //! - [`recorder`]: turns a stream of steps into whole [`tap_proto::Episode`]s.
 //! - [`acting`]: the actor process: steps N environments, publishes each finished episode once,
 //!   follows the replay's rate-limiter gate, applies weights broadcast by the learner.
@@ -16,9 +19,11 @@
 //! losing episodes.
 
 pub mod acting;
+pub mod data;
 pub mod env;
 pub mod evaluation;
 pub mod evaluator;
 pub mod network_policy;
 pub mod policy;
 pub mod recorder;
+pub mod sensor;

@@ -153,7 +153,7 @@ mod tests {
         assert_eq!(before, after);
         // Writing the buffer changes the module, and backward fills the gradient buffer.
         let (values, grads) = flat.span(1, 1);
-        tch::no_grad(|| values.shallow_clone().fill_(0.5));
+        let _ = tch::no_grad(|| values.shallow_clone().fill_(0.5));
         assert_eq!(b.ws.double_value(&[0, 0]), 0.5);
         x.apply(&a).apply(&b).sum(Kind::Float).backward();
         let expected = Tensor::cat(

@@ -8,6 +8,7 @@ mod learner;
 mod replay;
 mod router;
 mod run_parts;
+mod sensor;
 mod stats;
 mod train;
 
@@ -44,6 +45,9 @@ enum Command {
     Env(env::EnvCommand),
     /// Run a bare zenoh router (a rendezvous for processes on several hosts).
     Router(router::RouterArgs),
+    /// The simulated GelSight Mini on its own.
+    #[command(subcommand)]
+    Sensor(sensor::SensorCommand),
     /// Benchmarks (environment steps/s, replay throughput).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -73,6 +77,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => runtime()?.block_on(train::run(args)),
         Command::Learner(args) => runtime()?.block_on(learner::run(args)),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Sensor(cmd) => sensor::run(cmd),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),
         Command::Stats(args) => runtime()?.block_on(stats::run(args)),

@@ -9,6 +9,8 @@
 
 pub mod circle_square;
 pub mod registry;
+pub mod tactile;
+pub mod tactile_mnist;
 
 use rand_pcg::Pcg64;
 use serde_json::Value;

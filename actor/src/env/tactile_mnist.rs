@@ -1,0 +1,310 @@
+//! TactileMNIST (`NOTES.md`; tactile-mnist 0.12.0 `TactileMNIST-v0`): a 3-D digit on a 12 cm
+//! plate, felt with a GelSight Mini for 16 steps; predict its class (10, cross-entropy).
+//! Training episodes use the 60k MNIST training digits, evaluation episodes the 10k test digits.
+//!
+//! The digit solid (the reference ships ready-made meshes; these are built the same way from
+//! the digit image, so the choices are ours and documented here):
+//! ```text
+//! image 28 x 28 in [0, 1] -> Gaussian smoothing (sigma 0.5 px) -> bicubic upsampling x12
+//! (336 x 336) -> threshold 0.5 -> extruded DIGIT_HEIGHT_M = 5 mm, the 28-px frame spanning
+//! DIGIT_FRAME_M = 10 cm (0.30 mm per sample, finer than the 0.295 mm sensor pixel)
+//! ```
+//! Why these numbers: 10 cm is the largest digit the issue allows and leaves the 1 cm placement
+//! margin on the 12 cm plate for the strokes (which fill about 20 of the 28 pixels, ~7 cm), so
+//! a stroke (2-3 MNIST pixels) is 7-11 mm wide, under the 18.9 x 14.2 mm footprint: one touch
+//! shows an edge or a stroke, not the digit. 5 mm is more than the 2.125 mm the gel is pressed
+//! in, so on a stroke the plate is never felt and the sensor's z says "on the digit".
+//! Placement: yaw uniform in +-pi/8, position uniform with the rotated bounding box 1 cm inside
+//! the plate; pose noise after every touch (see `tactile`).
+
+use super::tactile::{
+    move_sensor, normalised_position, observation_fields, perturb, random_placement,
+    random_start, sensor_limits, SensorKind, TactileSensor,
+};
+use super::{EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target};
+use crate::data::mnist::{Mnist, SIDE};
+use crate::sensor::image::{gaussian_blur, resize, Image, ResizeKernel};
+use crate::sensor::touch::{HeightField, Pose2};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use serde_json::{json, Value};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// Plate side (m).
+pub const CELL_M: f64 = 0.12;
+/// Side of the square the 28 x 28 image spans (m).
+pub const DIGIT_FRAME_M: f64 = 0.10;
+/// Extrusion height (m).
+pub const DIGIT_HEIGHT_M: f32 = 0.005;
+/// Upsampling factor of the digit image.
+pub const UPSAMPLE: usize = 12;
+/// Steps per episode.
+pub const STEP_LIMIT: u32 = 16;
+/// Largest initial yaw (rad).
+pub const MAX_YAW: f64 = std::f64::consts::PI / 8.0;
+
+/// The digits of a split, loaded once per process.
+fn shared_digits(split: Split) -> Result<Arc<Mnist>, EnvError> {
+    static CACHE: OnceLock<Mutex<HashMap<(PathBuf, bool), Arc<Mnist>>>> = OnceLock::new();
+    let dir = crate::data::data_dir().join("mnist");
+    let train = split == Split::Train;
+    let mut cache = CACHE
+        .get_or_init(Default::default)
+        .lock()
+        .map_err(|_| EnvError("the MNIST cache lock is poisoned".into()))?;
+    if let Some(d) = cache.get(&(dir.clone(), train)) {
+        return Ok(d.clone());
+    }
+    let digits = Arc::new(Mnist::load(&dir, train).map_err(EnvError)?);
+    cache.insert((dir, train), digits.clone());
+    Ok(digits)
+}
+
+/// The solid of a 28 x 28 digit (see the module doc), cropped to its footprint plus one sample.
+pub fn digit_height_field(pixels: &[u8]) -> HeightField {
+    let img = Image::new(
+        SIDE,
+        SIDE,
+        1,
+        pixels.iter().map(|&p| f32::from(p) / 255.0).collect(),
+    );
+    let smooth = gaussian_blur(&img, (0.5, 0.5));
+    let n = SIDE * UPSAMPLE;
+    let big = resize(&smooth, n, n, ResizeKernel::Cubic);
+    let inside: Vec<bool> = big.data.iter().map(|&v| v > 0.5).collect();
+    let (mut r0, mut r1, mut c0, mut c1) = (n, 0, n, 0);
+    for r in 0..n {
+        for c in 0..n {
+            if inside[r * n + c] {
+                r0 = r0.min(r);
+                r1 = r1.max(r);
+                c0 = c0.min(c);
+                c1 = c1.max(c);
+            }
+        }
+    }
+    let spacing = DIGIT_FRAME_M / n as f64;
+    if r0 > r1 {
+        // A blank image: a single zero sample (the plate alone).
+        return HeightField {
+            nx: 1,
+            ny: 1,
+            spacing,
+            heights: vec![0.0],
+        };
+    }
+    let (r0, r1) = (r0.saturating_sub(1), (r1 + 1).min(n - 1));
+    let (c0, c1) = (c0.saturating_sub(1), (c1 + 1).min(n - 1));
+    let (nx, ny) = (c1 - c0 + 1, r1 - r0 + 1);
+    // Image rows run down (-y); the field's rows run up (+y), so the digit reads upright.
+    let mut heights = Vec::with_capacity(nx * ny);
+    for j in 0..ny {
+        let r = r1 - j;
+        for c in c0..=c1 {
+            heights.push(if inside[r * n + c] { DIGIT_HEIGHT_M } else { 0.0 });
+        }
+    }
+    HeightField {
+        nx,
+        ny,
+        spacing,
+        heights,
+    }
+}
+
+/// The TactileMNIST environment.
+pub struct TactileMnist {
+    spec: EnvSpec,
+    split: Split,
+    digits: Arc<Mnist>,
+    sensor: TactileSensor,
+    limits: ([f64; 3], [f64; 3]),
+    field: HeightField,
+    digit: usize,
+    pose: Pose2,
+    sensor_pos: [f64; 3],
+    step: u32,
+    noise: Pcg64,
+    start: Value,
+}
+
+impl TactileMnist {
+    /// An environment drawing digits of `split`, sensed by `kind`.
+    pub fn new(split: Split, kind: SensorKind) -> Result<Self, EnvError> {
+        let digits = shared_digits(split)?;
+        let sensor = TactileSensor::new(kind).map_err(EnvError)?;
+        let task = match kind {
+            SensorKind::Depth => "tactile-mnist-depth",
+            SensorKind::Taxim { .. } => "tactile-mnist",
+        };
+        Ok(Self {
+            spec: EnvSpec {
+                task: task.into(),
+                observation: observation_fields(kind.channels()),
+                action_dim: 3,
+                prediction: PredictionSpec::Classification { num_classes: 10 },
+                step_limit: STEP_LIMIT,
+            },
+            split,
+            digits,
+            sensor,
+            limits: sensor_limits([CELL_M, CELL_M]),
+            field: HeightField {
+                nx: 1,
+                ny: 1,
+                spacing: 1.0,
+                heights: vec![0.0],
+            },
+            digit: 0,
+            pose: Pose2::new(0.0, 0.0, 0.0),
+            sensor_pos: [0.0; 3],
+            step: 0,
+            noise: Pcg64::seed_from_u64(0),
+            start: Value::Null,
+        })
+    }
+
+    /// The digit's current (noisy) pose.
+    pub fn pose(&self) -> Pose2 {
+        self.pose
+    }
+
+    /// The current digit's solid.
+    pub fn field(&self) -> &HeightField {
+        &self.field
+    }
+
+    /// The sensor's position (m).
+    pub fn sensor_position(&self) -> [f64; 3] {
+        self.sensor_pos
+    }
+
+    /// The sensor.
+    pub fn sensor(&self) -> &TactileSensor {
+        &self.sensor
+    }
+
+    /// The label of the current digit.
+    pub fn label(&self) -> u32 {
+        u32::from(self.digits.labels[self.digit])
+    }
+
+    fn start_episode(
+        &mut self,
+        digit: usize,
+        field: HeightField,
+        pose: Pose2,
+        sensor_xy: [f64; 2],
+        noise_seed: u64,
+    ) {
+        self.digit = digit;
+        self.field = field;
+        self.pose = pose;
+        self.sensor_pos = [sensor_xy[0], sensor_xy[1], 0.0];
+        self.step = 0;
+        self.noise = Pcg64::seed_from_u64(noise_seed);
+        self.start = json!({
+            "split": match self.split { Split::Train => "train", Split::Eval => "eval" },
+            "digit": digit,
+            "label": self.label(),
+            "x": pose.x, "y": pose.y, "yaw": pose.yaw,
+            "sensor_x": sensor_xy[0], "sensor_y": sensor_xy[1],
+            "noise_seed": noise_seed,
+        });
+    }
+
+    /// Touches at the sensor's (x, y), writes the observation, then moves the digit by noise.
+    fn observe(&mut self, obs: &mut Observation) {
+        let touch = self
+            .sensor
+            .touch([self.sensor_pos[0], self.sensor_pos[1]], &[(&self.field, self.pose)]);
+        self.sensor_pos[2] = touch.sensor_z;
+        self.sensor.observe(&touch, obs.u8_mut(0));
+        obs.f32_mut(1)
+            .copy_from_slice(&normalised_position(self.sensor_pos, &self.limits));
+        obs.f32_mut(2)[0] = self.step as f32 / STEP_LIMIT as f32 * 2.0 - 1.0;
+        self.pose = perturb(&self.pose, &mut self.noise);
+    }
+}
+
+impl Environment for TactileMnist {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, rng: &mut Pcg64, obs: &mut Observation) {
+        let digit = rng.gen_range(0..self.digits.len());
+        let field = digit_height_field(self.digits.image(digit));
+        let yaw = rng.gen_range(-MAX_YAW..MAX_YAW);
+        let pose = random_placement(rng, &field, yaw, [CELL_M, CELL_M], 0.01);
+        let start = random_start(rng, &self.limits);
+        let seed = rng.gen();
+        self.start_episode(digit, field, pose, [start[0], start[1]], seed);
+        self.observe(obs);
+    }
+
+    fn reset_to(&mut self, episode: &Value, obs: &mut Observation) -> Result<(), EnvError> {
+        let num = |k: &str| {
+            episode
+                .get(k)
+                .and_then(Value::as_f64)
+                .ok_or_else(|| EnvError(format!("TactileMNIST episode lacks a number `{k}`")))
+        };
+        let digit = episode
+            .get("digit")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| EnvError("TactileMNIST episode lacks `digit`".into()))?
+            as usize;
+        if digit >= self.digits.len() {
+            return Err(EnvError(format!(
+                "digit {digit} out of range: this split has {}",
+                self.digits.len()
+            )));
+        }
+        let seed = episode
+            .get("noise_seed")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| EnvError("TactileMNIST episode lacks `noise_seed`".into()))?;
+        let split = match self.split {
+            Split::Train => "train",
+            Split::Eval => "eval",
+        };
+        if let Some(other) = episode.get("split").and_then(Value::as_str) {
+            if other != split {
+                return Err(EnvError(format!(
+                    "a TactileMNIST `{other}` episode given to a `{split}` environment"
+                )));
+            }
+        }
+        let pose = Pose2::new(num("x")?, num("y")?, num("yaw")?);
+        let field = digit_height_field(self.digits.image(digit));
+        let sensor_xy = [num("sensor_x")?, num("sensor_y")?];
+        self.start_episode(digit, field, pose, sensor_xy, seed);
+        self.observe(obs);
+        Ok(())
+    }
+
+    fn episode(&self) -> Value {
+        self.start.clone()
+    }
+
+    fn step(
+        &mut self,
+        _rng: &mut Pcg64,
+        action: &[f32],
+        obs: &mut Observation,
+        target: &mut Target,
+    ) -> StepResult {
+        let (base_reward, to) = move_sensor(self.sensor_pos, action, &self.limits);
+        self.sensor_pos = to;
+        self.step += 1;
+        self.observe(obs);
+        *target = Target::Class(self.label());
+        StepResult {
+            base_reward,
+            terminated: self.step >= STEP_LIMIT,
+        }
+    }
+}

@@ -1,0 +1,321 @@
+//! The image operations the sensor model needs, on row-major `f32` images of `h x w x c`
+//! values: Gaussian blur with mirror padding (Taxim's `gaussian_blur`), antialiased resizing
+//! with the linear and Keys-cubic kernels (`jax.image.resize`, which taxim and the TAP agent
+//! use), and box dilation of masks.
+
+/// A row-major image: `data[(y * w + x) * c + k]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    /// Rows.
+    pub h: usize,
+    /// Columns.
+    pub w: usize,
+    /// Channels.
+    pub c: usize,
+    /// Values.
+    pub data: Vec<f32>,
+}
+
+impl Image {
+    /// An image of zeros.
+    pub fn zeros(h: usize, w: usize, c: usize) -> Self {
+        Self {
+            h,
+            w,
+            c,
+            data: vec![0.0; h * w * c],
+        }
+    }
+
+    /// Wraps `data` (must hold `h * w * c` values).
+    pub fn new(h: usize, w: usize, c: usize, data: Vec<f32>) -> Self {
+        assert_eq!(data.len(), h * w * c, "image size");
+        Self { h, w, c, data }
+    }
+
+    /// The value at row `y`, column `x`, channel `k`.
+    pub fn at(&self, y: usize, x: usize, k: usize) -> f32 {
+        self.data[(y * self.w + x) * self.c + k]
+    }
+}
+
+/// Taxim's kernel size for `sigma`: odd, wide enough that the outermost weight is below 1e-5
+/// (`round(sqrt(-2 ln(eps sqrt(2 pi) sigma)) sigma) // 2 * 2 + 1`, numpy's round-half-even).
+pub fn gaussian_kernel_size(sigma: f64) -> usize {
+    let eps = 1e-5;
+    let arg = eps * (2.0 * std::f64::consts::PI).sqrt() * sigma;
+    let half_width = ((-2.0 * arg.ln()).max(0.0).sqrt() * sigma).round_ties_even();
+    (half_width.max(0.0) as usize) / 2 * 2 + 1
+}
+
+/// The normalised 1-D Gaussian of `size` taps.
+pub fn gaussian_kernel(sigma: f64, size: usize) -> Vec<f32> {
+    let half = (size as f64 - 1.0) * 0.5;
+    let pdf: Vec<f64> = (0..size)
+        .map(|i| {
+            let x = i as f64 - half;
+            (-0.5 * (x / sigma).powi(2)).exp()
+        })
+        .collect();
+    let total: f64 = pdf.iter().sum();
+    pdf.iter().map(|p| (p / total) as f32).collect()
+}
+
+/// numpy's `reflect` padding: index `i` of a padded axis of length `n` (mirror without
+/// repeating the edge).
+fn reflect(i: isize, n: usize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * (n as isize - 1);
+    let mut j = i.rem_euclid(period);
+    if j >= n as isize {
+        j = period - j;
+    }
+    j as usize
+}
+
+/// Gaussian blur with standard deviations `(sigma_x, sigma_y)` in pixels and mirror padding, as
+/// Taxim's `gaussian_blur` (a separable version of its 2-D kernel: the kernel is an outer
+/// product, so the results agree to rounding).
+pub fn gaussian_blur(img: &Image, sigma: (f64, f64)) -> Image {
+    let kx = gaussian_kernel(sigma.0, gaussian_kernel_size(sigma.0));
+    let ky = gaussian_kernel(sigma.1, gaussian_kernel_size(sigma.1));
+    let rows = convolve_axis(img, &kx, Axis::Columns);
+    convolve_axis(&rows, &ky, Axis::Rows)
+}
+
+#[derive(Clone, Copy)]
+enum Axis {
+    /// Along x (within a row).
+    Columns,
+    /// Along y.
+    Rows,
+}
+
+fn convolve_axis(img: &Image, kernel: &[f32], axis: Axis) -> Image {
+    if kernel.len() == 1 {
+        return img.clone();
+    }
+    let (h, w, c) = (img.h, img.w, img.c);
+    let half = (kernel.len() / 2) as isize;
+    let mut out = Image::zeros(h, w, c);
+    match axis {
+        Axis::Columns => {
+            for y in 0..h {
+                let row = &img.data[y * w * c..(y + 1) * w * c];
+                let dst = &mut out.data[y * w * c..(y + 1) * w * c];
+                for x in 0..w {
+                    for (t, kv) in kernel.iter().enumerate() {
+                        let sx = reflect(x as isize + t as isize - half, w);
+                        for k in 0..c {
+                            dst[x * c + k] += kv * row[sx * c + k];
+                        }
+                    }
+                }
+            }
+        }
+        Axis::Rows => {
+            for (t, kv) in kernel.iter().enumerate() {
+                for y in 0..h {
+                    let sy = reflect(y as isize + t as isize - half, h);
+                    let src = &img.data[sy * w * c..(sy + 1) * w * c];
+                    let dst = &mut out.data[y * w * c..(y + 1) * w * c];
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d += kv * s;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The interpolation kernel of a resize.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResizeKernel {
+    /// Triangle (`jax.image.resize(method="linear")`).
+    Linear,
+    /// Keys cubic with a = -0.5 (`method="bicubic"`).
+    Cubic,
+}
+
+impl ResizeKernel {
+    fn weight(self, x: f64) -> f64 {
+        let x = x.abs();
+        match self {
+            ResizeKernel::Linear => (1.0 - x).max(0.0),
+            ResizeKernel::Cubic => {
+                if x >= 2.0 {
+                    0.0
+                } else if x >= 1.0 {
+                    ((-0.5 * x + 2.5) * x - 4.0) * x + 2.0
+                } else {
+                    ((1.5 * x - 2.5) * x) * x + 1.0
+                }
+            }
+        }
+    }
+
+    fn support(self) -> f64 {
+        match self {
+            ResizeKernel::Linear => 1.0,
+            ResizeKernel::Cubic => 2.0,
+        }
+    }
+}
+
+/// Per output index, the first input index and the weights from there (jax's
+/// `scale_and_translate` weight matrix, antialiased: when shrinking, the kernel widens by the
+/// scale factor; weights are normalised to sum to one).
+fn resize_weights(n_in: usize, n_out: usize, kernel: ResizeKernel) -> Vec<(usize, Vec<f32>)> {
+    let scale = n_out as f64 / n_in as f64;
+    let inv = 1.0 / scale;
+    let kernel_scale = inv.max(1.0);
+    (0..n_out)
+        .map(|i| {
+            let centre = (i as f64 + 0.5) * inv - 0.5;
+            let reach = kernel.support() * kernel_scale;
+            let first = (centre - reach).floor().max(0.0) as usize;
+            let last = ((centre + reach).ceil() as usize).min(n_in - 1);
+            let raw: Vec<f64> = (first..=last)
+                .map(|j| kernel.weight((j as f64 - centre) / kernel_scale))
+                .collect();
+            let total: f64 = raw.iter().sum();
+            let weights = if total.abs() > 1000.0 * f64::from(f32::EPSILON) {
+                raw.iter().map(|r| (r / total) as f32).collect()
+            } else {
+                vec![0.0; raw.len()]
+            };
+            (first, weights)
+        })
+        .collect()
+}
+
+/// `img` resized to `out_h x out_w` with `kernel`, antialiased (`jax.image.resize`).
+pub fn resize(img: &Image, out_h: usize, out_w: usize, kernel: ResizeKernel) -> Image {
+    let c = img.c;
+    let wx = resize_weights(img.w, out_w, kernel);
+    let wy = resize_weights(img.h, out_h, kernel);
+    let mut cols = Image::zeros(img.h, out_w, c);
+    for y in 0..img.h {
+        for (x, (first, weights)) in wx.iter().enumerate() {
+            for (t, wv) in weights.iter().enumerate() {
+                let src = ((y * img.w) + first + t) * c;
+                let dst = (y * out_w + x) * c;
+                for k in 0..c {
+                    cols.data[dst + k] += wv * img.data[src + k];
+                }
+            }
+        }
+    }
+    let mut out = Image::zeros(out_h, out_w, c);
+    for (y, (first, weights)) in wy.iter().enumerate() {
+        let dst = &mut out.data[y * out_w * c..(y + 1) * out_w * c];
+        for (t, wv) in weights.iter().enumerate() {
+            let sy = first + t;
+            let src = &cols.data[sy * out_w * c..(sy + 1) * out_w * c];
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d += wv * s;
+            }
+        }
+    }
+    out
+}
+
+/// `mask` dilated by a box of `kh x kw` pixels: `out[y][x]` is set when any `mask` pixel in rows
+/// `y - kh/2 ..= y + (kh-1)/2` and columns likewise is (scipy's `convolve(mode="same")` window
+/// of a box kernel, then `!= 0`).
+pub fn dilate(mask: &[bool], h: usize, w: usize, kh: usize, kw: usize) -> Vec<bool> {
+    let window = |i: usize, k: usize, n: usize| {
+        let lo = i.saturating_sub(k / 2);
+        let hi = (i + (k.max(1) - 1) / 2).min(n - 1);
+        lo..=hi
+    };
+    let mut rows = vec![false; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            rows[y * w + x] = window(x, kw, w).any(|sx| mask[y * w + sx]);
+        }
+    }
+    let mut out = vec![false; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            out[y * w + x] = window(y, kh, h).any(|sy| rows[sy * w + x]);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernel_sizes_match_taxim() {
+        // By hand from the formula: sigma 2 -> 8.9 -> 9; sigma 3.05 -> 13.3 -> 13; small -> 1.
+        assert_eq!(gaussian_kernel_size(2.0), 9);
+        assert_eq!(gaussian_kernel_size(3.05), 13);
+        assert_eq!(gaussian_kernel_size(0.11), 1);
+        let k = gaussian_kernel(1.0, 5);
+        assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(k[2] > k[1] && k[1] > k[0] && (k[0] - k[4]).abs() < 1e-9);
+    }
+
+    #[test]
+    fn mirror_padding_indices() {
+        // numpy.pad([0, 1, 2, 3], 2, mode="reflect") == [2, 1, 0, 1, 2, 3, 2, 1]
+        let got: Vec<usize> = (-2..6).map(|i| reflect(i, 4)).collect();
+        assert_eq!(got, [2, 1, 0, 1, 2, 3, 2, 1]);
+    }
+
+    #[test]
+    fn blur_keeps_constants_and_mass() {
+        let img = Image::new(8, 9, 1, vec![0.5; 72]);
+        let b = gaussian_blur(&img, (1.5, 2.0));
+        assert!(b.data.iter().all(|v| (v - 0.5).abs() < 1e-6));
+        let mut spike = Image::zeros(21, 21, 2);
+        spike.data[(10 * 21 + 10) * 2 + 1] = 1.0;
+        let b = gaussian_blur(&spike, (1.0, 2.0));
+        let total: f32 = b.data.iter().skip(1).step_by(2).sum();
+        assert!((total - 1.0).abs() < 1e-5);
+        assert_eq!(b.data.iter().step_by(2).sum::<f32>(), 0.0, "channels stay apart");
+        // Wider in y than in x.
+        assert!(b.at(13, 10, 1) > b.at(10, 13, 1));
+    }
+
+    #[test]
+    fn resize_averages_when_shrinking_and_keeps_constants() {
+        let img = Image::new(4, 4, 1, (0..16).map(|v| v as f32).collect());
+        let half = resize(&img, 2, 2, ResizeKernel::Linear);
+        // Output 0 samples input 0.5 with a triangle widened to 2 pixels: input weights
+        // 0.75, 0.75, 0.25 (index 3 is out of reach), normalised: 3/7, 3/7, 1/7 per axis.
+        let along = 3.0 / 7.0 * 0.0 + 3.0 / 7.0 * 1.0 + 1.0 / 7.0 * 2.0;
+        assert!((half.at(0, 0, 0) - (4.0 * along + along)).abs() < 1e-5);
+        let flat = Image::new(6, 5, 3, vec![0.25; 90]);
+        for kernel in [ResizeKernel::Linear, ResizeKernel::Cubic] {
+            let r = resize(&flat, 3, 2, kernel);
+            assert!(r.data.iter().all(|v| (v - 0.25).abs() < 1e-6));
+            let up = resize(&flat, 12, 10, kernel);
+            assert!(up.data.iter().all(|v| (v - 0.25).abs() < 1e-6));
+        }
+        // Same size: the identity.
+        let same = resize(&img, 4, 4, ResizeKernel::Cubic);
+        for (a, b) in same.data.iter().zip(&img.data) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn dilation_windows() {
+        let mut mask = vec![false; 25];
+        mask[2 * 5 + 2] = true;
+        assert_eq!(dilate(&mask, 5, 5, 1, 1), mask);
+        let d3 = dilate(&mask, 5, 5, 3, 3);
+        assert_eq!(d3.iter().filter(|&&v| v).count(), 9);
+        let d2 = dilate(&mask, 5, 5, 2, 2);
+        // Window y - 1 ..= y: the set grows towards larger indices.
+        let set: Vec<usize> = (0..25).filter(|&i| d2[i]).collect();
+        assert_eq!(set, [12, 13, 17, 18]);
+    }
+}
