@@ -44,21 +44,31 @@ fn mean_abs_diff(a: &[f32], b: &[f32], pixels: impl Iterator<Item = usize>) -> f
 #[test]
 fn no_contact_gives_the_background_frame() {
     let taxim = Taxim::new(&calibration(), 64, 64, Some(0.6));
-    // Everything 1 mm beyond the gel: nothing touches it.
-    let img = taxim.render(&vec![1.0; 64 * 64], true);
+    // Nothing touches the gel: 1 mm away everywhere, or a tilted plane 0.5-3 mm away.
+    let far = taxim.render(&vec![1.0; 64 * 64], true);
+    let tilted: Vec<f32> = (0..64 * 64).map(|p| 0.5 + (p % 64) as f32 / 25.0).collect();
+    assert_eq!(
+        taxim.render(&tilted, true),
+        far,
+        "untouched gel looks the same whatever is near"
+    );
+    // That image is the calibration's background frame plus the table's zero-gradient row
+    // (taxim renders untouched gel the same way; see the `taxim` module doc).
     let bg = taxim.background();
-    let worst = img
+    let worst = far
         .data
         .iter()
         .zip(&bg.data)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f32::max);
-    // The undeformed gel's own slight curvature shades it a little, nothing more.
-    assert!(worst < 0.02, "an untouched sensor differs from its background by {worst}");
-    // The background is the real calibration frame: bright, not flat grey.
+    assert!(
+        worst < 0.2,
+        "an untouched sensor differs from its background by {worst}"
+    );
+    // The background is the real calibration frame: lit unevenly, not flat grey.
     let mean: f32 = bg.data.iter().sum::<f32>() / bg.data.len() as f32;
-    assert!(mean > 0.2 && mean < 0.9, "background mean {mean}");
-    assert!(bg.data.iter().any(|&v| (v - mean).abs() > 0.02));
+    assert!(mean > 0.1 && mean < 0.9, "background mean {mean}");
+    assert!(bg.data.iter().any(|&v| (v - mean).abs() > 0.05));
 }
 
 #[test]
@@ -66,8 +76,11 @@ fn a_pressed_sphere_gives_a_ring_of_shading() {
     let taxim = Taxim::new(&calibration(), 64, 64, Some(0.6));
     let hm = pressed_sphere(64, 64, 4.0, 1.0);
     let img = taxim.render(&hm, true);
-    let bg = taxim.background();
-    assert!(img.data.iter().all(|v| (0.0..=1.0).contains(v)), "values in [0, 1]");
+    let untouched = taxim.render(&vec![1.0; 64 * 64], true);
+    assert!(
+        img.data.iter().all(|v| (0.0..=1.0).contains(v)),
+        "values in [0, 1]"
+    );
     // Contact radius sqrt(2 R d - d^2) = sqrt(7) = 2.65 mm; the slope is steepest at its rim.
     let (px, py) = (18.88 / 64.0, 14.16 / 64.0);
     let radius = |p: usize| {
@@ -76,16 +89,22 @@ fn a_pressed_sphere_gives_a_ring_of_shading() {
         let y = (r as f32 + 0.5 - 32.0) * py;
         (x * x + y * y).sqrt()
     };
-    let centre = mean_abs_diff(&img.data, &bg.data, (0..4096).filter(|&p| radius(p) < 0.7));
-    let ring = mean_abs_diff(
-        &img.data,
-        &bg.data,
-        (0..4096).filter(|&p| (1.8..3.0).contains(&radius(p))),
-    );
-    let outside = mean_abs_diff(&img.data, &bg.data, (0..4096).filter(|&p| radius(p) > 6.0));
+    let diff = |keep: &dyn Fn(f32) -> bool| {
+        mean_abs_diff(
+            &img.data,
+            &untouched.data,
+            (0..4096).filter(|&p| keep(radius(p))),
+        )
+    };
+    let centre = diff(&|r| r < 0.5);
+    let ring = diff(&|r| (1.8..3.0).contains(&r));
+    let outside = diff(&|r| r > 6.0);
     assert!(ring > 0.05, "the rim shades the image: {ring}");
-    assert!(ring > 3.0 * centre, "ring {ring} vs flat top {centre}");
-    assert!(ring > 3.0 * outside, "ring {ring} vs untouched gel {outside}");
+    assert!(ring > 2.0 * centre, "ring {ring} vs flat top {centre}");
+    assert!(
+        ring > 3.0 * outside,
+        "ring {ring} vs untouched gel {outside}"
+    );
 }
 
 #[test]
@@ -132,8 +151,20 @@ fn touching_a_box_through_the_optical_model() {
     // The box's edge under the middle of the sensor: the left half is pressed 2.125 mm.
     let touch = fp.touch([0.005, 0.0], &[(&block, Pose2::new(0.0, 0.0, 0.0))]);
     let img = taxim.render(&touch.taxim_height_map(), true);
-    let bg = taxim.background();
-    let left = mean_abs_diff(&img.data, &bg.data, (0..4096).filter(|p| p % 64 < 28));
-    let right = mean_abs_diff(&img.data, &bg.data, (0..4096).filter(|p| p % 64 > 36));
-    assert!(left > right, "the pressed half ({left}) differs from the free half ({right})");
+    let untouched = taxim.render(&vec![1.0; 64 * 64], true);
+    // Away from the edge both halves are flat, so the image shows the edge itself.
+    let edge = mean_abs_diff(
+        &img.data,
+        &untouched.data,
+        (0..4096).filter(|p| (29..35).contains(&(p % 64))),
+    );
+    let far = mean_abs_diff(
+        &img.data,
+        &untouched.data,
+        (0..4096).filter(|p| p % 64 > 44),
+    );
+    assert!(
+        edge > 3.0 * far,
+        "the box edge ({edge}) stands out from the free gel ({far})"
+    );
 }

@@ -20,7 +20,9 @@ fn the_splits_are_the_60k_and_10k_digits_and_share_none() {
     let test = digits(false);
     assert_eq!((train.len(), test.len()), (60_000, 10_000));
     let seen: HashSet<&[u8]> = (0..train.len()).map(|i| train.image(i)).collect();
-    let shared = (0..test.len()).filter(|&i| seen.contains(test.image(i))).count();
+    let shared = (0..test.len())
+        .filter(|&i| seen.contains(test.image(i)))
+        .count();
     assert_eq!(shared, 0, "test digits found in the training set");
     // The first training digit of MNIST is a 5, the first test digit a 7.
     assert_eq!((train.labels[0], test.labels[0]), (5, 7));
@@ -32,7 +34,10 @@ fn a_digit_becomes_an_upright_solid_of_the_documented_size() {
     let field = digit_height_field(test.image(0));
     assert_eq!(field.max_height(), DIGIT_HEIGHT_M);
     let [hx, hy] = field.half_extent();
-    assert!(hx > 0.01 && hy > 0.02 && hx < 0.05 && hy < 0.05, "{hx} {hy}");
+    assert!(
+        hx > 0.01 && hy > 0.02 && hx < 0.05 && hy < 0.05,
+        "{hx} {hy}"
+    );
     // A 7: the top bar is wide, the bottom is a narrow stem.
     let row_width = |y: f64| {
         (0..200)
@@ -63,17 +68,28 @@ fn episodes_feel_the_digit_and_reproduce_from_their_description() {
     let episode = env.episode();
     assert_eq!(episode["split"], "eval");
     let label = episode["label"].as_u64().unwrap() as u32;
-    assert_eq!(label, u32::from(digits(false).labels[episode["digit"].as_u64().unwrap() as usize]));
+    assert_eq!(
+        label,
+        u32::from(digits(false).labels[episode["digit"].as_u64().unwrap() as usize])
+    );
     let mut images = vec![obs.fields[0].clone()];
     let mut positions = vec![field_f32(&obs, 1)];
     let mut target = Target::Class(99);
     let mut z_values = HashSet::new();
     for t in 0..STEP_LIMIT {
         // Sweep right, then up.
-        let a = if t < 8 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+        let a = if t < 8 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
         let r = env.step(&mut rng, &a, &mut obs, &mut target);
         assert_eq!(target, Target::Class(label));
-        assert!((r.base_reward + 1e-3 / 3.0).abs() < 1e-7, "{}", r.base_reward);
+        assert!(
+            (r.base_reward + 1e-3 / 3.0).abs() < 1e-7,
+            "{}",
+            r.base_reward
+        );
         assert_eq!(r.terminated, t + 1 == STEP_LIMIT);
         let p = field_f32(&obs, 1);
         assert!(p.iter().all(|v| (-1.0..=1.0).contains(v)));
@@ -92,7 +108,11 @@ fn episodes_feel_the_digit_and_reproduce_from_their_description() {
     again.reset_to(&episode, &mut obs2).unwrap();
     assert_eq!(obs2.fields[0], images[0]);
     for t in 0..STEP_LIMIT {
-        let a = if t < 8 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+        let a = if t < 8 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
         again.step(&mut rng, &a, &mut obs2, &mut target);
         assert_eq!(obs2.fields[0], images[t as usize + 1], "step {t}");
     }
@@ -126,9 +146,16 @@ fn on_the_digit_the_sensor_sits_higher_and_sees_contact() {
             on += 1;
             assert!(pressed > 0, "on a stroke some of the gel is pressed");
         } else if (z + 0.7875).abs() < 1e-3 {
-            assert_eq!(pressed, 32 * 32, "on the bare plate the gel is pressed evenly");
+            assert_eq!(
+                pressed,
+                32 * 32,
+                "on the bare plate the gel is pressed evenly"
+            );
             off += 1;
         }
     }
-    assert!(on > 3 && off > 3, "{on} touches on strokes, {off} on the plate");
+    assert!(
+        on > 3 && off > 3,
+        "{on} touches on strokes, {off} on the plate"
+    );
 }

@@ -66,9 +66,13 @@ fn read_height_map(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
             (a.shape, a.values)
         }
         "json" => {
-            let text = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            let text =
+                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
             let rows: Vec<Vec<f64>> = serde_json::from_slice(&text).with_context(|| {
-                format!("{}: expected a JSON list of rows of numbers", path.display())
+                format!(
+                    "{}: expected a JSON list of rows of numbers",
+                    path.display()
+                )
             })?;
             let w = rows.first().map_or(0, Vec::len);
             if rows.iter().any(|r| r.len() != w) {
@@ -87,7 +91,11 @@ fn read_height_map(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
     if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
         bail!("{}: the height map holds {bad}", path.display());
     }
-    Ok((shape[0], shape[1], values.iter().map(|&v| v as f32).collect()))
+    Ok((
+        shape[0],
+        shape[1],
+        values.iter().map(|&v| v as f32).collect(),
+    ))
 }
 
 fn write_image(path: &Path, h: usize, w: usize, rgb: &[f32]) -> Result<()> {

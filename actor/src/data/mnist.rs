@@ -25,7 +25,10 @@ impl Mnist {
         let images = read_idx(&dir.join(format!("{prefix}-images.idx3-ubyte.gz")), 3)?;
         let labels = read_idx(&dir.join(format!("{prefix}-labels.idx1-ubyte.gz")), 1)?;
         if images.0[1..] != [SIDE, SIDE] {
-            return Err(format!("MNIST images are {:?}, not 28 x 28", &images.0[1..]));
+            return Err(format!(
+                "MNIST images are {:?}, not 28 x 28",
+                &images.0[1..]
+            ));
         }
         if images.0[0] != labels.0[0] {
             return Err(format!(

@@ -269,7 +269,10 @@ mod tests {
             let yaw = rng.gen_range(-0.4..0.4);
             let pose = random_placement(&mut rng, &field, yaw, [0.12, 0.12], 0.01);
             for c in field.corners(&pose) {
-                assert!(c[0].abs() <= 0.05 + 1e-9 && c[1].abs() <= 0.05 + 1e-9, "{c:?}");
+                assert!(
+                    c[0].abs() <= 0.05 + 1e-9 && c[1].abs() <= 0.05 + 1e-9,
+                    "{c:?}"
+                );
             }
         }
         // Noise has the documented spread.

@@ -18,10 +18,12 @@
 //! the plate; pose noise after every touch (see `tactile`).
 
 use super::tactile::{
-    move_sensor, normalised_position, observation_fields, perturb, random_placement,
-    random_start, sensor_limits, SensorKind, TactileSensor,
+    move_sensor, normalised_position, observation_fields, perturb, random_placement, random_start,
+    sensor_limits, SensorKind, TactileSensor,
 };
-use super::{EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target};
+use super::{
+    EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
+};
 use crate::data::mnist::{Mnist, SIDE};
 use crate::sensor::image::{gaussian_blur, resize, Image, ResizeKernel};
 use crate::sensor::touch::{HeightField, Pose2};
@@ -103,7 +105,11 @@ pub fn digit_height_field(pixels: &[u8]) -> HeightField {
     for j in 0..ny {
         let r = r1 - j;
         for c in c0..=c1 {
-            heights.push(if inside[r * n + c] { DIGIT_HEIGHT_M } else { 0.0 });
+            heights.push(if inside[r * n + c] {
+                DIGIT_HEIGHT_M
+            } else {
+                0.0
+            });
         }
     }
     HeightField {
@@ -217,9 +223,10 @@ impl TactileMnist {
 
     /// Touches at the sensor's (x, y), writes the observation, then moves the digit by noise.
     fn observe(&mut self, obs: &mut Observation) {
-        let touch = self
-            .sensor
-            .touch([self.sensor_pos[0], self.sensor_pos[1]], &[(&self.field, self.pose)]);
+        let touch = self.sensor.touch(
+            [self.sensor_pos[0], self.sensor_pos[1]],
+            &[(&self.field, self.pose)],
+        );
         self.sensor_pos[2] = touch.sensor_z;
         self.sensor.observe(&touch, obs.u8_mut(0));
         obs.f32_mut(1)

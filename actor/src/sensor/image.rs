@@ -279,7 +279,11 @@ mod tests {
         let b = gaussian_blur(&spike, (1.0, 2.0));
         let total: f32 = b.data.iter().skip(1).step_by(2).sum();
         assert!((total - 1.0).abs() < 1e-5);
-        assert_eq!(b.data.iter().step_by(2).sum::<f32>(), 0.0, "channels stay apart");
+        assert_eq!(
+            b.data.iter().step_by(2).sum::<f32>(),
+            0.0,
+            "channels stay apart"
+        );
         // Wider in y than in x.
         assert!(b.at(13, 10, 1) > b.at(10, 13, 1));
     }

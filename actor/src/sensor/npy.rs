@@ -92,7 +92,9 @@ impl NpyArray {
             "<f4" => (4, |b| {
                 f64::from(f32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
             }),
-            "<i8" => (8, |b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64),
+            "<i8" => (8, |b| {
+                i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64
+            }),
             "<i4" => (4, |b| {
                 f64::from(i32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
             }),
@@ -137,8 +139,7 @@ pub fn encode_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
     } else {
         format!("({})", dims.join(", "))
     };
-    let mut header =
-        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
     // Pad so the data starts on a multiple of 64 bytes, ending the header with a newline.
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));

@@ -14,6 +14,13 @@
 //! no shadow: clip(raw + background, 0, 1)
 //! shadow:    raw <- min(raw, cast shadows); clip(blur_final(blur_shadow(raw) + background), 0, 1)
 //! ```
+//! One difference from the reference, on purpose: where the gel is not deformed at all its
+//! gradient is exactly zero here, so its direction is 0; the reference blurs by FFT, whose
+//! rounding leaves gradients of 1e-10..1e-7 there with arbitrary directions, and the
+//! polynomial table's zero-magnitude row differs by direction (up to ~0.05 of intensity). So
+//! untouched gel renders a clean, fixed pattern here and a rounding-noise pattern there; where
+//! anything presses the gel the two agree (`tests/taxim_reference.rs`).
+//!
 //! Quirks of the reference kept on purpose (the published numbers were made with them): the
 //! calibration's red and blue polynomial tables are swapped back (`grad_b` drives red); shadow
 //! rays step along x by the *height*-relative step and along y by the *width*-relative one; all
@@ -24,7 +31,6 @@ use super::npy::NpyArray;
 use serde::Deserialize;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
-
 
 /// The simulator constants of `params.json` (relative sizes are `[x, y]` fractions of the image
 /// width and height).
@@ -111,9 +117,7 @@ impl Calibration {
     pub fn load(dir: &Path) -> Result<Self, String> {
         let read = |name: &str| {
             NpyArray::read(&dir.join(name)).map_err(|e| {
-                format!(
-                    "{e} (the Taxim calibration: run scripts/setup.sh, or set TAP_TAXIM_CALIB)"
-                )
+                format!("{e} (the Taxim calibration: run scripts/setup.sh, or set TAP_TAXIM_CALIB)")
             })
         };
         let params_path = dir.join("params.json");
@@ -238,7 +242,8 @@ impl Taxim {
         let (ch, cw) = (calib.gel_map.h, calib.gel_map.w);
         let pixmm = calib.sensor.pixmm;
         // Gel map: final blur at calibration resolution, to mm, shifted to a maximum of 0.
-        let mut gel_full = gaussian_blur(&calib.gel_map, scaled(sim.deform_final_sigma_rel, ch, cw));
+        let mut gel_full =
+            gaussian_blur(&calib.gel_map, scaled(sim.deform_final_sigma_rel, ch, cw));
         for v in &mut gel_full.data {
             *v *= pixmm as f32;
         }
@@ -364,6 +369,13 @@ impl Taxim {
         img
     }
 
+    /// Gradient magnitude and direction (rad) of the gel that `height_map` deforms, per pixel.
+    pub fn gradients(&self, height_map: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let (deformed, _) = self.deform(height_map);
+        let px: Vec<f32> = deformed.iter().map(|d| -d / self.pixmm).collect();
+        self.normals(&px)
+    }
+
     /// The deformed gel (mm) and the exact-contact mask.
     fn deform(&self, hm: &[f32]) -> (Vec<f32>, Vec<bool>) {
         let (h, w) = (self.h, self.w);
@@ -459,7 +471,10 @@ impl Taxim {
     ) {
         let (h, w) = (self.h, self.w);
         let (kx, ky) = scaled(self.sim.shadow_attachment_kernel_size_rel, h, w);
-        let total = [(kx * 2.0).round_ties_even() as usize, (ky * 2.0).round_ties_even() as usize];
+        let total = [
+            (kx * 2.0).round_ties_even() as usize,
+            (ky * 2.0).round_ties_even() as usize,
+        ];
         let first = [total[0] / 2, total[1] / 2];
         let rounds = [first, [total[0] - first[0], total[1] - first[1]]];
         let mut enlarged = contact.to_vec();
@@ -479,8 +494,9 @@ impl Taxim {
                 let norm_idx = ((f64::from(dir[i]) + PI) / self.sim.discretize_precision).floor();
                 let norm_idx = (norm_idx.max(0.0) as usize).min(dirs - 1);
                 let contact_height = f64::from(self.gel[i] - deformed[i]);
-                let height_idx =
-                    ((contact_height - SHADOW_DEPTH_0) / self.sim.height_precision).floor() as i64 + 6;
+                let height_idx = ((contact_height - SHADOW_DEPTH_0) / self.sim.height_precision)
+                    .floor() as i64
+                    + 6;
                 if height_idx < 0 || height_idx as usize >= heights {
                     continue; // the reference's extra empty entry: nothing to cast
                 }
@@ -498,7 +514,9 @@ impl Taxim {
                             continue;
                         }
                         for k in 0..3 {
-                            if let Some(v) = self.shadow_table[k][norm_idx][height_idx as usize].get(step) {
+                            if let Some(v) =
+                                self.shadow_table[k][norm_idx][height_idx as usize].get(step)
+                            {
                                 let px = &mut raw.data[j * 3 + k];
                                 *px = px.min(*v);
                             }

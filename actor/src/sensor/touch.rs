@@ -138,7 +138,10 @@ impl Touch {
     /// The depth-only sensor image: `(clip(depth, 2.125, 4.25) mm - 2.125) / 2.125`, 0 where
     /// pressed deepest, 1 where the gel is not touched.
     pub fn depth_image(&self) -> Vec<f32> {
-        let (lo, hi) = (PENETRATION_MM as f32 / 1000.0, GEL_THICKNESS_MM as f32 / 1000.0);
+        let (lo, hi) = (
+            PENETRATION_MM as f32 / 1000.0,
+            GEL_THICKNESS_MM as f32 / 1000.0,
+        );
         self.depth
             .iter()
             .map(|d| (d.clamp(lo, hi) - lo) / (hi - lo))
@@ -264,8 +267,14 @@ mod tests {
         // The footprint is 14.16 mm tall: a box of 10 mm does not cover the top rows once the
         // sensor sits 10 mm above the box centre.
         let t = fp.touch([0.0, 0.010], &[(&b, Pose2::new(0.0, 0.0, 0.0))]);
-        assert!(t.depth[5 * w + 32] > 0.005, "top rows are +y, beyond the box");
-        assert!(t.depth[60 * w + 32] < 0.003, "bottom rows reach back over the box");
+        assert!(
+            t.depth[5 * w + 32] > 0.005,
+            "top rows are +y, beyond the box"
+        );
+        assert!(
+            t.depth[60 * w + 32] < 0.003,
+            "bottom rows reach back over the box"
+        );
     }
 
     #[test]
@@ -296,7 +305,9 @@ mod tests {
         assert!((back[0] - 0.003).abs() < 1e-12 && (back[1] - 0.004).abs() < 1e-12);
         let q = p.compose(&Pose2::new(0.001, 0.0, 0.1));
         let [ex, ey] = p.apply(0.001, 0.0);
-        assert!((q.x - ex).abs() < 1e-12 && (q.y - ey).abs() < 1e-12 && (q.yaw - 0.8).abs() < 1e-12);
+        assert!(
+            (q.x - ex).abs() < 1e-12 && (q.y - ey).abs() < 1e-12 && (q.yaw - 0.8).abs() < 1e-12
+        );
     }
 
     #[test]
