@@ -17,6 +17,8 @@ pub enum BenchCommand {
     Replay(ReplayBenchArgs),
     /// Learner updates/s for a config, on batches of real episodes of its task.
     Learner(LearnerBenchArgs),
+    /// How fast perception learns CircleSquare by supervision: informative vs random glimpses.
+    Perception(super::perception::PerceptionBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -72,6 +74,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Env(args) => bench_env(args),
         BenchCommand::Replay(args) => super::runtime()?.block_on(bench_replay(args)),
         BenchCommand::Learner(args) => bench_learner(args),
+        BenchCommand::Perception(args) => super::perception::run(args),
     }
 }
 

@@ -5,6 +5,7 @@ mod bench;
 mod env;
 mod eval;
 mod learner;
+mod perception;
 mod replay;
 mod router;
 mod run_parts;

@@ -1,0 +1,160 @@
+//! `tap bench perception`: how fast the network's perception (encoder, backbone, predictor)
+//! learns CircleSquare by plain supervision, from glimpses that reveal the shape (a scripted
+//! policy that knows where the object is and moves onto one of its corners, where a square is
+//! filled and a circle is not) versus uniformly random glimpses.
+//!
+//! A diagnostic for the learning pipeline: if the informative episodes are not learned quickly,
+//! the fault is in perception or its data path; if they are, a slow RL run is about exploration.
+
+use anyhow::Result;
+use clap::Args;
+use rand::Rng;
+use rand_pcg::Pcg64;
+use tap_actor::env::circle_square::{CircleSquare, CircleSquareEpisode, DATASET_SIZE};
+use tap_actor::env::{EnvEvent, Environment, Observation, Target};
+use tap_actor::recorder::EpisodeRecorder;
+use tap_learner::agent::prediction_loss;
+use tap_learner::batch::{BatchTargets, EpisodeBatch};
+use tap_learner::flat::FlatParams;
+use tap_learner::optim::{AdamW, AdamWConfig};
+use tap_net::nn::network::TapNetwork;
+use tap_proto::Episode;
+use tch::{nn, Kind};
+
+#[derive(Args, Debug)]
+pub struct PerceptionBenchArgs {
+    /// Training episodes per condition.
+    #[arg(long, default_value_t = 4000)]
+    episodes: usize,
+    /// Supervised updates (batches of 8 episodes).
+    #[arg(long, default_value_t = 2000)]
+    updates: usize,
+    /// Report every this many updates.
+    #[arg(long, default_value_t = 250)]
+    every: usize,
+}
+
+/// The scripted glimpse path: towards the object's (+3, +3) px corner, where the square is
+/// filled and the circle (radius 4) is not.
+fn oracle_action(episode: &CircleSquareEpisode, position: [f64; 2]) -> [f32; 2] {
+    // Glimpse position p maps to pixel 13.5 + 11.5 p (x: column, y: row).
+    let target = [
+        (f64::from(episode.col) + 3.0 - 13.5) / 11.5,
+        (f64::from(episode.row) + 3.0 - 13.5) / 11.5,
+    ];
+    let d = [
+        (target[0] - position[0]) / 0.2,
+        (target[1] - position[1]) / 0.2,
+    ];
+    let n = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1.0);
+    [(d[0] / n) as f32, (d[1] / n) as f32]
+}
+
+fn episodes(n: usize, informative: bool, rng: &mut Pcg64) -> Vec<Episode> {
+    let mut env = CircleSquare::new();
+    let spec = env.spec().clone();
+    let mut obs = Observation::zeros(&spec);
+    let mut recorder = EpisodeRecorder::new(&spec, "perception", 0);
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        let i = rng.gen_range(0..DATASET_SIZE);
+        let start = [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)];
+        let ep = CircleSquareEpisode::from_index(i, start);
+        let Ok(json) = serde_json::to_value(ep) else {
+            continue;
+        };
+        if env.reset_to(&json, &mut obs).is_err() {
+            continue;
+        }
+        recorder.record(&EnvEvent::Reset, &[], &[], 0, &obs, 0);
+        loop {
+            let action = if informative {
+                oracle_action(&ep, env.position())
+            } else {
+                [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)]
+            };
+            let mut target = Target::Class(0);
+            let result = env.step(rng, &action, &mut obs, &mut target);
+            let event = EnvEvent::Transition { result, target };
+            if let Some(e) = recorder.record(&event, &action, &[], 0, &obs, out.len() as u64) {
+                out.push(e);
+                break;
+            }
+        }
+    }
+    out
+}
+
+/// `(average accuracy, final-step accuracy)` of the network on `batch`.
+fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
+    let BatchTargets::Class(labels) = &batch.targets else {
+        return (0.0, 0.0);
+    };
+    tch::no_grad(|| {
+        let t = batch.steps();
+        let h = net.features(&batch.fields, false).narrow(1, 0, t);
+        let correct = net
+            .predict(&h)
+            .argmax(-1, false)
+            .eq_tensor(labels)
+            .to_kind(Kind::Float);
+        (
+            correct.mean(Kind::Float).double_value(&[]),
+            correct.select(1, t - 1).mean(Kind::Float).double_value(&[]),
+        )
+    })
+}
+
+pub fn run(args: PerceptionBenchArgs) -> Result<()> {
+    let config = crate::config::TrainConfig::load(
+        std::path::Path::new("configs/circle_square_crossq.toml"),
+        &[],
+    )?;
+    let env_spec = CircleSquare::new().spec().clone();
+    let spec = crate::spec::network_spec(&config, &env_spec);
+    let device = tch::Device::Cpu;
+    for informative in [true, false] {
+        let mut rng = Pcg64::new(11, 3);
+        let train = episodes(args.episodes, informative, &mut rng);
+        let held_out = episodes(512, informative, &mut rng);
+        let test = EpisodeBatch::from_episodes(&held_out, device)?;
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(device);
+        let net = TapNetwork::new(&vs, spec.clone());
+        let flat = FlatParams::new(
+            &vs,
+            &[&["critic", "actor"], &["encoder", "backbone", "predictor"]],
+            true,
+        )
+        .map_err(anyhow::Error::msg)?;
+        let (values, grads) = flat.span(1, 1);
+        let mut opt = AdamW::new(values, grads, AdamWConfig::default());
+        let name = if informative {
+            "informative (scripted corner visit)"
+        } else {
+            "random actions"
+        };
+        println!("{name}: {} training episodes", train.len());
+        for update in 1..=args.updates {
+            let picks: Vec<Episode> = (0..8)
+                .map(|_| train[rng.gen_range(0..train.len())].clone())
+                .collect();
+            let batch = EpisodeBatch::from_episodes(&picks, device)?;
+            let h = net
+                .features(&batch.fields, true)
+                .narrow(1, 0, batch.steps());
+            let loss = prediction_loss(&net.predict(&h), &batch.targets, false).mean(Kind::Float);
+            flat.zero_grad();
+            loss.backward();
+            opt.step(3e-4);
+            if update % args.every == 0 {
+                let (avg, last) = accuracy(&net, &test);
+                println!(
+                    "  update {update:5}: train loss {:.3}, held-out accuracy average {avg:.3}, final step {last:.3}",
+                    loss.double_value(&[])
+                );
+            }
+        }
+    }
+    Ok(())
+}
