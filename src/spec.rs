@@ -34,10 +34,7 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
             // o_0..o_T
             max_steps: i64::from(env.step_limit) + 1,
         },
-        vit: VitConfig {
-            dropout: n.dropout,
-            ..VitConfig::default()
-        },
+        vit: vit_config(env, n.dropout),
         critic_norm: match config.agent.critic_norm {
             CriticNorm::BatchNorm => RenormConfig::batch_norm(),
             CriticNorm::BatchRenorm => RenormConfig {
@@ -46,6 +43,24 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
             },
         },
     }
+}
+
+/// The ViT for the task's image field (`H x W x C`, flattened below 101 values): its side and
+/// channels follow the field (RGB Taxim images, or one depth channel).
+fn vit_config(env: &EnvSpec, dropout: f64) -> VitConfig {
+    let image = env
+        .observation
+        .iter()
+        .find(|f| f.len() >= tap_net::nn::network::FLATTEN_BELOW as usize && f.shape.len() == 3);
+    let mut vit = VitConfig {
+        dropout,
+        ..VitConfig::default()
+    };
+    if let Some(f) = image {
+        vit.image = f.shape[0] as i64;
+        vit.channels = f.shape[2] as i64;
+    }
+    vit
 }
 
 /// The update's settings under `config`.

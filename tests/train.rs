@@ -119,3 +119,54 @@ fn a_short_training_run_learns_and_evaluates() {
         "deterministic evaluation"
     );
 }
+
+/// TactileMNIST through the real loop (actors rendering Taxim images, the learner's ViT path,
+/// evaluation on the held-out digits): a tiny budget that must run to the end, not learn.
+#[test]
+fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/tactile_mnist_crossq.toml"
+    );
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+    let sets = [
+        "run.name=it-tactile",
+        &format!("run.dir=\"{runs}\""),
+        "run.device=\"cpu\"",
+        "task.total_env_steps=640",
+        "task.learning_starts=320",
+        "agent.utd_start=0.05",
+        "agent.utd_end=0.05",
+        "network.width=32",
+        "network.layers=1",
+        "network.heads=4",
+        "network.mlp_width=32",
+        "replay.capacity=100000",
+        "eval.episodes=8",
+        "eval.every_s=5.0",
+    ];
+    let mut args = vec!["train", "--config", config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let train = Proc::spawn("train", dir.path(), &args);
+    let status = train.wait(Duration::from_secs(900));
+    let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
+    assert!(status.success(), "tap train failed:\n{log}");
+    let run = dir.path().join("runs").join("it-tactile");
+    let progress: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
+            .unwrap();
+    assert!(progress["env_steps"].as_u64().unwrap() >= 640, "{progress}");
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert!(
+        !metric(&csv, "losses/prediction").is_empty(),
+        "the learner updated on tactile batches:\n{log}"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 8);
+    assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
+}

@@ -98,24 +98,30 @@ fn convolve_axis(img: &Image, kernel: &[f32], axis: Axis) -> Image {
         return img.clone();
     }
     let (h, w, c) = (img.h, img.w, img.c);
-    let half = (kernel.len() / 2) as isize;
+    let half = kernel.len() / 2;
     let mut out = Image::zeros(h, w, c);
     match axis {
         Axis::Columns => {
+            // Each row mirror-padded once, then one contiguous multiply-add per tap (the
+            // inner loops vectorise; indexing the mirror per tap and pixel did not).
+            let mut padded = vec![0f32; (w + 2 * half) * c];
             for y in 0..h {
                 let row = &img.data[y * w * c..(y + 1) * w * c];
+                for (i, chunk) in padded.chunks_exact_mut(c).enumerate() {
+                    let sx = reflect(i as isize - half as isize, w);
+                    chunk.copy_from_slice(&row[sx * c..(sx + 1) * c]);
+                }
                 let dst = &mut out.data[y * w * c..(y + 1) * w * c];
-                for x in 0..w {
-                    for (t, kv) in kernel.iter().enumerate() {
-                        let sx = reflect(x as isize + t as isize - half, w);
-                        for k in 0..c {
-                            dst[x * c + k] += kv * row[sx * c + k];
-                        }
+                for (t, kv) in kernel.iter().enumerate() {
+                    let src = &padded[t * c..t * c + w * c];
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d += kv * s;
                     }
                 }
             }
         }
         Axis::Rows => {
+            let half = half as isize;
             for (t, kv) in kernel.iter().enumerate() {
                 for y in 0..h {
                     let sy = reflect(y as isize + t as isize - half, h);
