@@ -16,7 +16,7 @@
 //! ```
 //! Keys are in gymnasium's sorted order, which the network concatenates them in.
 
-use crate::sensor::image::{resize, Image, ResizeKernel};
+use crate::sensor::image::{Image, ResizeKernel, Resizer};
 use crate::sensor::taxim::{default_calibration_dir, Calibration, Taxim};
 use crate::sensor::touch::{Footprint, HeightField, Pose2, Touch, OUTER_SIZE_M};
 use rand::Rng;
@@ -93,6 +93,7 @@ pub struct TactileSensor {
     kind: SensorKind,
     footprint: Footprint,
     taxim: Option<Arc<Taxim>>,
+    to_obs: Resizer,
 }
 
 impl TactileSensor {
@@ -106,6 +107,13 @@ impl TactileSensor {
             kind,
             footprint: Footprint::new(RENDER_SIDE, RENDER_SIDE),
             taxim,
+            to_obs: Resizer::new(
+                RENDER_SIDE,
+                RENDER_SIDE,
+                OBS_SIDE,
+                OBS_SIDE,
+                ResizeKernel::Cubic,
+            ),
         })
     }
 
@@ -129,7 +137,7 @@ impl TactileSensor {
 
     /// The agent's view of `touch`: resized to 32 x 32 (antialiased bicubic), as bytes.
     pub fn observe(&self, touch: &Touch, out: &mut [u8]) {
-        let small = resize(&self.render(touch), OBS_SIDE, OBS_SIDE, ResizeKernel::Cubic);
+        let small = self.to_obs.apply(&self.render(touch));
         for (o, v) in out.iter_mut().zip(&small.data) {
             *o = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
         }

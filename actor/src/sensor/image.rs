@@ -79,10 +79,23 @@ fn reflect(i: isize, n: usize) -> usize {
 /// Taxim's `gaussian_blur` (a separable version of its 2-D kernel: the kernel is an outer
 /// product, so the results agree to rounding).
 pub fn gaussian_blur(img: &Image, sigma: (f64, f64)) -> Image {
+    gaussian_blur_owned(img.clone(), sigma)
+}
+
+/// [`gaussian_blur`] of an image the caller gives up (one-tap passes cost nothing).
+pub fn gaussian_blur_owned(img: Image, sigma: (f64, f64)) -> Image {
     let kx = gaussian_kernel(sigma.0, gaussian_kernel_size(sigma.0));
     let ky = gaussian_kernel(sigma.1, gaussian_kernel_size(sigma.1));
-    let rows = convolve_axis(img, &kx, Axis::Columns);
-    convolve_axis(&rows, &ky, Axis::Rows)
+    let rows = if kx.len() > 1 {
+        convolve_axis(&img, &kx, Axis::Columns)
+    } else {
+        img
+    };
+    if ky.len() > 1 {
+        convolve_axis(&rows, &ky, Axis::Rows)
+    } else {
+        rows
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -94,9 +107,6 @@ enum Axis {
 }
 
 fn convolve_axis(img: &Image, kernel: &[f32], axis: Axis) -> Image {
-    if kernel.len() == 1 {
-        return img.clone();
-    }
     let (h, w, c) = (img.h, img.w, img.c);
     let half = kernel.len() / 2;
     let mut out = Image::zeros(h, w, c);
@@ -200,33 +210,67 @@ fn resize_weights(n_in: usize, n_out: usize, kernel: ResizeKernel) -> Vec<(usize
 
 /// `img` resized to `out_h x out_w` with `kernel`, antialiased (`jax.image.resize`).
 pub fn resize(img: &Image, out_h: usize, out_w: usize, kernel: ResizeKernel) -> Image {
-    let c = img.c;
-    let wx = resize_weights(img.w, out_w, kernel);
-    let wy = resize_weights(img.h, out_h, kernel);
-    let mut cols = Image::zeros(img.h, out_w, c);
-    for y in 0..img.h {
-        for (x, (first, weights)) in wx.iter().enumerate() {
+    Resizer::new(img.h, img.w, out_h, out_w, kernel).apply(img)
+}
+
+/// A resize between fixed sizes with its weights computed once (the sensor resizes every
+/// frame from 64 x 64 to 32 x 32).
+#[derive(Clone, Debug)]
+pub struct Resizer {
+    in_h: usize,
+    in_w: usize,
+    out_h: usize,
+    out_w: usize,
+    wx: Vec<(usize, Vec<f32>)>,
+    wy: Vec<(usize, Vec<f32>)>,
+}
+
+impl Resizer {
+    /// A resize from `in_h x in_w` to `out_h x out_w`.
+    pub fn new(in_h: usize, in_w: usize, out_h: usize, out_w: usize, kernel: ResizeKernel) -> Self {
+        Self {
+            in_h,
+            in_w,
+            out_h,
+            out_w,
+            wx: resize_weights(in_w, out_w, kernel),
+            wy: resize_weights(in_h, out_h, kernel),
+        }
+    }
+
+    /// `img` (of the input size) resized.
+    pub fn apply(&self, img: &Image) -> Image {
+        assert_eq!((img.h, img.w), (self.in_h, self.in_w), "resize input size");
+        let c = img.c;
+        let (out_h, out_w, in_w) = (self.out_h, self.out_w, self.in_w);
+        // Rows first: whole rows at a time, contiguous multiply-adds that vectorise.
+        let mut rows = Image::zeros(out_h, in_w, c);
+        for (y, (first, weights)) in self.wy.iter().enumerate() {
+            let dst = &mut rows.data[y * in_w * c..(y + 1) * in_w * c];
             for (t, wv) in weights.iter().enumerate() {
-                let src = ((y * img.w) + first + t) * c;
-                let dst = (y * out_w + x) * c;
-                for k in 0..c {
-                    cols.data[dst + k] += wv * img.data[src + k];
+                let sy = first + t;
+                let src = &img.data[sy * in_w * c..(sy + 1) * in_w * c];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += wv * s;
                 }
             }
         }
-    }
-    let mut out = Image::zeros(out_h, out_w, c);
-    for (y, (first, weights)) in wy.iter().enumerate() {
-        let dst = &mut out.data[y * out_w * c..(y + 1) * out_w * c];
-        for (t, wv) in weights.iter().enumerate() {
-            let sy = first + t;
-            let src = &cols.data[sy * out_w * c..(sy + 1) * out_w * c];
-            for (d, s) in dst.iter_mut().zip(src) {
-                *d += wv * s;
+        // Then columns, on the (already shorter) image.
+        let mut out = Image::zeros(out_h, out_w, c);
+        for y in 0..out_h {
+            let row = &rows.data[y * in_w * c..(y + 1) * in_w * c];
+            let dst_row = &mut out.data[y * out_w * c..(y + 1) * out_w * c];
+            for ((first, weights), dst) in self.wx.iter().zip(dst_row.chunks_exact_mut(c)) {
+                let src = &row[first * c..(first + weights.len()) * c];
+                for (wv, px) in weights.iter().zip(src.chunks_exact(c)) {
+                    for (d, s) in dst.iter_mut().zip(px) {
+                        *d += wv * s;
+                    }
+                }
             }
         }
+        out
     }
-    out
 }
 
 /// `mask` dilated by a box of `kh x kw` pixels: `out[y][x]` is set when any `mask` pixel in rows

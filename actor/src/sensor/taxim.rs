@@ -26,7 +26,7 @@
 //! rays step along x by the *height*-relative step and along y by the *width*-relative one; all
 //! sizes ending in `_rel` scale with the rendered image's width (x) and height (y).
 
-use super::image::{dilate, gaussian_blur, resize, Image, ResizeKernel};
+use super::image::{dilate, gaussian_blur, gaussian_blur_owned, resize, Image, ResizeKernel};
 use super::npy::NpyArray;
 use serde::Deserialize;
 use std::f64::consts::PI;
@@ -358,11 +358,11 @@ impl Taxim {
         }
         let neg_px: Vec<f32> = px.iter().map(|v| -v).collect();
         self.cast_shadows(&mut raw, &contact, &deformed, &neg_px, &dir);
-        let mut img = gaussian_blur(&raw, scaled(self.sim.shadow_blur_sigma_rel, h, w));
+        let mut img = gaussian_blur_owned(raw, scaled(self.sim.shadow_blur_sigma_rel, h, w));
         for (r, b) in img.data.iter_mut().zip(&self.background.data) {
             *r += b;
         }
-        let mut img = gaussian_blur(&img, scaled(self.sim.deform_final_sigma_rel, h, w));
+        let mut img = gaussian_blur_owned(img, scaled(self.sim.deform_final_sigma_rel, h, w));
         for v in &mut img.data {
             *v = v.clamp(0.0, 1.0);
         }
@@ -391,14 +391,14 @@ impl Taxim {
         let mut blurred = Image::new(h, w, 1, joined.clone());
         let [xs, ys] = &self.sim.deform_pyramid_sigma_rel;
         for (sx, sy) in xs.iter().zip(ys) {
-            blurred = gaussian_blur(&blurred, (sx * w as f64, sy * h as f64));
+            blurred = gaussian_blur_owned(blurred, (sx * w as f64, sy * h as f64));
             for ((b, j), m) in blurred.data.iter_mut().zip(&joined).zip(&mask) {
                 if *m {
                     *b = *j;
                 }
             }
         }
-        let out = gaussian_blur(&blurred, scaled(self.sim.deform_final_sigma_rel, h, w));
+        let out = gaussian_blur_owned(blurred, scaled(self.sim.deform_final_sigma_rel, h, w));
         (out.data, mask)
     }
 
@@ -448,8 +448,9 @@ impl Taxim {
         let dir_bin = 2.0 * PI / (bins - 1) as f64;
         let mut img = Image::zeros(self.h, self.w, 3);
         for (i, f) in self.features.iter().enumerate() {
-            let im = ((f64::from(mag[i]) / mag_bin).floor() as usize).min(bins - 1);
-            let id = (((f64::from(dir[i]) + PI) / dir_bin).floor().max(0.0) as usize).min(bins - 1);
+            // Both quotients are >= 0, where truncation (`as`) is the reference's floor.
+            let im = ((f64::from(mag[i]) / mag_bin) as usize).min(bins - 1);
+            let id = (((f64::from(dir[i]) + PI) / dir_bin).max(0.0) as usize).min(bins - 1);
             let at = (im * bins + id) * 6;
             for k in 0..3 {
                 let c = &self.poly[k][at..at + 6];
@@ -477,6 +478,10 @@ impl Taxim {
         ];
         let first = [total[0] / 2, total[1] / 2];
         let rounds = [first, [total[0] - first[0], total[1] - first[1]]];
+        if rounds.iter().flatten().all(|&k| k <= 1) {
+            // One-pixel kernels: no ring around the contact, nothing to cast (64 x 64 renders).
+            return;
+        }
         let mut enlarged = contact.to_vec();
         for [rx, ry] in rounds {
             enlarged = dilate(&enlarged, h, w, ry.max(1), rx.max(1));
