@@ -3,6 +3,9 @@
 //! policy that knows where the object is and moves onto one of its corners, where a square is
 //! filled and a circle is not) versus uniformly random glimpses.
 //!
+//! A third condition visits the corner and then leaves, so the final prediction must come from
+//! the transformer's memory of earlier glimpses.
+//!
 //! A diagnostic for the learning pipeline: if the informative episodes are not learned quickly,
 //! the fault is in perception or its data path; if they are, a slow RL run is about exploration.
 
@@ -32,16 +35,37 @@ pub struct PerceptionBenchArgs {
     /// Report every this many updates.
     #[arg(long, default_value_t = 250)]
     every: usize,
+    /// Only the random-action condition (the slow one).
+    #[arg(long)]
+    random_only: bool,
+}
+
+/// What the scripted episodes show.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Glimpses {
+    /// Move onto the object's corner and stay.
+    Corner,
+    /// Start on the corner for 8 steps, then leave for the far side of the image: the final
+    /// prediction needs the transformer's memory of earlier steps.
+    CornerThenAway,
+    /// Uniformly random actions.
+    Random,
 }
 
 /// The scripted glimpse path: towards the object's (+3, +3) px corner, where the square is
-/// filled and the circle (radius 4) is not.
-fn oracle_action(episode: &CircleSquareEpisode, position: [f64; 2]) -> [f32; 2] {
+/// filled and the circle (radius 4) is not; with `away`, towards the image corner farthest
+/// from the object instead.
+fn oracle_action(episode: &CircleSquareEpisode, position: [f64; 2], away: bool) -> [f32; 2] {
     // Glimpse position p maps to pixel 13.5 + 11.5 p (x: column, y: row).
-    let target = [
-        (f64::from(episode.col) + 3.0 - 13.5) / 11.5,
-        (f64::from(episode.row) + 3.0 - 13.5) / 11.5,
-    ];
+    let centre = [f64::from(episode.col), f64::from(episode.row)];
+    let target = if away {
+        centre.map(|c| if c > 13.5 { -1.0 } else { 1.0 })
+    } else {
+        [
+            (centre[0] + 3.0 - 13.5) / 11.5,
+            (centre[1] + 3.0 - 13.5) / 11.5,
+        ]
+    };
     let d = [
         (target[0] - position[0]) / 0.2,
         (target[1] - position[1]) / 0.2,
@@ -50,7 +74,7 @@ fn oracle_action(episode: &CircleSquareEpisode, position: [f64; 2]) -> [f32; 2] 
     [(d[0] / n) as f32, (d[1] / n) as f32]
 }
 
-fn episodes(n: usize, informative: bool, rng: &mut Pcg64) -> Vec<Episode> {
+fn episodes(n: usize, kind: Glimpses, rng: &mut Pcg64) -> Vec<Episode> {
     let mut env = CircleSquare::new();
     let spec = env.spec().clone();
     let mut obs = Observation::zeros(&spec);
@@ -58,7 +82,13 @@ fn episodes(n: usize, informative: bool, rng: &mut Pcg64) -> Vec<Episode> {
     let mut out = Vec::with_capacity(n);
     while out.len() < n {
         let i = rng.gen_range(0..DATASET_SIZE);
-        let start = [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)];
+        let mut start = [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)];
+        if kind == Glimpses::CornerThenAway {
+            // Start on the corner, so it is in view for the first 8 steps.
+            let probe = CircleSquareEpisode::from_index(i, [0.0, 0.0]);
+            let corner = |c: u32| ((f64::from(c) + 3.0 - 13.5) / 11.5).clamp(-1.0, 1.0);
+            start = [corner(probe.col), corner(probe.row)];
+        }
         let ep = CircleSquareEpisode::from_index(i, start);
         let Ok(json) = serde_json::to_value(ep) else {
             continue;
@@ -67,11 +97,11 @@ fn episodes(n: usize, informative: bool, rng: &mut Pcg64) -> Vec<Episode> {
             continue;
         }
         recorder.record(&EnvEvent::Reset, &[], &[], 0, &obs, 0);
-        loop {
-            let action = if informative {
-                oracle_action(&ep, env.position())
-            } else {
-                [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)]
+        for t in 0.. {
+            let action = match kind {
+                Glimpses::Corner => oracle_action(&ep, env.position(), false),
+                Glimpses::CornerThenAway => oracle_action(&ep, env.position(), t >= 8),
+                Glimpses::Random => [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)],
             };
             let mut target = Target::Class(0);
             let result = env.step(rng, &action, &mut obs, &mut target);
@@ -113,10 +143,15 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     let env_spec = CircleSquare::new().spec().clone();
     let spec = crate::spec::network_spec(&config, &env_spec);
     let device = tch::Device::Cpu;
-    for informative in [true, false] {
+    let kinds = if args.random_only {
+        vec![Glimpses::Random]
+    } else {
+        vec![Glimpses::Corner, Glimpses::CornerThenAway, Glimpses::Random]
+    };
+    for kind in kinds {
         let mut rng = Pcg64::new(11, 3);
-        let train = episodes(args.episodes, informative, &mut rng);
-        let held_out = episodes(512, informative, &mut rng);
+        let train = episodes(args.episodes, kind, &mut rng);
+        let held_out = episodes(512, kind, &mut rng);
         let test = EpisodeBatch::from_episodes(&held_out, device)?;
         tch::manual_seed(0);
         let vs = nn::VarStore::new(device);
@@ -129,10 +164,10 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
         .map_err(anyhow::Error::msg)?;
         let (values, grads) = flat.span(1, 1);
         let mut opt = AdamW::new(values, grads, AdamWConfig::default());
-        let name = if informative {
-            "informative (scripted corner visit)"
-        } else {
-            "random actions"
+        let name = match kind {
+            Glimpses::Corner => "scripted: onto the object's corner",
+            Glimpses::CornerThenAway => "scripted: start on the corner for 8 steps, then far away",
+            Glimpses::Random => "random actions",
         };
         println!("{name}: {} training episodes", train.len());
         for update in 1..=args.updates {
