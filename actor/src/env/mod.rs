@@ -9,6 +9,7 @@
 
 pub mod circle_square;
 pub mod registry;
+pub mod starstruck;
 pub mod tactile;
 pub mod tactile_mnist;
 

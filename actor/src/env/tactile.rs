@@ -144,6 +144,62 @@ impl TactileSensor {
     }
 }
 
+/// The sensor's side of a tactile episode: where it is, how far the episode has gone, and
+/// the observation it writes (shared by every tactile task).
+#[derive(Clone)]
+pub struct SensorState {
+    /// The sensor.
+    pub sensor: TactileSensor,
+    /// Where its centre may go.
+    pub limits: ([f64; 3], [f64; 3]),
+    /// Its position (m; z after the last touch).
+    pub position: [f64; 3],
+    /// Steps taken this episode.
+    pub step: u32,
+    /// Steps per episode.
+    pub step_limit: u32,
+}
+
+impl SensorState {
+    /// A sensor of `kind` over a plate of side `cell`, for episodes of `step_limit` steps.
+    pub fn new(kind: SensorKind, cell: [f64; 2], step_limit: u32) -> Result<Self, String> {
+        Ok(Self {
+            sensor: TactileSensor::new(kind)?,
+            limits: sensor_limits(cell),
+            position: [0.0; 3],
+            step: 0,
+            step_limit,
+        })
+    }
+
+    /// Starts an episode with the sensor at `(x, y)`.
+    pub fn start(&mut self, xy: [f64; 2]) {
+        self.position = [xy[0], xy[1], 0.0];
+        self.step = 0;
+    }
+
+    /// Applies action `a`: returns the base reward and whether the episode ends with this step.
+    pub fn advance(&mut self, a: &[f32]) -> (f32, bool) {
+        let (reward, to) = move_sensor(self.position, a, &self.limits);
+        self.position = to;
+        self.step += 1;
+        (reward, self.step >= self.step_limit)
+    }
+
+    /// Touches `objects` where the sensor is and writes the observation (image, position,
+    /// time step).
+    pub fn observe(&mut self, objects: &[(&HeightField, Pose2)], obs: &mut super::Observation) {
+        let touch = self
+            .sensor
+            .touch([self.position[0], self.position[1]], objects);
+        self.position[2] = touch.sensor_z;
+        self.sensor.observe(&touch, obs.u8_mut(0));
+        obs.f32_mut(1)
+            .copy_from_slice(&normalised_position(self.position, &self.limits));
+        obs.f32_mut(2)[0] = self.step as f32 / self.step_limit as f32 * 2.0 - 1.0;
+    }
+}
+
 /// The observation fields of a tactile task with `channels`-channel images.
 pub fn observation_fields(channels: usize) -> Vec<FieldSpec> {
     vec![

@@ -18,8 +18,8 @@
 //! the plate; pose noise after every touch (see `tactile`).
 
 use super::tactile::{
-    move_sensor, normalised_position, observation_fields, perturb, random_placement, random_start,
-    sensor_limits, SensorKind, TactileSensor,
+    observation_fields, perturb, random_placement, random_start, SensorKind, SensorState,
+    TactileSensor,
 };
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
@@ -125,13 +125,10 @@ pub struct TactileMnist {
     spec: EnvSpec,
     split: Split,
     digits: Arc<Mnist>,
-    sensor: TactileSensor,
-    limits: ([f64; 3], [f64; 3]),
+    state: SensorState,
     field: HeightField,
     digit: usize,
     pose: Pose2,
-    sensor_pos: [f64; 3],
-    step: u32,
     noise: Pcg64,
     start: Value,
 }
@@ -140,7 +137,7 @@ impl TactileMnist {
     /// An environment drawing digits of `split`, sensed by `kind`.
     pub fn new(split: Split, kind: SensorKind) -> Result<Self, EnvError> {
         let digits = shared_digits(split)?;
-        let sensor = TactileSensor::new(kind).map_err(EnvError)?;
+        let state = SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?;
         let task = match kind {
             SensorKind::Depth => "tactile-mnist-depth",
             SensorKind::Taxim { .. } => "tactile-mnist",
@@ -155,8 +152,7 @@ impl TactileMnist {
             },
             split,
             digits,
-            sensor,
-            limits: sensor_limits([CELL_M, CELL_M]),
+            state,
             field: HeightField {
                 nx: 1,
                 ny: 1,
@@ -165,8 +161,6 @@ impl TactileMnist {
             },
             digit: 0,
             pose: Pose2::new(0.0, 0.0, 0.0),
-            sensor_pos: [0.0; 3],
-            step: 0,
             noise: Pcg64::seed_from_u64(0),
             start: Value::Null,
         })
@@ -184,12 +178,12 @@ impl TactileMnist {
 
     /// The sensor's position (m).
     pub fn sensor_position(&self) -> [f64; 3] {
-        self.sensor_pos
+        self.state.position
     }
 
     /// The sensor.
     pub fn sensor(&self) -> &TactileSensor {
-        &self.sensor
+        &self.state.sensor
     }
 
     /// The label of the current digit.
@@ -208,8 +202,7 @@ impl TactileMnist {
         self.digit = digit;
         self.field = field;
         self.pose = pose;
-        self.sensor_pos = [sensor_xy[0], sensor_xy[1], 0.0];
-        self.step = 0;
+        self.state.start(sensor_xy);
         self.noise = Pcg64::seed_from_u64(noise_seed);
         self.start = json!({
             "split": match self.split { Split::Train => "train", Split::Eval => "eval" },
@@ -223,15 +216,7 @@ impl TactileMnist {
 
     /// Touches at the sensor's (x, y), writes the observation, then moves the digit by noise.
     fn observe(&mut self, obs: &mut Observation) {
-        let touch = self.sensor.touch(
-            [self.sensor_pos[0], self.sensor_pos[1]],
-            &[(&self.field, self.pose)],
-        );
-        self.sensor_pos[2] = touch.sensor_z;
-        self.sensor.observe(&touch, obs.u8_mut(0));
-        obs.f32_mut(1)
-            .copy_from_slice(&normalised_position(self.sensor_pos, &self.limits));
-        obs.f32_mut(2)[0] = self.step as f32 / STEP_LIMIT as f32 * 2.0 - 1.0;
+        self.state.observe(&[(&self.field, self.pose)], obs);
         self.pose = perturb(&self.pose, &mut self.noise);
     }
 }
@@ -246,7 +231,7 @@ impl Environment for TactileMnist {
         let field = digit_height_field(self.digits.image(digit));
         let yaw = rng.gen_range(-MAX_YAW..MAX_YAW);
         let pose = random_placement(rng, &field, yaw, [CELL_M, CELL_M], 0.01);
-        let start = random_start(rng, &self.limits);
+        let start = random_start(rng, &self.state.limits);
         let seed = rng.gen();
         self.start_episode(digit, field, pose, [start[0], start[1]], seed);
         self.observe(obs);
@@ -304,14 +289,12 @@ impl Environment for TactileMnist {
         obs: &mut Observation,
         target: &mut Target,
     ) -> StepResult {
-        let (base_reward, to) = move_sensor(self.sensor_pos, action, &self.limits);
-        self.sensor_pos = to;
-        self.step += 1;
+        let (base_reward, terminated) = self.state.advance(action);
         self.observe(obs);
         *target = Target::Class(self.label());
         StepResult {
             base_reward,
-            terminated: self.step >= STEP_LIMIT,
+            terminated,
         }
     }
 }

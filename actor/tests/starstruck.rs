@@ -1,0 +1,49 @@
+//! Starstruck episodes through the real sensor model: labels, reproduction, splits.
+
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use tap_actor::env::registry::make;
+use tap_actor::env::starstruck::{Scene, STEP_LIMIT};
+use tap_actor::env::{Observation, Split, Target};
+
+#[test]
+fn episodes_count_stars_and_reproduce() {
+    let mut env = make("starstruck", Split::Eval).expect("the task");
+    let spec = env.spec().clone();
+    assert_eq!(spec.step_limit, 32);
+    let mut rng = Pcg64::seed_from_u64(2);
+    let mut obs = Observation::zeros(&spec);
+    env.reset(&mut rng, &mut obs);
+    let episode = env.episode();
+    let scene = Scene::generate(Split::Eval, episode["scene"].as_u64().unwrap());
+    assert_eq!(
+        episode["label"].as_u64().unwrap() as usize,
+        scene.stars() - 1
+    );
+    let mut frames = vec![obs.fields[0].clone()];
+    let mut target = Target::Class(9);
+    for t in 0..STEP_LIMIT {
+        let a = [(t as f32 * 0.7).sin(), (t as f32 * 0.3).cos(), 0.0];
+        let r = env.step(&mut rng, &a, &mut obs, &mut target);
+        assert_eq!(target, Target::Class(scene.label()));
+        assert_eq!(r.terminated, t + 1 == STEP_LIMIT);
+        frames.push(obs.fields[0].clone());
+    }
+    assert!(
+        frames.windows(2).any(|w| w[0] != w[1]),
+        "the images change as it moves"
+    );
+    let mut again = make("starstruck", Split::Eval).unwrap();
+    again.reset_to(&episode, &mut obs).unwrap();
+    assert_eq!(obs.fields[0], frames[0]);
+    for t in 0..STEP_LIMIT {
+        let a = [(t as f32 * 0.7).sin(), (t as f32 * 0.3).cos(), 0.0];
+        again.step(&mut rng, &a, &mut obs, &mut target);
+        assert_eq!(obs.fields[0], frames[t as usize + 1], "step {t}");
+    }
+    let mut train = make("starstruck", Split::Train).unwrap();
+    assert!(
+        train.reset_to(&episode, &mut obs).is_err(),
+        "eval scenes stay out of training"
+    );
+}
