@@ -85,6 +85,9 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
     let mut correct = vec![0f64; steps];
     let mut prob = vec![0f64; steps];
     let mut sq = vec![0f64; steps];
+    let mut position_err = vec![0f64; steps];
+    let mut angle_err = vec![0f64; steps];
+    let decode_pose = crate::env::registry::pose_decoder(task);
     let mut loss_sum = 0f64;
     let mut loss_n = 0f64;
     for e in episodes {
@@ -112,6 +115,13 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
                         / d as f64;
                     sq[t] += err;
                     loss_sum += err;
+                    if let Some(decode) = decode_pose.filter(|_| d == 4) {
+                        let (p, y) = (decode(pred), decode(&values[t * d..(t + 1) * d]));
+                        position_err[t] += (p[0] - y[0]).hypot(p[1] - y[1]);
+                        // The smallest angle between the two yaws.
+                        let da = (p[2] - y[2]).rem_euclid(std::f64::consts::TAU);
+                        angle_err[t] += da.min(std::f64::consts::TAU - da);
+                    }
                 }
             }
             loss_n += 1.0;
@@ -129,7 +139,13 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
             report.avg_accuracy = Some(report.per_step_accuracy.iter().sum::<f64>() / n);
             report.final_accuracy = report.per_step_accuracy.last().copied();
         }
-        Some(Targets::Regression { .. }) => report.per_step_mse = per_step(&sq),
+        Some(Targets::Regression { .. }) => {
+            report.per_step_mse = per_step(&sq);
+            if decode_pose.is_some() {
+                report.per_step_position_error_m = per_step(&position_err);
+                report.per_step_angle_error_rad = per_step(&angle_err);
+            }
+        }
         None => {}
     }
     report

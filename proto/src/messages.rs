@@ -288,6 +288,12 @@ pub struct EvalReport {
     pub avg_loss: f64,
     /// Regression: mean squared error per step.
     pub per_step_mse: Vec<f64>,
+    /// Pose tasks (Toolbox): mean distance between predicted and true position per step (m).
+    #[serde(default)]
+    pub per_step_position_error_m: Vec<f64>,
+    /// Pose tasks (Toolbox): mean absolute angle between predicted and true yaw per step (rad).
+    #[serde(default)]
+    pub per_step_angle_error_rad: Vec<f64>,
     /// Mean return of the base reward (the motion penalty) per episode.
     pub avg_base_return: f64,
 }

@@ -79,11 +79,24 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
         }
     } else {
         println!("  mean squared error {:.5}", report.avg_loss);
+        if let (Some(pos), Some(ang)) = (
+            report.per_step_position_error_m.last(),
+            report.per_step_angle_error_rad.last(),
+        ) {
+            println!(
+                "  final position error {:.2} cm   final angle error {:.1} degrees",
+                pos * 100.0,
+                ang.to_degrees()
+            );
+        }
     }
     let csv_path = run_dir.join("eval.csv");
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("writing {}", csv_path.display()))?;
-    writeln!(csv, "step,accuracy,correct_prob,mse")?;
+    writeln!(
+        csv,
+        "step,accuracy,correct_prob,mse,position_error_m,angle_error_rad"
+    )?;
     let steps = report
         .per_step_accuracy
         .len()
@@ -92,11 +105,13 @@ pub fn evaluate_run(run_dir: &Path, config: &TrainConfig, episodes: usize) -> Re
         let get = |v: &Vec<f64>| v.get(t).map_or(String::new(), |x| x.to_string());
         writeln!(
             csv,
-            "{},{},{},{}",
+            "{},{},{},{},{},{}",
             t + 1,
             get(&report.per_step_accuracy),
             get(&report.per_step_correct_prob),
-            get(&report.per_step_mse)
+            get(&report.per_step_mse),
+            get(&report.per_step_position_error_m),
+            get(&report.per_step_angle_error_rad)
         )?;
     }
     std::fs::write(

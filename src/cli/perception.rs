@@ -38,6 +38,12 @@ pub struct PerceptionBenchArgs {
     /// Only the random-action condition (the slow one).
     #[arg(long)]
     random_only: bool,
+    /// Learning rate of the supervised AdamW.
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    /// Override a field of the CircleSquare CrossQ configuration (the network's sizes, dropout).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 /// What the scripted episodes show.
@@ -138,7 +144,7 @@ fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
 pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     let config = crate::config::TrainConfig::load(
         std::path::Path::new("configs/circle_square_crossq.toml"),
-        &[],
+        &args.set,
     )?;
     let env_spec = CircleSquare::new().spec().clone();
     let spec = crate::spec::network_spec(&config, &env_spec);
@@ -181,7 +187,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             let loss = prediction_loss(&net.predict(&h), &batch.targets, false).mean(Kind::Float);
             flat.zero_grad();
             loss.backward();
-            opt.step(3e-4);
+            opt.step(args.lr);
             if update % args.every == 0 {
                 let (avg, last) = accuracy(&net, &test);
                 println!(

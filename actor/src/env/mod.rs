@@ -12,6 +12,7 @@ pub mod registry;
 pub mod starstruck;
 pub mod tactile;
 pub mod tactile_mnist;
+pub mod toolbox;
 
 use rand_pcg::Pcg64;
 use serde_json::Value;

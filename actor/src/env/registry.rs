@@ -4,6 +4,7 @@ use super::circle_square::CircleSquare;
 use super::starstruck::Starstruck;
 use super::tactile::SensorKind;
 use super::tactile_mnist::TactileMnist;
+use super::toolbox::Toolbox;
 use super::{EnvError, Environment, Split};
 
 /// Every task id `make` accepts (the reference's gym ids are accepted too).
@@ -13,6 +14,8 @@ pub const TASKS: &[&str] = &[
     "tactile-mnist-depth",
     "starstruck",
     "starstruck-depth",
+    "toolbox",
+    "toolbox-depth",
 ];
 
 /// A new environment of `task` drawing from `split`.
@@ -36,9 +39,28 @@ pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> 
         ("starstruck-depth" | "Starstruck-Depth-v0", split) => {
             Ok(Box::new(Starstruck::new(split, SensorKind::Depth)?))
         }
+        ("toolbox" | "Toolbox-v0", split) => Ok(Box::new(Toolbox::new(
+            split,
+            SensorKind::Taxim { shadow: true },
+        )?)),
+        ("toolbox-depth" | "Toolbox-Depth-v0", split) => {
+            Ok(Box::new(Toolbox::new(split, SensorKind::Depth)?))
+        }
         (other, _) => Err(EnvError(format!(
             "unknown task `{other}`; known tasks: {}",
             TASKS.join(", ")
         ))),
+    }
+}
+
+/// For tasks whose regression target is a planar pose, the decoder from a target (or
+/// prediction) to `(x, y, yaw)` (m, m, rad), so evaluations can report pose errors.
+pub fn pose_decoder(task: &str) -> Option<fn(&[f32]) -> [f64; 3]> {
+    match task {
+        "toolbox" | "toolbox-depth" | "Toolbox-v0" | "Toolbox-Depth-v0" => Some(|t| {
+            let p = super::toolbox::decode_pose(t);
+            [p.x, p.y, p.yaw]
+        }),
+        _ => None,
     }
 }
