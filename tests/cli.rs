@@ -139,3 +139,84 @@ fn stats_shows_a_live_table() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no stats"));
 }
+
+#[test]
+fn render_draws_a_tactile_episode_and_sensor_render_renders_a_height_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("starstruck");
+    let status = tap()
+        .args([
+            "render",
+            "--task",
+            "starstruck",
+            "--random",
+            "--size",
+            "120",
+            "--out",
+        ])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for png in ["plate.png", "tactile.png"] {
+        let bytes = std::fs::read(out.join(png)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("episode.json")).unwrap()).unwrap();
+    assert_eq!(summary["steps"].as_array().unwrap().len(), 32);
+    // Without a checkpoint or --random: a clear error.
+    let failed = tap()
+        .args(["render", "--task", "starstruck", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!failed.status.success());
+    assert!(String::from_utf8_lossy(&failed.stderr).contains("--checkpoint RUN or --random"));
+
+    // tap sensor render: a JSON height map (a pressed bump) to JSON and PNG.
+    let hm: Vec<Vec<f64>> = (0..64)
+        .map(|r| {
+            (0..64)
+                .map(|c| {
+                    let d = ((r as f64 - 32.0).powi(2) + (c as f64 - 32.0).powi(2)).sqrt();
+                    if d < 8.0 {
+                        -1.0 + d / 8.0
+                    } else {
+                        0.5
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let hm_path = dir.path().join("hm.json");
+    std::fs::write(&hm_path, serde_json::to_vec(&hm).unwrap()).unwrap();
+    for out in ["img.json", "img.png", "img.npy"] {
+        let status = tap()
+            .args(["sensor", "render", "--height-map"])
+            .arg(&hm_path)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .status()
+            .unwrap();
+        assert!(status.success(), "{out}");
+    }
+    let img: Vec<Vec<Vec<f64>>> =
+        serde_json::from_slice(&std::fs::read(dir.path().join("img.json")).unwrap()).unwrap();
+    assert_eq!((img.len(), img[0].len(), img[0][0].len()), (64, 64, 3));
+    assert!(img
+        .iter()
+        .flatten()
+        .flatten()
+        .all(|v| (0.0..=1.0).contains(v)));
+    // A ragged height map is refused with a message.
+    std::fs::write(&hm_path, "[[0.0, 1.0], [0.0]]").unwrap();
+    let bad = tap()
+        .args(["sensor", "render", "--height-map"])
+        .arg(&hm_path)
+        .args(["--out", "x.png"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("rows of different lengths"));
+}

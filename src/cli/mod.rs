@@ -6,6 +6,7 @@ mod env;
 mod eval;
 mod learner;
 mod perception;
+mod render;
 mod replay;
 mod router;
 mod run_parts;
@@ -46,6 +47,9 @@ enum Command {
     Env(env::EnvCommand),
     /// Run a bare zenoh router (a rendezvous for processes on several hosts).
     Router(router::RouterArgs),
+    /// Draw an evaluation episode: the plate from above with the sensor's path, and the
+    /// tactile image of every step (PNG).
+    Render(render::RenderArgs),
     /// The simulated GelSight Mini on its own.
     #[command(subcommand)]
     Sensor(sensor::SensorCommand),
@@ -79,6 +83,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Learner(args) => runtime()?.block_on(learner::run(args)),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sensor(cmd) => sensor::run(cmd),
+        Command::Render(args) => render::run(args),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),
         Command::Stats(args) => runtime()?.block_on(stats::run(args)),

@@ -191,6 +191,18 @@ pub trait Environment: Send {
     /// The current episode's description, accepted back by [`Environment::reset_to`].
     fn episode(&self) -> Value;
 
+    /// The scene from above, for drawings (`tap render`): surface heights (m) over the whole
+    /// plate on `side x side` pixels (row 0 at +y), and the plate's side (m). `None` for tasks
+    /// without a plate.
+    fn plate_view(&self, _side: usize) -> Option<(crate::sensor::image::Image, f64)> {
+        None
+    }
+
+    /// Where the sensor is on the plate (m), for drawings; `None` for tasks without a sensor.
+    fn sensor_xy(&self) -> Option<[f64; 2]> {
+        None
+    }
+
     /// Applies control action `action` (`action_dim` values), writes `o_{t+1}` and the target
     /// the step's prediction is scored against.
     fn step(
@@ -278,6 +290,16 @@ impl VectorEnv {
     /// The episode description of environment `i` (see [`Environment::episode`]).
     pub fn episode(&self, i: usize) -> Value {
         self.envs[i].episode()
+    }
+
+    /// Environment `i`'s scene from above (see [`Environment::plate_view`]).
+    pub fn plate_view(&self, i: usize, side: usize) -> Option<(crate::sensor::image::Image, f64)> {
+        self.envs[i].plate_view(side)
+    }
+
+    /// Environment `i`'s sensor position (see [`Environment::sensor_xy`]).
+    pub fn sensor_xy(&self, i: usize) -> Option<[f64; 2]> {
+        self.envs[i].sensor_xy()
     }
 
     /// Resets every environment; all events become [`EnvEvent::Reset`].

@@ -261,21 +261,25 @@ impl Starstruck {
     }
 
     fn observe(&mut self, obs: &mut Observation) {
-        let objects: Vec<(&HeightField, Pose2)> = self
-            .scene
-            .objects
-            .iter()
-            .map(|(shape, pose)| {
-                let field = match shape {
-                    Shape::Star => &self.fields[0],
-                    Shape::Box => &self.fields[1],
-                    Shape::Cylinder => &self.fields[2],
-                };
-                (field, *pose)
-            })
-            .collect();
+        let objects = scene_objects(&self.scene, &self.fields);
         self.state.observe(&objects, obs);
     }
+}
+
+/// A scene's objects as the sensor meets them: each shape's baked field and its pose.
+fn scene_objects<'a>(scene: &Scene, fields: &'a [HeightField; 3]) -> Vec<(&'a HeightField, Pose2)> {
+    scene
+        .objects
+        .iter()
+        .map(|(shape, pose)| {
+            let field = match shape {
+                Shape::Star => &fields[0],
+                Shape::Box => &fields[1],
+                Shape::Cylinder => &fields[2],
+            };
+            (field, *pose)
+        })
+        .collect()
 }
 
 impl Environment for Starstruck {
@@ -321,6 +325,17 @@ impl Environment for Starstruck {
 
     fn episode(&self) -> Value {
         self.start.clone()
+    }
+
+    fn plate_view(&self, side: usize) -> Option<(crate::sensor::image::Image, f64)> {
+        Some((
+            super::tactile::plate_view(&scene_objects(&self.scene, &self.fields), CELL_M, side),
+            CELL_M,
+        ))
+    }
+
+    fn sensor_xy(&self) -> Option<[f64; 2]> {
+        Some([self.state.position[0], self.state.position[1]])
     }
 
     fn step(

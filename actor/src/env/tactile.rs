@@ -200,6 +200,26 @@ impl SensorState {
     }
 }
 
+/// The surface heights (m) of `objects` over a plate of side `cell` on `side x side` pixels,
+/// row 0 at +y (a drawing of the scene from above).
+pub fn plate_view(objects: &[(&HeightField, Pose2)], cell: f64, side: usize) -> Image {
+    let mut img = Image::zeros(side, side, 1);
+    for r in 0..side {
+        for c in 0..side {
+            let x = -cell / 2.0 + (c as f64 + 0.5) * cell / side as f64;
+            let y = cell / 2.0 - (r as f64 + 0.5) * cell / side as f64;
+            img.data[r * side + c] = objects
+                .iter()
+                .map(|(f, pose)| {
+                    let [ox, oy] = pose.inverse_apply(x, y);
+                    f.sample(ox, oy)
+                })
+                .fold(0.0, f32::max);
+        }
+    }
+    img
+}
+
 /// The observation fields of a tactile task with `channels`-channel images.
 pub fn observation_fields(channels: usize) -> Vec<FieldSpec> {
     vec![

@@ -282,6 +282,15 @@ impl Environment for TactileMnist {
         self.start.clone()
     }
 
+    fn plate_view(&self, side: usize) -> Option<(crate::sensor::image::Image, f64)> {
+        let view = super::tactile::plate_view(&[(&self.field, self.pose)], CELL_M, side);
+        Some((view, CELL_M))
+    }
+
+    fn sensor_xy(&self) -> Option<[f64; 2]> {
+        Some([self.state.position[0], self.state.position[1]])
+    }
+
     fn step(
         &mut self,
         _rng: &mut Pcg64,
