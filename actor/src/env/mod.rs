@@ -84,6 +84,16 @@ pub enum Split {
     Eval,
 }
 
+impl Split {
+    /// `train` or `eval`, as episode descriptions name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Eval => "eval",
+        }
+    }
+}
+
 /// Everything a learner or actor needs to know about a task.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvSpec {

@@ -53,9 +53,12 @@ pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> 
     }
 }
 
+/// Decodes a pose target (or prediction) to `(x, y, yaw)`.
+pub type PoseDecoder = fn(&[f32]) -> [f64; 3];
+
 /// For tasks whose regression target is a planar pose, the decoder from a target (or
 /// prediction) to `(x, y, yaw)` (m, m, rad), so evaluations can report pose errors.
-pub fn pose_decoder(task: &str) -> Option<fn(&[f32]) -> [f64; 3]> {
+pub fn pose_decoder(task: &str) -> Option<PoseDecoder> {
     match task {
         "toolbox" | "toolbox-depth" | "Toolbox-v0" | "Toolbox-Depth-v0" => Some(|t| {
             let p = super::toolbox::decode_pose(t);

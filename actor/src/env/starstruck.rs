@@ -11,7 +11,9 @@
 //! `0..TRAIN_SCENES` of the training stream and evaluation scenes `0..EVAL_SCENES` of another,
 //! so the evaluation scenes are a fixed held-out set and an episode names its scene.
 
-use super::tactile::{observation_fields, random_start, SensorKind, SensorState};
+use super::tactile::{
+    check_split, episode_number, observation_fields, random_start, SensorKind, SensorState,
+};
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
 };
@@ -240,19 +242,12 @@ impl Starstruck {
         }
     }
 
-    fn split_name(&self) -> &'static str {
-        match self.split {
-            Split::Train => "train",
-            Split::Eval => "eval",
-        }
-    }
-
     fn start_episode(&mut self, index: u64, sensor_xy: [f64; 2], obs: &mut Observation) {
         self.index = index;
         self.scene = Scene::generate(self.split, index);
         self.state.start(sensor_xy);
         self.start = json!({
-            "split": self.split_name(),
+            "split": self.split.name(),
             "scene": index,
             "label": self.scene.label(),
             "sensor_x": sensor_xy[0], "sensor_y": sensor_xy[1],
@@ -294,14 +289,7 @@ impl Environment for Starstruck {
     }
 
     fn reset_to(&mut self, episode: &Value, obs: &mut Observation) -> Result<(), EnvError> {
-        if let Some(other) = episode.get("split").and_then(Value::as_str) {
-            if other != self.split_name() {
-                return Err(EnvError(format!(
-                    "a Starstruck `{other}` episode given to a `{}` environment",
-                    self.split_name()
-                )));
-            }
-        }
+        check_split("Starstruck", self.split, episode)?;
         let index = episode
             .get("scene")
             .and_then(Value::as_u64)
@@ -312,12 +300,7 @@ impl Environment for Starstruck {
                 self.scenes()
             )));
         }
-        let num = |k: &str| {
-            episode
-                .get(k)
-                .and_then(Value::as_f64)
-                .ok_or_else(|| EnvError(format!("Starstruck episode lacks a number `{k}`")))
-        };
+        let num = |k: &str| episode_number("Starstruck", episode, k);
         let xy = [num("sensor_x")?, num("sensor_y")?];
         self.start_episode(index, xy, obs);
         Ok(())

@@ -25,7 +25,8 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, OnceLock};
 
-use super::{FieldKind, FieldSpec};
+use super::{EnvError, FieldKind, FieldSpec, Split};
+use serde_json::Value;
 
 /// Side of the rendered tactile image.
 pub const RENDER_SIDE: usize = 64;
@@ -218,6 +219,26 @@ pub fn plate_view(objects: &[(&HeightField, Pose2)], cell: f64, side: usize) -> 
         }
     }
     img
+}
+
+/// Refuses an episode description of another split (an evaluation episode must never be
+/// replayed into training, nor the other way round).
+pub fn check_split(task: &str, split: Split, episode: &Value) -> Result<(), EnvError> {
+    match episode.get("split").and_then(Value::as_str) {
+        Some(other) if other != split.name() => Err(EnvError(format!(
+            "a {task} `{other}` episode given to a `{}` environment",
+            split.name()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// The number `key` of an episode description.
+pub fn episode_number(task: &str, episode: &Value, key: &str) -> Result<f64, EnvError> {
+    episode
+        .get(key)
+        .and_then(Value::as_f64)
+        .ok_or_else(|| EnvError(format!("{task} episode lacks a number `{key}`")))
 }
 
 /// The observation fields of a tactile task with `channels`-channel images.

@@ -18,8 +18,8 @@
 //! the plate; pose noise after every touch (see `tactile`).
 
 use super::tactile::{
-    observation_fields, perturb, random_placement, random_start, SensorKind, SensorState,
-    TactileSensor,
+    check_split, episode_number, observation_fields, perturb, random_placement, random_start,
+    SensorKind, SensorState, TactileSensor,
 };
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
@@ -49,7 +49,8 @@ pub const MAX_YAW: f64 = std::f64::consts::PI / 8.0;
 
 /// The digits of a split, loaded once per process.
 fn shared_digits(split: Split) -> Result<Arc<Mnist>, EnvError> {
-    static CACHE: OnceLock<Mutex<HashMap<(PathBuf, bool), Arc<Mnist>>>> = OnceLock::new();
+    type Cache = Mutex<HashMap<(PathBuf, bool), Arc<Mnist>>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     let dir = crate::data::data_dir().join("mnist");
     let train = split == Split::Train;
     let mut cache = CACHE
@@ -205,7 +206,7 @@ impl TactileMnist {
         self.state.start(sensor_xy);
         self.noise = Pcg64::seed_from_u64(noise_seed);
         self.start = json!({
-            "split": match self.split { Split::Train => "train", Split::Eval => "eval" },
+            "split": self.split.name(),
             "digit": digit,
             "label": self.label(),
             "x": pose.x, "y": pose.y, "yaw": pose.yaw,
@@ -238,12 +239,7 @@ impl Environment for TactileMnist {
     }
 
     fn reset_to(&mut self, episode: &Value, obs: &mut Observation) -> Result<(), EnvError> {
-        let num = |k: &str| {
-            episode
-                .get(k)
-                .and_then(Value::as_f64)
-                .ok_or_else(|| EnvError(format!("TactileMNIST episode lacks a number `{k}`")))
-        };
+        let num = |k: &str| episode_number("TactileMNIST", episode, k);
         let digit = episode
             .get("digit")
             .and_then(Value::as_u64)
@@ -259,17 +255,7 @@ impl Environment for TactileMnist {
             .get("noise_seed")
             .and_then(Value::as_u64)
             .ok_or_else(|| EnvError("TactileMNIST episode lacks `noise_seed`".into()))?;
-        let split = match self.split {
-            Split::Train => "train",
-            Split::Eval => "eval",
-        };
-        if let Some(other) = episode.get("split").and_then(Value::as_str) {
-            if other != split {
-                return Err(EnvError(format!(
-                    "a TactileMNIST `{other}` episode given to a `{split}` environment"
-                )));
-            }
-        }
+        check_split("TactileMNIST", self.split, episode)?;
         let pose = Pose2::new(num("x")?, num("y")?, num("yaw")?);
         let field = digit_height_field(self.digits.image(digit));
         let sensor_xy = [num("sensor_x")?, num("sensor_y")?];

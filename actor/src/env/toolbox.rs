@@ -18,7 +18,8 @@
 //! disjoint, fixed set of start states).
 
 use super::tactile::{
-    observation_fields, perturb, random_placement, random_start, SensorKind, SensorState,
+    check_split, episode_number, observation_fields, perturb, random_placement, random_start,
+    SensorKind, SensorState,
 };
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
@@ -163,19 +164,12 @@ impl Toolbox {
         self.pose
     }
 
-    fn split_name(&self) -> &'static str {
-        match self.split {
-            Split::Train => "train",
-            Split::Eval => "eval",
-        }
-    }
-
     fn start_episode(&mut self, pose: Pose2, xy: [f64; 2], seed: u64, obs: &mut Observation) {
         self.pose = pose;
         self.state.start(xy);
         self.noise = Pcg64::seed_from_u64(seed);
         self.start = json!({
-            "split": self.split_name(),
+            "split": self.split.name(),
             "x": pose.x, "y": pose.y, "yaw": pose.yaw,
             "sensor_x": xy[0], "sensor_y": xy[1], "noise_seed": seed,
         });
@@ -212,20 +206,8 @@ impl Environment for Toolbox {
     }
 
     fn reset_to(&mut self, episode: &Value, obs: &mut Observation) -> Result<(), EnvError> {
-        if let Some(other) = episode.get("split").and_then(Value::as_str) {
-            if other != self.split_name() {
-                return Err(EnvError(format!(
-                    "a Toolbox `{other}` episode given to a `{}` environment",
-                    self.split_name()
-                )));
-            }
-        }
-        let num = |k: &str| {
-            episode
-                .get(k)
-                .and_then(Value::as_f64)
-                .ok_or_else(|| EnvError(format!("Toolbox episode lacks a number `{k}`")))
-        };
+        check_split("Toolbox", self.split, episode)?;
+        let num = |k: &str| episode_number("Toolbox", episode, k);
         let seed = episode
             .get("noise_seed")
             .and_then(Value::as_u64)
@@ -288,7 +270,7 @@ mod tests {
         assert_eq!(wrench_height(jx - 0.015, 0.0), HEAD_HEIGHT);
         let f = wrench_field();
         let [hx, _] = f.half_extent();
-        assert!(hx >= 0.12 && hx < 0.125, "24 cm long: {hx}");
+        assert!((0.12..0.125).contains(&hx), "24 cm long: {hx}");
         // 24 cm overall.
         assert!((JAW_HEAD.0 + JAW_HEAD.1 - (RING_HEAD.0 - RING_HEAD.1) - 0.24).abs() < 1e-9);
     }

@@ -161,7 +161,7 @@ mod tests {
     fn f32_round_trip() {
         let values = [1.5f32, -2.0, 0.25, 8.0, 0.0, 3.0];
         let bytes = encode_f32(&[2, 3], &values);
-        assert_eq!(bytes.len() % 64, 24 % 64, "header padded to 64 bytes");
+        assert_eq!((bytes.len() - 24) % 64, 0, "header padded to 64 bytes");
         let a = NpyArray::parse(&bytes).unwrap();
         assert_eq!(a.shape, [2, 3]);
         assert_eq!(a.values, values.map(f64::from));

@@ -258,14 +258,15 @@ impl Taxim {
         let fmp = sim.frame_mixing_percentage as f32;
         let mut mixed = f0.clone();
         // The reference tests the channel mean of the change against the threshold.
-        for (i, px) in mixed.data.chunks_exact_mut(3).enumerate() {
-            let diff: f32 = (0..3)
-                .map(|k| blurred.data[i * 3 + k] - f0.data[i * 3 + k])
-                .sum::<f32>()
-                / 3.0;
+        for (px, soft) in mixed
+            .data
+            .chunks_exact_mut(3)
+            .zip(blurred.data.chunks_exact(3))
+        {
+            let diff: f32 = soft.iter().zip(px.iter()).map(|(b, o)| b - o).sum::<f32>() / 3.0;
             if f64::from(diff) < sim.diff_threshold {
-                for k in 0..3 {
-                    px[k] = fmp * blurred.data[i * 3 + k] + (1.0 - fmp) * px[k];
+                for (o, b) in px.iter_mut().zip(soft) {
+                    *o = fmp * b + (1.0 - fmp) * *o;
                 }
             }
         }
