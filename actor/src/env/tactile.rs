@@ -95,6 +95,9 @@ pub struct TactileSensor {
     footprint: Footprint,
     taxim: Option<Arc<Taxim>>,
     to_obs: Resizer,
+    /// The observation of a flat press (the whole footprint on one surface, e.g. the bare
+    /// plate): the same image every time, and the commonest touch of every task.
+    flat: Vec<u8>,
 }
 
 impl TactileSensor {
@@ -104,7 +107,7 @@ impl TactileSensor {
             SensorKind::Taxim { .. } => Some(shared_taxim()?),
             SensorKind::Depth => None,
         };
-        Ok(Self {
+        let mut sensor = Self {
             kind,
             footprint: Footprint::new(RENDER_SIDE, RENDER_SIDE),
             taxim,
@@ -115,7 +118,14 @@ impl TactileSensor {
                 OBS_SIDE,
                 ResizeKernel::Cubic,
             ),
-        })
+            flat: Vec::new(),
+        };
+        // Rendered once: a flat press always looks the same wherever it happens.
+        let flat_touch = sensor.footprint.touch([0.0, 0.0], &[]);
+        let mut flat = vec![0u8; OBS_SIDE * OBS_SIDE * kind.channels()];
+        sensor.observe_rendered(&flat_touch, &mut flat);
+        sensor.flat = flat;
+        Ok(sensor)
     }
 
     /// The sensor kind.
@@ -138,6 +148,15 @@ impl TactileSensor {
 
     /// The agent's view of `touch`: resized to 32 x 32 (antialiased bicubic), as bytes.
     pub fn observe(&self, touch: &Touch, out: &mut [u8]) {
+        let first = touch.depth.first().copied().unwrap_or(0.0);
+        if !self.flat.is_empty() && touch.depth.iter().all(|&d| d == first) {
+            out.copy_from_slice(&self.flat);
+            return;
+        }
+        self.observe_rendered(touch, out);
+    }
+
+    fn observe_rendered(&self, touch: &Touch, out: &mut [u8]) {
         let small = self.to_obs.apply(&self.render(touch));
         for (o, v) in out.iter_mut().zip(&small.data) {
             *o = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -359,6 +378,19 @@ mod tests {
         assert_eq!(t[2], 0.0);
         let n = normalised_position([limits.0[0], 0.0, 0.02], &limits);
         assert_eq!(n, [-1.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn a_flat_press_reuses_its_image_exactly() {
+        for kind in [SensorKind::Depth, SensorKind::Taxim { shadow: true }] {
+            let sensor = TactileSensor::new(kind).expect("the calibration");
+            let n = OBS_SIDE * OBS_SIDE * kind.channels();
+            let plate = sensor.touch([0.01, 0.02], &[]);
+            let (mut cached, mut rendered) = (vec![0u8; n], vec![0u8; n]);
+            sensor.observe(&plate, &mut cached);
+            sensor.observe_rendered(&plate, &mut rendered);
+            assert_eq!(cached, rendered, "{kind:?}");
+        }
     }
 
     #[test]
