@@ -1,8 +1,9 @@
-//! `tap train` end to end through real zenoh sessions: a short CrossQ run on CircleSquare with a
-//! small network must run, checkpoint, evaluate, and its prediction loss must fall. (At this
-//! budget the loss falls from the untrained network's to about chance, ln 2; learning beyond
-//! chance on CircleSquare takes tens of thousands of env steps, too long for a test. The update
-//! itself is shown to learn in `learner/tests/agent.rs`.)
+//! `tap train` end to end through real zenoh sessions: a short CrossQ run with a small network
+//! must run, checkpoint, evaluate, and learn well beyond chance on an easy setting:
+//! `circle-square-easy`, CircleSquare with every episode starting on the object's corner, where
+//! the first glimpse already tells the class (learning beyond chance on the real task takes tens
+//! of thousands of env steps, too long for a test). Measured: eval 0.86 / 0.89 average / final
+//! accuracy after 6,000 env steps; chance before the policy term stopped reaching the backbone.
 
 mod common;
 
@@ -29,6 +30,7 @@ fn a_short_training_run_learns_and_evaluates() {
     let runs = runs.to_str().unwrap();
     let sets = [
         "run.name=it-train",
+        "task.id=\"circle-square-easy\"",
         &format!("run.dir=\"{runs}\""),
         "run.device=\"cpu\"",
         "task.total_env_steps=6000",
@@ -77,13 +79,15 @@ fn a_short_training_run_learns_and_evaluates() {
         late < early - 0.03,
         "prediction loss {early:.3} -> {late:.3}"
     );
-    assert!(
-        late < 0.75,
-        "about chance (ln 2 = 0.693) or better: {late:.3}"
-    );
+    assert!(late < 0.5, "well below chance (ln 2 = 0.693): {late:.3}");
     let eval: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval["episodes"], 64);
+    let final_accuracy = eval["final_accuracy"].as_f64().unwrap();
+    assert!(
+        final_accuracy > 0.7,
+        "the evaluation beats chance (0.5) clearly: {final_accuracy}"
+    );
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
     let evals = metric(&csv, "eval/avg_accuracy");
     assert!(

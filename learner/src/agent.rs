@@ -16,9 +16,10 @@
 //! with `Q' = Q` evaluated in the *same* train-mode pass over the concatenation of
 //! `(h_t, a_t)` and `(h_{t+1}, a'_{t+1})` for CrossQ (no target network, batch normalisation sees
 //! both), and `Q'` a Polyak-averaged target network (tau 0.005, Batch Renormalization) for SAC.
-//! Actor (every `policy_delay` critic steps), with the critic's input features stop-gradient:
+//! Actor (every `policy_delay` critic steps), on stop-gradient features for the policy term, so
+//! the backbone learns from the critic loss and the prediction loss only:
 //! ```text
-//! a_t ~ pi(. | h_t),   L_actor = mean_t [ alpha log pi(a_t) - min_k Q_k(sg(h_t), a_t) ] + w_pred mean_t l_t
+//! a_t ~ pi(. | sg(h_t)),   L_actor = mean_t [ alpha log pi(a_t) - min_k Q_k(sg(h_t), a_t) ] + w_pred mean_t l_t
 //! L_alpha = -mean_t log_alpha (log pi(a_t) + target_entropy),   target_entropy = -dim(A)
 //! ```
 //! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
@@ -338,13 +339,18 @@ impl Agent {
         let d = self.net.spec().transformer.width;
         let h = self.net.features(&batch.fields, true);
         let h_now = h.narrow(1, 0, t);
-        let (mean, log_std) = self.net.policy(&h_now);
+        // The policy term sees stop-gradient features (NOTES: "the critic features are
+        // stop-gradient in the actor loss"); only the prediction loss trains the shared
+        // backbone in this step. Letting -Q's gradient flow through the actor head into the
+        // backbone swamps the prediction loss there: with it, perception that plain supervision
+        // learns in 1,000 updates stays at chance (`tap bench perception --agent`).
+        let features = h_now.detach();
+        let (mean, log_std) = self.net.policy(&features);
         let (action, log_pi) = tanh_gaussian::sample(&mean, &log_std);
-        let q = self.net.critic.forward(
-            &h_now.detach().reshape([n, d]),
-            &action.reshape([n, a]),
-            false,
-        );
+        let q = self
+            .net
+            .critic
+            .forward(&features.reshape([n, d]), &action.reshape([n, a]), false);
         let min_q = q.min_dim(0, false).0.view([b, t]);
         let alpha = self.log_alpha.exp().detach();
         let pred = self.net.predict(&h_now);

@@ -241,6 +241,35 @@ fn gradients_reach_the_backbone_from_both_losses() {
 }
 
 #[test]
+fn the_policy_term_leaves_the_backbone_to_the_critic_and_the_predictor() {
+    let _serial = serial();
+    for algorithm in [Algorithm::CrossQ, Algorithm::Sac] {
+        let norm = match algorithm {
+            Algorithm::CrossQ => RenormConfig::batch_norm(),
+            _ => RenormConfig::batch_renorm(),
+        };
+        let mut cfg = config(algorithm);
+        cfg.policy_delay = 1;
+        cfg.lr_critic = 0.0;
+        cfg.prediction_loss_weight = 0.0; // the actor step's loss is the policy term alone
+        cfg.adamw.weight_decay = 0.0;
+        let mut agent = Agent::new(spec(norm), cfg, Device::Cpu, 1);
+        let b = batch(0);
+        let backbone = snapshot(&agent.vs, "backbone");
+        let actor = snapshot(&agent.vs, "actor");
+        agent.update(&b, 0.0);
+        assert!(
+            !changed(&backbone, &agent.vs),
+            "{algorithm:?}: the policy term reached the backbone"
+        );
+        assert!(
+            changed(&actor, &agent.vs),
+            "{algorithm:?}: the actor head learns"
+        );
+    }
+}
+
+#[test]
 fn checkpoints_restore_identical_outputs_and_updates() {
     let _serial = serial();
     let mut a = Agent::new(

@@ -41,6 +41,10 @@ pub struct PerceptionBenchArgs {
     /// Learning rate of the supervised AdamW.
     #[arg(long, default_value_t = 3e-4)]
     lr: f64,
+    /// Train with the full learner update (`Agent::update`: critic, actor, temperature and the
+    /// prediction loss, as in training) instead of plain supervision of the predictor.
+    #[arg(long)]
+    agent: bool,
     /// Re-initialise every dense layer as flax does (kernels lecun-normal, biases zero) instead
     /// of tch's defaults (uniform kernels of a third of that variance, uniform biases).
     #[arg(long)]
@@ -200,6 +204,29 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             Glimpses::Random => "random actions",
         };
         println!("{name}: {} training episodes", train.len());
+        if args.agent {
+            let mut agent = tap_learner::agent::Agent::new(
+                spec.clone(),
+                crate::spec::agent_config(&config),
+                device,
+                0,
+            );
+            for update in 1..=args.updates {
+                let picks: Vec<Episode> = (0..8)
+                    .map(|_| train[rng.gen_range(0..train.len())].clone())
+                    .collect();
+                let batch = EpisodeBatch::from_episodes(&picks, device)?;
+                let m = agent.update(&batch, 0.5);
+                if update % args.every == 0 {
+                    let (avg, last) = accuracy(&agent.net, &test);
+                    println!(
+                        "  update {update:5}: prediction loss {:.3}, held-out accuracy average {avg:.3}, final step {last:.3}",
+                        m.get("losses/prediction").copied().unwrap_or(f64::NAN)
+                    );
+                }
+            }
+            continue;
+        }
         for update in 1..=args.updates {
             let picks: Vec<Episode> = (0..8)
                 .map(|_| train[rng.gen_range(0..train.len())].clone())

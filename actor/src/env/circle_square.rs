@@ -119,6 +119,7 @@ fn bilinear(image: &[f32; SIZE * SIZE], r: f64, c: f64) -> f32 {
 /// The CircleSquare environment.
 pub struct CircleSquare {
     spec: EnvSpec,
+    start_on_corner: bool,
     episode: CircleSquareEpisode,
     image: [f32; SIZE * SIZE],
     pos: [f64; 2],
@@ -168,11 +169,24 @@ impl CircleSquare {
         let episode = CircleSquareEpisode::from_index(0, [0.0, 0.0]);
         Self {
             spec,
+            start_on_corner: false,
             image: render_image(episode.label, episode.row, episode.col),
             episode,
             pos: episode.start,
             t: 0,
         }
+    }
+
+    /// `circle-square-easy`, a pipeline check that is not a paper task: every episode starts
+    /// with the glimpse on the object's (+3, +3) px corner, where a square is filled and a disk
+    /// is not, so the first observation already tells the class (supervised training reaches
+    /// 0.9 held-out accuracy in ~500 updates, `tap bench perception`). A short training run
+    /// must beat chance on it; on the real task that takes far longer.
+    pub fn easy() -> Self {
+        let mut env = Self::new();
+        env.spec.task = "circle-square-easy".into();
+        env.start_on_corner = true;
+        env
     }
 
     /// The current image (row-major 28x28).
@@ -221,7 +235,12 @@ impl Environment for CircleSquare {
 
     fn reset(&mut self, rng: &mut Pcg64, obs: &mut Observation) {
         let i = rng.gen_range(0..DATASET_SIZE);
-        let start = [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)];
+        let mut start = [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)];
+        if self.start_on_corner {
+            let probe = CircleSquareEpisode::from_index(i, start);
+            let corner = |c: u32| ((f64::from(c) + 3.0 - CENTRE) / POS_SCALE).clamp(-1.0, 1.0);
+            start = [corner(probe.col), corner(probe.row)];
+        }
         self.start(CircleSquareEpisode::from_index(i, start), obs);
     }
 

@@ -10,6 +10,7 @@ use super::{EnvError, Environment, Split};
 /// Every task id `make` accepts (the reference's gym ids are accepted too).
 pub const TASKS: &[&str] = &[
     "circle-square",
+    "circle-square-easy",
     "tactile-mnist",
     "tactile-mnist-depth",
     "starstruck",
@@ -46,6 +47,7 @@ pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> 
         ("toolbox-depth" | "Toolbox-Depth-v0", split) => {
             Ok(Box::new(Toolbox::new(split, SensorKind::Depth)?))
         }
+        ("circle-square-easy", Split::Train | Split::Eval) => Ok(Box::new(CircleSquare::easy())),
         (other, _) => Err(EnvError(format!(
             "unknown task `{other}`; known tasks: {}",
             TASKS.join(", ")
