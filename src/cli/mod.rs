@@ -6,6 +6,7 @@ mod env;
 mod eval;
 mod learner;
 mod perception;
+mod plot;
 mod render;
 mod replay;
 mod router;
@@ -50,6 +51,8 @@ enum Command {
     /// Draw an evaluation episode: the plate from above with the sensor's path, and the
     /// tactile image of every step (PNG).
     Render(render::RenderArgs),
+    /// Learning curves from runs' metrics.csv as a PNG.
+    Plot(plot::PlotArgs),
     /// The simulated GelSight Mini on its own.
     #[command(subcommand)]
     Sensor(sensor::SensorCommand),
@@ -84,6 +87,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sensor(cmd) => sensor::run(cmd),
         Command::Render(args) => render::run(args),
+        Command::Plot(args) => plot::run(args),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),
         Command::Stats(args) => runtime()?.block_on(stats::run(args)),

@@ -1,0 +1,254 @@
+//! `tap plot`: learning curves from runs' `metrics.csv` as a PNG (for the docs; TensorBoard reads
+//! the event files for everything else).
+//!
+//! One line per (run, metric), against env steps; optional moving-average smoothing; axes with
+//! numeric ticks (a 3x5 pixel font for digits). Colours are fixed per line, in the order given
+//! (printed to stdout, so a caption can name them).
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+/// Arguments of `tap plot`.
+#[derive(Args, Debug)]
+pub struct PlotArgs {
+    /// Run folders (each holding metrics.csv); one line per run and metric.
+    #[arg(long = "run", required = true)]
+    runs: Vec<PathBuf>,
+    /// Metrics to draw (names as in metrics.csv).
+    #[arg(long = "metric", default_values_t = ["train/accuracy".to_string(), "eval/final_accuracy".to_string()])]
+    metrics: Vec<String>,
+    /// Moving-average window (points) applied to each line.
+    #[arg(long, default_value_t = 1)]
+    smooth: usize,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
+    /// Fixed y range (e.g. `0.4 1.0`), so plots of different runs compare.
+    #[arg(long, num_args = 2)]
+    y_range: Option<Vec<f64>>,
+    /// Image width and height in pixels.
+    #[arg(long, default_values_t = [900, 520], num_args = 2)]
+    size: Vec<usize>,
+}
+
+const COLOURS: [[u8; 3]; 8] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+];
+
+/// 3x5 glyphs of `0-9 . -`, one row per `u8` (low 3 bits, left = 4).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '-' => [0, 0, 7, 0, 0],
+        'k' => [4, 5, 6, 5, 5],
+        _ => return None,
+    })
+}
+
+struct Canvas {
+    w: usize,
+    h: usize,
+    rgb: Vec<u8>,
+}
+
+impl Canvas {
+    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
+            let at = (y as usize * self.w + x as usize) * 3;
+            self.rgb[at..at + 3].copy_from_slice(&c);
+        }
+    }
+
+    fn line(&mut self, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+        let n = (a.0 - b.0).abs().max((a.1 - b.1).abs()).ceil().max(1.0) as i64;
+        for k in 0..=n {
+            let t = k as f64 / n as f64;
+            let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+            // Two pixels wide.
+            self.put(x.round() as i64, y.round() as i64, c);
+            self.put(x.round() as i64, y.round() as i64 + 1, c);
+        }
+    }
+
+    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64) {
+        let mut cx = x;
+        for ch in s.chars() {
+            if let Some(g) = glyph(ch) {
+                for (r, bits) in g.iter().enumerate() {
+                    for col in 0..3 {
+                        if bits & (4 >> col) != 0 {
+                            for dy in 0..scale {
+                                for dx in 0..scale {
+                                    self.put(
+                                        cx + col * scale + dx,
+                                        y + r as i64 * scale + dy,
+                                        [0; 3],
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            cx += 4 * scale;
+        }
+    }
+}
+
+fn tick_label(v: f64) -> String {
+    if v == 0.0 {
+        "0".into()
+    } else if v.abs() >= 1000.0 {
+        format!("{}k", (v / 1000.0).round())
+    } else if v.abs() >= 10.0 {
+        format!("{}", v.round())
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+/// `(x, y)` points of `metric` in `csv` (a metrics.csv), by env steps.
+fn series(csv: &str, metric: &str) -> Vec<(f64, f64)> {
+    csv.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let cols: Vec<&str> = l.split(',').collect();
+            if cols.len() != 5 || cols[3] != metric {
+                return None;
+            }
+            Some((cols[1].parse().ok()?, cols[4].parse().ok()?))
+        })
+        .collect()
+}
+
+fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    if window <= 1 {
+        return points.to_vec();
+    }
+    (0..points.len())
+        .map(|i| {
+            let lo = i.saturating_sub(window - 1);
+            let slice = &points[lo..=i];
+            (
+                points[i].0,
+                slice.iter().map(|p| p.1).sum::<f64>() / slice.len() as f64,
+            )
+        })
+        .collect()
+}
+
+pub fn run(args: PlotArgs) -> Result<()> {
+    let mut lines = Vec::new();
+    for run in &args.runs {
+        let path = run.join("metrics.csv");
+        let csv = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        for metric in &args.metrics {
+            let points = smooth(&series(&csv, metric), args.smooth);
+            if points.is_empty() {
+                eprintln!("{}: no `{metric}` values", path.display());
+                continue;
+            }
+            lines.push((format!("{} {metric}", run.display()), points));
+        }
+    }
+    if lines.is_empty() {
+        bail!("nothing to plot");
+    }
+    let all = lines.iter().flat_map(|(_, p)| p.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in all {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    x0 = x0.min(0.0);
+    if let Some(r) = &args.y_range {
+        (y0, y1) = (r[0], r[1]);
+    }
+    if y1 - y0 < 1e-9 {
+        y1 = y0 + 1.0;
+    }
+    let (w, h) = (args.size[0].max(200), args.size[1].max(150));
+    let mut canvas = Canvas {
+        w,
+        h,
+        rgb: vec![255; w * h * 3],
+    };
+    let (left, right, top, bottom) = (70.0, 20.0, 20.0, 40.0);
+    let px = |x: f64| left + (x - x0) / (x1 - x0).max(1e-9) * (w as f64 - left - right);
+    let py = |y: f64| h as f64 - bottom - (y - y0) / (y1 - y0) * (h as f64 - top - bottom);
+    let grey = [200, 200, 200];
+    for k in 0..=5 {
+        let fx = x0 + (x1 - x0) * k as f64 / 5.0;
+        let fy = y0 + (y1 - y0) * k as f64 / 5.0;
+        canvas.line((px(fx), top), (px(fx), h as f64 - bottom), grey);
+        canvas.line((left, py(fy)), (w as f64 - right, py(fy)), grey);
+        canvas.text(
+            px(fx) as i64 - 10,
+            h as i64 - bottom as i64 + 10,
+            &tick_label(fx),
+            2,
+        );
+        canvas.text(5, py(fy) as i64 - 5, &tick_label(fy), 2);
+    }
+    for (i, (name, points)) in lines.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        for pair in points.windows(2) {
+            canvas.line(
+                (px(pair[0].0), py(pair[0].1)),
+                (px(pair[1].0), py(pair[1].1)),
+                colour,
+            );
+        }
+        if points.len() == 1 {
+            canvas.line(
+                (px(points[0].0) - 2.0, py(points[0].1)),
+                (px(points[0].0) + 2.0, py(points[0].1)),
+                colour,
+            );
+        }
+        println!("rgb{colour:?}: {name} ({} points)", points.len());
+    }
+    std::fs::write(&args.out, crate::png::encode(w, h, 3, &canvas.rgb))
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "x: env steps {x0}..{x1}; y: {y0:.3}..{y1:.3}; wrote {}",
+        args.out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn series_and_smoothing() {
+        let csv =
+            "wall_s,env_steps,updates,name,value\n1,100,1,a,0.5\n2,200,2,b,9\n3,300,3,a,1.5\n";
+        assert_eq!(series(csv, "a"), [(100.0, 0.5), (300.0, 1.5)]);
+        assert_eq!(smooth(&series(csv, "a"), 2), [(100.0, 0.5), (300.0, 1.0)]);
+        assert_eq!(tick_label(25_000.0), "25k");
+        assert_eq!(tick_label(0.5), "0.50");
+    }
+}
