@@ -45,6 +45,9 @@ pub struct PerceptionBenchArgs {
     /// prediction loss, as in training) instead of plain supervision of the predictor.
     #[arg(long)]
     agent: bool,
+    /// Diagnostic input scaling: glimpse values x become (x - 0.9) * GAIN (supervised mode).
+    #[arg(long)]
+    glimpse_gain: Option<f64>,
     /// Re-initialise every dense layer as flax does (kernels lecun-normal, biases zero) instead
     /// of tch's defaults (uniform kernels of a third of that variance, uniform biases).
     #[arg(long)]
@@ -183,7 +186,10 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
         let mut rng = Pcg64::new(11, 3);
         let train = episodes(args.episodes, kind, &mut rng);
         let held_out = episodes(512, kind, &mut rng);
-        let test = EpisodeBatch::from_episodes(&held_out, device)?;
+        let mut test = EpisodeBatch::from_episodes(&held_out, device)?;
+        if let Some(gain) = args.glimpse_gain {
+            test.fields[0] = (&test.fields[0] - 0.9) * gain;
+        }
         tch::manual_seed(0);
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec.clone());
@@ -231,7 +237,10 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             let picks: Vec<Episode> = (0..8)
                 .map(|_| train[rng.gen_range(0..train.len())].clone())
                 .collect();
-            let batch = EpisodeBatch::from_episodes(&picks, device)?;
+            let mut batch = EpisodeBatch::from_episodes(&picks, device)?;
+            if let Some(gain) = args.glimpse_gain {
+                batch.fields[0] = (&batch.fields[0] - 0.9) * gain;
+            }
             let h = net
                 .features(&batch.fields, true)
                 .narrow(1, 0, batch.steps());
