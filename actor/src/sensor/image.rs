@@ -106,7 +106,28 @@ enum Axis {
     Rows,
 }
 
+/// One separable pass. On x86-64 CPUs with AVX2 the same code is compiled a second time with
+/// 8-wide vectors and chosen at run time (the results are bit-identical: no fused
+/// multiply-adds, the same operations in the same order).
 fn convolve_axis(img: &Image, kernel: &[f32], axis: Axis) -> Image {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU was just checked to support AVX2.
+            return unsafe { convolve_axis_avx2(img, kernel, axis) };
+        }
+    }
+    convolve_axis_generic(img, kernel, axis)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn convolve_axis_avx2(img: &Image, kernel: &[f32], axis: Axis) -> Image {
+    convolve_axis_generic(img, kernel, axis)
+}
+
+#[inline(always)]
+fn convolve_axis_generic(img: &Image, kernel: &[f32], axis: Axis) -> Image {
     let (h, w, c) = (img.h, img.w, img.c);
     let half = kernel.len() / 2;
     let mut out = Image::zeros(h, w, c);
@@ -238,27 +259,61 @@ impl Resizer {
         }
     }
 
-    /// `img` (of the input size) resized.
+    /// `img` (of the input size) resized (AVX2 where the CPU has it, as [`gaussian_blur`]).
     pub fn apply(&self, img: &Image) -> Image {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU was just checked to support AVX2.
+                return unsafe { self.apply_avx2(img) };
+            }
+        }
+        self.apply_generic(img)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn apply_avx2(&self, img: &Image) -> Image {
+        self.apply_generic(img)
+    }
+
+    #[inline(always)]
+    fn apply_generic(&self, img: &Image) -> Image {
         assert_eq!((img.h, img.w), (self.in_h, self.in_w), "resize input size");
-        let c = img.c;
-        let (out_h, out_w, in_w) = (self.out_h, self.out_w, self.in_w);
-        // Rows first: whole rows at a time, contiguous multiply-adds that vectorise.
-        let mut rows = Image::zeros(out_h, in_w, c);
+        // The vertical pass is whole-row multiply-adds (vectorised); the horizontal one gathers
+        // per pixel. Gather on the shorter image: after shrinking the rows, before growing them.
+        if self.out_h <= self.in_h {
+            let rows = self.vertical(img);
+            self.horizontal(&rows)
+        } else {
+            let cols = self.horizontal(img);
+            self.vertical(&cols)
+        }
+    }
+
+    #[inline(always)]
+    fn vertical(&self, img: &Image) -> Image {
+        let (c, w) = (img.c, img.w);
+        let mut out = Image::zeros(self.out_h, w, c);
         for (y, (first, weights)) in self.wy.iter().enumerate() {
-            let dst = &mut rows.data[y * in_w * c..(y + 1) * in_w * c];
+            let dst = &mut out.data[y * w * c..(y + 1) * w * c];
             for (t, wv) in weights.iter().enumerate() {
                 let sy = first + t;
-                let src = &img.data[sy * in_w * c..(sy + 1) * in_w * c];
+                let src = &img.data[sy * w * c..(sy + 1) * w * c];
                 for (d, s) in dst.iter_mut().zip(src) {
                     *d += wv * s;
                 }
             }
         }
-        // Then columns, on the (already shorter) image.
-        let mut out = Image::zeros(out_h, out_w, c);
-        for y in 0..out_h {
-            let row = &rows.data[y * in_w * c..(y + 1) * in_w * c];
+        out
+    }
+
+    #[inline(always)]
+    fn horizontal(&self, img: &Image) -> Image {
+        let (c, in_w, out_w) = (img.c, img.w, self.out_w);
+        let mut out = Image::zeros(img.h, out_w, c);
+        for y in 0..img.h {
+            let row = &img.data[y * in_w * c..(y + 1) * in_w * c];
             let dst_row = &mut out.data[y * out_w * c..(y + 1) * out_w * c];
             for ((first, weights), dst) in self.wx.iter().zip(dst_row.chunks_exact_mut(c)) {
                 let src = &row[first * c..(first + weights.len()) * c];
