@@ -132,6 +132,14 @@ fn episodes(n: usize, kind: Glimpses, rng: &mut Pcg64) -> Vec<Episode> {
     out
 }
 
+/// A batch of 8 episodes drawn uniformly (with replacement) from `train`.
+fn random_batch(train: &[Episode], rng: &mut Pcg64, device: tch::Device) -> Result<EpisodeBatch> {
+    let picks: Vec<Episode> = (0..8)
+        .map(|_| train[rng.gen_range(0..train.len())].clone())
+        .collect();
+    Ok(EpisodeBatch::from_episodes(&picks, device)?)
+}
+
 /// `(average accuracy, final-step accuracy)` of the network on `batch`.
 fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
     let BatchTargets::Class(labels) = &batch.targets else {
@@ -218,10 +226,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
                 0,
             );
             for update in 1..=args.updates {
-                let picks: Vec<Episode> = (0..8)
-                    .map(|_| train[rng.gen_range(0..train.len())].clone())
-                    .collect();
-                let batch = EpisodeBatch::from_episodes(&picks, device)?;
+                let batch = random_batch(&train, &mut rng, device)?;
                 let m = agent.update(&batch, 0.5);
                 if update % args.every == 0 {
                     let (avg, last) = accuracy(&agent.net, &test);
@@ -234,10 +239,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             continue;
         }
         for update in 1..=args.updates {
-            let picks: Vec<Episode> = (0..8)
-                .map(|_| train[rng.gen_range(0..train.len())].clone())
-                .collect();
-            let mut batch = EpisodeBatch::from_episodes(&picks, device)?;
+            let mut batch = random_batch(&train, &mut rng, device)?;
             if let Some(gain) = args.glimpse_gain {
                 batch.fields[0] = (&batch.fields[0] - 0.9) * gain;
             }

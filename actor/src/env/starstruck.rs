@@ -318,7 +318,7 @@ impl Environment for Starstruck {
     }
 
     fn sensor_xy(&self) -> Option<[f64; 2]> {
-        Some([self.state.position[0], self.state.position[1]])
+        Some(self.state.xy())
     }
 
     fn step(

@@ -192,6 +192,11 @@ impl SensorState {
         })
     }
 
+    /// The sensor centre on the plate (m).
+    pub fn xy(&self) -> [f64; 2] {
+        [self.position[0], self.position[1]]
+    }
+
     /// Starts an episode with the sensor at `(x, y)`.
     pub fn start(&mut self, xy: [f64; 2]) {
         self.position = [xy[0], xy[1], 0.0];
@@ -209,9 +214,7 @@ impl SensorState {
     /// Touches `objects` where the sensor is and writes the observation (image, position,
     /// time step).
     pub fn observe(&mut self, objects: &[(&HeightField, Pose2)], obs: &mut super::Observation) {
-        let touch = self
-            .sensor
-            .touch([self.position[0], self.position[1]], objects);
+        let touch = self.sensor.touch(self.xy(), objects);
         self.position[2] = touch.sensor_z;
         self.sensor.observe(&touch, obs.u8_mut(0));
         obs.f32_mut(1)

@@ -274,7 +274,7 @@ impl Environment for TactileMnist {
     }
 
     fn sensor_xy(&self) -> Option<[f64; 2]> {
-        Some([self.state.position[0], self.state.position[1]])
+        Some(self.state.xy())
     }
 
     fn step(
