@@ -94,6 +94,10 @@ pub struct AgentSection {
     /// Weight of the prediction loss in the actor loss.
     #[serde(default = "one_f")]
     pub prediction_loss_weight: f64,
+    /// Let the policy term's gradient reach the shared backbone through the sampled action
+    /// (the official code; false: stop-gradient features for the policy head too).
+    #[serde(default = "yes")]
+    pub policy_gradient_to_backbone: bool,
     /// Divide cross-entropy by ln(K) (ap-gym 0.5.0; off reproduces the paper).
     #[serde(default)]
     pub normalize_cross_entropy: bool,
@@ -138,6 +142,13 @@ pub struct NetworkSection {
     pub mlp_width: i64,
     /// Dropout.
     pub dropout: f64,
+    /// A LayerNorm on the backbone's output. The official implementation has none (its heads
+    /// see the raw residual stream, ~10x unit scale after `Dense * sqrt(128)`); here, without
+    /// it the full update diverges on scripted CircleSquare episodes (prediction loss 3 -> 14 in
+    /// 1,500 updates, `tap bench perception --agent --set network.final_layer_norm=false`),
+    /// with it the same run learns them (0.91 final accuracy). So it is on by default.
+    #[serde(default = "final_layer_norm_default")]
+    pub final_layer_norm: bool,
 }
 
 impl Default for NetworkSection {
@@ -148,8 +159,17 @@ impl Default for NetworkSection {
             heads: 8,
             mlp_width: 64,
             dropout: 0.1,
+            final_layer_norm: final_layer_norm_default(),
         }
     }
+}
+
+fn final_layer_norm_default() -> bool {
+    true
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// `[replay]`

@@ -31,6 +31,7 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
             heads: n.heads,
             mlp_width: n.mlp_width,
             dropout: n.dropout,
+            final_layer_norm: n.final_layer_norm,
             // o_0..o_T
             max_steps: i64::from(env.step_limit) + 1,
         },
@@ -77,6 +78,7 @@ pub fn agent_config(config: &TrainConfig) -> AgentConfig {
         policy_updates: a.policy_updates,
         tau: a.tau,
         prediction_loss_weight: a.prediction_loss_weight,
+        policy_gradient_to_backbone: a.policy_gradient_to_backbone,
         normalize_cross_entropy: a.normalize_cross_entropy,
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),

@@ -11,16 +11,17 @@
 //! Critic (paper eq. for L_critic; twin Q, entropy-regularised target):
 //! ```text
 //! a'_{t+1} ~ pi(. | h_{t+1}),   target_t = r_t + gamma (1 - done_t) sg( min_k Q'_k(h_{t+1}, a'_{t+1}) - alpha log pi(a'_{t+1}) )
-//! L_critic = 0.5 * sum_k mean_t (Q_k(h_t, a_t) - target_t)^2
+//! L_critic = sum_k mean_t (Q_k(h_t, a_t) - target_t)^2        (the official code's sum, no 0.5)
 //! ```
 //! with `Q' = Q` evaluated in the *same* train-mode pass over the concatenation of
 //! `(h_t, a_t)` and `(h_{t+1}, a'_{t+1})` for CrossQ (no target network, batch normalisation sees
 //! both), and `Q'` a Polyak-averaged target network (tau 0.005, Batch Renormalization) for SAC.
-//! Actor (every `policy_delay` critic steps), on stop-gradient features for the policy term, so
-//! the backbone learns from the critic loss and the prediction loss only:
+//! Actor (every `policy_delay` critic steps), the critic on stop-gradient features; -Q's gradient
+//! reaches the backbone through the sampled action, as in the official code (a switch,
+//! `policy_gradient_to_backbone`, stops it there too):
 //! ```text
-//! a_t ~ pi(. | sg(h_t)),   L_actor = mean_t [ alpha log pi(a_t) - min_k Q_k(sg(h_t), a_t) ] + w_pred mean_t l_t
-//! L_alpha = -mean_t log_alpha (log pi(a_t) + target_entropy),   target_entropy = -dim(A)
+//! a_t ~ pi(. | h_t),   L_actor = mean_t [ alpha log pi(a_t) - min_k Q_k(sg(h_t), a_t) ] + w_pred mean_t l_t
+//! L_alpha = alpha (H - target_entropy),   H = -mean_t log pi(a_t),   target_entropy = -dim(A)
 //! ```
 //! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
 //! only enters as a next state. The shared encoder and backbone are updated by both the critic
@@ -82,6 +83,10 @@ pub struct AgentConfig {
     pub tau: f64,
     /// Weight of the prediction loss in the actor loss.
     pub prediction_loss_weight: f64,
+    /// Whether the policy term's gradient (through the sampled action and the entropy) reaches
+    /// the shared backbone. The official implementation lets it (only the critic's state input
+    /// is stop-gradient); off, only the critic and prediction losses train the backbone.
+    pub policy_gradient_to_backbone: bool,
     /// Divide the cross-entropy by ln(K) (ap-gym 0.5.0's image tasks; off for the paper's numbers).
     pub normalize_cross_entropy: bool,
     /// Initial log temperature.
@@ -304,9 +309,8 @@ impl Agent {
         let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi.view([n]);
         let target = (&rewards + not_done * self.config.gamma * soft_next).detach();
         let valid = batch.valid.view([n]);
-        let critic_loss = (masked_mean(&(q_now.get(0) - &target).square(), &valid)
-            + masked_mean(&(q_now.get(1) - &target).square(), &valid))
-            * 0.5;
+        let critic_loss = masked_mean(&(q_now.get(0) - &target).square(), &valid)
+            + masked_mean(&(q_now.get(1) - &target).square(), &valid);
         self.zero_all_grads();
         critic_loss.backward();
         let lr = self.lr(self.config.lr_critic, progress);
@@ -339,18 +343,25 @@ impl Agent {
         let d = self.net.spec().transformer.width;
         let h = self.net.features(&batch.fields, true);
         let h_now = h.narrow(1, 0, t);
-        // The policy term sees stop-gradient features (NOTES: "the critic features are
-        // stop-gradient in the actor loss"); only the prediction loss trains the shared
-        // backbone in this step. Letting -Q's gradient flow through the actor head into the
-        // backbone swamps the prediction loss there: with it, perception that plain supervision
-        // learns in 1,000 updates stays at chance (`tap bench perception --agent`).
-        let features = h_now.detach();
-        let (mean, log_std) = self.net.policy(&features);
+        // The critic sees stop-gradient features (NOTES: "the critic features are stop-gradient
+        // in the actor loss"). The policy head sees live ones, as in the official code, where
+        // -Q's gradient reaches the backbone through the sampled action; with
+        // `policy_gradient_to_backbone` off it sees stop-gradient features too and only the
+        // critic and prediction losses shape the backbone (`tap bench perception --agent`:
+        // on scripted episodes that learns perception more steadily).
+        let critic_features = h_now.detach();
+        let policy_features = if self.config.policy_gradient_to_backbone {
+            h_now.shallow_clone()
+        } else {
+            h_now.detach()
+        };
+        let (mean, log_std) = self.net.policy(&policy_features);
         let (action, log_pi) = tanh_gaussian::sample(&mean, &log_std);
-        let q = self
-            .net
-            .critic
-            .forward(&features.reshape([n, d]), &action.reshape([n, a]), false);
+        let q = self.net.critic.forward(
+            &critic_features.reshape([n, d]),
+            &action.reshape([n, a]),
+            false,
+        );
         let min_q = q.min_dim(0, false).0.view([b, t]);
         let alpha = self.log_alpha.exp().detach();
         let pred = self.net.predict(&h_now);
@@ -362,10 +373,10 @@ impl Agent {
         actor_loss.backward();
         let lr = self.lr(self.config.lr_actor, progress);
         self.actor_opt.step(lr);
-        let alpha_loss = -masked_mean(
-            &(&self.log_alpha * (log_pi.detach() + self.target_entropy)),
-            &batch.valid,
-        );
+        // The official code's temperature loss: alpha * (H - target), H the batch's mean
+        // entropy estimate -log pi (gradient alpha * (H - target) on log alpha).
+        let entropy = -masked_mean(&log_pi.detach(), &batch.valid);
+        let alpha_loss = self.log_alpha.exp() * (entropy - self.target_entropy);
         self.zero_alpha_grad();
         alpha_loss.backward();
         self.alpha_opt.step(self.lr(self.config.lr_alpha, progress));

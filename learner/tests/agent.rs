@@ -43,6 +43,7 @@ fn spec(norm: RenormConfig) -> NetworkSpec {
             heads: 4,
             mlp_width: 16,
             dropout: 0.0,
+            final_layer_norm: true,
             max_steps: 9,
         },
         vit: VitConfig::default(),
@@ -62,6 +63,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         policy_updates: 1,
         tau: 0.005,
         prediction_loss_weight: 1.0,
+        policy_gradient_to_backbone: true,
         normalize_cross_entropy: false,
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),
@@ -241,31 +243,36 @@ fn gradients_reach_the_backbone_from_both_losses() {
 }
 
 #[test]
-fn the_policy_term_leaves_the_backbone_to_the_critic_and_the_predictor() {
+fn the_policy_term_reaches_the_backbone_only_when_configured_to() {
     let _serial = serial();
     for algorithm in [Algorithm::CrossQ, Algorithm::Sac] {
         let norm = match algorithm {
             Algorithm::CrossQ => RenormConfig::batch_norm(),
             _ => RenormConfig::batch_renorm(),
         };
-        let mut cfg = config(algorithm);
-        cfg.policy_delay = 1;
-        cfg.lr_critic = 0.0;
-        cfg.prediction_loss_weight = 0.0; // the actor step's loss is the policy term alone
-        cfg.adamw.weight_decay = 0.0;
-        let mut agent = Agent::new(spec(norm), cfg, Device::Cpu, 1);
-        let b = batch(0);
-        let backbone = snapshot(&agent.vs, "backbone");
-        let actor = snapshot(&agent.vs, "actor");
-        agent.update(&b, 0.0);
-        assert!(
-            !changed(&backbone, &agent.vs),
-            "{algorithm:?}: the policy term reached the backbone"
-        );
-        assert!(
-            changed(&actor, &agent.vs),
-            "{algorithm:?}: the actor head learns"
-        );
+        for to_backbone in [false, true] {
+            let mut cfg = config(algorithm);
+            cfg.policy_delay = 1;
+            cfg.lr_critic = 0.0;
+            cfg.prediction_loss_weight = 0.0; // the actor step's loss is the policy term alone
+            cfg.adamw.weight_decay = 0.0;
+            cfg.policy_gradient_to_backbone = to_backbone;
+            let mut agent = Agent::new(spec(norm), cfg, Device::Cpu, 1);
+            let b = batch(0);
+            let backbone = snapshot(&agent.vs, "backbone");
+            let actor = snapshot(&agent.vs, "actor");
+            agent.update(&b, 0.0);
+            assert_eq!(
+                changed(&backbone, &agent.vs),
+                to_backbone,
+                "{algorithm:?}: the policy term reached the backbone: {}, configured {to_backbone}",
+                !to_backbone
+            );
+            assert!(
+                changed(&actor, &agent.vs),
+                "{algorithm:?}: the actor head learns"
+            );
+        }
     }
 }
 

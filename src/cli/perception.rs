@@ -48,10 +48,6 @@ pub struct PerceptionBenchArgs {
     /// Diagnostic input scaling: glimpse values x become (x - 0.9) * GAIN (supervised mode).
     #[arg(long)]
     glimpse_gain: Option<f64>,
-    /// Re-initialise every dense layer as flax does (kernels lecun-normal, biases zero) instead
-    /// of tch's defaults (uniform kernels of a third of that variance, uniform biases).
-    #[arg(long)]
-    flax_init: bool,
     /// Override a field of the CircleSquare CrossQ configuration (the network's sizes, dropout).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
@@ -160,23 +156,6 @@ fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
     })
 }
 
-/// Kernels `N(0, 1 / fan_in)` (truncated normal aside), biases 0: flax's `Dense` defaults.
-fn flax_init(vs: &nn::VarStore) {
-    tch::no_grad(|| {
-        for (name, mut t) in vs.variables() {
-            let size = t.size();
-            if name.ends_with("weight") && size.len() == 2 {
-                let fan_in = size[1] as f64;
-                let fresh = tch::Tensor::randn(size.as_slice(), (Kind::Float, t.device()))
-                    * (1.0 / fan_in).sqrt();
-                t.copy_(&fresh);
-            } else if name.ends_with("bias") && !name.contains("ln") && !name.contains("norm") {
-                let _ = t.zero_();
-            }
-        }
-    });
-}
-
 pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     let config = crate::config::TrainConfig::load(
         std::path::Path::new("configs/circle_square_crossq.toml"),
@@ -201,9 +180,6 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec.clone());
-        if args.flax_init {
-            flax_init(&vs);
-        }
         let flat = FlatParams::new(
             &vs,
             &[&["critic", "actor"], &["encoder", "backbone", "predictor"]],

@@ -1,15 +1,20 @@
 //! The twin critics (`NOTES.md`, "Heads"): each normalises its state-feature and action inputs,
 //! concatenates them, and applies two 256-wide layers with normalisation, ReLU and a skip
-//! connection, then Dense(1).
+//! connection, then Dense(1). The layout is the official implementation's
+//! (`agent/critic_head.py`, `QFunctionCriticHead` + `DenseQFunctionBackbone` with
+//! `critic_skip_connections: true`):
 //!
 //! ```text
-//! x  = [Norm(s), Norm(a)]
-//! h1 = ReLU(Norm(Dense_256(x)))
-//! h2 = ReLU(Norm(Dense_256(h1))) + h1
+//! j  = [Norm_s(s), Norm_a(a)]
+//! h1 = ReLU(Norm_1(Dense_256(Norm_in(j))))
+//! h2 = ReLU(Norm_2(Dense_256(h1)) + pad_256(j))    the skip carries the input, zero-padded
 //! Q  = Dense_1(h2)
 //! ```
 //! `Norm` is [`BatchRenorm`]: plain batch normalisation for CrossQ, Batch Renormalization for SAC.
-//! Inputs are `[N, features]` (the caller flattens batch and time); the output is `[N]`.
+//! `Norm_1` and `Norm_2` always run on batch statistics, in evaluation too: the official backbone
+//! calls them without its `evaluation_mode` flag, so they are in train mode on every call, and
+//! the published numbers were made that way. Inputs are `[N, features]` (the caller flattens
+//! batch and time); the output is `[N]`.
 
 use crate::nn::norm::{BatchRenorm, RenormConfig};
 use tch::{nn, Tensor};
@@ -22,6 +27,7 @@ pub const HIDDEN: i64 = 256;
 pub struct Critic {
     norm_state: BatchRenorm,
     norm_action: BatchRenorm,
+    norm_in: BatchRenorm,
     fc1: nn::Linear,
     norm1: BatchRenorm,
     fc2: nn::Linear,
@@ -35,6 +41,7 @@ impl Critic {
         Self {
             norm_state: BatchRenorm::new(path / "norm_state", state_dim, norm),
             norm_action: BatchRenorm::new(path / "norm_action", action_dim, norm),
+            norm_in: BatchRenorm::new(path / "norm_in", state_dim + action_dim, norm),
             fc1: nn::linear(
                 path / "fc1",
                 state_dim + action_dim,
@@ -48,18 +55,31 @@ impl Critic {
         }
     }
 
-    /// `Q(s, a)` for `state: [N, S]`, `action: [N, A]`; train mode uses and updates batch statistics.
+    /// `Q(s, a)` for `state: [N, S]`, `action: [N, A]`; train mode uses and updates batch
+    /// statistics in the input normalisations (the hidden ones always do, see the module doc).
     pub fn forward(&mut self, state: &Tensor, action: &Tensor, train: bool) -> Tensor {
-        let x = Tensor::cat(
+        let joined = Tensor::cat(
             &[
                 self.norm_state.forward(state, train),
                 self.norm_action.forward(action, train),
             ],
             -1,
         );
-        let h1 = self.norm1.forward(&x.apply(&self.fc1), train).relu();
-        let h2 = self.norm2.forward(&h1.apply(&self.fc2), train).relu() + &h1;
+        let x = self.norm_in.forward(&joined, train);
+        let h1 = self.norm1.forward(&x.apply(&self.fc1), true).relu();
+        let skip = Self::fit_width(&joined, HIDDEN);
+        let h2 = (self.norm2.forward(&h1.apply(&self.fc2), true) + skip).relu();
         h2.apply(&self.out).squeeze_dim(-1)
+    }
+
+    /// `x: [N, F]` zero-padded or cut to `[N, width]`, as the official skip connection does.
+    fn fit_width(x: &Tensor, width: i64) -> Tensor {
+        let features = x.size()[1];
+        if features >= width {
+            x.narrow(1, 0, width)
+        } else {
+            x.constant_pad_nd([0, width - features])
+        }
     }
 }
 
@@ -110,9 +130,20 @@ mod tests {
         assert_eq!(q.size(), [2, 10]);
         let gap = (q.get(0) - q.get(1)).abs().max().double_value(&[]);
         assert!(gap > 1e-4, "two differently initialised critics");
-        // Eval mode runs on running statistics, so a single row is fine.
+        // Eval mode runs the input normalisations on running statistics; the hidden ones use the
+        // batch, so the output of one row depends on the rows beside it.
         let q1 = twin.forward(&s.narrow(0, 0, 1), &a.narrow(0, 0, 1), false);
         assert_eq!(q1.size(), [2, 1]);
+        let together = twin.forward(&s, &a, false);
+        let alone = twin.forward(&s.narrow(0, 0, 5), &a.narrow(0, 0, 5), false);
+        let gap = (together.narrow(1, 0, 5) - alone)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(
+            gap > 1e-5,
+            "hidden layers normalise over the batch in eval mode too"
+        );
         // The action input reaches the output.
         let a2 = &a + 1.0;
         let qa = twin.forward(&s, &a2, false);

@@ -64,6 +64,8 @@ pub struct NetworkSpec {
 
 impl NetworkSpec {
     /// Identifies the architecture in [`Weights`], so actors refuse weights they cannot load.
+    /// The leading `tap2` is the layout's revision (2: no final LayerNorms, the official
+    /// critic layout), so weights and checkpoints of an older layout are refused by name.
     pub fn architecture(&self) -> String {
         let fields: Vec<String> = self
             .fields
@@ -75,12 +77,13 @@ impl NetworkSpec {
             .collect();
         let t = &self.transformer;
         format!(
-            "tap/{}/d{}l{}h{}m{}/a{}p{}",
+            "tap2/{}/d{}l{}h{}m{}{}/a{}p{}",
             fields.join(","),
             t.width,
             t.layers,
             t.heads,
             t.mlp_width,
+            if t.final_layer_norm { "+ln" } else { "" },
             self.action_dim,
             self.prediction_dim
         )
@@ -131,7 +134,7 @@ impl TapNetwork {
             .collect();
         let d = spec.transformer.width;
         let a = spec.action_dim;
-        Self {
+        let network = Self {
             backbone: Transformer::new(&(&root / "backbone"), embedding, spec.transformer),
             actor_mean: nn::linear(&root / "actor" / "mean", d, a, Default::default()),
             actor_log_std: nn::linear(&root / "actor" / "log_std", d, a, Default::default()),
@@ -144,7 +147,9 @@ impl TapNetwork {
             critic: TwinCritic::new(&(&root / "critic"), d, a, spec.critic_norm),
             encoders,
             spec,
-        }
+        };
+        init_dense_like_flax(vs);
+        network
     }
 
     /// The spec.
@@ -281,6 +286,44 @@ impl TapNetwork {
     }
 }
 
+/// Re-initialises every dense layer as flax's `nn.Dense` does, which is what the official
+/// implementation trained with: kernels from lecun-normal (a normal of variance 1 / fan_in,
+/// truncated at two standard deviations and rescaled to keep that variance), biases zero.
+/// tch's default (uniform kernels and biases of bound 1 / sqrt(fan_in)) has a third of that
+/// variance and random biases. Dense layers are the two-dimensional `weight`s; norms, the ViT's
+/// CLS token and position embeddings keep their own initialisation.
+fn init_dense_like_flax(vs: &nn::VarStore) {
+    // The standard deviation of a unit normal truncated to [-2, 2].
+    const TRUNCATED_STD: f64 = 0.879_625_661_034_239_8;
+    let variables = vs.variables();
+    tch::no_grad(|| {
+        for (name, weight) in &variables {
+            let Some(layer) = name.strip_suffix(".weight") else {
+                continue;
+            };
+            let size = weight.size();
+            if size.len() != 2 {
+                continue;
+            }
+            let std = (1.0 / size[1] as f64).sqrt() / TRUNCATED_STD;
+            let mut z = Tensor::randn(size.as_slice(), (Kind::Float, weight.device()));
+            for _ in 0..64 {
+                let outside = z.abs().gt(2.0);
+                if outside.any().int64_value(&[]) == 0 {
+                    break;
+                }
+                let fresh = Tensor::randn(size.as_slice(), (Kind::Float, weight.device()));
+                z = fresh.where_self(&outside, &z);
+            }
+            let mut weight = weight.shallow_clone();
+            weight.copy_(&(z.clamp(-2.0, 2.0) * std));
+            if let Some(bias) = variables.get(&format!("{layer}.bias")) {
+                let _ = bias.shallow_clone().zero_();
+            }
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -343,6 +386,30 @@ mod tests {
             let gap = (step - h.select(1, t)).abs().max().double_value(&[]);
             assert!(gap < 1e-4, "step {t}: {gap}");
         }
+    }
+
+    #[test]
+    fn dense_layers_start_as_in_flax() {
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TapNetwork::new(&vs, circle_square_spec());
+        let variables = vs.variables();
+        // The backbone's first block's MLP: 128 inputs, so variance 1/128, no value past 2 std.
+        let w = &variables["backbone.block0.fc1.weight"];
+        let std = w.std(true).double_value(&[]);
+        assert!((std - (1.0f64 / 128.0).sqrt()).abs() < 0.01, "std {std}");
+        let bound = 2.0 * (1.0f64 / 128.0).sqrt() / 0.879_625_661;
+        assert!(w.abs().max().double_value(&[]) <= bound + 1e-6);
+        assert_eq!(
+            variables["backbone.block0.fc1.bias"]
+                .abs()
+                .sum(Kind::Float)
+                .double_value(&[]),
+            0.0
+        );
+        // Norm layers are untouched: LayerNorm scales stay 1.
+        let ln = &variables["backbone.block0.ln1.weight"];
+        assert_eq!(ln.min().double_value(&[]), 1.0);
     }
 
     #[test]

@@ -4,9 +4,13 @@
 //! ```text
 //! h_0 = Dense(e_t) * sqrt(d) + PE(t)            (then dropout)
 //! h   = h + Drop(Attn(LN(h)))   causal: step t attends to steps <= t
-//! h   = h + Drop(MLP(LN(h)))    MLP: Dense(mlp) -> GELU -> Dense(d)
-//! out = LN(h)
+//! h   = h + Drop(MLP(LN(h)))    MLP: Dense(mlp) -> ReLU -> Dense(d)
+//! out = h                        (LN(h) with `final_layer_norm`)
 //! ```
+//! The MLP's ReLU and the missing final LayerNorm follow the official implementation
+//! (`models/transformer.py`: `DefaultMLPBlock` defaults to ReLU, and `TransformerEncoder` returns
+//! the last block's residual stream as it is): the heads see the residual stream at its own
+//! scale, which the critics' input normalisation then standardises.
 //! Shapes: inputs `[B, T, E]`, outputs `[B, T, d]`. [`Transformer::step`] computes the newest
 //! step of every sequence from a key/value cache, so acting costs one step of compute per step;
 //! it equals the full forward pass in eval mode (tested).
@@ -27,6 +31,9 @@ pub struct TransformerConfig {
     pub mlp_width: i64,
     /// Dropout probability (0.1).
     pub dropout: f64,
+    /// A LayerNorm on the output (the official layout has none; see the `tap` config's
+    /// `network.final_layer_norm` for why it is on by default).
+    pub final_layer_norm: bool,
     /// Longest sequence (the task's step limit + 1).
     pub max_steps: i64,
 }
@@ -39,6 +46,7 @@ impl Default for TransformerConfig {
             heads: 8,
             mlp_width: 64,
             dropout: 0.1,
+            final_layer_norm: true,
             max_steps: 65,
         }
     }
@@ -132,7 +140,7 @@ impl Block {
     fn mlp(&self, h: &Tensor, train: bool) -> Tensor {
         h.apply(&self.ln2)
             .apply(&self.fc1)
-            .gelu("none")
+            .relu()
             .apply(&self.fc2)
             .dropout(self.dropout, train)
     }
@@ -172,7 +180,7 @@ pub struct Transformer {
     config: TransformerConfig,
     input: nn::Linear,
     blocks: Vec<Block>,
-    ln_out: nn::LayerNorm,
+    ln_out: Option<nn::LayerNorm>,
     position: Tensor,
 }
 
@@ -190,7 +198,9 @@ impl Transformer {
             config,
             input: nn::linear(path / "input", embedding, d, Default::default()),
             blocks,
-            ln_out: nn::layer_norm(path / "ln_out", vec![d], Default::default()),
+            ln_out: config
+                .final_layer_norm
+                .then(|| nn::layer_norm(path / "ln_out", vec![d], Default::default())),
             position: sinusoidal_encoding(config.max_steps, d, path.device()),
         }
     }
@@ -216,7 +226,14 @@ impl Transformer {
         for block in &self.blocks {
             h = block.forward(&h, Some(&future), train);
         }
-        h.apply(&self.ln_out)
+        self.output(h)
+    }
+
+    fn output(&self, h: Tensor) -> Tensor {
+        match &self.ln_out {
+            Some(ln) => h.apply(ln),
+            None => h,
+        }
     }
 
     /// An empty cache for `batch` sequences.
@@ -265,7 +282,7 @@ impl Transformer {
         for l in cache.lengths.iter_mut() {
             *l += 1;
         }
-        h.apply(&self.ln_out).view([b, self.config.width])
+        self.output(h).view([b, self.config.width])
     }
 }
 
@@ -280,6 +297,7 @@ mod tests {
             heads: 4,
             mlp_width: 8,
             dropout: 0.1,
+            final_layer_norm: false,
             max_steps: 8,
         }
     }

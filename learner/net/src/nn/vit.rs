@@ -1,6 +1,7 @@
 //! The vision transformer for tactile images (`NOTES.md`, "ViT for tactile images"): 32x32 RGB
 //! input, 8x8 patches (16 of them), width 32, 4 blocks of 8 heads with MLP 32, a CLS token and
-//! learned position embeddings; the CLS output is the image embedding.
+//! learned position embeddings; the CLS output is the image embedding, taken from the residual
+//! stream without a final LayerNorm (the official configuration's `add_final_layer_norm: false`).
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
@@ -51,7 +52,6 @@ pub struct Vit {
     cls: Tensor,
     position: Tensor,
     blocks: Vec<Block>,
-    ln_out: nn::LayerNorm,
 }
 
 impl Vit {
@@ -95,7 +95,6 @@ impl Vit {
                     )
                 })
                 .collect(),
-            ln_out: nn::layer_norm(path / "ln_out", vec![config.width], Default::default()),
         }
     }
 
@@ -127,7 +126,7 @@ impl Vit {
         for block in &self.blocks {
             h = block.forward(&h, None, train);
         }
-        h.apply(&self.ln_out).select(1, 0)
+        h.select(1, 0)
     }
 }
 
