@@ -3,8 +3,12 @@
 
 mod cli;
 mod config;
+mod heap;
 mod png;
 mod spec;
+
+#[global_allocator]
+static ALLOCATOR: heap::CountingAllocator = heap::CountingAllocator;
 
 use clap::Parser;
 

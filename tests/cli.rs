@@ -4,7 +4,6 @@ mod common;
 
 use common::*;
 use serde_json::Value;
-use std::io::Read;
 use std::process::Stdio;
 use std::time::Duration;
 
@@ -106,14 +105,29 @@ fn stats_shows_a_live_table() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
-    live.kill().unwrap();
+    // Snapshots arrive about every 0.5 s; read until three have (a loaded machine is slower).
+    let stdout = live.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
     let mut text = String::new();
-    live.stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut text)
-        .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while text.matches("inserts/s").count() < 3 && std::time::Instant::now() < deadline {
+        if let Ok(line) = rx.recv_timeout(Duration::from_millis(200)) {
+            text.push_str(&line);
+            text.push('\n');
+        }
+    }
+    live.kill().unwrap();
     let _ = live.wait();
     assert!(
         text.matches("inserts/s").count() >= 3,

@@ -80,9 +80,11 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 
 fn bench_env(args: EnvBenchArgs) -> Result<()> {
     println!(
-        "task {}: env steps/s on one thread (random actions, auto-reset calls counted)",
+        "task {}: env steps/s on one thread (random actions, auto-reset calls counted); \
+         per CPU-second of this thread as well, so other load on the machine does not count",
         args.task
     );
+    let memory = env_memory(&args.task, 8)?;
     for &n in &args.envs {
         let envs = (0..n.max(1))
             .map(|_| registry::make(&args.task, Split::Train))
@@ -93,6 +95,7 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
         let mut actions = vec![0f32; n * a];
         venv.reset();
         let mut calls = 0u64;
+        let cpu_started = thread_cpu_seconds();
         let started = Instant::now();
         while started.elapsed().as_secs_f64() < args.seconds {
             for _ in 0..64 {
@@ -104,13 +107,98 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
             calls += 64;
         }
         let dt = started.elapsed().as_secs_f64();
+        let steps = (calls * n as u64) as f64;
+        let per_cpu = match (cpu_started, thread_cpu_seconds()) {
+            (Some(a), Some(b)) if b > a => format!(", {:.0} per CPU-second", steps / (b - a)),
+            _ => String::new(),
+        };
         println!(
-            "  envs {n:>4}: {:>12.0} steps/s ({:.2} us per step)",
-            (calls * n as u64) as f64 / dt,
-            dt * 1e6 / (calls * n as u64) as f64
+            "  envs {n:>4}: {:>12.0} steps/s ({:.2} us per step){per_cpu}",
+            steps / dt,
+            dt * 1e6 / steps
         );
     }
+    let (first, each) = memory;
+    println!(
+        "  heap memory: the first env {:.1} MB (with what all envs of the process share: \
+         datasets, Taxim tables), each further env {:.3} MB",
+        first as f64 / 1e6,
+        each as f64 / 1e6
+    );
+    let (bytes, steps) = stored_episode_bytes(&args.task)?;
+    println!(
+        "  one stored episode: {bytes} B as the replay keeps it in memory and on disk \
+         (the wire frame of {steps} transitions: {:.0} B per stored step)",
+        bytes as f64 / f64::from(steps.max(1) + 1)
+    );
     Ok(())
+}
+
+/// Live heap growth of the process for its first env of `task` and, on average, for each
+/// of `more` further ones, every env stepped through a few episodes so its buffers exist.
+/// Called before the throughput runs, so no freed env-sized memory can hide a cost.
+fn env_memory(task: &str, more: usize) -> Result<(usize, usize)> {
+    let step_all = |venv: &mut VectorEnv| {
+        let a = venv.spec().action_dim * venv.observations().len();
+        let mut rng = Pcg64::new(1, 1);
+        venv.reset();
+        for _ in 0..200 {
+            let actions: Vec<f32> = (0..a).map(|_| rng.gen_range(-1.0..=1.0)).collect();
+            venv.step(&actions);
+        }
+    };
+    let start = crate::heap::live_bytes();
+    let mut first = VectorEnv::new(vec![registry::make(task, Split::Train)?], 1)?;
+    step_all(&mut first);
+    let one = crate::heap::live_bytes();
+    let envs = (0..more)
+        .map(|_| registry::make(task, Split::Train))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut rest = VectorEnv::new(envs, 2)?;
+    step_all(&mut rest);
+    let all = crate::heap::live_bytes();
+    std::hint::black_box((&first, &rest));
+    Ok((
+        one.saturating_sub(start),
+        all.saturating_sub(one) / more.max(1),
+    ))
+}
+
+/// The encoded size of one whole episode of `task` with random actions: what the replay
+/// stores per episode (its table holds the wire frames).
+fn stored_episode_bytes(task: &str) -> Result<(usize, u32)> {
+    let env = registry::make(task, Split::Train)?;
+    let mut venv = VectorEnv::new(vec![env], 5)?;
+    let spec = venv.spec().clone();
+    let prediction_dim = spec.prediction.dim();
+    let mut recorder = tap_actor::recorder::EpisodeRecorder::new(&spec, "bench", prediction_dim);
+    let mut rng = Pcg64::new(3, 3);
+    let prediction = vec![0f32; prediction_dim];
+    let events = venv.reset().to_vec();
+    recorder.record(&events[0], &[], &prediction, 0, &venv.observations()[0], 0);
+    for _ in 0..10_000 {
+        let action: Vec<f32> = (0..spec.action_dim)
+            .map(|_| rng.gen_range(-1.0..=1.0))
+            .collect();
+        let events = venv.step(&action).to_vec();
+        let obs = &venv.observations()[0];
+        if let Some(episode) = recorder.record(&events[0], &action, &prediction, 0, obs, 0) {
+            return Ok((encode(&episode).len(), episode.steps));
+        }
+    }
+    Err(anyhow!("no episode of `{task}` ended in 10,000 steps"))
+}
+
+/// CPU time (user + system) of the calling thread (Linux `/proc/thread-self/stat`, in clock
+/// ticks of 1/100 s), if readable.
+fn thread_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
 }
 
 async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {

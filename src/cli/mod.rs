@@ -2,6 +2,7 @@
 
 mod actor;
 mod bench;
+mod compare;
 mod env;
 mod eval;
 mod learner;
@@ -53,6 +54,8 @@ enum Command {
     Render(render::RenderArgs),
     /// Learning curves from runs' metrics.csv as a PNG.
     Plot(plot::PlotArgs),
+    /// Runs side by side: what each trained, its evaluations, wall time; curves as a PNG.
+    Compare(compare::CompareArgs),
     /// The simulated GelSight Mini on its own.
     #[command(subcommand)]
     Sensor(sensor::SensorCommand),
@@ -88,6 +91,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sensor(cmd) => sensor::run(cmd),
         Command::Render(args) => render::run(args),
         Command::Plot(args) => plot::run(args),
+        Command::Compare(args) => compare::run(args),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),
         Command::Stats(args) => runtime()?.block_on(stats::run(args)),

@@ -126,7 +126,7 @@ fn tick_label(v: f64) -> String {
 }
 
 /// `(x, y)` points of `metric` in `csv` (a metrics.csv), by env steps.
-fn series(csv: &str, metric: &str) -> Vec<(f64, f64)> {
+pub fn series(csv: &str, metric: &str) -> Vec<(f64, f64)> {
     csv.lines()
         .skip(1)
         .filter_map(|l| {
@@ -156,13 +156,32 @@ fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 }
 
 pub fn run(args: PlotArgs) -> Result<()> {
+    draw(
+        &args.runs,
+        &args.metrics,
+        args.smooth,
+        args.y_range.as_deref(),
+        (args.size[0], args.size[1]),
+        &args.out,
+    )
+}
+
+/// Draws one line per (run, metric) into the PNG `out` (see the module doc).
+pub fn draw(
+    runs: &[PathBuf],
+    metrics: &[String],
+    window: usize,
+    y_range: Option<&[f64]>,
+    size: (usize, usize),
+    out: &std::path::Path,
+) -> Result<()> {
     let mut lines = Vec::new();
-    for run in &args.runs {
+    for run in runs {
         let path = run.join("metrics.csv");
         let csv = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
-        for metric in &args.metrics {
-            let points = smooth(&series(&csv, metric), args.smooth);
+        for metric in metrics {
+            let points = smooth(&series(&csv, metric), window);
             if points.is_empty() {
                 eprintln!("{}: no `{metric}` values", path.display());
                 continue;
@@ -182,13 +201,15 @@ pub fn run(args: PlotArgs) -> Result<()> {
         y1 = y1.max(y);
     }
     x0 = x0.min(0.0);
-    if let Some(r) = &args.y_range {
-        (y0, y1) = (r[0], r[1]);
+    if let Some(r) = y_range {
+        if r.len() == 2 {
+            (y0, y1) = (r[0], r[1]);
+        }
     }
     if y1 - y0 < 1e-9 {
         y1 = y0 + 1.0;
     }
-    let (w, h) = (args.size[0].max(200), args.size[1].max(150));
+    let (w, h) = (size.0.max(200), size.1.max(150));
     let mut canvas = Canvas {
         w,
         h,
@@ -229,11 +250,11 @@ pub fn run(args: PlotArgs) -> Result<()> {
         }
         println!("rgb{colour:?}: {name} ({} points)", points.len());
     }
-    std::fs::write(&args.out, crate::png::encode(w, h, 3, &canvas.rgb))
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    std::fs::write(out, crate::png::encode(w, h, 3, &canvas.rgb))
+        .with_context(|| format!("writing {}", out.display()))?;
     println!(
         "x: env steps {x0}..{x1}; y: {y0:.3}..{y1:.3}; wrote {}",
-        args.out.display()
+        out.display()
     );
     Ok(())
 }

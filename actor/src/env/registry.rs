@@ -17,6 +17,9 @@ pub const TASKS: &[&str] = &[
     "starstruck-depth",
     "toolbox",
     "toolbox-depth",
+    "tactile-mnist-noshadow",
+    "starstruck-noshadow",
+    "toolbox-noshadow",
 ];
 
 /// A new environment of `task` drawing from `split`.
@@ -47,6 +50,19 @@ pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> 
         ("toolbox-depth" | "Toolbox-Depth-v0", split) => {
             Ok(Box::new(Toolbox::new(split, SensorKind::Depth)?))
         }
+        // Taxim without its shadow pass (the reference's `shadow=False`).
+        ("tactile-mnist-noshadow", split) => Ok(Box::new(TactileMnist::new(
+            split,
+            SensorKind::Taxim { shadow: false },
+        )?)),
+        ("starstruck-noshadow", split) => Ok(Box::new(Starstruck::new(
+            split,
+            SensorKind::Taxim { shadow: false },
+        )?)),
+        ("toolbox-noshadow", split) => Ok(Box::new(Toolbox::new(
+            split,
+            SensorKind::Taxim { shadow: false },
+        )?)),
         ("circle-square-easy", Split::Train | Split::Eval) => Ok(Box::new(CircleSquare::easy())),
         (other, _) => Err(EnvError(format!(
             "unknown task `{other}`; known tasks: {}",
@@ -62,10 +78,12 @@ pub type PoseDecoder = fn(&[f32]) -> [f64; 3];
 /// prediction) to `(x, y, yaw)` (m, m, rad), so evaluations can report pose errors.
 pub fn pose_decoder(task: &str) -> Option<PoseDecoder> {
     match task {
-        "toolbox" | "toolbox-depth" | "Toolbox-v0" | "Toolbox-Depth-v0" => Some(|t| {
-            let p = super::toolbox::decode_pose(t);
-            [p.x, p.y, p.yaw]
-        }),
+        "toolbox" | "toolbox-depth" | "toolbox-noshadow" | "Toolbox-v0" | "Toolbox-Depth-v0" => {
+            Some(|t| {
+                let p = super::toolbox::decode_pose(t);
+                [p.x, p.y, p.yaw]
+            })
+        }
         _ => None,
     }
 }

@@ -135,12 +135,22 @@ fn convolve_axis_generic(img: &Image, kernel: &[f32], axis: Axis) -> Image {
         Axis::Columns => {
             // Each row mirror-padded once, then one contiguous multiply-add per tap (the
             // inner loops vectorise; indexing the mirror per tap and pixel did not).
+            // The mirror map is the same for every row; single-channel rows copy by index
+            // (a per-pixel `copy_from_slice` was a `memmove` call per pixel).
+            let source: Vec<usize> = (0..w + 2 * half)
+                .map(|i| reflect(i as isize - half as isize, w))
+                .collect();
             let mut padded = vec![0f32; (w + 2 * half) * c];
             for y in 0..h {
                 let row = &img.data[y * w * c..(y + 1) * w * c];
-                for (i, chunk) in padded.chunks_exact_mut(c).enumerate() {
-                    let sx = reflect(i as isize - half as isize, w);
-                    chunk.copy_from_slice(&row[sx * c..(sx + 1) * c]);
+                if c == 1 {
+                    for (p, &sx) in padded.iter_mut().zip(&source) {
+                        *p = row[sx];
+                    }
+                } else {
+                    for (chunk, &sx) in padded.chunks_exact_mut(c).zip(&source) {
+                        chunk.copy_from_slice(&row[sx * c..(sx + 1) * c]);
+                    }
                 }
                 let dst = &mut out.data[y * w * c..(y + 1) * w * c];
                 for (t, kv) in kernel.iter().enumerate() {

@@ -56,11 +56,36 @@ impl HeightField {
     pub fn sample(&self, x: f64, y: f64) -> f32 {
         let fx = x / self.spacing + (self.nx as f64 - 1.0) * 0.5;
         let fy = y / self.spacing + (self.ny as f64 - 1.0) * 0.5;
+        self.sample_grid(fx, fy)
+    }
+
+    /// The height at grid coordinates `(fx, fy)` (sample `(i, j)` at `(i, j)`), bilinear,
+    /// 0 off the grid.
+    #[inline]
+    fn sample_grid(&self, fx: f64, fy: f64) -> f32 {
         if !(fx > -1.0 && fy > -1.0 && fx < self.nx as f64 && fy < self.ny as f64) {
             return 0.0;
         }
-        let (i0, j0) = (fx.floor() as i64, fy.floor() as i64);
+        // fx, fy > -1: truncation toward zero is floor except on (-1, 0), and this avoids
+        // a libm `floor` call per sample (the hot loop of every touch).
+        let floor = |v: f64| -> i64 {
+            let t = v as i64;
+            if (t as f64) > v {
+                t - 1
+            } else {
+                t
+            }
+        };
+        let (i0, j0) = (floor(fx), floor(fy));
         let (tx, ty) = ((fx - i0 as f64) as f32, (fy - j0 as f64) as f32);
+        if i0 >= 0 && j0 >= 0 && i0 + 1 < self.nx as i64 && j0 + 1 < self.ny as i64 {
+            let at = j0 as usize * self.nx + i0 as usize;
+            let (a, b) = (self.heights[at], self.heights[at + 1]);
+            let (c, d) = (self.heights[at + self.nx], self.heights[at + self.nx + 1]);
+            let top = a * (1.0 - tx) + b * tx;
+            let bottom = c * (1.0 - tx) + d * tx;
+            return top * (1.0 - ty) + bottom * ty;
+        }
         let at = |i: i64, j: i64| -> f32 {
             if i < 0 || j < 0 || i >= self.nx as i64 || j >= self.ny as i64 {
                 0.0
@@ -194,13 +219,23 @@ impl Footprint {
             if (pose.x - centre[0]).hypot(pose.y - centre[1]) > reach {
                 continue;
             }
-            // The plate->object map is affine: step it along the row instead of per pixel.
+            // Pixel -> field grid coordinates is affine: each row starts from its first
+            // pixel's coordinates and steps by a constant per column.
             let (sn, cs) = pose.yaw.sin_cos();
-            for (p, [ox, oy]) in s.iter_mut().zip(&self.offsets) {
+            let inv = 1.0 / field.spacing;
+            let (mid_x, mid_y) = ((field.nx as f64 - 1.0) * 0.5, (field.ny as f64 - 1.0) * 0.5);
+            let step_x = SURFACE_SIZE_M[0] / self.w as f64;
+            let (col_fx, col_fy) = (cs * step_x * inv, -sn * step_x * inv);
+            for (r, row) in s.chunks_exact_mut(self.w).enumerate() {
+                let [ox, oy] = self.offsets[r * self.w];
                 let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
-                let v = field.sample(cs * dx + sn * dy, -sn * dx + cs * dy);
-                if v > *p {
-                    *p = v;
+                let fx0 = (cs * dx + sn * dy) * inv + mid_x;
+                let fy0 = (-sn * dx + cs * dy) * inv + mid_y;
+                for (c, p) in row.iter_mut().enumerate() {
+                    let v = field.sample_grid(fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
+                    if v > *p {
+                        *p = v;
+                    }
                 }
             }
         }
@@ -321,5 +356,34 @@ mod tests {
         assert!((f.sample(0.0, 0.0) - 0.5).abs() < 1e-6);
         assert!((f.sample(0.25, 0.0) - 0.75).abs() < 1e-6);
         assert_eq!(f.sample(5.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn the_row_stepped_surface_equals_sampling_each_pixel() {
+        // A bumpy field (no two neighbours alike), rotated and off-centre, partly under the
+        // footprint: the fast surface must match the plain per-pixel lookup.
+        let (nx, ny) = (57, 41);
+        let heights = (0..nx * ny)
+            .map(|i| ((i * 7919) % 113) as f32 * 1e-5)
+            .collect();
+        let field = HeightField {
+            nx,
+            ny,
+            spacing: 3e-4,
+            heights,
+        };
+        let fp = Footprint::new(64, 64);
+        let pose = Pose2::new(0.004, -0.003, 0.7);
+        let centre = [0.009, 0.001];
+        let fast = fp.surface(centre, &[(&field, pose)]);
+        let (sn, cs) = pose.yaw.sin_cos();
+        let mut touched = 0;
+        for (v, [ox, oy]) in fast.iter().zip(&fp.offsets) {
+            let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
+            let plain = field.sample(cs * dx + sn * dy, -sn * dx + cs * dy).max(0.0);
+            assert!((v - plain).abs() < 1e-9, "{v} vs {plain}");
+            touched += usize::from(plain > 0.0);
+        }
+        assert!(touched > 500 && touched < 4000, "partly covered: {touched}");
     }
 }

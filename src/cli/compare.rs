@@ -1,0 +1,224 @@
+//! `tap compare`: runs side by side — one table of what each trained (task, algorithm, env
+//! steps, updates, wall time) and how well (its final evaluation, and the best and last
+//! evaluations during training), optionally as CSV, and their learning curves in one PNG.
+//!
+//! Everything is read from the run folders `tap train` / `tap learner` write: `config.toml`,
+//! `metrics.csv` and, when `tap eval` or the end of training wrote it, `eval.json`.
+
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `tap compare`.
+#[derive(Args, Debug)]
+pub struct CompareArgs {
+    /// Run folders.
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// The learning-curve metric of the table's best/last columns and of the plot.
+    #[arg(long, default_value = "eval/final_accuracy")]
+    metric: String,
+    /// Also draw the learning curves of `--metric` (and `train/accuracy`) into this PNG.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Also write the table as CSV here.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Moving-average window (points) of the plotted curves.
+    #[arg(long, default_value_t = 10)]
+    smooth: usize,
+}
+
+/// One run's row.
+#[derive(Debug, Default, PartialEq)]
+struct Row {
+    run: String,
+    task: String,
+    algorithm: String,
+    env_steps: f64,
+    updates: f64,
+    wall_s: f64,
+    eval_avg: Option<f64>,
+    eval_final: Option<f64>,
+    best: Option<f64>,
+    last: Option<f64>,
+}
+
+fn read_row(run: &Path, metric: &str) -> Result<Row> {
+    let config_path = run.join("config.toml");
+    let config: toml::Value = std::fs::read_to_string(&config_path)
+        .with_context(|| format!("reading {}", config_path.display()))?
+        .parse()
+        .with_context(|| format!("parsing {}", config_path.display()))?;
+    let text = |section: &str, key: &str| {
+        config
+            .get(section)
+            .and_then(|s| s.get(key))
+            .and_then(|v| v.as_str())
+            .unwrap_or("?")
+            .to_owned()
+    };
+    let metrics_path = run.join("metrics.csv");
+    let csv = std::fs::read_to_string(&metrics_path)
+        .with_context(|| format!("reading {}", metrics_path.display()))?;
+    // The last row carries the run's latest wall time, env steps and updates.
+    let last_row: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let cols: Vec<&str> = l.split(',').collect();
+            Some(vec![
+                cols.first()?.parse().ok()?,
+                cols.get(1)?.parse().ok()?,
+                cols.get(2)?.parse().ok()?,
+            ])
+        })
+        .last()
+        .unwrap_or_default();
+    let curve = super::plot::series(&csv, metric);
+    let eval: Option<serde_json::Value> = std::fs::read_to_string(run.join("eval.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let number = |key: &str| eval.as_ref().and_then(|e| e.get(key)?.as_f64());
+    Ok(Row {
+        run: run.display().to_string(),
+        task: text("task", "id"),
+        algorithm: text("agent", "algorithm"),
+        wall_s: last_row.first().copied().unwrap_or(0.0),
+        env_steps: last_row.get(1).copied().unwrap_or(0.0),
+        updates: last_row.get(2).copied().unwrap_or(0.0),
+        eval_avg: number("avg_accuracy"),
+        eval_final: number("final_accuracy"),
+        best: curve.iter().map(|p| p.1).reduce(f64::max),
+        last: curve.last().map(|p| p.1),
+    })
+}
+
+fn cell(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |v| format!("{v:.3}"))
+}
+
+fn wall(seconds: f64) -> String {
+    let minutes = (seconds / 60.0).round() as u64;
+    format!("{}h{:02}", minutes / 60, minutes % 60)
+}
+
+pub fn run(args: CompareArgs) -> Result<()> {
+    let rows = args
+        .runs
+        .iter()
+        .map(|r| read_row(r, &args.metric))
+        .collect::<Result<Vec<_>>>()?;
+    let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
+    println!(
+        "{:<width$}  {:<14} {:<9} {:>9} {:>9} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+        "run",
+        "task",
+        "algorithm",
+        "env steps",
+        "updates",
+        "wall",
+        "eval avg",
+        "eval final",
+        "best",
+        "last"
+    );
+    for r in &rows {
+        println!(
+            "{:<width$}  {:<14} {:<9} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+            r.run,
+            r.task,
+            r.algorithm,
+            r.env_steps,
+            r.updates,
+            wall(r.wall_s),
+            cell(r.eval_avg),
+            cell(r.eval_final),
+            cell(r.best),
+            cell(r.last)
+        );
+    }
+    println!(
+        "(eval avg / final: the run's final evaluation, eval.json; best / last: `{}` during \
+         training)",
+        args.metric
+    );
+    if let Some(path) = &args.csv {
+        let mut out = String::from(
+            "run,task,algorithm,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,best,last\n",
+        );
+        let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
+        for r in &rows {
+            out.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{}\n",
+                r.run,
+                r.task,
+                r.algorithm,
+                r.env_steps,
+                r.updates,
+                r.wall_s,
+                opt(r.eval_avg),
+                opt(r.eval_final),
+                opt(r.best),
+                opt(r.last)
+            ));
+        }
+        std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(out) = &args.out {
+        let mut metrics = vec![args.metric.clone()];
+        if args.metric != "train/accuracy" {
+            metrics.insert(0, "train/accuracy".into());
+        }
+        super::plot::draw(&args.runs, &metrics, args.smooth, None, (900, 520), out)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_row_from_a_run_folder() {
+        let dir = std::env::temp_dir().join(format!("tap-compare-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("config.toml"),
+            "[task]\nid = \"circle-square\"\n[agent]\nalgorithm = \"sac\"\n",
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("metrics.csv"),
+            "wall_s,env_steps,updates,name,value\n\
+             10,100,5,eval/final_accuracy,0.5\n\
+             20,200,9,eval/final_accuracy,0.75\n\
+             30,300,14,train/accuracy,0.6\n\
+             40,400,20,eval/final_accuracy,0.625\n",
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("eval.json"),
+            r#"{"avg_accuracy": 0.55, "final_accuracy": 0.6}"#,
+        )
+        .unwrap();
+        let row = read_row(&dir, "eval/final_accuracy").unwrap();
+        assert_eq!(
+            (row.task.as_str(), row.algorithm.as_str()),
+            ("circle-square", "sac")
+        );
+        assert_eq!(
+            (row.wall_s, row.env_steps, row.updates),
+            (40.0, 400.0, 20.0)
+        );
+        assert_eq!((row.best, row.last), (Some(0.75), Some(0.625)));
+        assert_eq!((row.eval_avg, row.eval_final), (Some(0.55), Some(0.6)));
+        assert_eq!(wall(3.0 * 3600.0 + 5.0 * 60.0), "3h05");
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            read_row(&dir, "eval/final_accuracy").is_err(),
+            "a missing run is an error"
+        );
+    }
+}
