@@ -149,6 +149,35 @@ pub struct NetworkSection {
     /// with it the same run learns them (0.91 final accuracy). So it is on by default.
     #[serde(default = "final_layer_norm_default")]
     pub final_layer_norm: bool,
+    /// The sequence model: `transformer` (TAP) or `lstm` (TAP-*-LSTM; the fields above then
+    /// only set the dropout of a tactile task's ViT).
+    #[serde(default)]
+    pub backbone: BackboneKind,
+    /// LSTM state width (`backbone = "lstm"`; the official LSTM config's 64, HAM's 256).
+    #[serde(default = "default_lstm_width")]
+    pub lstm_width: i64,
+    /// Widths of the ReLU layers embedding each step before the LSTM.
+    #[serde(default = "default_lstm_embedding")]
+    pub lstm_embedding: Vec<i64>,
+}
+
+/// `network.backbone`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackboneKind {
+    /// The causal transformer.
+    #[default]
+    Transformer,
+    /// An LSTM.
+    Lstm,
+}
+
+fn default_lstm_width() -> i64 {
+    64
+}
+
+fn default_lstm_embedding() -> Vec<i64> {
+    vec![64, 64]
 }
 
 impl Default for NetworkSection {
@@ -160,6 +189,9 @@ impl Default for NetworkSection {
             mlp_width: 64,
             dropout: 0.1,
             final_layer_norm: final_layer_norm_default(),
+            backbone: BackboneKind::Transformer,
+            lstm_width: default_lstm_width(),
+            lstm_embedding: default_lstm_embedding(),
         }
     }
 }
@@ -287,7 +319,7 @@ impl TrainConfig {
     /// Range checks; the error names the field.
     pub fn validate(&self) -> Result<()> {
         let a = &self.agent;
-        let checks: [(&str, bool); 12] = [
+        let checks: [(&str, bool); 14] = [
             ("agent.gamma", (0.0..=1.0).contains(&a.gamma)),
             (
                 "agent.lr_actor",
@@ -314,6 +346,11 @@ impl TrainConfig {
             (
                 "network.heads",
                 self.network.heads >= 1 && self.network.width % self.network.heads == 0,
+            ),
+            ("network.lstm_width", self.network.lstm_width >= 1),
+            (
+                "network.lstm_embedding",
+                self.network.lstm_embedding.iter().all(|&w| w >= 1),
             ),
         ];
         if let Some((field, _)) = checks.iter().find(|(_, ok)| !ok) {
@@ -346,6 +383,9 @@ mod tests {
             CROSSQ,
             include_str!("../configs/circle_square_sac.toml"),
             include_str!("../configs/circle_square_rnd.toml"),
+            include_str!("../configs/circle_square_crossq_lstm.toml"),
+            include_str!("../configs/circle_square_sac_lstm.toml"),
+            include_str!("../configs/circle_square_rnd_lstm.toml"),
         ] {
             TrainConfig::parse(text, &[]).unwrap();
         }

@@ -1,10 +1,11 @@
 //! Turning a training configuration and a task's spec into the network's and the update's
 //! settings, in one place, so learner, actors and evaluation build the same network.
 
-use crate::config::{CriticNorm, TrainConfig};
+use crate::config::{BackboneKind, CriticNorm, TrainConfig};
 use tap_actor::env::{EnvSpec, FieldKind};
 use tap_learner::agent::AgentConfig;
 use tap_learner::optim::AdamWConfig;
+use tap_net::nn::lstm::LstmConfig;
 use tap_net::nn::network::{NetworkSpec, ObsField};
 use tap_net::nn::norm::RenormConfig;
 use tap_net::nn::transformer::TransformerConfig;
@@ -36,6 +37,13 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
             max_steps: i64::from(env.step_limit) + 1,
         },
         vit: vit_config(env, n.dropout),
+        lstm: match n.backbone {
+            BackboneKind::Transformer => None,
+            BackboneKind::Lstm => Some(LstmConfig {
+                width: n.lstm_width,
+                embedding: n.lstm_embedding.clone(),
+            }),
+        },
         critic_norm: match config.agent.critic_norm {
             CriticNorm::BatchNorm => RenormConfig::batch_norm(),
             CriticNorm::BatchRenorm => RenormConfig {

@@ -9,9 +9,8 @@
 
 use crate::env::{FieldData, Observation};
 use crate::policy::{Policy, RandomPolicy};
-use tap_net::nn::network::{NetworkSpec, TapNetwork};
+use tap_net::nn::network::{BackboneCache, NetworkSpec, TapNetwork};
 use tap_net::nn::tanh_gaussian;
-use tap_net::nn::transformer::KvCache;
 use tap_proto::Weights;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -28,7 +27,7 @@ pub enum ActionMode {
 pub struct NetworkPolicy {
     vs: nn::VarStore,
     net: TapNetwork,
-    cache: KvCache,
+    cache: BackboneCache,
     mode: ActionMode,
     version: u64,
     random: RandomPolicy,
@@ -46,7 +45,7 @@ impl NetworkPolicy {
     ) -> Self {
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec);
-        let cache = net.backbone.cache(envs as i64, device);
+        let cache = net.cache(envs as i64, device);
         Self {
             vs,
             net,

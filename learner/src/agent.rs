@@ -340,7 +340,7 @@ impl Agent {
         let t = batch.steps();
         let (b, a) = (batch.len(), batch.actions.size()[2]);
         let n = b * t;
-        let d = self.net.spec().transformer.width;
+        let d = self.net.feature_width();
         let h = self.net.features(&batch.fields, true);
         let h_now = h.narrow(1, 0, t);
         // The critic sees stop-gradient features (NOTES: "the critic features are stop-gradient

@@ -48,6 +48,7 @@ fn spec(norm: RenormConfig) -> NetworkSpec {
         },
         vit: VitConfig::default(),
         critic_norm: norm,
+        lstm: None,
     }
 }
 

@@ -2,6 +2,7 @@
 //! parameters under a `VarStore` path, so the same code initialises or loads weights.
 
 pub mod critic;
+pub mod lstm;
 pub mod network;
 pub mod norm;
 pub mod tanh_gaussian;

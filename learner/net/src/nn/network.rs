@@ -13,6 +13,7 @@
 //! `VarStore`; [`TapNetwork::export_weights`] ships everything but the critics to the actors.
 
 use crate::nn::critic::TwinCritic;
+use crate::nn::lstm::{Lstm, LstmCache, LstmConfig};
 use crate::nn::norm::RenormConfig;
 use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
 use crate::nn::vit::{Vit, VitConfig};
@@ -54,8 +55,11 @@ pub struct NetworkSpec {
     pub action_dim: i64,
     /// Prediction values (classes or regression dims).
     pub prediction_dim: i64,
-    /// The transformer (its `max_steps` must cover the episode's observations).
+    /// The transformer (its `max_steps` must cover the episode's observations; the LSTM
+    /// backbone uses `max_steps` as the longest episode too).
     pub transformer: TransformerConfig,
+    /// `Some`: an LSTM backbone instead of the transformer (TAP-*-LSTM).
+    pub lstm: Option<LstmConfig>,
     /// The image encoder.
     pub vit: VitConfig,
     /// The critics' normalisation.
@@ -75,18 +79,92 @@ impl NetworkSpec {
                 format!("{}:{}", f.name, dims.join("x"))
             })
             .collect();
-        let t = &self.transformer;
+        let backbone = match &self.lstm {
+            Some(l) => {
+                let embed: Vec<String> = l.embedding.iter().map(|w| w.to_string()).collect();
+                format!("lstm{}e{}", l.width, embed.join("x"))
+            }
+            None => {
+                let t = &self.transformer;
+                format!(
+                    "d{}l{}h{}m{}{}",
+                    t.width,
+                    t.layers,
+                    t.heads,
+                    t.mlp_width,
+                    if t.final_layer_norm { "+ln" } else { "" }
+                )
+            }
+        };
         format!(
-            "tap2/{}/d{}l{}h{}m{}{}/a{}p{}",
+            "tap2/{}/{backbone}/a{}p{}",
             fields.join(","),
-            t.width,
-            t.layers,
-            t.heads,
-            t.mlp_width,
-            if t.final_layer_norm { "+ln" } else { "" },
             self.action_dim,
             self.prediction_dim
         )
+    }
+}
+
+/// The shared sequence model: the causal transformer or an LSTM.
+#[derive(Debug)]
+pub enum Backbone {
+    /// The TAP transformer.
+    Transformer(Transformer),
+    /// The recurrent alternative.
+    Lstm(Lstm),
+}
+
+/// What acting carries from step to step, per backbone.
+#[derive(Debug)]
+pub enum BackboneCache {
+    /// The transformer's keys and values.
+    Transformer(KvCache),
+    /// The LSTM's state.
+    Lstm(LstmCache),
+}
+
+impl BackboneCache {
+    /// Sequence `i` starts a new episode.
+    pub fn reset(&mut self, i: usize) {
+        match self {
+            Self::Transformer(c) => c.reset(i),
+            Self::Lstm(c) => c.reset(i),
+        }
+    }
+}
+
+impl Backbone {
+    /// Feature width (the heads' input).
+    pub fn width(&self) -> i64 {
+        match self {
+            Self::Transformer(t) => t.config().width,
+            Self::Lstm(l) => l.width(),
+        }
+    }
+
+    /// All steps of `x: [B, T, E]`.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        match self {
+            Self::Transformer(t) => t.forward(x, train),
+            Self::Lstm(l) => l.forward(x),
+        }
+    }
+
+    /// An empty acting state for `batch` sequences.
+    pub fn cache(&self, batch: i64, device: Device) -> BackboneCache {
+        match self {
+            Self::Transformer(t) => BackboneCache::Transformer(t.cache(batch, device)),
+            Self::Lstm(l) => BackboneCache::Lstm(l.cache(batch, device)),
+        }
+    }
+
+    /// The newest step of every sequence, `x: [B, E]` to `[B, width]`.
+    pub fn step(&self, x: &Tensor, cache: &mut BackboneCache) -> Tensor {
+        match (self, cache) {
+            (Self::Transformer(t), BackboneCache::Transformer(c)) => t.step(x, c),
+            (Self::Lstm(l), BackboneCache::Lstm(c)) => l.step(x, c),
+            _ => panic!("a cache of another backbone"),
+        }
     }
 }
 
@@ -101,8 +179,8 @@ enum FieldEncoder {
 pub struct TapNetwork {
     spec: NetworkSpec,
     encoders: Vec<FieldEncoder>,
-    /// The shared causal transformer.
-    pub backbone: Transformer,
+    /// The shared sequence model.
+    pub backbone: Backbone,
     actor_mean: nn::Linear,
     actor_log_std: nn::Linear,
     predictor: nn::Linear,
@@ -132,10 +210,20 @@ impl TapNetwork {
                 }
             })
             .collect();
-        let d = spec.transformer.width;
+        let backbone = match &spec.lstm {
+            Some(config) => {
+                Backbone::Lstm(Lstm::new(&(&root / "backbone"), embedding, config.clone()))
+            }
+            None => Backbone::Transformer(Transformer::new(
+                &(&root / "backbone"),
+                embedding,
+                spec.transformer,
+            )),
+        };
+        let d = backbone.width();
         let a = spec.action_dim;
         let network = Self {
-            backbone: Transformer::new(&(&root / "backbone"), embedding, spec.transformer),
+            backbone,
             actor_mean: nn::linear(&root / "actor" / "mean", d, a, Default::default()),
             actor_log_std: nn::linear(&root / "actor" / "log_std", d, a, Default::default()),
             predictor: nn::linear(
@@ -155,6 +243,16 @@ impl TapNetwork {
     /// The spec.
     pub fn spec(&self) -> &NetworkSpec {
         &self.spec
+    }
+
+    /// Width of the backbone features the heads and critics see.
+    pub fn feature_width(&self) -> i64 {
+        self.backbone.width()
+    }
+
+    /// An empty acting state for `batch` sequences (see [`TapNetwork::step`]).
+    pub fn cache(&self, batch: i64, device: Device) -> BackboneCache {
+        self.backbone.cache(batch, device)
     }
 
     /// Per-step embeddings `[B, T, E]` of `fields[k]: [B, T, shape_k...]` (u8 or float).
@@ -206,7 +304,7 @@ impl TapNetwork {
 
     /// One acting step for `B` sequences: `fields[k]: [B, shape_k...]` is each sequence's newest
     /// observation. Returns backbone features `[B, d]`.
-    pub fn step(&self, fields: &[Tensor], cache: &mut KvCache) -> Tensor {
+    pub fn step(&self, fields: &[Tensor], cache: &mut BackboneCache) -> Tensor {
         let _guard = tch::no_grad_guard();
         let with_time: Vec<Tensor> = fields.iter().map(|f| f.unsqueeze(1)).collect();
         let e = self.embed(&with_time, false);
@@ -355,6 +453,7 @@ mod tests {
             },
             vit: VitConfig::default(),
             critic_norm: RenormConfig::batch_norm(),
+            lstm: None,
         }
     }
 
@@ -379,13 +478,41 @@ mod tests {
         assert_eq!(mean.size(), [3, 17, 2]);
         assert!(log_std.max().double_value(&[]) <= 2.0 && log_std.min().double_value(&[]) >= -5.0);
         assert_eq!(net.predict(&h).size(), [3, 17, 2]);
-        let mut cache = net.backbone.cache(3, Device::Cpu);
+        let mut cache = net.cache(3, Device::Cpu);
         for t in 0..17 {
             let now: Vec<Tensor> = fields.iter().map(|f| f.select(1, t)).collect();
             let step = net.step(&now, &mut cache);
             let gap = (step - h.select(1, t)).abs().max().double_value(&[]);
             assert!(gap < 1e-4, "step {t}: {gap}");
         }
+    }
+
+    #[test]
+    fn the_lstm_backbone_acts_incrementally_and_names_its_architecture() {
+        tch::manual_seed(5);
+        let mut spec = circle_square_spec();
+        spec.lstm = Some(LstmConfig::default());
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = TapNetwork::new(&vs, spec.clone());
+        assert!(spec.architecture().contains("/lstm64e64x64/"));
+        assert_ne!(spec.architecture(), circle_square_spec().architecture());
+        let fields = episode_fields(2, 17);
+        let h = net.features(&fields, false);
+        assert_eq!(h.size(), [2, 17, 64]);
+        assert_eq!(net.predict(&h).size(), [2, 17, 2]);
+        let mut cache = net.cache(2, Device::Cpu);
+        for t in 0..17 {
+            let now: Vec<Tensor> = fields.iter().map(|f| f.select(1, t)).collect();
+            let gap = (net.step(&now, &mut cache) - h.select(1, t))
+                .abs()
+                .max()
+                .double_value(&[]);
+            assert!(gap < 1e-4, "step {t}: {gap}");
+        }
+        assert!(vs
+            .variables()
+            .keys()
+            .any(|k| k.starts_with("backbone.lstm")));
     }
 
     #[test]
