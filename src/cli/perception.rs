@@ -38,6 +38,9 @@ pub struct PerceptionBenchArgs {
     /// Only the random-action condition (the slow one).
     #[arg(long)]
     random_only: bool,
+    /// Only the straight-sweep condition.
+    #[arg(long, conflicts_with = "random_only")]
+    sweep_only: bool,
     /// Learning rate of the supervised AdamW.
     #[arg(long, default_value_t = 3e-4)]
     lr: f64,
@@ -63,6 +66,10 @@ enum Glimpses {
     CornerThenAway,
     /// Uniformly random actions.
     Random,
+    /// One uniformly random direction per episode, every step at full length: the sensor
+    /// sweeps a straight line (bouncing off nothing: positions clip at the border), the way a
+    /// near-deterministic initial policy moves.
+    Sweep,
 }
 
 /// The scripted glimpse path: towards the object's (+3, +3) px corner, where the square is
@@ -102,6 +109,7 @@ fn episodes(n: usize, kind: Glimpses, rng: &mut Pcg64) -> Vec<Episode> {
             let corner = |c: u32| ((f64::from(c) + 3.0 - 13.5) / 11.5).clamp(-1.0, 1.0);
             start = [corner(probe.col), corner(probe.row)];
         }
+        let angle: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
         let ep = CircleSquareEpisode::from_index(i, start);
         let Ok(json) = serde_json::to_value(ep) else {
             continue;
@@ -115,6 +123,7 @@ fn episodes(n: usize, kind: Glimpses, rng: &mut Pcg64) -> Vec<Episode> {
                 Glimpses::Corner => oracle_action(&ep, env.position(), false),
                 Glimpses::CornerThenAway => oracle_action(&ep, env.position(), t >= 8),
                 Glimpses::Random => [rng.gen_range(-1.0..=1.0), rng.gen_range(-1.0..=1.0)],
+                Glimpses::Sweep => [angle.cos() as f32, angle.sin() as f32],
             };
             let mut target = Target::Class(0);
             let result = env.step(rng, &action, &mut obs, &mut target);
@@ -166,8 +175,15 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     let device = tch::Device::Cpu;
     let kinds = if args.random_only {
         vec![Glimpses::Random]
+    } else if args.sweep_only {
+        vec![Glimpses::Sweep]
     } else {
-        vec![Glimpses::Corner, Glimpses::CornerThenAway, Glimpses::Random]
+        vec![
+            Glimpses::Corner,
+            Glimpses::CornerThenAway,
+            Glimpses::Random,
+            Glimpses::Sweep,
+        ]
     };
     for kind in kinds {
         let mut rng = Pcg64::new(11, 3);
@@ -192,6 +208,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             Glimpses::Corner => "scripted: onto the object's corner",
             Glimpses::CornerThenAway => "scripted: start on the corner for 8 steps, then far away",
             Glimpses::Random => "random actions",
+            Glimpses::Sweep => "straight sweeps: one random direction per episode, full steps",
         };
         println!("{name}: {} training episodes", train.len());
         if args.agent {
