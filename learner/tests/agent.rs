@@ -332,7 +332,10 @@ fn perception_learns_on_an_easy_task() {
     for i in 0..150 {
         last = agent.update(&batch(i % 10), 0.0);
     }
-    assert!(first > 0.6, "starts near chance: {first}");
-    assert!(last["losses/prediction"] < 0.3, "{first} -> {:?}", last);
+    // The untrained network's loss depends on its draw (flax-style init gives confident
+    // logits now and then); what must hold is that training takes it well below chance.
+    let end = last["losses/prediction"];
+    assert!(end < first - 0.1, "the loss falls: {first} -> {end}");
+    assert!(end < 0.3, "{first} -> {:?}", last);
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
 }
