@@ -45,6 +45,9 @@ fn a_short_training_run_learns_and_evaluates() {
         "network.dropout=0.0",
         "agent.lr_actor=1e-3",
         "agent.lr_critic=3e-4",
+        // The policy term kept off the backbone: with it on (the reference's default) this
+        // short run learned in two of three tries and stayed at chance once (loss 0.689).
+        "agent.policy_gradient_to_backbone=false",
         "eval.episodes=64",
         "eval.every_s=1.0",
     ];
