@@ -147,7 +147,7 @@ pub struct NetworkSection {
     /// it the full update diverges on scripted CircleSquare episodes (prediction loss 3 -> 14 in
     /// 1,500 updates, `tap bench perception --agent --set network.final_layer_norm=false`),
     /// with it the same run learns them (0.91 final accuracy). So it is on by default.
-    #[serde(default = "final_layer_norm_default")]
+    #[serde(default = "yes")]
     pub final_layer_norm: bool,
     /// The sequence model: `transformer` (TAP) or `lstm` (TAP-*-LSTM; the fields above then
     /// only set the dropout of a tactile task's ViT).
@@ -188,16 +188,12 @@ impl Default for NetworkSection {
             heads: 8,
             mlp_width: 64,
             dropout: 0.1,
-            final_layer_norm: final_layer_norm_default(),
+            final_layer_norm: yes(),
             backbone: BackboneKind::Transformer,
             lstm_width: default_lstm_width(),
             lstm_embedding: default_lstm_embedding(),
         }
     }
-}
-
-fn final_layer_norm_default() -> bool {
-    true
 }
 
 fn yes() -> bool {

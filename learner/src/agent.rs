@@ -376,7 +376,7 @@ impl Agent {
         // The official code's temperature loss: alpha * (H - target), H the batch's mean
         // entropy estimate -log pi (gradient alpha * (H - target) on log alpha).
         let entropy = -masked_mean(&log_pi.detach(), &batch.valid);
-        let alpha_loss = self.log_alpha.exp() * (entropy - self.target_entropy);
+        let alpha_loss = self.log_alpha.exp() * (&entropy - self.target_entropy);
         self.zero_alpha_grad();
         alpha_loss.backward();
         self.alpha_opt.step(self.lr(self.config.lr_alpha, progress));
@@ -384,10 +384,7 @@ impl Agent {
         m.insert("losses/actor", policy_loss.double_value(&[]));
         m.insert("losses/alpha", alpha_loss.double_value(&[]));
         m.insert("charts/alpha", self.alpha());
-        m.insert(
-            "charts/entropy",
-            -masked_mean(&log_pi.detach(), &batch.valid).double_value(&[]),
-        );
+        m.insert("charts/entropy", entropy.double_value(&[]));
         m.insert("charts/lr_actor", lr);
         if let BatchTargets::Class(labels) = &batch.targets {
             let correct = pred

@@ -62,19 +62,9 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
     let csv = std::fs::read_to_string(&metrics_path)
         .with_context(|| format!("reading {}", metrics_path.display()))?;
     // The last row carries the run's latest wall time, env steps and updates.
-    let last_row: Vec<f64> = csv
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let cols: Vec<&str> = l.split(',').collect();
-            Some(vec![
-                cols.first()?.parse().ok()?,
-                cols.get(1)?.parse().ok()?,
-                cols.get(2)?.parse().ok()?,
-            ])
-        })
+    let (wall_s, env_steps, updates) = super::plot::rows(&csv)
         .last()
-        .unwrap_or_default();
+        .map_or((0.0, 0.0, 0.0), |r| (r.0, r.1, r.2));
     let curve = super::plot::series(&csv, metric);
     let eval: Option<serde_json::Value> = std::fs::read_to_string(run.join("eval.json"))
         .ok()
@@ -84,9 +74,9 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         run: run.display().to_string(),
         task: text("task", "id"),
         algorithm: text("agent", "algorithm"),
-        wall_s: last_row.first().copied().unwrap_or(0.0),
-        env_steps: last_row.get(1).copied().unwrap_or(0.0),
-        updates: last_row.get(2).copied().unwrap_or(0.0),
+        wall_s,
+        env_steps,
+        updates,
         eval_avg: number("avg_accuracy"),
         eval_final: number("final_accuracy"),
         best: curve.iter().map(|p| p.1).reduce(f64::max),

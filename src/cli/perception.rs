@@ -109,7 +109,12 @@ fn episodes(n: usize, kind: Glimpses, rng: &mut Pcg64) -> Vec<Episode> {
             let corner = |c: u32| ((f64::from(c) + 3.0 - 13.5) / 11.5).clamp(-1.0, 1.0);
             start = [corner(probe.col), corner(probe.row)];
         }
-        let angle: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+        // Drawn only for sweeps, so the other conditions keep their random streams.
+        let angle: f64 = if kind == Glimpses::Sweep {
+            rng.gen_range(0.0..std::f64::consts::TAU)
+        } else {
+            0.0
+        };
         let ep = CircleSquareEpisode::from_index(i, start);
         let Ok(json) = serde_json::to_value(ep) else {
             continue;

@@ -125,17 +125,29 @@ fn tick_label(v: f64) -> String {
     }
 }
 
+/// The rows of a metrics.csv: `(wall_s, env_steps, updates, name, value)`, malformed rows
+/// skipped.
+pub fn rows(csv: &str) -> impl Iterator<Item = (f64, f64, f64, &str, f64)> {
+    csv.lines().skip(1).filter_map(|l| {
+        let cols: Vec<&str> = l.split(',').collect();
+        if cols.len() != 5 {
+            return None;
+        }
+        Some((
+            cols[0].parse().ok()?,
+            cols[1].parse().ok()?,
+            cols[2].parse().ok()?,
+            cols[3],
+            cols[4].parse().ok()?,
+        ))
+    })
+}
+
 /// `(x, y)` points of `metric` in `csv` (a metrics.csv), by env steps.
 pub fn series(csv: &str, metric: &str) -> Vec<(f64, f64)> {
-    csv.lines()
-        .skip(1)
-        .filter_map(|l| {
-            let cols: Vec<&str> = l.split(',').collect();
-            if cols.len() != 5 || cols[3] != metric {
-                return None;
-            }
-            Some((cols[1].parse().ok()?, cols[4].parse().ok()?))
-        })
+    rows(csv)
+        .filter(|r| r.3 == metric)
+        .map(|(_, steps, _, _, value)| (steps, value))
         .collect()
 }
 
