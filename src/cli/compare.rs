@@ -45,19 +45,7 @@ struct Row {
 }
 
 fn read_row(run: &Path, metric: &str) -> Result<Row> {
-    let config_path = run.join("config.toml");
-    let config: toml::Value = std::fs::read_to_string(&config_path)
-        .with_context(|| format!("reading {}", config_path.display()))?
-        .parse()
-        .with_context(|| format!("parsing {}", config_path.display()))?;
-    let text = |section: &str, key: &str| {
-        config
-            .get(section)
-            .and_then(|s| s.get(key))
-            .and_then(|v| v.as_str())
-            .unwrap_or("?")
-            .to_owned()
-    };
+    let config = crate::config::TrainConfig::load(&run.join("config.toml"), &[])?;
     let metrics_path = run.join("metrics.csv");
     let csv = std::fs::read_to_string(&metrics_path)
         .with_context(|| format!("reading {}", metrics_path.display()))?;
@@ -66,19 +54,18 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         .last()
         .map_or((0.0, 0.0, 0.0), |r| (r.0, r.1, r.2));
     let curve = super::plot::series(&csv, metric);
-    let eval: Option<serde_json::Value> = std::fs::read_to_string(run.join("eval.json"))
+    let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(run.join("eval.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
-    let number = |key: &str| eval.as_ref().and_then(|e| e.get(key)?.as_f64());
     Ok(Row {
         run: run.display().to_string(),
-        task: text("task", "id"),
-        algorithm: text("agent", "algorithm"),
+        task: config.task.id.clone(),
+        algorithm: format!("{:?}", config.agent.algorithm).to_lowercase(),
         wall_s,
         env_steps,
         updates,
-        eval_avg: number("avg_accuracy"),
-        eval_final: number("final_accuracy"),
+        eval_avg: eval.as_ref().and_then(|e| e.avg_accuracy),
+        eval_final: eval.as_ref().and_then(|e| e.final_accuracy),
         best: curve.iter().map(|p| p.1).reduce(f64::max),
         last: curve.last().map(|p| p.1),
     })
@@ -176,7 +163,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(
             dir.join("config.toml"),
-            "[task]\nid = \"circle-square\"\n[agent]\nalgorithm = \"sac\"\n",
+            include_str!("../../configs/circle_square_sac.toml"),
         )
         .unwrap();
         std::fs::write(
@@ -188,11 +175,12 @@ mod tests {
              40,400,20,eval/final_accuracy,0.625\n",
         )
         .unwrap();
-        std::fs::write(
-            dir.join("eval.json"),
-            r#"{"avg_accuracy": 0.55, "final_accuracy": 0.6}"#,
-        )
-        .unwrap();
+        let report = tap_proto::EvalReport {
+            avg_accuracy: Some(0.55),
+            final_accuracy: Some(0.6),
+            ..Default::default()
+        };
+        std::fs::write(dir.join("eval.json"), serde_json::to_vec(&report).unwrap()).unwrap();
         let row = read_row(&dir, "eval/final_accuracy").unwrap();
         assert_eq!(
             (row.task.as_str(), row.algorithm.as_str()),
