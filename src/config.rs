@@ -302,8 +302,9 @@ impl TrainConfig {
     /// Parses TOML text, applies `overrides`, checks the values.
     pub fn parse(text: &str, overrides: &[String]) -> Result<Self> {
         let mut doc: toml::Value = toml::from_str(text).map_err(|e| anyhow!("{e}"))?;
-        for o in overrides {
-            apply_override(&mut doc, o)?;
+        // Blank entries come from an empty or `;`-terminated `TAP_SET`.
+        for o in overrides.iter().filter(|o| !o.trim().is_empty()) {
+            apply_override(&mut doc, o.trim())?;
         }
         let config: TrainConfig = doc
             .try_into()

@@ -18,8 +18,14 @@ pub const MEMBER_MODE: &str = "client";
 /// zenoh connection arguments, flattened into every subcommand that talks to the system.
 #[derive(Args, Clone, Debug, Default)]
 pub struct ZenohArgs {
-    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447`.
-    #[arg(long = "connect", value_name = "ENDPOINT")]
+    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447` (several: repeat the flag or
+    /// separate them by commas).
+    #[arg(
+        long = "connect",
+        value_name = "ENDPOINT",
+        env = "TAP_CONNECT",
+        value_delimiter = ','
+    )]
     pub connect: Vec<String>,
     /// Endpoint(s) to listen on, e.g. `tcp/0.0.0.0:7447`.
     #[arg(long = "listen", value_name = "ENDPOINT")]
@@ -28,7 +34,7 @@ pub struct ZenohArgs {
     #[arg(long = "mode", value_name = "MODE")]
     pub mode: Option<String>,
     /// A zenoh configuration file (json5) to start from.
-    #[arg(long = "zenoh-config", value_name = "FILE")]
+    #[arg(long = "zenoh-config", value_name = "FILE", env = "TAP_ZENOH_CONFIG")]
     pub config_file: Option<PathBuf>,
     /// Extra configuration as KEY:VALUE (VALUE in json5), e.g.
     /// `--cfg 'transport/link/tx/batch_size:8192'`; applied last.
@@ -37,6 +43,24 @@ pub struct ZenohArgs {
     /// Enable multicast scouting (UDP, off by default).
     #[arg(long = "multicast-scouting")]
     pub multicast_scouting: bool,
+    /// User name for zenoh's user/password authentication (the router's dictionary must know
+    /// it; with access control on, the name selects what the process may publish and read).
+    #[arg(
+        long = "zenoh-user",
+        value_name = "NAME",
+        env = "TAP_ZENOH_USER",
+        requires = "password_file"
+    )]
+    pub user: Option<String>,
+    /// File whose first line is the password of `--zenoh-user` (a file, so the password stays
+    /// out of process listings; docker secrets land as such files).
+    #[arg(
+        long = "zenoh-password-file",
+        value_name = "FILE",
+        env = "TAP_ZENOH_PASSWORD_FILE",
+        requires = "user"
+    )]
+    pub password_file: Option<PathBuf>,
 }
 
 /// Why a session could not be configured or opened.
@@ -48,6 +72,14 @@ pub enum NetError {
         /// The configuration key.
         key: String,
         /// zenoh's message.
+        message: String,
+    },
+    /// The password file could not be read.
+    #[error("zenoh password file {path}: {message}")]
+    Password {
+        /// The file.
+        path: String,
+        /// What went wrong.
         message: String,
     },
     /// Opening the session failed.
@@ -66,6 +98,24 @@ fn insert(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), NetE
 
 fn json_list(items: &[String]) -> String {
     serde_json::to_string(items).unwrap_or_else(|_| "[]".into())
+}
+
+fn json_string(s: &str) -> String {
+    serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into())
+}
+
+/// The first line of a password file, trimmed; an empty password is refused, as zenoh would.
+fn read_password(path: &std::path::Path) -> Result<String, NetError> {
+    let err = |message: String| NetError::Password {
+        path: path.display().to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let password = text.lines().next().unwrap_or("").trim();
+    if password.is_empty() {
+        return Err(err("the first line is empty".into()));
+    }
+    Ok(password.to_owned())
 }
 
 impl ZenohArgs {
@@ -120,6 +170,19 @@ impl ZenohArgs {
         }
         if !self.connect.is_empty() {
             insert(&mut config, "connect/endpoints", &json_list(&self.connect))?;
+        }
+        if let (Some(user), Some(path)) = (&self.user, &self.password_file) {
+            let password = read_password(path)?;
+            insert(
+                &mut config,
+                "transport/auth/usrpwd/user",
+                &json_string(user),
+            )?;
+            insert(
+                &mut config,
+                "transport/auth/usrpwd/password",
+                &json_string(&password),
+            )?;
         }
         for kv in &self.cfg {
             let (key, value) = kv.split_once(':').ok_or_else(|| NetError::Config {

@@ -19,9 +19,9 @@ pub struct ActorArgs {
     /// Task id (see `tap env list`).
     #[arg(long, default_value = "circle-square")]
     task: String,
-    /// Environments stepped together.
-    #[arg(long, default_value_t = 4)]
-    envs: usize,
+    /// Environments stepped together (default: the config's `task.envs_per_actor`, else 4).
+    #[arg(long)]
+    envs: Option<usize>,
     /// Seed of the environments and the random policy.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -39,10 +39,15 @@ pub struct ActorArgs {
     ignore_rate_limiter: bool,
     /// A training configuration: act with its network (random until the learner's first
     /// weights arrive); its run name and task replace --run and --task.
-    #[arg(long)]
+    #[arg(long, env = "TAP_CONFIG")]
     config: Option<std::path::PathBuf>,
-    /// Override a configuration field.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
+    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
     set: Vec<String>,
 }
 
@@ -60,12 +65,16 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         Some(t) => (t.run.name.clone(), t.task.id.clone()),
         None => (args.run, args.task),
     };
+    let envs = args
+        .envs
+        .or(train.as_ref().map(|t| t.task.envs_per_actor))
+        .unwrap_or(4);
     let spec = registry::make(&task, Split::Train)?.spec().clone();
     let config = ActorConfig {
         run,
         actor_id: args.id.unwrap_or_else(acting::default_actor_id),
         task,
-        num_envs: args.envs,
+        num_envs: envs,
         seed: args.seed,
         max_episodes: args.max_episodes,
         backlog: args.backlog,
@@ -73,7 +82,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
     };
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;
     let policy: Box<dyn tap_actor::policy::Policy> = match &train {
-        Some(t) => super::run_parts::actor_policy(t, args.envs, args.seed)?,
+        Some(t) => super::run_parts::actor_policy(t, envs, args.seed)?,
         None => Box::new(RandomPolicy::new(&spec, args.seed)),
     };
     let report = acting::run(config, session.clone(), policy, super::shutdown_signal()).await;

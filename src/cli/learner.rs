@@ -13,10 +13,15 @@ pub struct LearnerArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// The training configuration.
-    #[arg(long)]
+    #[arg(long, env = "TAP_CONFIG")]
     config: PathBuf,
-    /// Override a configuration field.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
+    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
     set: Vec<String>,
 }
 

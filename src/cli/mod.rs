@@ -5,6 +5,7 @@ mod bench;
 mod compare;
 mod env;
 mod eval;
+mod evaluator;
 mod learner;
 mod perception;
 mod plot;
@@ -42,6 +43,9 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Run an actor: step environments, publish episodes, follow the learner's weights.
     Actor(actor::ActorArgs),
+    /// Run the evaluation actor alone: deterministic episodes on the evaluation split for
+    /// every new weights version, reported to the learner.
+    Evaluator(evaluator::EvaluatorArgs),
     /// Show the replay's statistics, live or once.
     Stats(stats::StatsArgs),
     /// Inspect environments and replay recorded rollouts.
@@ -94,6 +98,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Compare(args) => compare::run(args),
         Command::Replay(args) => runtime()?.block_on(replay::run(args)),
         Command::Actor(args) => runtime()?.block_on(actor::run(args)),
+        Command::Evaluator(args) => runtime()?.block_on(evaluator::run(args)),
         Command::Stats(args) => runtime()?.block_on(stats::run(args)),
         Command::Router(args) => runtime()?.block_on(router::run(args)),
     }

@@ -46,6 +46,20 @@ pub struct ReplayArgs {
     /// This server's id.
     #[arg(long, default_value = "replay")]
     id: String,
+    /// A training configuration: the run name, capacity and rate limiter come from it exactly
+    /// as `tap train` sets them (the learner's UTD schedule then moves the ratio); `--dir` and
+    /// `--id` still apply, the other sizing flags are ignored.
+    #[arg(long, env = "TAP_CONFIG")]
+    config: Option<PathBuf>,
+    /// Override a field of `--config`.
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';',
+        requires = "config"
+    )]
+    set: Vec<String>,
 }
 
 fn seconds(what: &str, s: f64) -> Result<Duration> {
@@ -56,14 +70,29 @@ fn seconds(what: &str, s: f64) -> Result<Duration> {
     }
 }
 
-pub async fn run(args: ReplayArgs) -> Result<()> {
+/// The replay's configuration: from the training configuration when one is named, else from
+/// the flags.
+fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
+    if let Some(path) = &args.config {
+        let train = crate::config::TrainConfig::load(path, &args.set)?;
+        let mut config = super::run_parts::replay_config(&train)?;
+        if let Some(dir) = &args.dir {
+            config.dir = dir.clone();
+        }
+        config.id = args.id.clone();
+        config.checkpoint_every = seconds("checkpoint-secs", args.checkpoint_secs)?;
+        config.stats_every = seconds("stats-secs", args.stats_secs)?;
+        config.max_message_bytes = args.max_message_bytes;
+        return Ok(config);
+    }
     let ratio = args.samples_per_insert;
-    let config = ReplayConfig {
+    Ok(ReplayConfig {
         dir: args
             .dir
+            .clone()
             .unwrap_or_else(|| PathBuf::from("runs").join(&args.run).join("replay")),
-        run: args.run,
-        id: args.id,
+        run: args.run.clone(),
+        id: args.id.clone(),
         capacity_transitions: args.capacity,
         rate_limiter: RateLimiterConfig {
             samples_per_insert: ratio,
@@ -76,7 +105,11 @@ pub async fn run(args: ReplayArgs) -> Result<()> {
         stats_every: seconds("stats-secs", args.stats_secs)?,
         max_message_bytes: args.max_message_bytes,
         seed: args.seed,
-    };
+    })
+}
+
+pub async fn run(args: ReplayArgs) -> Result<()> {
+    let config = replay_config(&args)?;
     config.validate()?;
     let mut zenoh = args.zenoh;
     if zenoh.listen.is_empty() && zenoh.connect.is_empty() && zenoh.config_file.is_none() {

@@ -12,9 +12,20 @@ use tap_proto::{ReplayStats, ZenohArgs};
 pub struct StatsArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
-    /// Run name.
-    #[arg(long, default_value = "default")]
-    run: String,
+    /// Run name (default: the run of `--config`, else `default`).
+    #[arg(long)]
+    run: Option<String>,
+    /// A training configuration whose run to show.
+    #[arg(long, env = "TAP_CONFIG")]
+    config: Option<std::path::PathBuf>,
+    /// Override a field of `--config` (`TAP_SET`: several, separated by `;`).
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
+    set: Vec<String>,
     /// Print one snapshot and exit.
     #[arg(long)]
     once: bool,
@@ -27,7 +38,12 @@ pub struct StatsArgs {
 }
 
 pub async fn run(args: StatsArgs) -> Result<()> {
-    let keys = RunKeys::new(&args.run).map_err(|e| anyhow!(e))?;
+    let run = match (&args.run, &args.config) {
+        (Some(run), _) => run.clone(),
+        (None, Some(path)) => crate::config::TrainConfig::load(path, &args.set)?.run.name,
+        (None, None) => "default".into(),
+    };
+    let keys = RunKeys::new(&run).map_err(|e| anyhow!(e))?;
     let mut zenoh = args.zenoh;
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());
@@ -46,7 +62,7 @@ pub async fn run(args: StatsArgs) -> Result<()> {
                  running?): {e:#}",
                 zenoh.connect,
                 timeout.as_secs_f64(),
-                args.run
+                run
             )
         })?;
     let observer_id = format!("stats-{}", std::process::id());
@@ -81,9 +97,9 @@ pub async fn run(args: StatsArgs) -> Result<()> {
                 Err(_) => bail!(
                     "no stats from a replay of run `{}` within {:.1} s (is `tap replay --run {}` \
                      running and reachable at {:?}?)",
-                    args.run,
+                    run,
                     timeout.as_secs_f64(),
-                    args.run,
+                    run,
                     zenoh.connect
                 ),
             },

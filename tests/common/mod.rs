@@ -33,7 +33,11 @@ impl Proc {
         let file = std::fs::File::create(&log).expect("creating a log file");
         let child = tap()
             .args(args)
-            .env("RUST_LOG", "info,zenoh=warn")
+            // TAP_TEST_LOG: a RUST_LOG filter for the processes a test starts (debugging).
+            .env(
+                "RUST_LOG",
+                std::env::var("TAP_TEST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()),
+            )
             .stdout(Stdio::null())
             .stderr(file)
             .spawn()

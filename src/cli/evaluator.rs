@@ -1,0 +1,44 @@
+//! `tap evaluator`: the evaluation actor alone, for deployments that run each role in its own
+//! process or container. It follows the weight broadcast and publishes an evaluation report
+//! (deterministic policy, the evaluation split) on `tap/<run>/eval`, which the learner logs.
+
+use super::run_parts;
+use crate::config::TrainConfig;
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+use tap_proto::ZenohArgs;
+
+/// Arguments of `tap evaluator`.
+#[derive(Args, Debug)]
+pub struct EvaluatorArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// The training configuration (its `[eval]` section sets episodes and interval).
+    #[arg(long, env = "TAP_CONFIG")]
+    config: PathBuf,
+    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
+    set: Vec<String>,
+}
+
+pub async fn run(args: EvaluatorArgs) -> Result<()> {
+    let config = TrainConfig::load(&args.config, &args.set)?;
+    let mut zenoh = args.zenoh;
+    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.connect.push("tcp/127.0.0.1:7447".into());
+    }
+    let eval = run_parts::evaluator_config(&config);
+    let policy = run_parts::eval_policy(&config, eval.envs)?;
+    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "evaluator").await?;
+    let reports =
+        tap_actor::evaluator::run(eval, session.clone(), policy, super::shutdown_signal()).await;
+    let _ = session.close().await;
+    tracing::info!(evaluations = reports?.len(), "evaluator stopped");
+    Ok(())
+}

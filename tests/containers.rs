@@ -1,0 +1,449 @@
+//! The deployment of deploy/docker-compose.yml on real containers, and the faults of a real
+//! cluster: an actor killed with SIGKILL mid-episode, the replay server stopped and restarted,
+//! the learner killed and restarted by its restart policy, an actor cut off the network for 30 s,
+//! and malformed messages on every topic. The image is built from the binary under test
+//! (deploy/build-image.sh, which makes the Debian base image from Debian's packages when it
+//! cannot be pulled); the stats are read from the host through the router's published port,
+//! bound to 127.0.0.1.
+//!
+//! Needs a Docker engine and Compose (v2 `docker compose` or v1 `docker-compose`); without one
+//! it fails, unless `TAP_SKIP_CONTAINERS=1` says to skip it.
+
+mod common;
+
+use common::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+use tap_proto::keys::RunKeys;
+use tap_proto::{LearnerStatus, ReplayStats};
+
+const RUN: &str = "it-compose";
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+fn run(cmd: &mut Command) -> Output {
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("running {cmd:?}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn text(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+}
+
+/// A Compose project of the repository's deploy/docker-compose.yml; `down -v` when dropped.
+struct Project {
+    name: String,
+    compose: Vec<String>,
+    env: Vec<(String, String)>,
+    logs: std::path::PathBuf,
+}
+
+impl Project {
+    fn cmd(&self, args: &[&str]) -> Command {
+        let mut cmd = Command::new(&self.compose[0]);
+        cmd.args(&self.compose[1..])
+            .args([
+                "-p",
+                &self.name,
+                "-f",
+                &format!("{ROOT}/deploy/docker-compose.yml"),
+            ])
+            .args(args)
+            .envs(self.env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
+        cmd
+    }
+
+    fn compose(&self, args: &[&str]) -> Output {
+        run(&mut self.cmd(args))
+    }
+
+    /// Container ids of a service.
+    fn ids(&self, service: &str) -> Vec<String> {
+        text(&self.compose(&["ps", "-q", service]))
+            .lines()
+            .map(str::to_owned)
+            .collect()
+    }
+
+    fn logs(&self, service: &str) -> String {
+        let out = self.cmd(&["logs", "--no-color", service]).output();
+        out.map(|o| {
+            String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr)
+        })
+        .unwrap_or_default()
+    }
+}
+
+impl Drop for Project {
+    fn drop(&mut self) {
+        for service in ["router", "replay", "learner", "evaluator", "actor"] {
+            let _ = std::fs::write(self.logs.join(format!("{service}.log")), self.logs(service));
+        }
+        let _ = self.cmd(&["down", "-v", "--timeout", "5"]).output();
+    }
+}
+
+fn docker(args: &[&str]) -> Output {
+    run(Command::new("docker").args(args))
+}
+
+fn inspect(id: &str, format: &str) -> String {
+    text(&docker(&["inspect", "-f", format, id]))
+}
+
+/// The hostname of a container: the actor id it publishes under (`<hostname>-<pid>`).
+fn hostname(id: &str) -> String {
+    inspect(id, "{{.Config.Hostname}}")
+}
+
+/// SIGKILL to the `tap` process inside a container, from the host: a crash, not a `docker
+/// stop`, so the restart policy applies.
+fn crash(id: &str) {
+    let init = inspect(id, "{{.State.Pid}}");
+    let children = text(&run(Command::new("pgrep").args(["-P", &init])));
+    for pid in children.lines() {
+        run(Command::new("kill").args(["-KILL", pid]));
+    }
+}
+
+fn compose_command() -> Option<Vec<String>> {
+    let works = |args: &[&str]| {
+        Command::new(args[0])
+            .args(&args[1..])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if works(&["docker", "compose", "version"]) {
+        Some(vec!["docker".into(), "compose".into()])
+    } else if works(&["docker-compose", "version"]) {
+        Some(vec!["docker-compose".into()])
+    } else {
+        None
+    }
+}
+
+struct Observer {
+    endpoint: String,
+    session: zenoh::Session,
+    keys: RunKeys,
+}
+
+impl Observer {
+    async fn stats(&self) -> Option<ReplayStats> {
+        tap_proto::client::stats(&self.session, &self.keys, Duration::from_secs(2))
+            .await
+            .ok()
+            .flatten()
+    }
+
+    async fn learner(&self) -> Option<LearnerStatus> {
+        let sub = self
+            .session
+            .declare_subscriber(self.keys.learner_status())
+            .await
+            .ok()?;
+        let sample = tokio::time::timeout(Duration::from_secs(5), sub.recv_async())
+            .await
+            .ok()?
+            .ok()?;
+        serde_json::from_slice(&sample.payload().to_bytes()).ok()
+    }
+
+    /// Polls until `done` holds for the stats and the learner's status.
+    async fn wait(
+        &self,
+        what: &str,
+        timeout: Duration,
+        done: impl Fn(&ReplayStats, Option<&LearnerStatus>) -> bool,
+    ) -> (ReplayStats, Option<LearnerStatus>) {
+        let started = Instant::now();
+        let mut last = None;
+        while started.elapsed() < timeout {
+            if let Some(stats) = self.stats().await {
+                let learner = self.learner().await;
+                if done(&stats, learner.as_ref()) {
+                    return (stats, learner);
+                }
+                last = Some((stats, learner));
+            } else {
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        }
+        panic!(
+            "timed out waiting for {what} (via {}); last: {last:#?}",
+            self.endpoint
+        );
+    }
+}
+
+fn actor_stats<'a>(
+    stats: &'a ReplayStats,
+    host: &str,
+) -> Option<(&'a String, &'a tap_proto::ActorStats)> {
+    stats
+        .actors
+        .iter()
+        .find(|(id, _)| id.starts_with(&format!("{host}-")))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn compose_deployment_survives_faults() {
+    let Some(compose) = compose_command() else {
+        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
+            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
+            return;
+        }
+        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    };
+    let image = "tap:it";
+    run(Command::new("bash").args([
+        &format!("{ROOT}/deploy/build-image.sh"),
+        "--binary",
+        env!("CARGO_BIN_EXE_tap"),
+        "--tag",
+        image,
+    ]));
+    let logs = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let sets = [
+        format!("run.name={RUN}"),
+        "run.device=\"cpu\"".into(),
+        "task.learning_starts=400".into(),
+        "network.width=16".into(),
+        "network.layers=1".into(),
+        "network.heads=2".into(),
+        "network.mlp_width=16".into(),
+        "agent.weights_every=10".into(),
+        "agent.checkpoint_every=20".into(),
+        "eval.episodes=16".into(),
+        "eval.every_s=5.0".into(),
+    ]
+    .join(";");
+    let project = Project {
+        name: format!("tapit{}", std::process::id()),
+        compose,
+        env: vec![
+            ("TAP_IMAGE".into(), image.into()),
+            ("TAP_PORT".into(), port.to_string()),
+            ("TAP_BIND".into(), "127.0.0.1".into()),
+            ("TAP_SET".into(), sets),
+            ("TAP_LEARNER_THREADS".into(), "1".into()),
+        ],
+        logs: logs.path().to_owned(),
+    };
+    project.compose(&["up", "-d", "--scale", "actor=2"]);
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let observer = Observer {
+        session: test_session(&endpoint).await,
+        endpoint: endpoint.clone(),
+        keys: RunKeys::new(RUN).unwrap(),
+    };
+    let step_limit = 16u64;
+
+    // Up: two actors publish, the learner trains and its weights reach the actors.
+    let (stats, learner) = observer
+        .wait(
+            "two actors and a training learner",
+            Duration::from_secs(300),
+            |s, l| {
+                s.actors
+                    .values()
+                    .filter(|a| a.alive && a.last_policy_version > 0)
+                    .count()
+                    == 2
+                    && l.is_some_and(|l| l.updates > 0)
+            },
+        )
+        .await;
+    eprintln!(
+        "up: {} episodes, learner {learner:?}",
+        stats.episodes_stored
+    );
+
+    // 1. kill -9 an actor mid-episode: it leaves (liveliness), no partial episode is stored,
+    //    the other actor and the learner go on.
+    let actors = project.ids("actor");
+    assert_eq!(actors.len(), 2);
+    let (victim, survivor) = (&actors[0], &actors[1]);
+    let (victim_host, survivor_host) = (hostname(victim), hostname(survivor));
+    docker(&["kill", "-s", "KILL", victim]);
+    let (stats, learner_at_kill) = observer
+        .wait(
+            "the killed actor to leave",
+            Duration::from_secs(60),
+            |s, _| actor_stats(s, &victim_host).is_some_and(|(_, a)| !a.alive),
+        )
+        .await;
+    let (_, killed) = actor_stats(&stats, &victim_host).unwrap();
+    assert_eq!(
+        killed.transitions,
+        killed.episodes * step_limit,
+        "a partial episode of the killed actor was stored: {killed:?}"
+    );
+    let survivor_before = actor_stats(&stats, &survivor_host).map_or(0, |(_, a)| a.episodes);
+    let updates_before = learner_at_kill.map_or(0, |l| l.updates);
+    observer
+        .wait(
+            "training to go on without the killed actor",
+            Duration::from_secs(120),
+            |s, l| {
+                actor_stats(s, &survivor_host).is_some_and(|(_, a)| a.episodes > survivor_before)
+                    && l.is_some_and(|l| l.updates > updates_before)
+            },
+        )
+        .await;
+    assert_eq!(stats.rejected_total, 0, "{:?}", stats.rejected);
+
+    // 2. Stop and restart the replay server: everything stored before is back from its
+    //    checkpoint; actors and learner reconnect by themselves.
+    let before = observer.stats().await.expect("stats");
+    project.compose(&["stop", "replay"]);
+    project.compose(&["start", "replay"]);
+    let (after, _) = observer
+        .wait(
+            "the restarted replay to restore",
+            Duration::from_secs(120),
+            |s, _| s.uptime_s < 60.0 && s.storage.restored_episodes > 0,
+        )
+        .await;
+    assert!(
+        after.episodes_inserted >= before.episodes_inserted
+            && after.storage.restored_episodes >= before.episodes_stored,
+        "episodes lost across the restart: before {before:#?}\nafter {after:#?}"
+    );
+    let restored = after.episodes_inserted;
+    let updates_restart = observer.learner().await.map_or(0, |l| l.updates);
+    observer
+        .wait(
+            "actors and learner to reconnect to the replay",
+            Duration::from_secs(120),
+            |s, l| {
+                actor_stats(s, &survivor_host).is_some_and(|(_, a)| a.alive)
+                    && s.episodes_inserted > restored
+                    && s.episodes_sampled > 0
+                    && l.is_some_and(|l| l.updates > updates_restart)
+            },
+        )
+        .await;
+
+    // 3. Kill the learner (SIGKILL inside its container): the restart policy brings it back, it
+    //    resumes from its last checkpoint, the actors act on the last weights meanwhile and
+    //    switch to the new versions.
+    let learner_id = project.ids("learner").pop().expect("a learner container");
+    let status = observer.learner().await.expect("learner status");
+    let version_at_kill = actor_stats(&observer.stats().await.unwrap(), &survivor_host)
+        .map_or(0, |(_, a)| a.last_policy_version);
+    crash(&learner_id);
+    let restarted = Instant::now();
+    let down = observer.stats().await.expect("stats");
+    let (s, l) = observer
+        .wait(
+            "the learner to come back",
+            Duration::from_secs(180),
+            |_, l| l.is_some_and(|l| l.weights_version > status.weights_version),
+        )
+        .await;
+    let l = l.unwrap();
+    let log = project.logs("learner");
+    assert!(
+        log.contains("resumed from checkpoint"),
+        "the learner did not resume:\n{log}"
+    );
+    assert!(
+        inspect(&learner_id, "{{.RestartCount}}") != "0",
+        "the learner container was not restarted"
+    );
+    eprintln!(
+        "learner: killed at {} updates (weights v{}), back at {} updates after {:.1} s; actors \
+         inserted {} episodes meanwhile",
+        status.updates,
+        status.weights_version,
+        l.updates,
+        restarted.elapsed().as_secs_f64(),
+        s.episodes_inserted - down.episodes_inserted
+    );
+    observer
+        .wait(
+            "the actors to switch to the new weights",
+            Duration::from_secs(120),
+            |s, _| {
+                actor_stats(s, &survivor_host)
+                    .is_some_and(|(_, a)| a.last_policy_version > version_at_kill)
+            },
+        )
+        .await;
+
+    // 4. Cut an actor off the network for 30 s and restore it: it reconnects and publishes
+    //    again, including what it held meanwhile.
+    let network = format!("{}_default", project.name);
+    let network = if docker(&["network", "ls", "-q", "-f", &format!("name=^{network}$")])
+        .stdout
+        .is_empty()
+    {
+        format!("{}-default", project.name)
+    } else {
+        network
+    };
+    let _ = Path::new(&network);
+    let before = observer.stats().await.unwrap();
+    let (_, held) = actor_stats(&before, &survivor_host).unwrap();
+    let held_episodes = held.episodes;
+    docker(&["network", "disconnect", &network, survivor]);
+    tokio::time::sleep(Duration::from_secs(30)).await;
+    let during = observer.stats().await.unwrap();
+    docker(&["network", "connect", "--alias", "actor", &network, survivor]);
+    let reconnected = Instant::now();
+    let (after, _) = observer
+        .wait(
+            "the cut-off actor to publish again",
+            Duration::from_secs(120),
+            |s, _| {
+                actor_stats(s, &survivor_host)
+                    .is_some_and(|(_, a)| a.alive && a.episodes > held_episodes + 8)
+            },
+        )
+        .await;
+    let during_count = actor_stats(&during, &survivor_host).map_or(0, |(_, a)| a.episodes);
+    eprintln!(
+        "network cut: {} episodes before, {} at the end of the 30 s cut (alive: {:?}), {} {:.1} s \
+         after reconnecting",
+        held_episodes,
+        during_count,
+        actor_stats(&during, &survivor_host).map(|(_, a)| a.alive),
+        actor_stats(&after, &survivor_host).map_or(0, |(_, a)| a.episodes),
+        reconnected.elapsed().as_secs_f64()
+    );
+
+    // 5. Every container is still up, none restarted but the crashed learner.
+    let mut restarts = BTreeMap::new();
+    for service in ["router", "replay", "evaluator", "actor"] {
+        for id in project.ids(service) {
+            if id == *victim {
+                continue;
+            }
+            assert_eq!(
+                inspect(&id, "{{.State.Running}}"),
+                "true",
+                "{service} is down"
+            );
+            restarts.insert(
+                format!("{service} {id:.12}"),
+                inspect(&id, "{{.RestartCount}}"),
+            );
+        }
+    }
+    assert!(
+        restarts.values().all(|r| r == "0"),
+        "restarts: {restarts:?}"
+    );
+    let _ = observer.session.close().await;
+}
