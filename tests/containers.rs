@@ -17,7 +17,8 @@ use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
-use tap_proto::{LearnerStatus, ReplayStats};
+use tap_proto::{encode, fixtures, LearnerStatus, NamedTensor, ObsData, ReplayStats, Weights};
+use zenoh::qos::CongestionControl;
 
 const RUN: &str = "it-compose";
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -423,11 +424,129 @@ async fn compose_deployment_survives_faults() {
         reconnected.elapsed().as_secs_f64()
     );
 
-    // 5. Every container is still up, none restarted but the crashed learner.
+    // 5. Malformed, wrong-version, oversize and NaN-carrying messages on every topic, sent
+    //    from the host through the router: rejected and counted, no container goes down.
+    let session = &observer.session;
+    let keys = &observer.keys;
+    let before = observer.stats().await.unwrap();
+    let put = |key: String, bytes: Vec<u8>| async move {
+        session
+            .put(key, bytes)
+            .congestion_control(CongestionControl::Block)
+            .await
+            .expect("put");
+    };
+    let good = fixtures::episode("intruder", 0, 16);
+    let mut wrong_version = encode(&good);
+    wrong_version[4] ^= 0x7f;
+    let mut nan = good.clone();
+    if let ObsData::F32(v) = &mut nan.observations[0].data {
+        v[3] = f32::NAN;
+    }
+    let episodes = keys.episodes("intruder");
+    put(episodes.clone(), b"\x00\x01garbage".to_vec()).await;
+    put(episodes.clone(), wrong_version).await;
+    put(episodes.clone(), encode(&nan)).await;
+    put(episodes.clone(), vec![0u8; (64 << 20) + 1]).await;
+    let nan_weights = Weights {
+        version: u64::MAX / 2,
+        architecture: "tap".into(),
+        tensors: vec![NamedTensor {
+            name: "w".into(),
+            shape: vec![2],
+            data: vec![1.0, f32::NAN],
+        }],
+    };
+    put(keys.weights(), encode(&nan_weights)).await;
+    put(keys.weights(), b"junk".to_vec()).await;
+    for key in [keys.eval(), keys.learner_status(), keys.stats()] {
+        put(key, b"{\"not\": \"this\"}".to_vec()).await;
+    }
+    for key in [keys.sample(), keys.admit()] {
+        let replies = session
+            .get(key.clone())
+            .payload(b"not a request".to_vec())
+            .timeout(Duration::from_secs(5))
+            .await
+            .unwrap();
+        let reply = replies.recv_async().await.expect("an answer");
+        assert!(
+            reply.result().is_err(),
+            "{key}: a malformed request was accepted"
+        );
+    }
+    let (after, _) = observer
+        .wait(
+            "the rejections to be counted",
+            Duration::from_secs(30),
+            |s, _| s.rejected_total >= before.rejected_total + 6,
+        )
+        .await;
+    let diff = |reason: &str| {
+        after.rejected.get(reason).copied().unwrap_or(0)
+            - before.rejected.get(reason).copied().unwrap_or(0)
+    };
+    assert!(
+        diff("wrong_version") == 1 && diff("oversize") == 1 && diff("invalid") >= 1,
+        "rejections: before {:?}, after {:?}",
+        before.rejected,
+        after.rejected
+    );
+    assert!(!after.actors.contains_key("intruder"));
+    // The actors go on acting on the learner's weights (not the NaN ones).
+    let version = actor_stats(&after, &survivor_host).map_or(0, |(_, a)| a.last_policy_version);
+    let (after, _) = observer
+        .wait(
+            "the actors to go on after bad weights",
+            Duration::from_secs(60),
+            |s, _| {
+                actor_stats(s, &survivor_host).is_some_and(|(_, a)| {
+                    a.last_policy_version > version && a.last_policy_version < u64::MAX / 2
+                })
+            },
+        )
+        .await;
+
+    // What the cut cost: the actor's own count of published episodes against the replay's.
+    docker(&["stop", "--time", "20", survivor]);
+    let log = text(&docker(&["logs", survivor]))
+        + &String::from_utf8_lossy(&docker(&["logs", survivor]).stderr);
+    let published = log
+        .lines()
+        .filter(|l| l.contains("actor stopped"))
+        .find_map(|l| {
+            l.split("episodes=")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .parse::<u64>()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("no final count in the actor's log:\n{log}"));
+    let (final_stats, _) = observer
+        .wait(
+            "the stopped actor to be gone",
+            Duration::from_secs(30),
+            |s, _| actor_stats(s, &survivor_host).is_some_and(|(_, a)| !a.alive),
+        )
+        .await;
+    let stored = actor_stats(&final_stats, &survivor_host).map_or(0, |(_, a)| a.episodes);
+    eprintln!(
+        "actor {survivor_host}: published {published} episodes, the replay stored {stored} \
+         (lost to the network cut and the replay restart: {})",
+        published.saturating_sub(stored)
+    );
+    assert!(
+        stored <= published && stored > 0,
+        "published {published}, stored {stored}"
+    );
+    let _ = after;
+
+    // 6. Every container is still up, none restarted but the crashed learner.
     let mut restarts = BTreeMap::new();
     for service in ["router", "replay", "evaluator", "actor"] {
         for id in project.ids(service) {
-            if id == *victim {
+            if id == *victim || id == *survivor {
                 continue;
             }
             assert_eq!(
