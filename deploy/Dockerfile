@@ -14,8 +14,11 @@ COPY rootfs/opt/tap /opt/tap
 # The run folder (a named volume in docker-compose.yml) belongs to the unprivileged user.
 COPY --chown=10001:10001 rootfs/var/lib/tap /var/lib/tap
 
+# TAP_CONFIG: what `tap actor`, `replay`, `learner`, `evaluator` and `stats` train or show
+# unless told otherwise (docker-compose.yml passes its own).
 ENV LD_LIBRARY_PATH=/opt/tap/lib \
     TAP_DATA_DIR=/opt/tap/data \
+    TAP_CONFIG=/opt/tap/configs/circle_square_crossq.toml \
     OMP_NUM_THREADS=1 \
     MKL_NUM_THREADS=1
 USER 10001:10001

@@ -90,6 +90,19 @@ impl Drop for Project {
             let _ = std::fs::write(self.logs.join(format!("{service}.log")), self.logs(service));
         }
         let _ = self.cmd(&["down", "-v", "--timeout", "5"]).output();
+        let remote = format!("{}-remote", self.name);
+        let _ = Command::new("docker")
+            .args(["network", "rm", &remote])
+            .output();
+    }
+}
+
+/// A docker command run when dropped (removing what a step created, even when it fails).
+struct Cleanup(Vec<String>);
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        let _ = Command::new("docker").args(&self.0).output();
     }
 }
 
@@ -236,7 +249,7 @@ async fn compose_deployment_survives_faults() {
             ("TAP_IMAGE".into(), image.into()),
             ("TAP_PORT".into(), port.to_string()),
             ("TAP_BIND".into(), "127.0.0.1".into()),
-            ("TAP_SET".into(), sets),
+            ("TAP_SET".into(), sets.clone()),
             ("TAP_LEARNER_THREADS".into(), "1".into()),
         ],
         logs: logs.path().to_owned(),
@@ -269,6 +282,55 @@ async fn compose_deployment_survives_faults() {
         "up: {} episodes, learner {learner:?}",
         stats.episodes_stored
     );
+
+    // 0. An actor on "another host": its own network, reaching only the router's address, started
+    //    with the documented one-line `docker run`; it joins, shows in the stats, and leaves
+    //    cleanly when stopped.
+    let remote_net = format!("{}-remote", project.name);
+    docker(&["network", "create", &remote_net]);
+    let router = project.ids("router").pop().expect("a router container");
+    docker(&["network", "connect", &remote_net, &router]);
+    let router_ip = inspect(
+        &router,
+        &format!("{{{{(index .NetworkSettings.Networks \"{remote_net}\").IPAddress}}}}"),
+    );
+    let set_env = format!("TAP_SET={sets}");
+    let remote = text(&docker(&[
+        "run",
+        "-d",
+        "--network",
+        &remote_net,
+        "-e",
+        &format!("TAP_CONNECT=tcp/{router_ip}:7447"),
+        "-e",
+        &set_env,
+        image,
+        "actor",
+        "--envs",
+        "2",
+    ]));
+    let _remote = Cleanup(vec!["rm".into(), "-f".into(), remote.clone()]);
+    let remote_host = hostname(&remote);
+    observer
+        .wait(
+            "the remote actor to join",
+            Duration::from_secs(120),
+            |s, _| actor_stats(s, &remote_host).is_some_and(|(_, a)| a.alive && a.episodes > 0),
+        )
+        .await;
+    docker(&["stop", "--time", "20", &remote]);
+    assert_eq!(
+        inspect(&remote, "{{.State.ExitCode}}"),
+        "0",
+        "the remote actor did not stop cleanly"
+    );
+    observer
+        .wait(
+            "the remote actor to leave",
+            Duration::from_secs(30),
+            |s, _| actor_stats(s, &remote_host).is_some_and(|(_, a)| !a.alive),
+        )
+        .await;
 
     // 1. kill -9 an actor mid-episode: it leaves (liveliness), no partial episode is stored,
     //    the other actor and the learner go on.
