@@ -19,6 +19,11 @@ pub enum BenchCommand {
     Learner(LearnerBenchArgs),
     /// How fast perception learns CircleSquare by supervision: informative vs random glimpses.
     Perception(super::perception::PerceptionBenchArgs),
+    /// Weight broadcast latency: the config's network weights, publisher to decoding
+    /// subscribers, through a router (`--connect`) or an in-process one.
+    Broadcast(super::bench_net::BroadcastBenchArgs),
+    /// Policy-version lag of a running training's actors behind its learner.
+    Lag(super::bench_net::LagBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -75,6 +80,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Replay(args) => super::runtime()?.block_on(bench_replay(args)),
         BenchCommand::Learner(args) => bench_learner(args),
         BenchCommand::Perception(args) => super::perception::run(args),
+        BenchCommand::Broadcast(args) => {
+            super::runtime()?.block_on(super::bench_net::broadcast(args))
+        }
+        BenchCommand::Lag(args) => super::runtime()?.block_on(super::bench_net::lag(args)),
     }
 }
 

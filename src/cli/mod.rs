@@ -2,6 +2,7 @@
 
 mod actor;
 mod bench;
+mod bench_net;
 mod compare;
 mod env;
 mod eval;

@@ -1,0 +1,234 @@
+//! Network benchmarks of a deployment: how long the learner's weight broadcast takes to reach
+//! actors (`tap bench broadcast`) and how far the actors' policy lags behind the learner in a
+//! running training (`tap bench lag`).
+
+use crate::config::TrainConfig;
+use anyhow::{anyhow, Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tap_proto::keys::RunKeys;
+use tap_proto::{decode, encode, LearnerStatus, Weights, ZenohArgs, MAX_MESSAGE_BYTES};
+use zenoh::qos::{CongestionControl, Priority};
+
+#[derive(Args, Debug)]
+pub struct BroadcastBenchArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// The training configuration whose network's weights are broadcast.
+    #[arg(long, default_value = "configs/circle_square_crossq.toml")]
+    config: PathBuf,
+    /// Override a configuration field.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Subscribing sessions (stand-ins for actors), each decoding what it receives.
+    #[arg(long, default_value_t = 4)]
+    subscribers: usize,
+    /// Broadcasts to time.
+    #[arg(long, default_value_t = 50)]
+    count: u64,
+    /// Pause between broadcasts, in milliseconds.
+    #[arg(long, default_value_t = 100)]
+    interval_ms: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct LagBenchArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// The running training's configuration (for its run name).
+    #[arg(long, env = "TAP_CONFIG")]
+    config: PathBuf,
+    /// Override a configuration field.
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
+    set: Vec<String>,
+    /// Seconds to watch.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// The zenoh arguments to use: the given router, or an in-process one on a loopback port.
+async fn router_or_local(zenoh: &ZenohArgs) -> Result<(ZenohArgs, Option<zenoh::Session>)> {
+    if !zenoh.connect.is_empty() || zenoh.config_file.is_some() {
+        return Ok((zenoh.clone(), None));
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let router = ZenohArgs::listen_on(&endpoint)
+        .open(tap_proto::net::RENDEZVOUS_MODE)
+        .await?;
+    Ok((ZenohArgs::connect_to(&endpoint), Some(router)))
+}
+
+pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
+    let config = TrainConfig::load(&args.config, &args.set)?;
+    let env = super::run_parts::env_spec(&config)?;
+    let spec = crate::spec::network_spec(&config, &env);
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let _net = tap_net::nn::network::TapNetwork::new(&vs, spec.clone());
+    let template = tap_net::nn::network::TapNetwork::export_weights(&vs, &spec, 1);
+    let bytes = encode(&template).len();
+    let (zenoh, _router) = router_or_local(&args.zenoh).await?;
+    let keys = RunKeys::new("bench-broadcast").map_err(|e| anyhow!(e))?;
+    let publisher_session = zenoh.open(tap_proto::net::MEMBER_MODE).await?;
+    // Arrival times by (subscriber, version), taken after decoding (what an actor pays).
+    let arrivals: Arc<Mutex<Vec<(usize, u64, Instant)>>> = Arc::default();
+    let mut subscribers = Vec::new();
+    for i in 0..args.subscribers.max(1) {
+        let session = zenoh.open(tap_proto::net::MEMBER_MODE).await?;
+        let arrivals = arrivals.clone();
+        let sub = session
+            .declare_subscriber(keys.weights())
+            .callback(move |sample| {
+                if let Ok(w) = decode::<Weights>(&sample.payload().to_bytes(), MAX_MESSAGE_BYTES) {
+                    if let Ok(mut a) = arrivals.lock() {
+                        a.push((i, w.version, Instant::now()));
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow!("subscribing: {e}"))?;
+        subscribers.push((session, sub));
+    }
+    let publisher = publisher_session
+        .declare_publisher(keys.weights())
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::Data)
+        .await
+        .map_err(|e| anyhow!("declaring the publisher: {e}"))?;
+    // Let the subscriptions reach the router.
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    println!(
+        "weight broadcast: {} parameters, {bytes} B per message, {} subscribers, {} broadcasts",
+        template.tensors.iter().map(|t| t.data.len()).sum::<usize>(),
+        args.subscribers.max(1),
+        args.count
+    );
+    let mut sent = Vec::new();
+    for version in 1..=args.count {
+        let mut w = template.clone();
+        w.version = version;
+        let payload = encode(&w);
+        sent.push((version, Instant::now()));
+        publisher
+            .put(payload)
+            .await
+            .map_err(|e| anyhow!("publishing: {e}"))?;
+        tokio::time::sleep(Duration::from_millis(args.interval_ms)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let arrivals = arrivals.lock().map_err(|_| anyhow!("poisoned"))?.clone();
+    let mut latencies: Vec<f64> = arrivals
+        .iter()
+        .filter_map(|(_, v, at)| {
+            let (_, t0) = sent.iter().find(|(s, _)| s == v)?;
+            Some(at.duration_since(*t0).as_secs_f64() * 1e3)
+        })
+        .collect();
+    latencies.sort_by(|a, b| a.total_cmp(b));
+    let expected = args.count as usize * args.subscribers.max(1);
+    println!(
+        "  delivered {} of {expected}; latency publish -> decoded at a subscriber: p50 {:.2} ms, \
+         p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        latencies.len(),
+        percentile(&latencies, 0.5),
+        percentile(&latencies, 0.9),
+        percentile(&latencies, 0.99),
+        latencies.last().copied().unwrap_or(f64::NAN)
+    );
+    for (session, sub) in subscribers {
+        drop(sub);
+        let _ = session.close().await;
+    }
+    let _ = publisher_session.close().await;
+    Ok(())
+}
+
+pub async fn lag(args: LagBenchArgs) -> Result<()> {
+    let config = TrainConfig::load(&args.config, &args.set)?;
+    let keys = RunKeys::new(&config.run.name).map_err(|e| anyhow!(e))?;
+    let mut zenoh = args.zenoh;
+    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.connect.push("tcp/127.0.0.1:7447".into());
+    }
+    let session = zenoh
+        .open(tap_proto::net::MEMBER_MODE)
+        .await
+        .context("opening the zenoh session")?;
+    let status = session
+        .declare_subscriber(keys.learner_status())
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
+    let started = Instant::now();
+    let mut lags: Vec<f64> = Vec::new();
+    let mut seconds_behind: Vec<f64> = Vec::new();
+    while started.elapsed().as_secs_f64() < args.seconds {
+        let Ok(Ok(sample)) =
+            tokio::time::timeout(Duration::from_secs(5), status.recv_async()).await
+        else {
+            continue;
+        };
+        let Ok(learner) = serde_json::from_slice::<LearnerStatus>(&sample.payload().to_bytes())
+        else {
+            continue;
+        };
+        let Ok(Some(stats)) =
+            tap_proto::client::stats(&session, &keys, Duration::from_secs(2)).await
+        else {
+            continue;
+        };
+        // Versions per second, to turn a lag in versions into seconds.
+        let versions_per_s = learner.updates_per_s / config.agent.weights_every.max(1) as f64;
+        for actor in stats
+            .actors
+            .values()
+            .filter(|a| a.alive && a.last_policy_version > 0)
+        {
+            let lag = learner
+                .weights_version
+                .saturating_sub(actor.last_policy_version) as f64;
+            lags.push(lag);
+            if versions_per_s > 0.0 {
+                seconds_behind.push(lag / versions_per_s);
+            }
+        }
+    }
+    let _ = session.close().await;
+    if lags.is_empty() {
+        anyhow::bail!(
+            "no learner status with acting actors within {} s",
+            args.seconds
+        );
+    }
+    lags.sort_by(|a, b| a.total_cmp(b));
+    seconds_behind.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "policy-version lag of the actors' latest episodes behind the learner's latest weights \
+         ({} samples over {:.0} s): versions p50 {:.0}, p90 {:.0}, max {:.0}; seconds p50 {:.2}, \
+         p90 {:.2}",
+        lags.len(),
+        args.seconds,
+        percentile(&lags, 0.5),
+        percentile(&lags, 0.9),
+        lags.last().copied().unwrap_or(f64::NAN),
+        percentile(&seconds_behind, 0.5),
+        percentile(&seconds_behind, 0.9)
+    );
+    Ok(())
+}
