@@ -31,9 +31,13 @@ pub struct ActorArgs {
     /// Stop after publishing this many episodes.
     #[arg(long)]
     max_episodes: Option<u64>,
-    /// Finished episodes held while the replay is away or its insert gate is closed.
-    #[arg(long, default_value_t = 256)]
-    backlog: usize,
+    /// Finished episodes held while the replay is away or its insert gate is closed; the
+    /// environments pause when it is full (default: two per environment). Every held episode
+    /// is one the learner's policy has moved on from by the time it is stored: with 256 held
+    /// under a learner's rate limiter, stored episodes were ~100 s behind the policy
+    /// (`tap bench lag`), so keep it small unless the replay is expected to be away.
+    #[arg(long)]
+    backlog: Option<usize>,
     /// Publish even while the replay's rate limiter closes its insert gate.
     #[arg(long)]
     ignore_rate_limiter: bool,
@@ -77,7 +81,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         num_envs: envs,
         seed: args.seed,
         max_episodes: args.max_episodes,
-        backlog: args.backlog,
+        backlog: args.backlog.unwrap_or(2 * envs),
         follow_rate_limiter: !args.ignore_rate_limiter,
     };
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;

@@ -224,7 +224,8 @@ impl Parts {
                 num_envs: envs,
                 seed,
                 max_episodes: None,
-                backlog: 64,
+                // Small: held episodes are stale by the time the rate limiter admits them.
+                backlog: 2 * envs,
                 follow_rate_limiter: true,
             };
             let policy = actor_policy(config, envs, seed)?;
