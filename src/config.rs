@@ -411,4 +411,14 @@ mod tests {
         let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
     }
+
+    #[test]
+    fn blank_overrides_from_an_empty_tap_set_are_ignored() {
+        // `TAP_SET=` and `TAP_SET='a=1;'` (docker-compose.yml passes it through) split into
+        // blank entries; they change nothing, the others apply.
+        let plain = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(TrainConfig::parse(CROSSQ, &["".into()]).unwrap(), plain);
+        let c = TrainConfig::parse(CROSSQ, &[" run.name=y ".into(), " ".into()]).unwrap();
+        assert_eq!(c.run.name, "y");
+    }
 }
