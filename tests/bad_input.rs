@@ -102,6 +102,7 @@ async fn bad_messages_are_rejected_and_counted() {
         batch_size: 0,
         max_wait_ms: 0,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     let err = tap_proto::client::sample(&session, &keys, &zero, Duration::from_secs(5)).await;
     assert!(err.is_err());
@@ -136,6 +137,7 @@ async fn bad_messages_are_rejected_and_counted() {
         batch_size: 1,
         max_wait_ms: 500,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     match tap_proto::client::sample(&session, &keys, &ok, Duration::from_secs(5))
         .await

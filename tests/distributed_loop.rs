@@ -107,6 +107,7 @@ async fn sample(session: &zenoh::Session, n: u32) -> Vec<Episode> {
         batch_size: n,
         max_wait_ms: 2000,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     match tap_proto::client::sample(session, &keys, &request, Duration::from_secs(5))
         .await

@@ -54,6 +54,7 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
         batch_size: n,
         max_wait_ms: wait,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     let slack = Duration::from_secs(5);
     let reply = tap_proto::client::sample(&session, &keys, &batch_of(4, 0), slack)
@@ -104,6 +105,7 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
         batch_size: 17,
         max_wait_ms: 4000,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     let started = Instant::now();
     match tap_proto::client::sample(&session, &keys, &wide, Duration::from_secs(5))

@@ -226,6 +226,7 @@ pub async fn run(
             batch_size: config.batch_episodes,
             max_wait_ms: 1000,
             samples_per_insert: Some(ratio(progress.env_steps)),
+            min_policy_version: None,
         };
         let reply = tokio::select! {
             _ = &mut shutdown => break,

@@ -132,6 +132,9 @@ pub struct SampleRequest {
     /// The samples-per-insert ratio the rate limiter should apply to future inserts (a
     /// learner ramping its update-to-data ratio); `None` leaves it as it is.
     pub samples_per_insert: Option<f64>,
+    /// On-policy sampling (a replay in the `fifo` mode only): the oldest episodes acted with
+    /// this policy version or a newer one, each handed out once; older ones are discarded.
+    pub min_policy_version: Option<u64>,
 }
 
 /// The replay's answer to a [`SampleRequest`].
@@ -184,6 +187,13 @@ pub struct ReplayStats {
     pub samples_per_s: f64,
     /// Transitions (env steps) inserted per second over the last stats period.
     pub transitions_per_s: f64,
+    /// How batches are drawn: `uniform` (with replacement, off-policy) or `fifo` (each episode
+    /// once, oldest first, only from the requested policy version on: on-policy).
+    #[serde(default)]
+    pub sampling: String,
+    /// Episodes dropped unsampled by the `fifo` mode because an older policy acted them.
+    #[serde(default)]
+    pub episodes_discarded_stale: u64,
     /// Per-actor counters, by actor id.
     pub actors: BTreeMap<String, ActorStats>,
     /// Rejected messages, by reason (see [`crate::Reject::label`]).

@@ -72,6 +72,7 @@ fn every_message_round_trips() {
         batch_size: 8,
         max_wait_ms: 500,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     assert_eq!(
         decode::<SampleRequest>(&encode(&r), MAX_MESSAGE_BYTES).unwrap(),
@@ -230,6 +231,7 @@ fn bad_weights_and_requests_are_rejected() {
         batch_size: 0,
         max_wait_ms: 0,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     assert!(matches!(
         reject_of::<SampleRequest>(&encode(&r)),

@@ -59,6 +59,43 @@ pub struct ReplayConfig {
     pub max_message_bytes: usize,
     /// Seed of the sampler.
     pub seed: u64,
+    /// How batches are drawn.
+    pub sampling: Sampling,
+}
+
+/// How the replay draws batches.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampling {
+    /// Uniformly with replacement from everything stored, under the rate limiter
+    /// (off-policy learners: SAC, CrossQ).
+    #[default]
+    Uniform,
+    /// Each episode once, oldest first, only episodes of the policy version the request
+    /// names or newer; older ones are discarded (on-policy learners: PPO, HAM). The rate
+    /// limiter does not apply: a batch waits for enough fresh episodes.
+    Fifo,
+}
+
+impl Sampling {
+    /// The name in configs, flags and the stats.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Sampling::Uniform => "uniform",
+            Sampling::Fifo => "fifo",
+        }
+    }
+}
+
+impl std::str::FromStr for Sampling {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "uniform" => Ok(Sampling::Uniform),
+            "fifo" => Ok(Sampling::Fifo),
+            other => Err(format!("`{other}` is not a sampling mode (uniform, fifo)")),
+        }
+    }
 }
 
 impl ReplayConfig {
@@ -72,6 +109,12 @@ impl ReplayConfig {
         self.rate_limiter
             .validate()
             .map_err(|e| anyhow!("rate_limiter: {e}"))?;
+        if self.sampling == Sampling::Fifo && self.rate_limiter.samples_per_insert.is_some() {
+            return Err(anyhow!(
+                "sampling: the fifo mode hands each episode out once; a samples-per-insert \
+                 ratio does not apply to it"
+            ));
+        }
         Ok(())
     }
 }
@@ -86,6 +129,9 @@ fn now_ms() -> u64 {
 /// Everything the tasks share, behind one lock (each critical section is short).
 struct Core {
     table: Table,
+    sampling: Sampling,
+    /// Episodes the `fifo` mode discarded because an older policy acted them.
+    episodes_discarded_stale: u64,
     limiter: RateLimiter,
     log: EpisodeLog,
     /// Counters of episodes compacted out of the log plus those evicted since (for the header).
@@ -160,6 +206,8 @@ impl Core {
         }
         Ok(Self {
             table,
+            sampling: config.sampling,
+            episodes_discarded_stale: 0,
             limiter,
             log,
             episodes_evicted: dropped.base_episodes,
@@ -179,6 +227,18 @@ impl Core {
             rate_window: (Instant::now(), episodes_inserted, 0, transitions),
             rates: (0.0, 0.0, 0.0),
         })
+    }
+
+    /// The `fifo` mode's batch: `n` episodes of policy `min_version` or newer, oldest first,
+    /// leaving the table (and, at the next compaction, the log) as evicted ones do.
+    fn take_fifo(&mut self, n: usize, min_version: u64) -> Option<Vec<Arc<StoredEpisode>>> {
+        let taken = self.table.take_oldest(n, min_version);
+        self.episodes_discarded_stale += taken.stale.len() as u64;
+        for old in taken.stale.iter().chain(&taken.batch) {
+            self.dead_records += 1;
+            count_dropped(&mut self.dropped, old);
+        }
+        (!taken.batch.is_empty()).then_some(taken.batch)
     }
 
     fn reserved(&self) -> u64 {
@@ -283,6 +343,8 @@ impl Core {
             episodes_inserted: self.episodes_inserted,
             transitions_inserted: self.transitions_inserted,
             episodes_evicted: self.episodes_evicted,
+            sampling: self.sampling.as_str().to_owned(),
+            episodes_discarded_stale: self.episodes_discarded_stale,
             episodes_sampled: self.state.episodes_sampled,
             sample_batches: self.state.sample_batches,
             inserts_per_s: self.rates.0,
@@ -355,6 +417,7 @@ impl Shared {
         let stored = StoredEpisode {
             steps: episode.transitions(),
             actor_id: episode.actor_id,
+            policy_version: version,
             frame: payload,
         };
         if let Err(e) = self.core().insert(stored, version) {
@@ -365,8 +428,50 @@ impl Shared {
         self.inserted.notify_waiters();
     }
 
+    /// Serves one on-policy request: waits up to the request's deadline for `batch_size` fresh
+    /// episodes.
+    async fn sample_fifo(&self, request: SampleRequest) -> Vec<u8> {
+        let n = request.batch_size as usize;
+        let min_version = request.min_policy_version.unwrap_or(0);
+        let wait = Duration::from_millis(u64::from(request.max_wait_ms)).min(MAX_SAMPLE_WAIT);
+        let deadline = tokio::time::Instant::now() + wait;
+        loop {
+            let notified = self.inserted.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            {
+                let mut core = self.core();
+                if let Some(batch) = core.take_fifo(n, min_version) {
+                    core.state.episodes_sampled += batch.len() as u64;
+                    core.state.sample_batches += 1;
+                    let transitions = core.transitions_inserted;
+                    drop(core);
+                    let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
+                    return encode_sample_batch(&frames, transitions);
+                }
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                let core = self.core();
+                return encode(&SampleReply::NotReady {
+                    reason: format!(
+                        "fifo: {} fresh episodes (policy version >= {min_version}) of {n}",
+                        core.table.len()
+                    ),
+                });
+            }
+        }
+    }
+
     /// Serves one sample request, waiting on the limiter up to the request's deadline.
     async fn sample(&self, request: SampleRequest) -> Vec<u8> {
+        if self.config.sampling == Sampling::Fifo {
+            return self.sample_fifo(request).await;
+        }
+        if request.min_policy_version.is_some() {
+            return encode(&SampleReply::NotReady {
+                reason: "min_policy_version needs a replay in the fifo sampling mode".into(),
+            });
+        }
         let n = u64::from(request.batch_size);
         if let Some(ratio) = request.samples_per_insert {
             // The learner's UTD schedule sets the ratio for the inserts to come.

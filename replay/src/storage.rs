@@ -144,6 +144,7 @@ pub fn stored_from_frame(frame: Vec<u8>) -> Result<StoredEpisode, tap_proto::Rej
     Ok(StoredEpisode {
         steps: episode.transitions(),
         actor_id: episode.actor_id,
+        policy_version: episode.policy_version,
         frame,
     })
 }

@@ -16,6 +16,17 @@ pub struct StoredEpisode {
     pub actor_id: String,
     /// Its transitions.
     pub steps: u64,
+    /// The weights version the actor acted with.
+    pub policy_version: u64,
+}
+
+/// What [`Table::take_oldest`] took out of the table.
+#[derive(Debug, Default)]
+pub struct Taken {
+    /// The batch, oldest first; empty when fewer than asked for were fresh.
+    pub batch: Vec<Arc<StoredEpisode>>,
+    /// Episodes discarded because an older policy acted them.
+    pub stale: Vec<Arc<StoredEpisode>>,
 }
 
 /// The episodes currently stored, oldest first.
@@ -80,6 +91,26 @@ impl Table {
             .collect()
     }
 
+    /// On-policy sampling: first discards every episode acted with a policy older than
+    /// `min_version`, then, if at least `n` remain, removes and returns the `n` oldest. Each
+    /// episode is thus handed out at most once.
+    pub fn take_oldest(&mut self, n: usize, min_version: u64) -> Taken {
+        let mut taken = Taken::default();
+        if self.episodes.iter().any(|e| e.policy_version < min_version) {
+            let (fresh, stale): (VecDeque<_>, VecDeque<_>) = self
+                .episodes
+                .drain(..)
+                .partition(|e| e.policy_version >= min_version);
+            self.episodes = fresh;
+            taken.stale = stale.into();
+        }
+        if n > 0 && self.episodes.len() >= n {
+            taken.batch = self.episodes.drain(..n).collect();
+        }
+        self.transitions = self.episodes.iter().map(|e| e.steps).sum();
+        taken
+    }
+
     /// The stored episodes, oldest first.
     pub fn iter(&self) -> impl Iterator<Item = &Arc<StoredEpisode>> {
         self.episodes.iter()
@@ -92,11 +123,37 @@ mod tests {
     use rand_pcg::Pcg64;
 
     fn ep(id: u8, steps: u64) -> StoredEpisode {
+        versioned(id, steps, 0)
+    }
+
+    fn versioned(id: u8, steps: u64, policy_version: u64) -> StoredEpisode {
         StoredEpisode {
             frame: vec![id],
             actor_id: "a".into(),
             steps,
+            policy_version,
         }
+    }
+
+    #[test]
+    fn takes_fresh_episodes_oldest_first_and_once() {
+        let mut t = Table::new(1000);
+        for (id, version) in [(1, 1), (2, 2), (3, 1), (4, 2), (5, 3)] {
+            t.insert(versioned(id, 10, version));
+        }
+        let taken = t.take_oldest(2, 2);
+        let ids = |v: &[Arc<StoredEpisode>]| v.iter().map(|e| e.frame[0]).collect::<Vec<_>>();
+        assert_eq!(ids(&taken.stale), [1, 3]);
+        assert_eq!(ids(&taken.batch), [2, 4]);
+        assert_eq!((t.len(), t.transitions()), (1, 10));
+        // Fewer than asked for: nothing is taken, nothing lost.
+        let taken = t.take_oldest(2, 2);
+        assert!(taken.batch.is_empty() && taken.stale.is_empty());
+        assert_eq!(t.len(), 1);
+        let taken = t.take_oldest(1, 3);
+        assert_eq!(ids(&taken.batch), [5]);
+        assert!(t.is_empty());
+        assert_eq!(t.transitions(), 0);
     }
 
     #[test]

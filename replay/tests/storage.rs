@@ -7,8 +7,10 @@ use tap_replay::storage::{EpisodeLog, LogHeader, ReplayState};
 use tap_replay::table::StoredEpisode;
 
 fn stored(actor: &str, id: u64, steps: u32) -> StoredEpisode {
+    let episode = fixtures::episode(actor, id, steps);
     StoredEpisode {
-        frame: encode(&fixtures::episode(actor, id, steps)),
+        policy_version: episode.policy_version,
+        frame: encode(&episode),
         actor_id: actor.into(),
         steps: u64::from(steps),
     }

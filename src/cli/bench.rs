@@ -228,6 +228,7 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         stats_every: Duration::from_secs(1),
         max_message_bytes: 64 << 20,
         seed: 0,
+        sampling: tap_replay::server::Sampling::Uniform,
     };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(tap_replay::server::run(config, server_session, async {
@@ -240,6 +241,7 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         batch_size: 1,
         max_wait_ms: 0,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     let slack = Duration::from_secs(5);
     // Wait until the server answers.
@@ -296,6 +298,7 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         batch_size: args.batch,
         max_wait_ms: 1000,
         samples_per_insert: None,
+        min_policy_version: None,
     };
     for concurrency in [1usize, 4] {
         let started = Instant::now();

@@ -46,6 +46,10 @@ pub struct ReplayArgs {
     /// This server's id.
     #[arg(long, default_value = "replay")]
     id: String,
+    /// How batches are drawn: `uniform` (with replacement, off-policy) or `fifo` (each episode
+    /// once, oldest first, only from the policy version a request names: on-policy).
+    #[arg(long, default_value = "uniform")]
+    sampling: tap_replay::server::Sampling,
     /// A training configuration: the run name, capacity and rate limiter come from it exactly
     /// as `tap train` sets them (the learner's UTD schedule then moves the ratio); `--dir` and
     /// `--id` still apply, the other sizing flags are ignored.
@@ -83,6 +87,7 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         config.checkpoint_every = seconds("checkpoint-secs", args.checkpoint_secs)?;
         config.stats_every = seconds("stats-secs", args.stats_secs)?;
         config.max_message_bytes = args.max_message_bytes;
+        config.sampling = args.sampling;
         return Ok(config);
     }
     let ratio = args.samples_per_insert;
@@ -105,6 +110,7 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         stats_every: seconds("stats-secs", args.stats_secs)?,
         max_message_bytes: args.max_message_bytes,
         seed: args.seed,
+        sampling: args.sampling,
     })
 }
 

@@ -62,6 +62,7 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
         stats_every: Duration::from_secs(1),
         max_message_bytes: 64 << 20,
         seed: config.run.seed,
+        sampling: tap_replay::server::Sampling::Uniform,
     })
 }
 

@@ -164,6 +164,15 @@ pub fn render_table(s: &ReplayStats) -> String {
             s.episodes_sampled, s.sample_batches
         ),
     );
+    let sampling = match s.sampling.as_str() {
+        "fifo" => format!(
+            "fifo: each episode once, current policy only ({} discarded as stale)",
+            s.episodes_discarded_stale
+        ),
+        "" => "uniform".to_string(),
+        other => format!("{other}: with replacement"),
+    };
+    line("sampling", sampling);
     line("inserts/s", format!("{:.1} episodes", s.inserts_per_s));
     line("samples/s", format!("{:.1} episodes", s.samples_per_s));
     let ratio = l

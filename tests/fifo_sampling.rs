@@ -1,0 +1,132 @@
+//! The replay's on-policy mode (`tap replay --sampling fifo`) through a real process: batches
+//! are the oldest episodes of the requested policy version or newer, each handed out once;
+//! older episodes are discarded and counted; the stats say which mode the table is in.
+
+mod common;
+
+use common::*;
+use std::time::Duration;
+use tap_proto::keys::RunKeys;
+use tap_proto::{encode, fixtures, Episode, SampleReply, SampleRequest};
+use zenoh::qos::CongestionControl;
+
+const RUN: &str = "it-fifo";
+
+async fn take(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    n: u32,
+    min_version: u64,
+    wait_ms: u32,
+) -> Option<Vec<Episode>> {
+    let request = SampleRequest {
+        batch_size: n,
+        max_wait_ms: wait_ms,
+        samples_per_insert: None,
+        min_policy_version: Some(min_version),
+    };
+    match tap_proto::client::sample(session, keys, &request, Duration::from_secs(5))
+        .await
+        .expect("the replay answers")
+    {
+        SampleReply::Batch { episodes, .. } => Some(episodes),
+        SampleReply::NotReady { .. } => None,
+    }
+}
+
+fn ids(episodes: &[Episode]) -> Vec<u64> {
+    episodes.iter().map(|e| e.episode_id).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut replay = start_replay(dir.path(), &endpoint, RUN, &["--sampling", "fifo"]);
+    let keys = RunKeys::new(RUN).unwrap();
+    let session = test_session(&endpoint).await;
+    wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the replay",
+        |_| true,
+    );
+
+    // Episodes 0..5 of one actor, acted with policy versions 1, 1, 2, 2, 3.
+    for (id, version) in [(0, 1), (1, 1), (2, 2), (3, 2), (4, 3)] {
+        let mut e = fixtures::episode("a1", id, 16);
+        e.policy_version = version;
+        session
+            .put(keys.episodes("a1"), encode(&e))
+            .congestion_control(CongestionControl::Block)
+            .await
+            .unwrap();
+    }
+    let s = wait_stats(&endpoint, RUN, Duration::from_secs(20), "5 episodes", |s| {
+        s.episodes_inserted == 5
+    });
+    assert_eq!(s.sampling, "fifo");
+
+    // The two oldest of version >= 2; versions 1 are discarded on the way.
+    let batch = take(&session, &keys, 2, 2, 1000).await.expect("a batch");
+    assert_eq!(ids(&batch), [2, 3]);
+    // Only one fresh episode is left: a batch of two waits, then is refused, and loses nothing.
+    assert!(take(&session, &keys, 2, 2, 300).await.is_none());
+    let batch = take(&session, &keys, 1, 3, 1000)
+        .await
+        .expect("the last one");
+    assert_eq!(ids(&batch), [4]);
+    // Each episode once: nothing is left.
+    assert!(take(&session, &keys, 1, 0, 300).await.is_none());
+
+    // An episode arriving while a request waits completes it.
+    let waiting = {
+        let (session, keys) = (session.clone(), keys.clone());
+        tokio::spawn(async move { take(&session, &keys, 1, 3, 5000).await })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut late = fixtures::episode("a1", 5, 16);
+    late.policy_version = 4;
+    session
+        .put(keys.episodes("a1"), encode(&late))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    let batch = waiting
+        .await
+        .unwrap()
+        .expect("the waiting request is served");
+    assert_eq!(ids(&batch), [5]);
+
+    let s = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(20),
+        "the counters",
+        |s| s.episodes_sampled == 4,
+    );
+    assert_eq!(s.episodes_discarded_stale, 2, "{s:#?}");
+    assert_eq!((s.episodes_stored, s.sample_batches), (0, 3));
+    assert!(replay.is_running());
+    drop(session);
+    assert!(replay.terminate().success());
+
+    // A ratio means nothing to a table that hands each episode out once: a clear error.
+    let out = tap()
+        .args([
+            "replay",
+            "--run",
+            RUN,
+            "--sampling",
+            "fifo",
+            "--samples-per-insert",
+            "2",
+        ])
+        .args(["--listen", &format!("tcp/127.0.0.1:{}", free_port())])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sampling"), "{err}");
+}
