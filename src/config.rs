@@ -116,6 +116,10 @@ pub struct AgentSection {
     /// Checkpoint every this many updates.
     #[serde(default = "default_checkpoint_every")]
     pub checkpoint_every: u64,
+    /// PPO's settings (`algorithm = "ppo"`; one update is one PPO iteration on a batch of
+    /// fresh episodes).
+    #[serde(default)]
+    pub ppo: tap_learner::agent::PpoConfig,
 }
 
 /// The critics' normalisation layer.
@@ -383,6 +387,8 @@ mod tests {
             include_str!("../configs/circle_square_crossq_lstm.toml"),
             include_str!("../configs/circle_square_sac_lstm.toml"),
             include_str!("../configs/circle_square_rnd_lstm.toml"),
+            include_str!("../configs/circle_square_ppo.toml"),
+            include_str!("../configs/circle_square_ppo_lstm.toml"),
         ] {
             TrainConfig::parse(text, &[]).unwrap();
         }
@@ -406,8 +412,8 @@ mod tests {
         assert!(format!("{err:#}").contains("gama"), "{err:#}");
         let err = TrainConfig::parse(CROSSQ, &["agent.gamma=2".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("agent.gamma"), "{err:#}");
-        let err = TrainConfig::parse(CROSSQ, &["agent.algorithm=ppo".into()]).unwrap_err();
-        assert!(format!("{err:#}").contains("ppo"), "{err:#}");
+        let err = TrainConfig::parse(CROSSQ, &["agent.algorithm=dqn".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("dqn"), "{err:#}");
         let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
     }

@@ -90,5 +90,6 @@ pub fn agent_config(config: &TrainConfig) -> AgentConfig {
         normalize_cross_entropy: a.normalize_cross_entropy,
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),
+        ppo: a.ppo,
     }
 }

@@ -45,6 +45,48 @@ pub enum Algorithm {
     Sac,
     /// Random actions, perception trained as in TAP-SAC.
     Rnd,
+    /// PPO-TAP: on-policy (the replay in its fifo mode), GAE, the clipped surrogate, a value
+    /// head on the shared backbone, the prediction loss trained jointly.
+    Ppo,
+}
+
+/// PPO's hyperparameters; the defaults are the official code's `config/algorithm/ppo.yaml`
+/// (clip 0.2, lambda 0.95, value 0.5, entropy 0.01, clipped value loss, gradient norm 0.5).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// The surrogate's clip range epsilon.
+    pub clip: f64,
+    /// GAE's lambda.
+    pub gae_lambda: f64,
+    /// Passes over each batch of fresh episodes.
+    pub epochs: u64,
+    /// Episodes per minibatch (0: the whole batch); each pass shuffles the episodes.
+    pub minibatch_episodes: u32,
+    /// Clip the value loss around the old values as PPO's paper does (the reference's
+    /// `clip_vloss`).
+    pub clip_value_loss: bool,
+    /// Weight of the value loss.
+    pub value_coef: f64,
+    /// Weight of the entropy bonus (the pre-squash Gaussian's entropy).
+    pub entropy_coef: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            clip: 0.2,
+            gae_lambda: 0.95,
+            epochs: 4,
+            minibatch_episodes: 0,
+            clip_value_loss: true,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            max_grad_norm: 0.5,
+        }
+    }
 }
 
 /// How the learning rates evolve over training.
@@ -93,6 +135,8 @@ pub struct AgentConfig {
     pub initial_log_alpha: f64,
     /// The optimiser.
     pub adamw: AdamWConfig,
+    /// PPO's settings (the `ppo` algorithm only).
+    pub ppo: PpoConfig,
 }
 
 /// One update's numbers, by metric name.
@@ -115,6 +159,8 @@ pub struct Agent {
     critic_updates: u64,
     actor_updates: u64,
     target_entropy: f64,
+    /// PPO's value head on the backbone features and its one optimiser over every parameter.
+    ppo: Option<(nn::Linear, AdamW)>,
 }
 
 /// The parameter groups of the flat layout, in order: the critic optimiser owns groups 0..=1,
@@ -168,9 +214,22 @@ impl Agent {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec.clone());
+        // PPO's value head sits in the critic group ("critic_value"), before the flat layout.
+        let value_head = (config.algorithm == Algorithm::Ppo).then(|| {
+            let d = net.backbone.width();
+            let config = nn::LinearConfig {
+                ws_init: nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: (1.0 / d as f64).sqrt(),
+                },
+                bs_init: Some(nn::Init::Const(0.0)),
+                bias: true,
+            };
+            nn::linear(vs.root() / "critic_value", d, 1, config)
+        });
         let flat = FlatParams::new(&vs, &GROUPS, true).expect("every parameter in a group");
         let target = match config.algorithm {
-            Algorithm::CrossQ => None,
+            Algorithm::CrossQ | Algorithm::Ppo => None,
             Algorithm::Sac | Algorithm::Rnd => {
                 let mut tvs = nn::VarStore::new(device);
                 let tnet = TapNetwork::new(&tvs, spec.clone());
@@ -201,7 +260,12 @@ impl Agent {
                 ..config.adamw
             },
         );
+        let ppo = value_head.map(|head| {
+            let (values, grads) = flat.span(0, 2);
+            (head, AdamW::new(values, grads, config.adamw))
+        });
         Self {
+            ppo,
             target_entropy: -(spec.action_dim as f64),
             vs,
             net,
@@ -251,6 +315,11 @@ impl Agent {
     /// One critic update (and, every `policy_delay`, actor and temperature updates) from
     /// `batch`; `progress` in [0, 1] drives the learning-rate schedule.
     pub fn update(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        if self.ppo.is_some() {
+            let metrics = self.ppo_iteration(batch, progress);
+            self.critic_updates += 1;
+            return metrics;
+        }
         let mut metrics = self.critic_step(batch, progress);
         self.critic_updates += 1;
         if self
@@ -263,6 +332,175 @@ impl Agent {
             }
         }
         metrics
+    }
+
+    /// One PPO-TAP iteration on a batch of fresh whole episodes (acted with the current
+    /// parameters; the replay's fifo mode guarantees it). With `h` the backbone features,
+    /// `r_t = base_reward_t - sg(l_t)` as in TAP, advantages by GAE on the value head
+    /// (`crate::on_policy`), then `epochs` full-batch steps on
+    /// ```text
+    /// L = L_clip(pi / pi_old, A) + c_v L_value - c_e H(N(mean, std)) + w_pred mean_t l_t
+    /// ```
+    /// where `pi_old` and `V_old` are this batch's values under the parameters before the first
+    /// step (evaluation mode), and actions are taken back through `atanh` of the stored ones.
+    fn ppo_iteration(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let cfg = self.config.ppo;
+        let t = batch.steps();
+        let valid = &batch.valid;
+        let eps = 1e-6;
+        let u = batch.actions.clamp(-1.0 + eps, 1.0 - eps).atanh();
+        let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
+        let value_of = |h: &Tensor| h.apply(value_head).squeeze_dim(-1);
+        let (old_log_prob, old_values, advantages, returns) = tch::no_grad(|| {
+            let h = self.net.features(&batch.fields, false);
+            let h_now = h.narrow(1, 0, t);
+            let (mean, log_std) = self.net.policy(&h_now);
+            let old_log_prob = tanh_gaussian::log_prob(&mean, &log_std, &u);
+            let v = value_of(&h);
+            let pred_loss = prediction_loss(
+                &self.net.predict(&h_now),
+                &batch.targets,
+                self.config.normalize_cross_entropy,
+            );
+            let rewards = recompute_rewards(&batch.base_rewards, &pred_loss);
+            // The value after the last step: 0 if the episode terminated, else V(o_T).
+            let last = (valid.sum_dim_intlist(1, false, Kind::Int64) - 1).clamp_min(0);
+            let done = batch
+                .terminated
+                .gather(1, &last.unsqueeze(1), false)
+                .squeeze_dim(1);
+            let v_end = v.gather(1, &(last + 1).unsqueeze(1), false).squeeze_dim(1);
+            let bootstrap = v_end * (1.0 - done);
+            let (adv, ret) = crate::on_policy::gae(
+                &rewards,
+                &v.narrow(1, 0, t),
+                valid,
+                &bootstrap,
+                self.config.gamma,
+                cfg.gae_lambda,
+            );
+            // Advantages normalised over the batch's valid steps.
+            let n = valid.sum(Kind::Float);
+            let mean = (&adv * valid).sum(Kind::Float) / &n;
+            let var = ((&adv - &mean).square() * valid).sum(Kind::Float) / &n;
+            let adv = (adv - mean) / (var.sqrt() + 1e-8) * valid;
+            (old_log_prob, v.narrow(1, 0, t), adv, ret)
+        });
+        let lr = self.lr(self.config.lr_actor, progress);
+        let b = batch.len();
+        let per = match cfg.minibatch_episodes {
+            0 => b,
+            n => i64::from(n).min(b),
+        };
+        let mut m = Metrics::new();
+        for _ in 0..cfg.epochs.max(1) {
+            let order = Tensor::randperm(b, (Kind::Int64, Device::Cpu));
+            let mut start = 0;
+            while start < b {
+                let index = order.narrow(0, start, per.min(b - start));
+                start += per;
+                let pick = |x: &Tensor| x.index_select(0, &index.to_device(x.device()));
+                let mb = batch.select(&index);
+                m = self.ppo_step(
+                    &mb,
+                    (&pick(&u), &pick(&old_log_prob), &pick(&old_values)),
+                    (&pick(&advantages), &pick(&returns)),
+                    lr,
+                );
+            }
+        }
+        m.insert("charts/lr_actor", lr);
+        m.insert("values/v", masked_mean(&returns, valid).double_value(&[]));
+        m
+    }
+
+    /// One gradient step of [`Agent::ppo_iteration`] on a minibatch of its episodes, with their
+    /// pre-squash actions, old log-probabilities and values, advantages and returns.
+    fn ppo_step(
+        &mut self,
+        batch: &EpisodeBatch,
+        (u, old_log_prob, old_values): (&Tensor, &Tensor, &Tensor),
+        (advantages, returns): (&Tensor, &Tensor),
+        lr: f64,
+    ) -> Metrics {
+        let cfg = self.config.ppo;
+        let t = batch.steps();
+        let valid = &batch.valid;
+        let h = self.net.features(&batch.fields, true);
+        let h_now = h.narrow(1, 0, t);
+        let (mean, log_std) = self.net.policy(&h_now);
+        let log_prob = tanh_gaussian::log_prob(&mean, &log_std, u);
+        let policy_loss = crate::on_policy::clipped_surrogate_loss(
+            &log_prob,
+            old_log_prob,
+            advantages,
+            cfg.clip,
+            valid,
+        );
+        let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
+        let v = h_now.apply(value_head).squeeze_dim(-1);
+        let value_loss = if cfg.clip_value_loss {
+            // max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2) / 2.
+            let v_clipped = old_values + (&v - old_values).clamp(-cfg.clip, cfg.clip);
+            let unclipped = (&v - returns).square();
+            let clipped = (v_clipped - returns).square();
+            0.5 * masked_mean(&unclipped.maximum(&clipped), valid)
+        } else {
+            crate::on_policy::value_loss(&v, returns, valid)
+        };
+        // The bonus is the pre-squash Gaussian's entropy, sum(log_std) + const: the squashed
+        // distribution has no closed form, and the estimate -log pi(a) of the taken actions
+        // would push density away from them without bound.
+        let gaussian_entropy = masked_mean(
+            &(log_std.sum_dim_intlist(-1, false, Kind::Float)
+                + 0.5
+                    * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
+                    * log_std.size()[2] as f64),
+            valid,
+        );
+        let entropy = -masked_mean(&log_prob, valid).detach();
+        let pred = self.net.predict(&h_now);
+        let pred_loss = masked_mean(
+            &prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy),
+            valid,
+        );
+        let loss = &policy_loss + cfg.value_coef * &value_loss
+            - cfg.entropy_coef * &gaussian_entropy
+            + self.config.prediction_loss_weight * &pred_loss;
+        self.flat.zero_grad();
+        loss.backward();
+        let grad_norm = self.flat.clip_grad_norm(cfg.max_grad_norm);
+        let (_, opt) = self.ppo.as_mut().expect("a PPO agent");
+        opt.step(lr);
+        let _guard = tch::no_grad_guard();
+        let log_ratio = (&log_prob - old_log_prob).clamp(-20.0, 20.0);
+        let approx_kl = masked_mean(&((log_ratio.exp() - 1.0) - &log_ratio), valid);
+        let clipped = (log_ratio.exp() - 1.0)
+            .abs()
+            .gt(cfg.clip)
+            .to_kind(Kind::Float);
+        let mut m = Metrics::new();
+        m.insert("losses/actor", policy_loss.double_value(&[]));
+        m.insert("losses/value", value_loss.double_value(&[]));
+        m.insert("losses/prediction", pred_loss.double_value(&[]));
+        m.insert("charts/entropy", entropy.double_value(&[]));
+        m.insert("charts/approx_kl", approx_kl.double_value(&[]));
+        m.insert(
+            "charts/clip_fraction",
+            masked_mean(&clipped, valid).double_value(&[]),
+        );
+        m.insert("charts/grad_norm", grad_norm);
+        if let BatchTargets::Class(labels) = &batch.targets {
+            let correct = pred
+                .argmax(-1, false)
+                .eq_tensor(labels)
+                .to_kind(Kind::Float);
+            m.insert(
+                "train/accuracy",
+                masked_mean(&correct, valid).double_value(&[]),
+            );
+        }
+        m
     }
 
     fn critic_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
@@ -420,6 +658,9 @@ impl Agent {
         out.extend(self.actor_opt.state("opt.actor"));
         out.extend(self.critic_opt.state("opt.critic"));
         out.extend(self.alpha_opt.state("opt.alpha"));
+        if let Some((_, opt)) = &self.ppo {
+            out.extend(opt.state("opt.ppo"));
+        }
         out.push((
             "counters".into(),
             Tensor::from_slice(&[self.critic_updates as i64, self.actor_updates as i64]),
@@ -456,6 +697,9 @@ impl Agent {
         self.actor_opt.load_state("opt.actor", &map)?;
         self.critic_opt.load_state("opt.critic", &map)?;
         self.alpha_opt.load_state("opt.alpha", &map)?;
+        if let Some((_, opt)) = &mut self.ppo {
+            opt.load_state("opt.ppo", &map)?;
+        }
         let counters = map.get("counters").ok_or("checkpoint lacks `counters`")?;
         self.critic_updates = counters.int64_value(&[0]) as u64;
         self.actor_updates = counters.int64_value(&[1]) as u64;

@@ -240,6 +240,28 @@ impl EpisodeBatch {
     pub fn kind(&self) -> Kind {
         self.actions.kind()
     }
+
+    /// The episodes at `index` (`[n]`, int64), in that order: a minibatch.
+    pub fn select(&self, index: &Tensor) -> EpisodeBatch {
+        let pick = |t: &Tensor| t.index_select(0, &index.to_device(t.device()));
+        let rows: Vec<i64> = Vec::<i64>::try_from(index).unwrap_or_default();
+        EpisodeBatch {
+            fields: self.fields.iter().map(pick).collect(),
+            actions: pick(&self.actions),
+            base_rewards: pick(&self.base_rewards),
+            terminated: pick(&self.terminated),
+            valid: pick(&self.valid),
+            targets: match &self.targets {
+                BatchTargets::Class(t) => BatchTargets::Class(pick(t)),
+                BatchTargets::Values(t) => BatchTargets::Values(pick(t)),
+            },
+            actor_predictions: self.actor_predictions.as_ref().map(pick),
+            policy_versions: rows
+                .iter()
+                .filter_map(|&i| self.policy_versions.get(i as usize).copied())
+                .collect(),
+        }
+    }
 }
 
 #[cfg(test)]

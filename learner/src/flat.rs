@@ -111,6 +111,19 @@ impl FlatParams {
         (self.values.narrow(0, start, end - start), grads)
     }
 
+    /// Scales every gradient down so their global L2 norm is at most `max`; returns the norm
+    /// before clipping.
+    pub fn clip_grad_norm(&self, max: f64) -> f64 {
+        let Some(grads) = &self.grads else {
+            return 0.0;
+        };
+        let norm = grads.norm().double_value(&[]);
+        if norm > max && norm.is_finite() {
+            let _ = grads.shallow_clone().g_mul_scalar_(max / (norm + 1e-6));
+        }
+        norm
+    }
+
     /// Clears every gradient (one op).
     pub fn zero_grad(&self) {
         if let Some(grads) = &self.grads {

@@ -67,7 +67,9 @@ pub fn clipped_surrogate_loss(
     clip: f64,
     valid: &Tensor,
 ) -> Tensor {
-    let ratio = (log_prob - old_log_prob.detach()).exp();
+    // A clamped log-ratio keeps exp finite for actions far in a tail; where it binds, the clip
+    // would have cut the gradient anyway.
+    let ratio = (log_prob - old_log_prob.detach()).clamp(-20.0, 20.0).exp();
     let advantages = advantages.detach();
     let unclipped = &ratio * &advantages;
     let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * &advantages;

@@ -213,8 +213,10 @@ pub async fn run(
     let mut updates_at_status = agent.updates();
     let mut updates_per_s = 0.0;
     tokio::pin!(shutdown);
-    if progress.weights_version > 0 {
-        // After a restart actors may hold older weights: send the restored ones at once.
+    let on_policy = config.agent.algorithm == crate::agent::Algorithm::Ppo;
+    if progress.weights_version > 0 || on_policy {
+        // After a restart actors may hold older weights: send the restored ones at once. An
+        // on-policy learner also starts by publishing, so its first batch is its own policy's.
         let weights = next_weights(&agent, &config.spec, &mut progress);
         weights_pub
             .put(weights)
@@ -222,11 +224,20 @@ pub async fn run(
             .map_err(zerr("publishing weights"))?;
     }
     while progress.env_steps < config.total_env_steps {
-        let request = SampleRequest {
-            batch_size: config.batch_episodes,
-            max_wait_ms: 1000,
-            samples_per_insert: Some(ratio(progress.env_steps)),
-            min_policy_version: None,
+        let request = if on_policy {
+            SampleRequest {
+                batch_size: config.batch_episodes,
+                max_wait_ms: 1000,
+                samples_per_insert: None,
+                min_policy_version: Some(progress.weights_version),
+            }
+        } else {
+            SampleRequest {
+                batch_size: config.batch_episodes,
+                max_wait_ms: 1000,
+                samples_per_insert: Some(ratio(progress.env_steps)),
+                min_policy_version: None,
+            }
         };
         let reply = tokio::select! {
             _ = &mut shutdown => break,
@@ -264,7 +275,10 @@ pub async fn run(
         let metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
         averages.add(&metrics);
         let updates = agent.updates();
-        if progress.weights_version == 0 || updates.is_multiple_of(config.weights_every) {
+        if progress.weights_version == 0
+            || on_policy
+            || updates.is_multiple_of(config.weights_every)
+        {
             let weights = next_weights(&agent, &config.spec, &mut progress);
             weights_pub
                 .put(weights)

@@ -68,6 +68,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         normalize_cross_entropy: false,
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),
+        ppo: Default::default(),
     }
 }
 
@@ -338,4 +339,69 @@ fn perception_learns_on_an_easy_task() {
     assert!(end < first - 0.1, "the loss falls: {first} -> {end}");
     assert!(end < 0.3, "{first} -> {:?}", last);
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
+}
+
+/// A batch whose actions a fresh policy could have taken (PPO's data is its own policy's).
+fn on_policy_batch(seed: u64) -> EpisodeBatch {
+    let episodes: Vec<Episode> = (0..8)
+        .map(|i| {
+            let mut e = episode(seed * 8 + i, ((seed + i) % 2) as u32);
+            e.actions.iter_mut().for_each(|a| *a *= 0.3);
+            e
+        })
+        .collect();
+    EpisodeBatch::from_episodes(&episodes, Device::Cpu).unwrap()
+}
+
+#[test]
+fn ppo_trains_perception_value_and_policy_and_checkpoints() {
+    let _serial = serial();
+    let mut agent = Agent::new(
+        spec(RenormConfig::batch_norm()),
+        config(Algorithm::Ppo),
+        Device::Cpu,
+        11,
+    );
+    let value_before = snapshot(&agent.vs, "critic_value");
+    let actor_before = snapshot(&agent.vs, "actor");
+    assert!(!value_before.is_empty(), "a PPO agent has a value head");
+    let first = agent.update(&on_policy_batch(0), 0.0);
+    for k in [
+        "losses/actor",
+        "losses/value",
+        "charts/approx_kl",
+        "charts/grad_norm",
+    ] {
+        assert!(first[k].is_finite(), "{k}: {first:?}");
+    }
+    let mut last = BTreeMap::new();
+    for i in 0..60 {
+        last = agent.update(&on_policy_batch(i % 10), 0.0);
+    }
+    assert_eq!(agent.updates(), 61, "one update per PPO iteration");
+    assert!(changed(&value_before, &agent.vs) && changed(&actor_before, &agent.vs));
+    let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
+    assert!(
+        end < start - 0.1 && end < 0.3,
+        "the prediction loss falls: {start} -> {end}"
+    );
+    // Resuming gives the same next iteration.
+    let state: Vec<(String, Tensor)> = agent
+        .state()
+        .into_iter()
+        .map(|(k, v)| (k, v.copy()))
+        .collect();
+    assert!(state.iter().any(|(k, _)| k.starts_with("opt.ppo")));
+    let mut restored = Agent::new(
+        spec(RenormConfig::batch_norm()),
+        config(Algorithm::Ppo),
+        Device::Cpu,
+        77,
+    );
+    restored.load_state(state).unwrap();
+    tch::manual_seed(9);
+    let a = agent.update(&on_policy_batch(3), 0.5);
+    tch::manual_seed(9);
+    let b = restored.update(&on_policy_batch(3), 0.5);
+    assert_eq!(a, b);
 }

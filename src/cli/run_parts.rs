@@ -52,6 +52,17 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
             .max(1),
         error_buffer: final_ratio * (2.0 * envs).max(2.0) + f64::from(a.batch_episodes),
     };
+    // On-policy learners take each fresh episode once, whatever the pace.
+    let (sampling, rate_limiter) = if a.algorithm == Algorithm::Ppo {
+        let unlimited = RateLimiterConfig {
+            samples_per_insert: None,
+            min_size_to_sample: 1,
+            error_buffer: rate_limiter.error_buffer,
+        };
+        (tap_replay::server::Sampling::Fifo, unlimited)
+    } else {
+        (tap_replay::server::Sampling::Uniform, rate_limiter)
+    };
     Ok(ReplayConfig {
         run: config.run.name.clone(),
         id: "replay".into(),
@@ -62,7 +73,7 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
         stats_every: Duration::from_secs(1),
         max_message_bytes: 64 << 20,
         seed: config.run.seed,
-        sampling: tap_replay::server::Sampling::Uniform,
+        sampling,
     })
 }
 
@@ -94,7 +105,7 @@ pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<
     let env = env_spec(config)?;
     Ok(match config.agent.algorithm {
         Algorithm::Rnd => Box::new(RandomWithPredictions::new(config, &env, envs, seed)),
-        Algorithm::CrossQ | Algorithm::Sac => Box::new(NetworkPolicy::new(
+        Algorithm::CrossQ | Algorithm::Sac | Algorithm::Ppo => Box::new(NetworkPolicy::new(
             network_spec(config, &env),
             envs,
             ActionMode::Stochastic,
