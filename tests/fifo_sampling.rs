@@ -111,22 +111,4 @@ async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     assert!(replay.is_running());
     drop(session);
     assert!(replay.terminate().success());
-
-    // A ratio means nothing to a table that hands each episode out once: a clear error.
-    let out = tap()
-        .args([
-            "replay",
-            "--run",
-            RUN,
-            "--sampling",
-            "fifo",
-            "--samples-per-insert",
-            "2",
-        ])
-        .args(["--listen", &format!("tcp/127.0.0.1:{}", free_port())])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("sampling"), "{err}");
 }

@@ -177,3 +177,61 @@ fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
     assert_eq!(eval["episodes"], 8);
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
 }
+
+#[test]
+fn a_ppo_run_trains_on_policy_through_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/circle_square_ppo.toml"
+    );
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+    let sets = [
+        "run.name=it-ppo",
+        "task.id=\"circle-square-easy\"",
+        &format!("run.dir=\"{runs}\""),
+        "run.device=\"cpu\"",
+        "task.total_env_steps=4000",
+        "task.envs_per_actor=8",
+        "agent.batch_episodes=16",
+        "agent.ppo.minibatch_episodes=8",
+        "agent.ppo.epochs=2",
+        "network.width=32",
+        "network.layers=1",
+        "network.heads=4",
+        "network.mlp_width=32",
+        "eval.episodes=16",
+        "eval.every_s=2.0",
+    ];
+    let mut args = vec!["train", "--config", config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let train = Proc::spawn("train", dir.path(), &args);
+    let status = train.wait(Duration::from_secs(600));
+    let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
+    assert!(status.success(), "tap train failed:\n{log}");
+    let run = dir.path().join("runs").join("it-ppo");
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    // PPO's own numbers, finite, from several iterations.
+    for name in ["losses/value", "charts/approx_kl", "charts/clip_fraction"] {
+        let values = metric(&csv, name);
+        assert!(!values.is_empty(), "no {name}:\n{log}");
+        assert!(values.iter().all(|v| v.is_finite()), "{name}: {values:?}");
+    }
+    // On-policy: every batch came from the weights the learner had just published.
+    let lag = metric(&csv, "charts/batch_policy_lag");
+    assert!(!lag.is_empty(), "{log}");
+    assert!(lag.iter().all(|&l| l == 0.0), "stale batches: {lag:?}");
+    let progress: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
+            .unwrap();
+    assert!(
+        progress["weights_version"].as_u64().unwrap() >= 3,
+        "{progress}"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 16);
+}

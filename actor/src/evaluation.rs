@@ -170,6 +170,7 @@ mod tests {
             }],
             action_dim: 1,
             actions: vec![0.0; 2],
+            raw_actions: vec![],
             base_rewards: vec![-0.5, -0.5],
             targets: Targets::Class {
                 num_classes: 2,

@@ -32,6 +32,8 @@ pub struct NetworkPolicy {
     version: u64,
     random: RandomPolicy,
     device: Device,
+    /// The last stochastic act's pre-squash samples.
+    raw: Vec<f32>,
 }
 
 impl NetworkPolicy {
@@ -54,6 +56,7 @@ impl NetworkPolicy {
             version: 0,
             random: RandomPolicy::with_seed(seed),
             device,
+            raw: Vec::new(),
         }
     }
 
@@ -123,10 +126,20 @@ impl Policy for NetworkPolicy {
         }
         let (mean, log_std) = self.net.policy(&h);
         let a = match self.mode {
-            ActionMode::Stochastic => tanh_gaussian::sample(&mean, &log_std).0,
+            ActionMode::Stochastic => {
+                let (u, a, _) = tanh_gaussian::sample_raw(&mean, &log_std);
+                self.raw.resize(actions.len(), 0.0);
+                write_rows(&u, &mut self.raw);
+                a
+            }
             ActionMode::Deterministic => tanh_gaussian::mode(&mean),
         };
         write_rows(&a, actions);
+    }
+
+    fn raw_actions(&self) -> Option<&[f32]> {
+        (self.version > 0 && self.mode == ActionMode::Stochastic && !self.raw.is_empty())
+            .then_some(self.raw.as_slice())
     }
 
     fn apply_weights(&mut self, weights: &Weights) -> Result<(), String> {

@@ -27,6 +27,12 @@ pub trait Policy: Send {
 
     /// Switches to `weights`; refuses weights of another architecture.
     fn apply_weights(&mut self, weights: &Weights) -> Result<(), String>;
+
+    /// The pre-squash samples `u` (`actions = tanh(u)`) of the last [`Policy::act`], one row per
+    /// environment, when the policy is a stochastic tanh-Gaussian; on-policy learners need them.
+    fn raw_actions(&self) -> Option<&[f32]> {
+        None
+    }
 }
 
 /// Uniform random actions in [-1, 1]^d; used until a learned policy exists (and by TAP-RND).

@@ -9,6 +9,7 @@ pub struct EpisodeRecorder {
     actor_id: String,
     columns: Vec<ObsData>,
     actions: Vec<f32>,
+    raw_actions: Vec<f32>,
     base_rewards: Vec<f32>,
     labels: Vec<u32>,
     target_values: Vec<f32>,
@@ -36,6 +37,7 @@ impl EpisodeRecorder {
             actor_id: actor_id.to_owned(),
             columns,
             actions: Vec::new(),
+            raw_actions: Vec::new(),
             base_rewards: Vec::new(),
             labels: Vec::new(),
             target_values: Vec::new(),
@@ -55,6 +57,12 @@ impl EpisodeRecorder {
                 _ => unreachable!("columns are built from the same spec"),
             }
         }
+    }
+
+    /// Notes the pre-squash sample `u` behind the action the next [`Self::record`] gets
+    /// (a stochastic tanh-Gaussian policy's; episodes keep them only when every step has one).
+    pub fn record_raw_action(&mut self, raw: &[f32]) {
+        self.raw_actions.extend_from_slice(raw);
     }
 
     /// Records what the env did with `action` (and `prediction`, made with it under weights
@@ -108,6 +116,7 @@ impl EpisodeRecorder {
             }
         }
         self.actions.clear();
+        self.raw_actions.clear();
         self.base_rewards.clear();
         self.labels.clear();
         self.target_values.clear();
@@ -151,6 +160,12 @@ impl EpisodeRecorder {
             steps,
             observations,
             action_dim: self.spec.action_dim as u32,
+            raw_actions: if self.raw_actions.len() == self.actions.len() {
+                std::mem::take(&mut self.raw_actions)
+            } else {
+                self.raw_actions.clear();
+                Vec::new()
+            },
             actions: std::mem::take(&mut self.actions),
             base_rewards: std::mem::take(&mut self.base_rewards),
             targets,

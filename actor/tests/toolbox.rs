@@ -48,6 +48,7 @@ fn targets_follow_the_noisy_pose_and_evaluation_decodes_them() {
         }],
         action_dim: 3,
         actions: vec![0.0; 3],
+        raw_actions: vec![],
         base_rewards: vec![0.0],
         terminated: vec![true],
         prediction_dim: 4,

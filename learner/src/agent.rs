@@ -347,8 +347,12 @@ impl Agent {
         let cfg = self.config.ppo;
         let t = batch.steps();
         let valid = &batch.valid;
-        let eps = 1e-6;
-        let u = batch.actions.clamp(-1.0 + eps, 1.0 - eps).atanh();
+        // The actors' own pre-squash samples; atanh of the stored actions only for episodes
+        // without them (then saturated actions get wrong log-probabilities).
+        let u = match &batch.raw_actions {
+            Some(raw) => raw.shallow_clone(),
+            None => batch.actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh(),
+        };
         let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
         let value_of = |h: &Tensor| h.apply(value_head).squeeze_dim(-1);
         let (old_log_prob, old_values, advantages, returns) = tch::no_grad(|| {

@@ -24,6 +24,8 @@ pub struct EpisodeBatch {
     pub fields: Vec<Tensor>,
     /// `[B, T, A]`.
     pub actions: Tensor,
+    /// `[B, T, A]` pre-squash samples (`actions = tanh(raw)`), when every episode has them.
+    pub raw_actions: Option<Tensor>,
     /// `[B, T]`.
     pub base_rewards: Tensor,
     /// `[B, T]`, 1.0 where the episode terminated with that transition.
@@ -170,8 +172,18 @@ impl EpisodeBatch {
                     .view([b, t as i64, pdim as i64])
                     .to_device(device)
             });
+        let raw_actions = episodes.iter().all(|e| !e.raw_actions.is_empty()).then(|| {
+            let raw: Vec<f32> = episodes
+                .iter()
+                .flat_map(|e| pad_rows(&e.raw_actions, a, t, 0.0))
+                .collect();
+            Tensor::from_slice(&raw)
+                .view([b, t as i64, a as i64])
+                .to_device(device)
+        });
         Ok(Self {
             fields,
+            raw_actions,
             actions: Tensor::from_slice(&actions)
                 .view([b, t as i64, a as i64])
                 .to_device(device),
@@ -248,6 +260,7 @@ impl EpisodeBatch {
         EpisodeBatch {
             fields: self.fields.iter().map(pick).collect(),
             actions: pick(&self.actions),
+            raw_actions: self.raw_actions.as_ref().map(pick),
             base_rewards: pick(&self.base_rewards),
             terminated: pick(&self.terminated),
             valid: pick(&self.valid),

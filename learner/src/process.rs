@@ -272,7 +272,14 @@ pub async fn run(
         };
         let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
         // Updates run on this thread: libtorch uses its own thread pool inside each call.
-        let metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
+        let mut metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
+        // How many weight versions the batch's oldest episode lags behind what the learner
+        // had published when it asked (0 throughout for an on-policy learner).
+        let oldest = batch.policy_versions.iter().copied().min().unwrap_or(0);
+        metrics.insert(
+            "charts/batch_policy_lag",
+            progress.weights_version.saturating_sub(oldest) as f64,
+        );
         averages.add(&metrics);
         let updates = agent.updates();
         if progress.weights_version == 0

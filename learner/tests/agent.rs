@@ -100,6 +100,7 @@ fn episode(id: u64, label: u32) -> Episode {
         actions: (0..t * 2)
             .map(|i| ((i * 7 % 11) as f32 / 5.5) - 1.0)
             .collect(),
+        raw_actions: vec![],
         base_rewards: vec![-1e-3; t],
         targets: Targets::Class {
             num_classes: 2,

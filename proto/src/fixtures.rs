@@ -31,6 +31,7 @@ pub fn episode(actor_id: &str, episode_id: u64, steps: u32) -> Episode {
         ],
         action_dim: 2,
         actions: vec![0.25; t * 2],
+        raw_actions: vec![],
         base_rewards: vec![-1e-3; t],
         targets: Targets::Class {
             num_classes: 2,

@@ -80,6 +80,10 @@ pub struct Episode {
     pub action_dim: u32,
     /// `T * action_dim` control actions, as given to the environment.
     pub actions: Vec<f32>,
+    /// The pre-squash samples `u` of a stochastic tanh-Gaussian policy (`actions = tanh(u)`),
+    /// `T * action_dim` of them, or empty. On-policy learners need them: `atanh` of a saturated
+    /// action (`tanh(u)` rounds to 1 in f32 for |u| > 9) cannot give its log-probability back.
+    pub raw_actions: Vec<f32>,
     /// The environment's base reward per transition (the motion penalty; the prediction loss is
     /// recomputed by the learner with its current predictor).
     pub base_rewards: Vec<f32>,

@@ -92,6 +92,10 @@ impl WireMessage for Episode {
         }
         check_len("actions", self.actions.len(), t * self.action_dim as usize)?;
         check_finite("actions", &self.actions)?;
+        if !self.raw_actions.is_empty() {
+            check_len("raw_actions", self.raw_actions.len(), self.actions.len())?;
+            check_finite("raw_actions", &self.raw_actions)?;
+        }
         check_len("base_rewards", self.base_rewards.len(), t)?;
         check_finite("base_rewards", &self.base_rewards)?;
         check_len("terminated", self.terminated.len(), t)?;

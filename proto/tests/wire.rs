@@ -25,6 +25,7 @@ fn episode(steps: u32) -> Episode {
         ],
         action_dim: 2,
         actions: vec![0.5; t * 2],
+        raw_actions: vec![],
         base_rewards: vec![-1e-3; t],
         targets: Targets::Class {
             num_classes: 2,

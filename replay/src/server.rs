@@ -72,8 +72,9 @@ pub enum Sampling {
     #[default]
     Uniform,
     /// Each episode once, oldest first, only episodes of the policy version the request
-    /// names or newer; older ones are discarded (on-policy learners: PPO, HAM). The rate
-    /// limiter does not apply: a batch waits for enough fresh episodes.
+    /// names or newer; older ones are discarded (on-policy learners: PPO, HAM). A batch
+    /// waits for enough fresh episodes; the rate limiter, if any, counts every episode leaving
+    /// the queue (taken or discarded) as sampled, so a ratio of 1 bounds the queue's length.
     Fifo,
 }
 
@@ -109,12 +110,6 @@ impl ReplayConfig {
         self.rate_limiter
             .validate()
             .map_err(|e| anyhow!("rate_limiter: {e}"))?;
-        if self.sampling == Sampling::Fifo && self.rate_limiter.samples_per_insert.is_some() {
-            return Err(anyhow!(
-                "sampling: the fifo mode hands each episode out once; a samples-per-insert \
-                 ratio does not apply to it"
-            ));
-        }
         Ok(())
     }
 }
@@ -234,6 +229,10 @@ impl Core {
     fn take_fifo(&mut self, n: usize, min_version: u64) -> Option<Vec<Arc<StoredEpisode>>> {
         let taken = self.table.take_oldest(n, min_version);
         self.episodes_discarded_stale += taken.stale.len() as u64;
+        // Every episode leaving the queue counts as a sample, so a ratio of 1 bounds the queue
+        // to the error buffer: actors wait instead of acting with a policy about to change.
+        self.limiter
+            .sampled((taken.stale.len() + taken.batch.len()) as u64);
         for old in taken.stale.iter().chain(&taken.batch) {
             self.dead_records += 1;
             count_dropped(&mut self.dropped, old);

@@ -52,14 +52,16 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
             .max(1),
         error_buffer: final_ratio * (2.0 * envs).max(2.0) + f64::from(a.batch_episodes),
     };
-    // On-policy learners take each fresh episode once, whatever the pace.
+    // On-policy learners take each fresh episode once; the queue holds one batch, beyond which
+    // actors wait for the learner (whatever they would act meanwhile, the policy's next
+    // version makes stale).
     let (sampling, rate_limiter) = if a.algorithm == Algorithm::Ppo {
-        let unlimited = RateLimiterConfig {
-            samples_per_insert: None,
+        let queue = RateLimiterConfig {
+            samples_per_insert: Some(1.0),
             min_size_to_sample: 1,
-            error_buffer: rate_limiter.error_buffer,
+            error_buffer: f64::from(a.batch_episodes),
         };
-        (tap_replay::server::Sampling::Fifo, unlimited)
+        (tap_replay::server::Sampling::Fifo, queue)
     } else {
         (tap_replay::server::Sampling::Uniform, rate_limiter)
     };

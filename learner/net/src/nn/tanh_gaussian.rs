@@ -36,6 +36,14 @@ pub fn sample(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor) {
     (u.tanh(), log_pi)
 }
 
+/// A sample that also returns the pre-squash `u`: `(u, tanh(u), log pi)`.
+pub fn sample_raw(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor, Tensor) {
+    let u = mean + log_std.exp() * mean.randn_like();
+    let log_pi = log_prob(mean, log_std, &u);
+    let a = u.tanh();
+    (u, a, log_pi)
+}
+
 /// The deterministic action (evaluation): `tanh(mean)`.
 pub fn mode(mean: &Tensor) -> Tensor {
     mean.tanh()
