@@ -50,7 +50,7 @@ fn env_rollout_prints_json_lines() {
 
 #[test]
 fn bad_arguments_are_one_clear_error() {
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["env", "rollout", "--task", "nope"], "unknown task `nope`"),
         (
             &[
@@ -77,9 +77,32 @@ fn bad_arguments_are_one_clear_error() {
             ],
             "error_buffer",
         ),
+        // Overrides without a configuration would be ignored silently; they are refused.
+        (
+            &["stats", "--set", "run.name=x", "--once"],
+            "needs --config",
+        ),
+        (
+            &[
+                "learner",
+                "--config",
+                concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/configs/circle_square_ppo.toml"
+                ),
+                "--set",
+                "agent.ppo.clip_range=0.1",
+            ],
+            "clip_range",
+        ),
     ];
     for (args, expected) in cases {
-        let out = tap().args(args).output().unwrap();
+        let out = tap()
+            .args(args)
+            .env_remove("TAP_CONFIG")
+            .env_remove("TAP_SET")
+            .output()
+            .unwrap();
         assert!(!out.status.success(), "{args:?} should fail");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(expected), "{args:?}: {err}");

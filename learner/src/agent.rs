@@ -204,6 +204,18 @@ pub fn recompute_rewards(base_rewards: &Tensor, prediction_loss: &Tensor) -> Ten
     base_rewards - prediction_loss.detach()
 }
 
+/// The fraction of valid steps whose predicted class is the label (classification only).
+fn accuracy(pred: &Tensor, targets: &BatchTargets, valid: &Tensor) -> Option<f64> {
+    let BatchTargets::Class(labels) = targets else {
+        return None;
+    };
+    let correct = pred
+        .argmax(-1, false)
+        .eq_tensor(labels)
+        .to_kind(Kind::Float);
+    Some(masked_mean(&correct, valid).double_value(&[]))
+}
+
 fn masked_mean(x: &Tensor, valid: &Tensor) -> Tensor {
     (x * valid).sum(Kind::Float) / valid.sum(Kind::Float).clamp_min(1.0)
 }
@@ -494,15 +506,8 @@ impl Agent {
             masked_mean(&clipped, valid).double_value(&[]),
         );
         m.insert("charts/grad_norm", grad_norm);
-        if let BatchTargets::Class(labels) = &batch.targets {
-            let correct = pred
-                .argmax(-1, false)
-                .eq_tensor(labels)
-                .to_kind(Kind::Float);
-            m.insert(
-                "train/accuracy",
-                masked_mean(&correct, valid).double_value(&[]),
-            );
+        if let Some(accuracy) = accuracy(&pred, &batch.targets, valid) {
+            m.insert("train/accuracy", accuracy);
         }
         m
     }
@@ -628,15 +633,8 @@ impl Agent {
         m.insert("charts/alpha", self.alpha());
         m.insert("charts/entropy", entropy.double_value(&[]));
         m.insert("charts/lr_actor", lr);
-        if let BatchTargets::Class(labels) = &batch.targets {
-            let correct = pred
-                .argmax(-1, false)
-                .eq_tensor(labels)
-                .to_kind(Kind::Float);
-            m.insert(
-                "train/accuracy",
-                masked_mean(&correct, &batch.valid).double_value(&[]),
-            );
+        if let Some(accuracy) = accuracy(&pred, &batch.targets, &batch.valid) {
+            m.insert("train/accuracy", accuracy);
         }
         m
     }

@@ -41,18 +41,10 @@ pub struct ActorArgs {
     /// Publish even while the replay's rate limiter closes its insert gate.
     #[arg(long)]
     ignore_rate_limiter: bool,
-    /// A training configuration: act with its network (random until the learner's first
-    /// weights arrive); its run name and task replace --run and --task.
-    #[arg(long, env = "TAP_CONFIG")]
-    config: Option<std::path::PathBuf>,
-    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';'
-    )]
-    set: Vec<String>,
+    /// With `--config`: act with its network (random until the learner's first weights
+    /// arrive); its run name and task replace --run and --task.
+    #[command(flatten)]
+    config: super::config_args::OptionalConfigArgs,
 }
 
 pub async fn run(args: ActorArgs) -> Result<()> {
@@ -60,11 +52,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());
     }
-    let train = args
-        .config
-        .as_ref()
-        .map(|path| crate::config::TrainConfig::load(path, &args.set))
-        .transpose()?;
+    let train = args.config.load()?;
     let (run, task) = match &train {
         Some(t) => (t.run.name.clone(), t.task.id.clone()),
         None => (args.run, args.task),

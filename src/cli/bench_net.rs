@@ -38,16 +38,8 @@ pub struct LagBenchArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// The running training's configuration (for its run name).
-    #[arg(long, env = "TAP_CONFIG")]
-    config: PathBuf,
-    /// Override a configuration field.
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';'
-    )]
-    set: Vec<String>,
+    #[command(flatten)]
+    config: super::config_args::ConfigArgs,
     /// Seconds to watch.
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
@@ -161,7 +153,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
 }
 
 pub async fn lag(args: LagBenchArgs) -> Result<()> {
-    let config = TrainConfig::load(&args.config, &args.set)?;
+    let config = args.config.load()?;
     let keys = RunKeys::new(&config.run.name).map_err(|e| anyhow!(e))?;
     let mut zenoh = args.zenoh;
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {

@@ -3,10 +3,8 @@
 //! (deterministic policy, the evaluation split) on `tap/<run>/eval`, which the learner logs.
 
 use super::run_parts;
-use crate::config::TrainConfig;
 use anyhow::Result;
 use clap::Args;
-use std::path::PathBuf;
 use tap_proto::ZenohArgs;
 
 /// Arguments of `tap evaluator`.
@@ -15,20 +13,12 @@ pub struct EvaluatorArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// The training configuration (its `[eval]` section sets episodes and interval).
-    #[arg(long, env = "TAP_CONFIG")]
-    config: PathBuf,
-    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';'
-    )]
-    set: Vec<String>,
+    #[command(flatten)]
+    config: super::config_args::ConfigArgs,
 }
 
 pub async fn run(args: EvaluatorArgs) -> Result<()> {
-    let config = TrainConfig::load(&args.config, &args.set)?;
+    let config = args.config.load()?;
     let mut zenoh = args.zenoh;
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
         zenoh.connect.push("tcp/127.0.0.1:7447".into());

@@ -1,10 +1,8 @@
 //! `tap learner`: the learner alone, connecting to a replay server.
 
 use super::run_parts;
-use crate::config::TrainConfig;
 use anyhow::Result;
 use clap::Args;
-use std::path::PathBuf;
 use tap_proto::ZenohArgs;
 
 /// Arguments of `tap learner`.
@@ -12,21 +10,12 @@ use tap_proto::ZenohArgs;
 pub struct LearnerArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
-    /// The training configuration.
-    #[arg(long, env = "TAP_CONFIG")]
-    config: PathBuf,
-    /// Override a configuration field (`TAP_SET`: several, separated by `;`).
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';'
-    )]
-    set: Vec<String>,
+    #[command(flatten)]
+    config: super::config_args::ConfigArgs,
 }
 
 pub async fn run(args: LearnerArgs) -> Result<()> {
-    let config = TrainConfig::load(&args.config, &args.set)?;
+    let config = args.config.load()?;
     run_parts::prepare_run_dir(&config)?;
     let mut zenoh = args.zenoh;
     if zenoh.connect.is_empty() && zenoh.config_file.is_none() {

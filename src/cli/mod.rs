@@ -4,6 +4,7 @@ mod actor;
 mod bench;
 mod bench_net;
 mod compare;
+mod config_args;
 mod env;
 mod eval;
 mod evaluator;

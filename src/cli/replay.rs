@@ -47,23 +47,15 @@ pub struct ReplayArgs {
     #[arg(long, default_value = "replay")]
     id: String,
     /// How batches are drawn: `uniform` (with replacement, off-policy) or `fifo` (each episode
-    /// once, oldest first, only from the policy version a request names: on-policy).
-    #[arg(long, default_value = "uniform")]
-    sampling: tap_replay::server::Sampling,
-    /// A training configuration: the run name, capacity and rate limiter come from it exactly
-    /// as `tap train` sets them (the learner's UTD schedule then moves the ratio); `--dir` and
-    /// `--id` still apply, the other sizing flags are ignored.
-    #[arg(long, env = "TAP_CONFIG")]
-    config: Option<PathBuf>,
-    /// Override a field of `--config`.
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';',
-        requires = "config"
-    )]
-    set: Vec<String>,
+    /// once, oldest first, only from the policy version a request names: on-policy); default:
+    /// uniform, or what `--config`'s algorithm needs.
+    #[arg(long)]
+    sampling: Option<tap_replay::server::Sampling>,
+    /// With `--config`: the run name, capacity, rate limiter and sampling mode come from it
+    /// exactly as `tap train` sets them (the learner's UTD schedule then moves the ratio);
+    /// `--dir` and `--id` still apply, the other sizing flags are ignored.
+    #[command(flatten)]
+    config: super::config_args::OptionalConfigArgs,
 }
 
 fn seconds(what: &str, s: f64) -> Result<Duration> {
@@ -77,8 +69,7 @@ fn seconds(what: &str, s: f64) -> Result<Duration> {
 /// The replay's configuration: from the training configuration when one is named, else from
 /// the flags.
 fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
-    if let Some(path) = &args.config {
-        let train = crate::config::TrainConfig::load(path, &args.set)?;
+    if let Some(train) = args.config.load()? {
         let mut config = super::run_parts::replay_config(&train)?;
         if let Some(dir) = &args.dir {
             config.dir = dir.clone();
@@ -87,7 +78,9 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         config.checkpoint_every = seconds("checkpoint-secs", args.checkpoint_secs)?;
         config.stats_every = seconds("stats-secs", args.stats_secs)?;
         config.max_message_bytes = args.max_message_bytes;
-        config.sampling = args.sampling;
+        if let Some(sampling) = args.sampling {
+            config.sampling = sampling;
+        }
         return Ok(config);
     }
     let ratio = args.samples_per_insert;
@@ -110,7 +103,7 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         stats_every: seconds("stats-secs", args.stats_secs)?,
         max_message_bytes: args.max_message_bytes,
         seed: args.seed,
-        sampling: args.sampling,
+        sampling: args.sampling.unwrap_or_default(),
     })
 }
 

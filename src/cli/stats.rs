@@ -15,17 +15,9 @@ pub struct StatsArgs {
     /// Run name (default: the run of `--config`, else `default`).
     #[arg(long)]
     run: Option<String>,
-    /// A training configuration whose run to show.
-    #[arg(long, env = "TAP_CONFIG")]
-    config: Option<std::path::PathBuf>,
-    /// Override a field of `--config` (`TAP_SET`: several, separated by `;`).
-    #[arg(
-        long = "set",
-        value_name = "KEY=VALUE",
-        env = "TAP_SET",
-        value_delimiter = ';'
-    )]
-    set: Vec<String>,
+    /// With `--config`: show its run.
+    #[command(flatten)]
+    config: super::config_args::OptionalConfigArgs,
     /// Print one snapshot and exit.
     #[arg(long)]
     once: bool,
@@ -38,9 +30,9 @@ pub struct StatsArgs {
 }
 
 pub async fn run(args: StatsArgs) -> Result<()> {
-    let run = match (&args.run, &args.config) {
+    let run = match (&args.run, args.config.load()?) {
         (Some(run), _) => run.clone(),
-        (None, Some(path)) => crate::config::TrainConfig::load(path, &args.set)?.run.name,
+        (None, Some(config)) => config.run.name,
         (None, None) => "default".into(),
     };
     let keys = RunKeys::new(&run).map_err(|e| anyhow!(e))?;

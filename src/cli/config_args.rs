@@ -1,0 +1,62 @@
+//! The `--config` / `--set` pair of every command that trains, serves or watches a run, with
+//! their environment variables (`TAP_CONFIG`, `TAP_SET`; docker-compose.yml passes both), in
+//! one place.
+
+use crate::config::TrainConfig;
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+
+/// A training configuration the command needs.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// The training configuration (TOML; see configs/).
+    #[arg(long, env = "TAP_CONFIG")]
+    pub config: PathBuf,
+    #[command(flatten)]
+    pub overrides: Overrides,
+}
+
+/// A training configuration the command may take (what it takes from it, its help says).
+#[derive(Args, Debug, Clone)]
+pub struct OptionalConfigArgs {
+    /// A training configuration (TOML; see configs/).
+    #[arg(long, env = "TAP_CONFIG")]
+    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub overrides: Overrides,
+}
+
+/// Field overrides of a configuration.
+#[derive(Args, Debug, Clone, Default)]
+pub struct Overrides {
+    /// Override a configuration field, e.g. `--set task.total_env_steps=20000` (`TAP_SET`:
+    /// several, separated by `;`).
+    #[arg(
+        long = "set",
+        value_name = "KEY=VALUE",
+        env = "TAP_SET",
+        value_delimiter = ';'
+    )]
+    pub set: Vec<String>,
+}
+
+impl ConfigArgs {
+    /// The configuration with its overrides applied and checked.
+    pub fn load(&self) -> Result<TrainConfig> {
+        TrainConfig::load(&self.config, &self.overrides.set)
+    }
+}
+
+impl OptionalConfigArgs {
+    /// The configuration, if one was named; overrides without one are an error, not ignored.
+    pub fn load(&self) -> Result<Option<TrainConfig>> {
+        match &self.config {
+            Some(path) => Ok(Some(TrainConfig::load(path, &self.overrides.set)?)),
+            None if self.overrides.set.iter().any(|s| !s.trim().is_empty()) => {
+                anyhow::bail!("--set (or TAP_SET) needs --config (or TAP_CONFIG)")
+            }
+            None => Ok(None),
+        }
+    }
+}
