@@ -12,7 +12,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, fixtures, LearnerStatus, Weights, ZenohArgs};
-use zenoh::qos::CongestionControl;
 
 const RUN: &str = "it-acl";
 const ROLES: [&str; 5] = ["replay", "learner", "evaluator", "actor", "observer"];
@@ -73,14 +72,6 @@ async fn drain(
         got.push(sample.payload().to_bytes().to_vec());
     }
     got
-}
-
-async fn put(session: &zenoh::Session, key: String, bytes: Vec<u8>) {
-    session
-        .put(key, bytes)
-        .congestion_control(CongestionControl::Block)
-        .await
-        .expect("a put is accepted locally");
 }
 
 fn weights(version: u64) -> Vec<u8> {

@@ -76,15 +76,8 @@ async fn bad_messages_are_rejected_and_counted() {
     put(key.clone(), encode(&good)).await;
 
     // A malformed sample request and a request without payload get an error reply.
-    let replies = session
-        .get(keys.sample())
-        .payload(b"not a request".to_vec())
-        .timeout(Duration::from_secs(5))
-        .await
-        .unwrap();
-    let reply = replies.recv_async().await.expect("an answer");
     assert!(
-        reply.result().is_err(),
+        query_is_refused(&session, &keys.sample(), b"not a request").await,
         "a malformed request is answered with an error"
     );
     let replies = session

@@ -18,7 +18,6 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, fixtures, LearnerStatus, NamedTensor, ObsData, ReplayStats, Weights};
-use zenoh::qos::CongestionControl;
 
 const RUN: &str = "it-compose";
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -491,13 +490,6 @@ async fn compose_deployment_survives_faults() {
     let session = &observer.session;
     let keys = &observer.keys;
     let before = observer.stats().await.unwrap();
-    let put = |key: String, bytes: Vec<u8>| async move {
-        session
-            .put(key, bytes)
-            .congestion_control(CongestionControl::Block)
-            .await
-            .expect("put");
-    };
     let good = fixtures::episode("intruder", 0, 16);
     let mut wrong_version = encode(&good);
     wrong_version[4] ^= 0x7f;
@@ -506,10 +498,10 @@ async fn compose_deployment_survives_faults() {
         v[3] = f32::NAN;
     }
     let episodes = keys.episodes("intruder");
-    put(episodes.clone(), b"\x00\x01garbage".to_vec()).await;
-    put(episodes.clone(), wrong_version).await;
-    put(episodes.clone(), encode(&nan)).await;
-    put(episodes.clone(), vec![0u8; (64 << 20) + 1]).await;
+    put(session, episodes.clone(), b"\x00\x01garbage".to_vec()).await;
+    put(session, episodes.clone(), wrong_version).await;
+    put(session, episodes.clone(), encode(&nan)).await;
+    put(session, episodes.clone(), vec![0u8; (64 << 20) + 1]).await;
     let nan_weights = Weights {
         version: u64::MAX / 2,
         architecture: "tap".into(),
@@ -519,21 +511,14 @@ async fn compose_deployment_survives_faults() {
             data: vec![1.0, f32::NAN],
         }],
     };
-    put(keys.weights(), encode(&nan_weights)).await;
-    put(keys.weights(), b"junk".to_vec()).await;
+    put(session, keys.weights(), encode(&nan_weights)).await;
+    put(session, keys.weights(), b"junk".to_vec()).await;
     for key in [keys.eval(), keys.learner_status(), keys.stats()] {
-        put(key, b"{\"not\": \"this\"}".to_vec()).await;
+        put(session, key, b"{\"not\": \"this\"}".to_vec()).await;
     }
     for key in [keys.sample(), keys.admit()] {
-        let replies = session
-            .get(key.clone())
-            .payload(b"not a request".to_vec())
-            .timeout(Duration::from_secs(5))
-            .await
-            .unwrap();
-        let reply = replies.recv_async().await.expect("an answer");
         assert!(
-            reply.result().is_err(),
+            query_is_refused(session, &key, b"not a request").await,
             "{key}: a malformed request was accepted"
         );
     }

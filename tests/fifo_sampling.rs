@@ -8,7 +8,6 @@ use common::*;
 use std::time::Duration;
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, fixtures, Episode, SampleReply, SampleRequest};
-use zenoh::qos::CongestionControl;
 
 const RUN: &str = "it-fifo";
 
@@ -57,11 +56,7 @@ async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     for (id, version) in [(0, 1), (1, 1), (2, 2), (3, 2), (4, 3)] {
         let mut e = fixtures::episode("a1", id, 16);
         e.policy_version = version;
-        session
-            .put(keys.episodes("a1"), encode(&e))
-            .congestion_control(CongestionControl::Block)
-            .await
-            .unwrap();
+        put(&session, keys.episodes("a1"), encode(&e)).await;
     }
     let s = wait_stats(&endpoint, RUN, Duration::from_secs(20), "5 episodes", |s| {
         s.episodes_inserted == 5
@@ -88,11 +83,7 @@ async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     let mut late = fixtures::episode("a1", 5, 16);
     late.policy_version = 4;
-    session
-        .put(keys.episodes("a1"), encode(&late))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .unwrap();
+    put(&session, keys.episodes("a1"), encode(&late)).await;
     let batch = waiting
         .await
         .unwrap()

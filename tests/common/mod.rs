@@ -197,3 +197,24 @@ pub async fn test_session(endpoint: &str) -> zenoh::Session {
         .await
         .expect("opening a test session")
 }
+
+/// A put that waits for room rather than dropping (what a test's sender wants).
+pub async fn put(session: &zenoh::Session, key: String, bytes: Vec<u8>) {
+    session
+        .put(key, bytes)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .expect("a put is accepted locally");
+}
+
+/// Queries `key` with a raw payload; whether the (first) answer is an error reply.
+pub async fn query_is_refused(session: &zenoh::Session, key: &str, payload: &[u8]) -> bool {
+    let replies = session
+        .get(key)
+        .payload(payload.to_vec())
+        .timeout(Duration::from_secs(5))
+        .await
+        .expect("a query is accepted locally");
+    let reply = replies.recv_async().await.expect("an answer");
+    reply.result().is_err()
+}
