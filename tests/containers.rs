@@ -6,6 +6,9 @@
 //! cannot be pulled); the stats are read from the host through the router's published port,
 //! bound to 127.0.0.1.
 //!
+//! Last, the same deployment with deploy/docker-compose.secure.yml: anonymous sessions are
+//! refused and the roles train through the access rules.
+//!
 //! Needs a Docker engine and Compose (v2 `docker compose` or v1 `docker-compose`); without one
 //! it fails, unless `TAP_SKIP_CONTAINERS=1` says to skip it.
 
@@ -17,7 +20,9 @@ use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
-use tap_proto::{encode, fixtures, LearnerStatus, NamedTensor, ObsData, ReplayStats, Weights};
+use tap_proto::{
+    encode, fixtures, LearnerStatus, NamedTensor, ObsData, ReplayStats, Weights, ZenohArgs,
+};
 
 const RUN: &str = "it-compose";
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -42,6 +47,8 @@ fn text(out: &Output) -> String {
 /// A Compose project of the repository's deploy/docker-compose.yml; `down -v` when dropped.
 struct Project {
     name: String,
+    /// Compose files under deploy/, in order.
+    files: Vec<&'static str>,
     compose: Vec<String>,
     env: Vec<(String, String)>,
     logs: std::path::PathBuf,
@@ -50,14 +57,11 @@ struct Project {
 impl Project {
     fn cmd(&self, args: &[&str]) -> Command {
         let mut cmd = Command::new(&self.compose[0]);
-        cmd.args(&self.compose[1..])
-            .args([
-                "-p",
-                &self.name,
-                "-f",
-                &format!("{ROOT}/deploy/docker-compose.yml"),
-            ])
-            .args(args)
+        cmd.args(&self.compose[1..]).args(["-p", &self.name]);
+        for file in &self.files {
+            cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
+        }
+        cmd.args(args)
             .envs(self.env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
         cmd
     }
@@ -243,7 +247,8 @@ async fn compose_deployment_survives_faults() {
     .join(";");
     let project = Project {
         name: format!("tapit{}", std::process::id()),
-        compose,
+        files: vec!["docker-compose.yml"],
+        compose: compose.clone(),
         env: vec![
             ("TAP_IMAGE".into(), image.into()),
             ("TAP_PORT".into(), port.to_string()),
@@ -610,6 +615,59 @@ async fn compose_deployment_survives_faults() {
     assert!(
         restarts.values().all(|r| r == "0"),
         "restarts: {restarts:?}"
+    );
+    let _ = observer.session.close().await;
+    drop(project);
+
+    // 7. The same deployment with docker-compose.secure.yml: anonymous sessions are refused,
+    //    the roles train through the access rules with their docker-secret passwords.
+    run(Command::new("bash").arg(format!("{ROOT}/deploy/make-secrets.sh")));
+    let port = free_port();
+    let secure = Project {
+        name: format!("tapsec{}", std::process::id()),
+        files: vec!["docker-compose.yml", "docker-compose.secure.yml"],
+        compose,
+        env: vec![
+            ("TAP_IMAGE".into(), image.into()),
+            ("TAP_PORT".into(), port.to_string()),
+            ("TAP_BIND".into(), "127.0.0.1".into()),
+            ("TAP_SET".into(), sets),
+            ("TAP_LEARNER_THREADS".into(), "1".into()),
+        ],
+        logs: logs.path().join("secure"),
+    };
+    std::fs::create_dir_all(&secure.logs).unwrap();
+    secure.compose(&["up", "-d"]);
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut args = ZenohArgs::connect_to(&endpoint);
+    args.user = Some("observer".into());
+    args.password_file = Some(format!("{ROOT}/deploy/secrets/observer").into());
+    let observer = Observer {
+        session: args
+            .open(tap_proto::net::MEMBER_MODE)
+            .await
+            .expect("the observer's session"),
+        endpoint: endpoint.clone(),
+        keys: RunKeys::new(RUN).unwrap(),
+    };
+    observer
+        .wait(
+            "training through the access rules",
+            Duration::from_secs(300),
+            |s, l| {
+                s.actors
+                    .values()
+                    .any(|a| a.alive && a.last_policy_version > 0)
+                    && l.is_some_and(|l| l.updates > 0)
+            },
+        )
+        .await;
+    let mut anonymous = ZenohArgs::connect_to(&endpoint);
+    anonymous.cfg.push("connect/timeout_ms:3000".into());
+    anonymous.cfg.push("connect/exit_on_failure:true".into());
+    assert!(
+        anonymous.open(tap_proto::net::MEMBER_MODE).await.is_err(),
+        "an anonymous session reached the secured router"
     );
     let _ = observer.session.close().await;
 }
