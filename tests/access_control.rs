@@ -156,31 +156,13 @@ async fn only_credentialed_roles_publish_and_read() {
     actor_args.extend(["--id".into(), "a1".into()]);
     let mut actor = role("actor", with_sets(actor_args), "actor");
     // An actor without credentials, and one with a wrong password: neither gets in.
-    let mut anonymous = Proc::spawn(
-        "anonymous",
-        dir.path(),
-        &[
-            "actor",
-            "--run",
-            RUN,
-            "--connect",
-            &endpoint,
-            "--id",
-            "anonymous",
-        ],
-    );
-    let wrong = credential_args(&secrets, "actor", "wrong");
-    let mut wrong_args = vec![
-        "actor",
-        "--run",
-        RUN,
-        "--connect",
-        &endpoint,
-        "--id",
-        "wrong",
-    ];
-    wrong_args.extend(wrong.iter().map(String::as_str));
-    let mut wrong_password = Proc::spawn("wrong", dir.path(), &wrong_args);
+    let intruder = |id: &str, credentials: &[String]| {
+        let mut args = vec!["actor", "--run", RUN, "--connect", &endpoint, "--id", id];
+        args.extend(credentials.iter().map(String::as_str));
+        Proc::spawn(id, dir.path(), &args)
+    };
+    let mut anonymous = intruder("anonymous", &[]);
+    let mut wrong_password = intruder("wrong", &credential_args(&secrets, "actor", "wrong"));
 
     // 1. The system trains through the router: episodes stored, the learner samples and
     //    updates, and its weights reach the actor (later episodes carry a policy version > 0).

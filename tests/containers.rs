@@ -16,7 +16,6 @@ mod common;
 
 use common::*;
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
@@ -52,9 +51,42 @@ struct Project {
     compose: Vec<String>,
     env: Vec<(String, String)>,
     logs: std::path::PathBuf,
+    /// The router's port, published on 127.0.0.1.
+    port: u16,
 }
 
 impl Project {
+    /// A project of `files` running `image` with the config overrides `sets`, its router on a
+    /// free loopback port, its containers' logs saved under `logs` when it goes down.
+    fn new(
+        name: String,
+        files: Vec<&'static str>,
+        compose: &[String],
+        (image, sets): (&str, &str),
+        logs: std::path::PathBuf,
+    ) -> Self {
+        let port = free_port();
+        std::fs::create_dir_all(&logs).unwrap();
+        Project {
+            name,
+            files,
+            compose: compose.to_vec(),
+            env: vec![
+                ("TAP_IMAGE".into(), image.into()),
+                ("TAP_PORT".into(), port.to_string()),
+                ("TAP_BIND".into(), "127.0.0.1".into()),
+                ("TAP_SET".into(), sets.into()),
+                ("TAP_LEARNER_THREADS".into(), "1".into()),
+            ],
+            logs,
+            port,
+        }
+    }
+
+    fn endpoint(&self) -> String {
+        format!("tcp/127.0.0.1:{}", self.port)
+    }
+
     fn cmd(&self, args: &[&str]) -> Command {
         let mut cmd = Command::new(&self.compose[0]);
         cmd.args(&self.compose[1..]).args(["-p", &self.name]);
@@ -230,7 +262,6 @@ async fn compose_deployment_survives_faults() {
         image,
     ]));
     let logs = tempfile::tempdir().unwrap();
-    let port = free_port();
     let sets = [
         format!("run.name={RUN}"),
         "run.device=\"cpu\"".into(),
@@ -245,21 +276,15 @@ async fn compose_deployment_survives_faults() {
         "eval.every_s=5.0".into(),
     ]
     .join(";");
-    let project = Project {
-        name: format!("tapit{}", std::process::id()),
-        files: vec!["docker-compose.yml"],
-        compose: compose.clone(),
-        env: vec![
-            ("TAP_IMAGE".into(), image.into()),
-            ("TAP_PORT".into(), port.to_string()),
-            ("TAP_BIND".into(), "127.0.0.1".into()),
-            ("TAP_SET".into(), sets.clone()),
-            ("TAP_LEARNER_THREADS".into(), "1".into()),
-        ],
-        logs: logs.path().to_owned(),
-    };
+    let project = Project::new(
+        format!("tapit{}", std::process::id()),
+        vec!["docker-compose.yml"],
+        &compose,
+        (image, &sets),
+        logs.path().to_owned(),
+    );
     project.compose(&["up", "-d", "--scale", "actor=2"]);
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = project.endpoint();
     let observer = Observer {
         session: test_session(&endpoint).await,
         endpoint: endpoint.clone(),
@@ -452,15 +477,6 @@ async fn compose_deployment_survives_faults() {
     // 4. Cut an actor off the network for 30 s and restore it: it reconnects and publishes
     //    again, including what it held meanwhile.
     let network = format!("{}_default", project.name);
-    let network = if docker(&["network", "ls", "-q", "-f", &format!("name=^{network}$")])
-        .stdout
-        .is_empty()
-    {
-        format!("{}-default", project.name)
-    } else {
-        network
-    };
-    let _ = Path::new(&network);
     let before = observer.stats().await.unwrap();
     let (_, held) = actor_stats(&before, &survivor_host).unwrap();
     let held_episodes = held.episodes;
@@ -547,7 +563,7 @@ async fn compose_deployment_survives_faults() {
     assert!(!after.actors.contains_key("intruder"));
     // The actors go on acting on the learner's weights (not the NaN ones).
     let version = actor_stats(&after, &survivor_host).map_or(0, |(_, a)| a.last_policy_version);
-    let (after, _) = observer
+    observer
         .wait(
             "the actors to go on after bad weights",
             Duration::from_secs(60),
@@ -592,7 +608,6 @@ async fn compose_deployment_survives_faults() {
         stored <= published && stored > 0,
         "published {published}, stored {stored}"
     );
-    let _ = after;
 
     // 6. Every container is still up, none restarted but the crashed learner.
     let mut restarts = BTreeMap::new();
@@ -622,23 +637,15 @@ async fn compose_deployment_survives_faults() {
     // 7. The same deployment with docker-compose.secure.yml: anonymous sessions are refused,
     //    the roles train through the access rules with their docker-secret passwords.
     run(Command::new("bash").arg(format!("{ROOT}/deploy/make-secrets.sh")));
-    let port = free_port();
-    let secure = Project {
-        name: format!("tapsec{}", std::process::id()),
-        files: vec!["docker-compose.yml", "docker-compose.secure.yml"],
-        compose,
-        env: vec![
-            ("TAP_IMAGE".into(), image.into()),
-            ("TAP_PORT".into(), port.to_string()),
-            ("TAP_BIND".into(), "127.0.0.1".into()),
-            ("TAP_SET".into(), sets),
-            ("TAP_LEARNER_THREADS".into(), "1".into()),
-        ],
-        logs: logs.path().join("secure"),
-    };
-    std::fs::create_dir_all(&secure.logs).unwrap();
+    let secure = Project::new(
+        format!("tapsec{}", std::process::id()),
+        vec!["docker-compose.yml", "docker-compose.secure.yml"],
+        &compose,
+        (image, &sets),
+        logs.path().join("secure"),
+    );
     secure.compose(&["up", "-d"]);
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = secure.endpoint();
     let mut args = ZenohArgs::connect_to(&endpoint);
     args.user = Some("observer".into());
     args.password_file = Some(format!("{ROOT}/deploy/secrets/observer").into());

@@ -356,7 +356,7 @@ fn step_loop(
             }
         }
         policy.act(envs.observations(), &mut actions, &mut predictions);
-        let raw: Option<Vec<f32>> = policy.raw_actions().map(<[f32]>::to_vec);
+        let raw = policy.raw_actions().filter(|r| r.len() == actions.len());
         let version = policy.version();
         events.clone_from_slice(envs.step(&actions));
         let a = spec.action_dim;
@@ -366,7 +366,7 @@ fn step_loop(
                 continue;
             }
             steps += 1;
-            if let Some(raw) = raw.as_ref().filter(|r| r.len() == actions.len()) {
+            if let Some(raw) = raw {
                 recorders[i].record_raw_action(&raw[i * a..(i + 1) * a]);
             }
             let finished = recorders[i].record(

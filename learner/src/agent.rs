@@ -228,7 +228,7 @@ impl Agent {
         let net = TapNetwork::new(&vs, spec.clone());
         // PPO's value head sits in the critic group ("critic_value"), before the flat layout.
         let value_head = (config.algorithm == Algorithm::Ppo).then(|| {
-            let d = net.backbone.width();
+            let d = net.feature_width();
             let config = nn::LinearConfig {
                 ws_init: nn::Init::Randn {
                     mean: 0.0,
@@ -349,12 +349,13 @@ impl Agent {
     /// One PPO-TAP iteration on a batch of fresh whole episodes (acted with the current
     /// parameters; the replay's fifo mode guarantees it). With `h` the backbone features,
     /// `r_t = base_reward_t - sg(l_t)` as in TAP, advantages by GAE on the value head
-    /// (`crate::on_policy`), then `epochs` full-batch steps on
+    /// (`crate::on_policy`), then `epochs` passes over shuffled minibatches of episodes, each
+    /// step on
     /// ```text
     /// L = L_clip(pi / pi_old, A) + c_v L_value - c_e H(N(mean, std)) + w_pred mean_t l_t
     /// ```
     /// where `pi_old` and `V_old` are this batch's values under the parameters before the first
-    /// step (evaluation mode), and actions are taken back through `atanh` of the stored ones.
+    /// step (evaluation mode, as the actors act), on the actors' pre-squash samples.
     fn ppo_iteration(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
         let cfg = self.config.ppo;
         let t = batch.steps();
@@ -366,13 +367,12 @@ impl Agent {
             None => batch.actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh(),
         };
         let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
-        let value_of = |h: &Tensor| h.apply(value_head).squeeze_dim(-1);
         let (old_log_prob, old_values, advantages, returns) = tch::no_grad(|| {
             let h = self.net.features(&batch.fields, false);
             let h_now = h.narrow(1, 0, t);
             let (mean, log_std) = self.net.policy(&h_now);
             let old_log_prob = tanh_gaussian::log_prob(&mean, &log_std, &u);
-            let v = value_of(&h);
+            let v = h.apply(value_head).squeeze_dim(-1);
             let pred_loss = prediction_loss(
                 &self.net.predict(&h_now),
                 &batch.targets,
@@ -395,11 +395,7 @@ impl Agent {
                 self.config.gamma,
                 cfg.gae_lambda,
             );
-            // Advantages normalised over the batch's valid steps.
-            let n = valid.sum(Kind::Float);
-            let mean = (&adv * valid).sum(Kind::Float) / &n;
-            let var = ((&adv - &mean).square() * valid).sum(Kind::Float) / &n;
-            let adv = (adv - mean) / (var.sqrt() + 1e-8) * valid;
+            let adv = crate::on_policy::normalize_advantages(&adv, valid);
             (old_log_prob, v.narrow(1, 0, t), adv, ret)
         });
         let lr = self.lr(self.config.lr_actor, progress);
@@ -456,24 +452,13 @@ impl Agent {
         let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
         let v = h_now.apply(value_head).squeeze_dim(-1);
         let value_loss = if cfg.clip_value_loss {
-            // max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2) / 2.
-            let v_clipped = old_values + (&v - old_values).clamp(-cfg.clip, cfg.clip);
-            let unclipped = (&v - returns).square();
-            let clipped = (v_clipped - returns).square();
-            0.5 * masked_mean(&unclipped.maximum(&clipped), valid)
+            crate::on_policy::clipped_value_loss(&v, old_values, returns, cfg.clip, valid)
         } else {
             crate::on_policy::value_loss(&v, returns, valid)
         };
-        // The bonus is the pre-squash Gaussian's entropy, sum(log_std) + const: the squashed
-        // distribution has no closed form, and the estimate -log pi(a) of the taken actions
-        // would push density away from them without bound.
-        let gaussian_entropy = masked_mean(
-            &(log_std.sum_dim_intlist(-1, false, Kind::Float)
-                + 0.5
-                    * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
-                    * log_std.size()[2] as f64),
-            valid,
-        );
+        // The bonus is the pre-squash Gaussian's entropy: the estimate -log pi(a) of the taken
+        // actions would push density away from them without bound.
+        let gaussian_entropy = masked_mean(&tanh_gaussian::base_entropy(&log_std), valid);
         let entropy = -masked_mean(&log_prob, valid).detach();
         let pred = self.net.predict(&h_now);
         let pred_loss = masked_mean(

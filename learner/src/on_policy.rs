@@ -84,6 +84,33 @@ pub fn value_loss(values: &Tensor, targets: &Tensor, valid: &Tensor) -> Tensor {
     )
 }
 
+/// PPO's clipped value loss (the official code's `clip_vloss`):
+/// `0.5 max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)` over valid steps.
+pub fn clipped_value_loss(
+    values: &Tensor,
+    old_values: &Tensor,
+    targets: &Tensor,
+    clip: f64,
+    valid: &Tensor,
+) -> Tensor {
+    let targets = targets.detach();
+    let old = old_values.detach();
+    let clipped = &old + (values - &old).clamp(-clip, clip);
+    let worst = (values - &targets)
+        .square()
+        .maximum(&(clipped - &targets).square());
+    0.5 * masked_mean(&worst, &valid.to_kind(Kind::Float))
+}
+
+/// Advantages standardised over the valid steps (zero on padding).
+pub fn normalize_advantages(advantages: &Tensor, valid: &Tensor) -> Tensor {
+    let valid = valid.to_kind(Kind::Float);
+    let n = valid.sum(Kind::Float).clamp_min(1.0);
+    let mean = (advantages * &valid).sum(Kind::Float) / &n;
+    let var = ((advantages - &mean).square() * &valid).sum(Kind::Float) / &n;
+    (advantages - mean) / (var.sqrt() + 1e-8) * valid
+}
+
 /// The discounted reward-to-go `G_t = sum_{k >= t} gamma^(k - t) r_k` of each episode.
 pub fn reward_to_go(rewards: &Tensor, valid: &Tensor, gamma: f64) -> Tensor {
     let _guard = tch::no_grad_guard();
@@ -182,6 +209,31 @@ mod tests {
         close(
             &values(&value_loss(&v, &target, &valid)),
             &[0.5 * (1.0 + 4.0) / 2.0],
+        );
+    }
+
+    #[test]
+    fn clipped_value_loss_takes_the_worse_of_the_two_errors() {
+        // Old 1.0, clip 0.5, target 3.0. V = 2.0: unclipped error 1, clipped (1.5) error 2.25
+        // -> 2.25. V = 1.2: inside the clip, both 3.24 -> 3.24. Mean 2.745, halved 1.3725.
+        let v = t(&[&[2.0, 1.2, 9.0]]).set_requires_grad(true);
+        let old = t(&[&[1.0, 1.0, 0.0]]);
+        let target = t(&[&[3.0, 3.0, 0.0]]);
+        let valid = t(&[&[1.0, 1.0, 0.0]]);
+        let loss = clipped_value_loss(&v, &old, &target, 0.5, &valid);
+        close(&values(&loss), &[0.5 * (2.25 + 3.24) / 2.0]);
+        loss.backward();
+        // The clipped branch is flat in V; the unclipped one gives 0.5 * 2 (V - R) / 2.
+        close(&values(&v.grad()), &[0.0, -0.9, 0.0]);
+    }
+
+    #[test]
+    fn advantages_are_standardised_over_valid_steps() {
+        let adv = t(&[&[1.0, 3.0, 100.0]]);
+        let valid = t(&[&[1.0, 1.0, 0.0]]);
+        close(
+            &values(&normalize_advantages(&adv, &valid)),
+            &[-1.0, 1.0, 0.0],
         );
     }
 

@@ -224,20 +224,12 @@ pub async fn run(
             .map_err(zerr("publishing weights"))?;
     }
     while progress.env_steps < config.total_env_steps {
-        let request = if on_policy {
-            SampleRequest {
-                batch_size: config.batch_episodes,
-                max_wait_ms: 1000,
-                samples_per_insert: None,
-                min_policy_version: Some(progress.weights_version),
-            }
-        } else {
-            SampleRequest {
-                batch_size: config.batch_episodes,
-                max_wait_ms: 1000,
-                samples_per_insert: Some(ratio(progress.env_steps)),
-                min_policy_version: None,
-            }
+        // Off-policy: the UTD schedule's ratio; on-policy: episodes of the latest weights.
+        let request = SampleRequest {
+            batch_size: config.batch_episodes,
+            max_wait_ms: 1000,
+            samples_per_insert: (!on_policy).then(|| ratio(progress.env_steps)),
+            min_policy_version: on_policy.then_some(progress.weights_version),
         };
         let reply = tokio::select! {
             _ = &mut shutdown => break,

@@ -12,6 +12,9 @@ use std::path::PathBuf;
 
 /// The mode of the rendezvous process (the replay server or `tap router`).
 pub const RENDEZVOUS_MODE: &str = "router";
+/// Where members connect and the rendezvous listens unless told otherwise.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
 /// The mode of every other process.
 pub const MEMBER_MODE: &str = "client";
 
@@ -125,6 +128,15 @@ impl ZenohArgs {
             connect: vec![endpoint.to_owned()],
             ..Self::default()
         }
+    }
+
+    /// These arguments, connecting to the local default rendezvous (`tcp/127.0.0.1:7447`)
+    /// when neither an endpoint nor a configuration file says where to go.
+    pub fn or_local_default(mut self) -> Self {
+        if self.connect.is_empty() && self.config_file.is_none() {
+            self.connect.push(DEFAULT_ENDPOINT.into());
+        }
+        self
     }
 
     /// Arguments for a router that listens on `endpoint`.

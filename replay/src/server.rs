@@ -124,7 +124,6 @@ fn now_ms() -> u64 {
 /// Everything the tasks share, behind one lock (each critical section is short).
 struct Core {
     table: Table,
-    sampling: Sampling,
     /// Episodes the `fifo` mode discarded because an older policy acted them.
     episodes_discarded_stale: u64,
     limiter: RateLimiter,
@@ -201,7 +200,6 @@ impl Core {
         }
         Ok(Self {
             table,
-            sampling: config.sampling,
             episodes_discarded_stale: 0,
             limiter,
             log,
@@ -272,7 +270,7 @@ impl Core {
     }
 
     /// Stores one validated episode frame: log first, then the table.
-    fn insert(&mut self, stored: StoredEpisode, policy_version: u64) -> Result<()> {
+    fn insert(&mut self, stored: StoredEpisode) -> Result<()> {
         self.log.append(&stored.frame)?;
         if self.limiter.config().samples_per_insert.is_some() {
             match self.reservations.get_mut(&stored.actor_id) {
@@ -283,7 +281,7 @@ impl Core {
         let actor = self.actors.entry(stored.actor_id.clone()).or_default();
         actor.episodes += 1;
         actor.transitions += stored.steps;
-        actor.last_policy_version = policy_version;
+        actor.last_policy_version = stored.policy_version;
         actor.last_insert_unix_ms = now_ms();
         self.episodes_inserted += 1;
         self.transitions_inserted += stored.steps;
@@ -315,7 +313,8 @@ impl Core {
         Ok(())
     }
 
-    fn stats(&mut self, run: &str, started: Instant, dir: &str) -> ReplayStats {
+    fn stats(&mut self, config: &ReplayConfig, started: Instant) -> ReplayStats {
+        let (run, dir) = (config.run.as_str(), config.dir.display().to_string());
         let (t0, inserts0, samples0, transitions0) = self.rate_window;
         let dt = t0.elapsed().as_secs_f64();
         if dt >= 0.5 {
@@ -342,7 +341,7 @@ impl Core {
             episodes_inserted: self.episodes_inserted,
             transitions_inserted: self.transitions_inserted,
             episodes_evicted: self.episodes_evicted,
-            sampling: self.sampling.as_str().to_owned(),
+            sampling: config.sampling.as_str().to_owned(),
             episodes_discarded_stale: self.episodes_discarded_stale,
             episodes_sampled: self.state.episodes_sampled,
             sample_batches: self.state.sample_batches,
@@ -354,7 +353,7 @@ impl Core {
             rejected_total: self.rejects.total(),
             rate_limiter: self.limiter_state(),
             storage: StorageState {
-                dir: dir.to_owned(),
+                dir,
                 restored_episodes: self.restored_episodes,
                 log_bytes: self.log.bytes(),
                 last_checkpoint_unix_ms: self.last_checkpoint_ms,
@@ -375,7 +374,6 @@ fn count_dropped(header: &mut LogHeader, old: &StoredEpisode) {
 struct Shared {
     core: Mutex<Core>,
     inserted: Notify,
-    keys: RunKeys,
     config: ReplayConfig,
     started: Instant,
     latest_stats: Mutex<Vec<u8>>,
@@ -390,8 +388,7 @@ impl Shared {
     }
 
     fn snapshot(&self) -> ReplayStats {
-        let dir = self.config.dir.display().to_string();
-        self.core().stats(self.keys.run(), self.started, &dir)
+        self.core().stats(&self.config, self.started)
     }
 
     fn reject(&self, topic: &str, reject: &tap_proto::Reject) {
@@ -412,14 +409,13 @@ impl Shared {
             ));
             return self.reject(key, &reject);
         }
-        let version = episode.policy_version;
         let stored = StoredEpisode {
             steps: episode.transitions(),
             actor_id: episode.actor_id,
-            policy_version: version,
+            policy_version: episode.policy_version,
             frame: payload,
         };
-        if let Err(e) = self.core().insert(stored, version) {
+        if let Err(e) = self.core().insert(stored) {
             // The disk refused it: the episode is not stored (nor sampleable). Say so loudly.
             tracing::error!("storing an episode failed, episode dropped: {e:#}");
             return;
@@ -622,7 +618,6 @@ pub async fn run(
     let shared = Arc::new(Shared {
         core: Mutex::new(core),
         inserted: Notify::new(),
-        keys: keys.clone(),
         config: config.clone(),
         started: Instant::now(),
         latest_stats: Mutex::new(Vec::new()),

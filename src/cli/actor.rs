@@ -48,10 +48,7 @@ pub struct ActorArgs {
 }
 
 pub async fn run(args: ActorArgs) -> Result<()> {
-    let mut zenoh = args.zenoh;
-    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.connect.push("tcp/127.0.0.1:7447".into());
-    }
+    let zenoh = args.zenoh.or_local_default();
     let train = args.config.load()?;
     let (run, task) = match &train {
         Some(t) => (t.run.name.clone(), t.task.id.clone()),

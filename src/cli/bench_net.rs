@@ -155,10 +155,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
 pub async fn lag(args: LagBenchArgs) -> Result<()> {
     let config = args.config.load()?;
     let keys = RunKeys::new(&config.run.name).map_err(|e| anyhow!(e))?;
-    let mut zenoh = args.zenoh;
-    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.connect.push("tcp/127.0.0.1:7447".into());
-    }
+    let zenoh = args.zenoh.or_local_default();
     let session = zenoh
         .open(tap_proto::net::MEMBER_MODE)
         .await

@@ -19,10 +19,7 @@ pub struct EvaluatorArgs {
 
 pub async fn run(args: EvaluatorArgs) -> Result<()> {
     let config = args.config.load()?;
-    let mut zenoh = args.zenoh;
-    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.connect.push("tcp/127.0.0.1:7447".into());
-    }
+    let zenoh = args.zenoh.or_local_default();
     let eval = run_parts::evaluator_config(&config);
     let policy = run_parts::eval_policy(&config, eval.envs)?;
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "evaluator").await?;

@@ -17,10 +17,7 @@ pub struct LearnerArgs {
 pub async fn run(args: LearnerArgs) -> Result<()> {
     let config = args.config.load()?;
     run_parts::prepare_run_dir(&config)?;
-    let mut zenoh = args.zenoh;
-    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.connect.push("tcp/127.0.0.1:7447".into());
-    }
+    let zenoh = args.zenoh.or_local_default();
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "learner").await?;
     let report = tap_learner::process::run(
         run_parts::learner_config(&config)?,

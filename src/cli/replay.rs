@@ -112,7 +112,7 @@ pub async fn run(args: ReplayArgs) -> Result<()> {
     config.validate()?;
     let mut zenoh = args.zenoh;
     if zenoh.listen.is_empty() && zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.listen.push("tcp/127.0.0.1:7447".into());
+        zenoh.listen.push(tap_proto::net::DEFAULT_ENDPOINT.into());
     }
     // The rendezvous when it listens; a member of someone else's (`tap router`) when it connects.
     let mode = if zenoh.listen.is_empty() {

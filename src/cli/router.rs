@@ -15,7 +15,7 @@ pub struct RouterArgs {
 pub async fn run(args: RouterArgs) -> Result<()> {
     let mut zenoh = args.zenoh;
     if zenoh.listen.is_empty() && zenoh.config_file.is_none() {
-        zenoh.listen.push("tcp/127.0.0.1:7447".into());
+        zenoh.listen.push(tap_proto::net::DEFAULT_ENDPOINT.into());
     }
     let session = super::open_session(&zenoh, tap_proto::net::RENDEZVOUS_MODE, "router").await?;
     tracing::info!(listen = ?zenoh.listen, "zenoh router up");

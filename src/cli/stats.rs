@@ -36,10 +36,7 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         (None, None) => "default".into(),
     };
     let keys = RunKeys::new(&run).map_err(|e| anyhow!(e))?;
-    let mut zenoh = args.zenoh;
-    if zenoh.connect.is_empty() && zenoh.config_file.is_none() {
-        zenoh.connect.push("tcp/127.0.0.1:7447".into());
-    }
+    let mut zenoh = args.zenoh.or_local_default();
     let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
     // A client's open waits for its router; give up when the user said.
     zenoh

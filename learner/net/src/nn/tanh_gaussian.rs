@@ -31,9 +31,8 @@ pub fn log_prob(mean: &Tensor, log_std: &Tensor, u: &Tensor) -> Tensor {
 
 /// A reparameterised sample: returns `(tanh(u), log pi)`, differentiable in `mean` and `log_std`.
 pub fn sample(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor) {
-    let u = mean + log_std.exp() * mean.randn_like();
-    let log_pi = log_prob(mean, log_std, &u);
-    (u.tanh(), log_pi)
+    let (_, a, log_pi) = sample_raw(mean, log_std);
+    (a, log_pi)
 }
 
 /// A sample that also returns the pre-squash `u`: `(u, tanh(u), log pi)`.
@@ -42,6 +41,14 @@ pub fn sample_raw(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor, Tensor) {
     let log_pi = log_prob(mean, log_std, &u);
     let a = u.tanh();
     (u, a, log_pi)
+}
+
+/// The entropy of the pre-squash Gaussian, `sum_i log std_i + d/2 ln(2 pi e)`, over the last
+/// dimension (the squashed distribution's has no closed form).
+pub fn base_entropy(log_std: &Tensor) -> Tensor {
+    let d = *log_std.size().last().unwrap_or(&0) as f64;
+    log_std.sum_dim_intlist(-1, false, Kind::Float)
+        + 0.5 * d * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
 }
 
 /// The deterministic action (evaluation): `tanh(mean)`.
