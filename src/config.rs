@@ -120,6 +120,10 @@ pub struct AgentSection {
     /// fresh episodes).
     #[serde(default)]
     pub ppo: tap_learner::agent::PpoConfig,
+    /// HAM's settings (`algorithm = "ham"`; one update is one step on a batch of fresh
+    /// episodes).
+    #[serde(default)]
+    pub ham: tap_learner::agent::HamConfig,
 }
 
 /// The critics' normalisation layer.
@@ -163,6 +167,36 @@ pub struct NetworkSection {
     /// Widths of the ReLU layers embedding each step before the LSTM.
     #[serde(default = "default_lstm_embedding")]
     pub lstm_embedding: Vec<i64>,
+    /// HAM's glimpse network between the observation and the backbone (`[network.glimpse]`).
+    #[serde(default)]
+    pub glimpse: Option<GlimpseSection>,
+    /// The actor head's distribution: `tanh_gaussian` (TAP) or `clipped_gaussian` (HAM's
+    /// location policy: a tanh-bounded mean, a sigmoid-bounded std, clipped actions).
+    #[serde(default)]
+    pub policy: PolicyHead,
+}
+
+/// `[network.glimpse]`: what the sensor read and where, embedded apart (HAM).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GlimpseSection {
+    /// Units embedding the reading (every field but the location).
+    pub reading: i64,
+    /// Units embedding the location.
+    pub location: i64,
+    /// The observation fields that are the sensor's location.
+    pub location_fields: Vec<String>,
+}
+
+/// `network.policy`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyHead {
+    /// TAP's tanh-squashed Gaussian.
+    #[default]
+    TanhGaussian,
+    /// HAM's Gaussian location policy.
+    ClippedGaussian,
 }
 
 /// `network.backbone`.
@@ -196,6 +230,8 @@ impl Default for NetworkSection {
             backbone: BackboneKind::Transformer,
             lstm_width: default_lstm_width(),
             lstm_embedding: default_lstm_embedding(),
+            glimpse: None,
+            policy: PolicyHead::TanhGaussian,
         }
     }
 }
@@ -320,7 +356,12 @@ impl TrainConfig {
     /// Range checks; the error names the field.
     pub fn validate(&self) -> Result<()> {
         let a = &self.agent;
-        let checks: [(&str, bool); 14] = [
+        let glimpse_ok = self
+            .network
+            .glimpse
+            .as_ref()
+            .is_none_or(|g| g.reading >= 1 && g.location >= 1 && !g.location_fields.is_empty());
+        let checks: [(&str, bool); 15] = [
             ("agent.gamma", (0.0..=1.0).contains(&a.gamma)),
             (
                 "agent.lr_actor",
@@ -353,14 +394,24 @@ impl TrainConfig {
                 "network.lstm_embedding",
                 self.network.lstm_embedding.iter().all(|&w| w >= 1),
             ),
+            ("network.glimpse", glimpse_ok),
         ];
         if let Some((field, _)) = checks.iter().find(|(_, ok)| !ok) {
             bail!("{field}: value out of range");
         }
-        if let LrSchedule::WarmupCosine { warmup } = a.lr_schedule {
-            if !(0.0..1.0).contains(&warmup) {
+        match a.lr_schedule {
+            LrSchedule::WarmupCosine { warmup } if !(0.0..1.0).contains(&warmup) => {
                 bail!("agent.lr_schedule.warmup_cosine.warmup: must be in [0, 1)");
             }
+            LrSchedule::Exponential { final_value }
+                if final_value.is_nan() || final_value <= 0.0 =>
+            {
+                bail!("agent.lr_schedule.exponential.final_value: must be positive");
+            }
+            _ => {}
+        }
+        if a.algorithm == Algorithm::Ham && !(0.0..1.0).contains(&a.ham.momentum) {
+            bail!("agent.ham.momentum: must be in [0, 1)");
         }
         tap_proto::keys::RunKeys::new(&self.run.name).map_err(|e| anyhow!("run.name: {e}"))?;
         Ok(())
@@ -389,6 +440,7 @@ mod tests {
             include_str!("../configs/circle_square_rnd_lstm.toml"),
             include_str!("../configs/circle_square_ppo.toml"),
             include_str!("../configs/circle_square_ppo_lstm.toml"),
+            include_str!("../configs/circle_square_ham.toml"),
         ] {
             TrainConfig::parse(text, &[]).unwrap();
         }

@@ -1,13 +1,17 @@
 //! Turning a training configuration and a task's spec into the network's and the update's
 //! settings, in one place, so learner, actors and evaluation build the same network.
 
-use crate::config::{BackboneKind, CriticNorm, TrainConfig};
+use crate::config::{BackboneKind, CriticNorm, PolicyHead, TrainConfig};
+use anyhow::{bail, Result};
 use tap_actor::env::{EnvSpec, FieldKind};
 use tap_learner::agent::AgentConfig;
+use tap_learner::agent::Algorithm;
 use tap_learner::optim::AdamWConfig;
+use tap_net::nn::glimpse::GlimpseConfig;
 use tap_net::nn::lstm::LstmConfig;
 use tap_net::nn::network::{NetworkSpec, ObsField};
 use tap_net::nn::norm::RenormConfig;
+use tap_net::nn::policy_head::PolicyKind;
 use tap_net::nn::transformer::TransformerConfig;
 use tap_net::nn::vit::VitConfig;
 
@@ -44,6 +48,15 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
                 embedding: n.lstm_embedding.clone(),
             }),
         },
+        glimpse: n.glimpse.as_ref().map(|g| GlimpseConfig {
+            reading: g.reading,
+            location: g.location,
+            location_fields: g.location_fields.clone(),
+        }),
+        policy: match n.policy {
+            PolicyHead::TanhGaussian => PolicyKind::TanhGaussian,
+            PolicyHead::ClippedGaussian => PolicyKind::ClippedGaussian,
+        },
         critic_norm: match config.agent.critic_norm {
             CriticNorm::BatchNorm => RenormConfig::batch_norm(),
             CriticNorm::BatchRenorm => RenormConfig {
@@ -52,6 +65,26 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
             },
         },
     }
+}
+
+/// What only the task can show is wrong with `config`: glimpse location fields it lacks, HAM
+/// on a task it cannot reward (HAM rewards right classifications).
+pub fn check_against_task(config: &TrainConfig, env: &EnvSpec) -> Result<()> {
+    if config.agent.algorithm == Algorithm::Ham
+        && !matches!(
+            env.prediction,
+            tap_actor::env::PredictionSpec::Classification { .. }
+        )
+    {
+        bail!(
+            "agent.algorithm: ham rewards right classifications, and `{}` is a regression task",
+            config.task.id
+        );
+    }
+    if let Err(e) = network_spec(config, env).validate() {
+        bail!("network.glimpse.location_fields: {e}");
+    }
+    Ok(())
 }
 
 /// The ViT for the task's image field (`H x W x C`, flattened below 101 values): its side and
@@ -91,5 +124,6 @@ pub fn agent_config(config: &TrainConfig) -> AgentConfig {
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),
         ppo: a.ppo,
+        ham: a.ham,
     }
 }

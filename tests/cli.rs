@@ -50,7 +50,11 @@ fn env_rollout_prints_json_lines() {
 
 #[test]
 fn bad_arguments_are_one_clear_error() {
-    let cases: [(&[&str], &str); 6] = [
+    let ham = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/circle_square_ham.toml"
+    );
+    let cases: [(&[&str], &str); 8] = [
         (&["env", "rollout", "--task", "nope"], "unknown task `nope`"),
         (
             &[
@@ -94,6 +98,21 @@ fn bad_arguments_are_one_clear_error() {
                 "agent.ppo.clip_range=0.1",
             ],
             "clip_range",
+        ),
+        // What only the task shows: HAM rewards classifications; glimpse fields must exist.
+        (
+            &["learner", "--config", ham, "--set", "task.id=\"toolbox\""],
+            "agent.algorithm: ham rewards right classifications",
+        ),
+        (
+            &[
+                "learner",
+                "--config",
+                ham,
+                "--set",
+                "network.glimpse.location_fields=[\"sensor_pos\"]",
+            ],
+            "network.glimpse.location_fields: glimpse location field `sensor_pos`",
         ),
     ];
     for (args, expected) in cases {

@@ -235,3 +235,60 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
         serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval["episodes"], 16);
 }
+
+#[test]
+fn a_ham_run_trains_on_policy_through_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/circle_square_ham.toml"
+    );
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+    let sets = [
+        "run.name=it-ham",
+        &format!("run.dir=\"{runs}\""),
+        "run.device=\"cpu\"",
+        "task.total_env_steps=4000",
+        "task.envs_per_actor=8",
+        "agent.batch_episodes=16",
+        "network.lstm_width=64",
+        "eval.episodes=16",
+        "eval.every_s=2.0",
+    ];
+    let mut args = vec!["train", "--config", config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let train = Proc::spawn("train", dir.path(), &args);
+    let status = train.wait(Duration::from_secs(600));
+    let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
+    assert!(status.success(), "tap train failed:\n{log}");
+    let run = dir.path().join("runs").join("it-ham");
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    // HAM's own numbers: the baseline's loss, the share of right final predictions.
+    for name in ["losses/value", "losses/actor", "train/final_correct"] {
+        let values = metric(&csv, name);
+        assert!(values.len() >= 3, "{name}: {values:?}\n{log}");
+        assert!(values.iter().all(|v| v.is_finite()), "{name}: {values:?}");
+    }
+    let correct = metric(&csv, "train/final_correct");
+    assert!(
+        correct.iter().all(|c| (0.0..=1.0).contains(c)),
+        "{correct:?}"
+    );
+    // The learning rate decays from 8e-4 towards 3.7358e-4.
+    let lr = metric(&csv, "charts/lr_actor");
+    assert!(
+        lr[0] <= 8e-4 + 1e-12 && lr.last().unwrap() < &lr[0],
+        "{lr:?}"
+    );
+    let lag = metric(&csv, "charts/batch_policy_lag");
+    assert!(
+        !lag.is_empty() && lag.iter().all(|&l| l == 0.0),
+        "stale batches: {lag:?}"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 16);
+}

@@ -1,6 +1,7 @@
 //! Acting with the TAP network (`tap-net`, the learner's own definition): incremental inference
 //! over each environment's episode with a key/value cache, stochastic actions for training and
-//! the tanh of the mean for evaluation, and the predictor's output at every step.
+//! the distribution's mode for evaluation (TAP: the tanh of the mean), and the predictor's
+//! output at every step.
 //!
 //! Until the first weights arrive (version 0) actions are uniformly random, which is how the
 //! run's first `learning_starts` env steps are spent: the learner broadcasts no weights before.
@@ -10,7 +11,6 @@
 use crate::env::{FieldData, Observation};
 use crate::policy::{Policy, RandomPolicy};
 use tap_net::nn::network::{BackboneCache, NetworkSpec, TapNetwork};
-use tap_net::nn::tanh_gaussian;
 use tap_proto::Weights;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -19,7 +19,7 @@ use tch::{nn, Device, Kind, Tensor};
 pub enum ActionMode {
     /// Sample (training).
     Stochastic,
-    /// `tanh(mean)` (evaluation).
+    /// The mode, `tanh(mean)` for TAP (evaluation).
     Deterministic,
 }
 
@@ -127,12 +127,12 @@ impl Policy for NetworkPolicy {
         let (mean, log_std) = self.net.policy(&h);
         let a = match self.mode {
             ActionMode::Stochastic => {
-                let (u, a, _) = tanh_gaussian::sample_raw(&mean, &log_std);
+                let (u, a, _) = self.net.policy_kind().sample_raw(&mean, &log_std);
                 self.raw.resize(actions.len(), 0.0);
                 write_rows(&u, &mut self.raw);
                 a
             }
-            ActionMode::Deterministic => tanh_gaussian::mode(&mean),
+            ActionMode::Deterministic => self.net.policy_kind().mode(&mean),
         };
         write_rows(&a, actions);
     }

@@ -26,13 +26,22 @@
 //! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
 //! only enters as a next state. The shared encoder and backbone are updated by both the critic
 //! and the actor optimiser (NOTES). TAP-RND runs the SAC update while its actors act at random.
+//!
+//! The on-policy comparison systems have their own modules: [`ppo`] (PPO-TAP, PPO-LSTM) and
+//! [`ham`] (HAM).
+
+mod ham;
+mod ppo;
+
+pub use ham::{final_correct_rewards, HamConfig};
+pub use ppo::PpoConfig;
 
 use crate::batch::{BatchTargets, EpisodeBatch};
 use crate::flat::FlatParams;
-use crate::optim::{warmup_cosine, AdamW, AdamWConfig};
+use crate::optim::{exponential_decay, warmup_cosine, AdamW, AdamWConfig, Sgd};
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
-use tap_net::nn::tanh_gaussian;
+use tap_net::nn::policy_head::PolicyKind;
 use tch::{nn, Device, Kind, Tensor};
 
 /// Which algorithm.
@@ -48,44 +57,14 @@ pub enum Algorithm {
     /// PPO-TAP: on-policy (the replay in its fifo mode), GAE, the clipped surrogate, a value
     /// head on the shared backbone, the prediction loss trained jointly.
     Ppo,
+    /// HAM: REINFORCE with a learned baseline for a right final classification, on-policy.
+    Ham,
 }
 
-/// PPO's hyperparameters; the defaults are the official code's `config/algorithm/ppo.yaml`
-/// (clip 0.2, lambda 0.95, value 0.5, entropy 0.01, clipped value loss, gradient norm 0.5).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PpoConfig {
-    /// The surrogate's clip range epsilon.
-    pub clip: f64,
-    /// GAE's lambda.
-    pub gae_lambda: f64,
-    /// Passes over each batch of fresh episodes.
-    pub epochs: u64,
-    /// Episodes per minibatch (0: the whole batch); each pass shuffles the episodes.
-    pub minibatch_episodes: u32,
-    /// Clip the value loss around the old values as PPO's paper does (the reference's
-    /// `clip_vloss`).
-    pub clip_value_loss: bool,
-    /// Weight of the value loss.
-    pub value_coef: f64,
-    /// Weight of the entropy bonus (the pre-squash Gaussian's entropy).
-    pub entropy_coef: f64,
-    /// Global gradient-norm clip.
-    pub max_grad_norm: f64,
-}
-
-impl Default for PpoConfig {
-    fn default() -> Self {
-        Self {
-            clip: 0.2,
-            gae_lambda: 0.95,
-            epochs: 4,
-            minibatch_episodes: 0,
-            clip_value_loss: true,
-            value_coef: 0.5,
-            entropy_coef: 0.01,
-            max_grad_norm: 0.5,
-        }
+impl Algorithm {
+    /// Whether it learns from fresh episodes only (the replay's fifo mode).
+    pub fn is_on_policy(self) -> bool {
+        matches!(self, Self::Ppo | Self::Ham)
     }
 }
 
@@ -99,6 +78,11 @@ pub enum LrSchedule {
     WarmupCosine {
         /// Warm-up fraction of training.
         warmup: f64,
+    },
+    /// Exponential decay from the configured rate to `final_value` at the end (HAM).
+    Exponential {
+        /// The rate at the end of training.
+        final_value: f64,
     },
 }
 
@@ -137,6 +121,8 @@ pub struct AgentConfig {
     pub adamw: AdamWConfig,
     /// PPO's settings (the `ppo` algorithm only).
     pub ppo: PpoConfig,
+    /// HAM's settings (the `ham` algorithm only).
+    pub ham: HamConfig,
 }
 
 /// One update's numbers, by metric name.
@@ -159,8 +145,12 @@ pub struct Agent {
     critic_updates: u64,
     actor_updates: u64,
     target_entropy: f64,
-    /// PPO's value head on the backbone features and its one optimiser over every parameter.
-    ppo: Option<(nn::Linear, AdamW)>,
+    /// The on-policy systems' value head (PPO's critic, HAM's baseline) on the backbone.
+    value_head: Option<nn::Linear>,
+    /// PPO's one optimiser over every parameter.
+    ppo_opt: Option<AdamW>,
+    /// HAM's one optimiser over every parameter.
+    ham_opt: Option<Sgd>,
 }
 
 /// The parameter groups of the flat layout, in order: the critic optimiser owns groups 0..=1,
@@ -226,8 +216,8 @@ impl Agent {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(device);
         let net = TapNetwork::new(&vs, spec.clone());
-        // PPO's value head sits in the critic group ("critic_value"), before the flat layout.
-        let value_head = (config.algorithm == Algorithm::Ppo).then(|| {
+        // The value head sits in the critic group ("critic_value"), before the flat layout.
+        let value_head = config.algorithm.is_on_policy().then(|| {
             let d = net.feature_width();
             let config = nn::LinearConfig {
                 ws_init: nn::Init::Randn {
@@ -241,7 +231,7 @@ impl Agent {
         });
         let flat = FlatParams::new(&vs, &GROUPS, true).expect("every parameter in a group");
         let target = match config.algorithm {
-            Algorithm::CrossQ | Algorithm::Ppo => None,
+            Algorithm::CrossQ | Algorithm::Ppo | Algorithm::Ham => None,
             Algorithm::Sac | Algorithm::Rnd => {
                 let mut tvs = nn::VarStore::new(device);
                 let tnet = TapNetwork::new(&tvs, spec.clone());
@@ -272,12 +262,26 @@ impl Agent {
                 ..config.adamw
             },
         );
-        let ppo = value_head.map(|head| {
-            let (values, grads) = flat.span(0, 2);
-            (head, AdamW::new(values, grads, config.adamw))
+        let (all_values, all_grads) = flat.span(0, 2);
+        let ppo_opt = (config.algorithm == Algorithm::Ppo).then(|| {
+            AdamW::new(
+                all_values.shallow_clone(),
+                all_grads.shallow_clone(),
+                config.adamw,
+            )
+        });
+        let ham_opt = (config.algorithm == Algorithm::Ham).then(|| {
+            Sgd::new(
+                all_values,
+                all_grads,
+                config.ham.momentum,
+                config.ham.nesterov,
+            )
         });
         Self {
-            ppo,
+            value_head,
+            ppo_opt,
+            ham_opt,
             target_entropy: -(spec.action_dim as f64),
             vs,
             net,
@@ -312,6 +316,23 @@ impl Agent {
         match self.config.lr_schedule {
             LrSchedule::Constant => peak,
             LrSchedule::WarmupCosine { warmup } => warmup_cosine(peak, warmup, progress),
+            LrSchedule::Exponential { final_value } => {
+                exponential_decay(peak, final_value, progress)
+            }
+        }
+    }
+
+    /// The actions' pre-squash samples `u` the on-policy updates score: the actors' own, else
+    /// (episodes recorded without them) recovered from the stored actions, exactly for a
+    /// clipped Gaussian's unclipped ones and by atanh for the tanh-Gaussian (where saturated
+    /// actions then get wrong log-probabilities).
+    fn raw_actions(&self, batch: &EpisodeBatch) -> Tensor {
+        match (&batch.raw_actions, self.net.policy_kind()) {
+            (Some(raw), _) => raw.shallow_clone(),
+            (None, PolicyKind::TanhGaussian) => {
+                batch.actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh()
+            }
+            (None, PolicyKind::ClippedGaussian) => batch.actions.shallow_clone(),
         }
     }
 
@@ -327,8 +348,12 @@ impl Agent {
     /// One critic update (and, every `policy_delay`, actor and temperature updates) from
     /// `batch`; `progress` in [0, 1] drives the learning-rate schedule.
     pub fn update(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
-        if self.ppo.is_some() {
-            let metrics = self.ppo_iteration(batch, progress);
+        let on_policy = match self.config.algorithm {
+            Algorithm::Ppo => Some(self.ppo_iteration(batch, progress)),
+            Algorithm::Ham => Some(self.ham_iteration(batch, progress)),
+            Algorithm::CrossQ | Algorithm::Sac | Algorithm::Rnd => None,
+        };
+        if let Some(metrics) = on_policy {
             self.critic_updates += 1;
             return metrics;
         }
@@ -344,157 +369,6 @@ impl Agent {
             }
         }
         metrics
-    }
-
-    /// One PPO-TAP iteration on a batch of fresh whole episodes (acted with the current
-    /// parameters; the replay's fifo mode guarantees it). With `h` the backbone features,
-    /// `r_t = base_reward_t - sg(l_t)` as in TAP, advantages by GAE on the value head
-    /// (`crate::on_policy`), then `epochs` passes over shuffled minibatches of episodes, each
-    /// step on
-    /// ```text
-    /// L = L_clip(pi / pi_old, A) + c_v L_value - c_e H(N(mean, std)) + w_pred mean_t l_t
-    /// ```
-    /// where `pi_old` and `V_old` are this batch's values under the parameters before the first
-    /// step (evaluation mode, as the actors act), on the actors' pre-squash samples.
-    fn ppo_iteration(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
-        let cfg = self.config.ppo;
-        let t = batch.steps();
-        let valid = &batch.valid;
-        // The actors' own pre-squash samples; atanh of the stored actions only for episodes
-        // without them (then saturated actions get wrong log-probabilities).
-        let u = match &batch.raw_actions {
-            Some(raw) => raw.shallow_clone(),
-            None => batch.actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh(),
-        };
-        let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
-        let (old_log_prob, old_values, advantages, returns) = tch::no_grad(|| {
-            let h = self.net.features(&batch.fields, false);
-            let h_now = h.narrow(1, 0, t);
-            let (mean, log_std) = self.net.policy(&h_now);
-            let old_log_prob = tanh_gaussian::log_prob(&mean, &log_std, &u);
-            let v = h.apply(value_head).squeeze_dim(-1);
-            let pred_loss = prediction_loss(
-                &self.net.predict(&h_now),
-                &batch.targets,
-                self.config.normalize_cross_entropy,
-            );
-            let rewards = recompute_rewards(&batch.base_rewards, &pred_loss);
-            // The value after the last step: 0 if the episode terminated, else V(o_T).
-            let last = (valid.sum_dim_intlist(1, false, Kind::Int64) - 1).clamp_min(0);
-            let done = batch
-                .terminated
-                .gather(1, &last.unsqueeze(1), false)
-                .squeeze_dim(1);
-            let v_end = v.gather(1, &(last + 1).unsqueeze(1), false).squeeze_dim(1);
-            let bootstrap = v_end * (1.0 - done);
-            let (adv, ret) = crate::on_policy::gae(
-                &rewards,
-                &v.narrow(1, 0, t),
-                valid,
-                &bootstrap,
-                self.config.gamma,
-                cfg.gae_lambda,
-            );
-            let adv = crate::on_policy::normalize_advantages(&adv, valid);
-            (old_log_prob, v.narrow(1, 0, t), adv, ret)
-        });
-        let lr = self.lr(self.config.lr_actor, progress);
-        let b = batch.len();
-        let per = match cfg.minibatch_episodes {
-            0 => b,
-            n => i64::from(n).min(b),
-        };
-        let mut m = Metrics::new();
-        for _ in 0..cfg.epochs.max(1) {
-            let order = Tensor::randperm(b, (Kind::Int64, Device::Cpu));
-            let mut start = 0;
-            while start < b {
-                let index = order.narrow(0, start, per.min(b - start));
-                start += per;
-                let pick = |x: &Tensor| x.index_select(0, &index.to_device(x.device()));
-                let mb = batch.select(&index);
-                m = self.ppo_step(
-                    &mb,
-                    (&pick(&u), &pick(&old_log_prob), &pick(&old_values)),
-                    (&pick(&advantages), &pick(&returns)),
-                    lr,
-                );
-            }
-        }
-        m.insert("charts/lr_actor", lr);
-        m.insert("values/v", masked_mean(&returns, valid).double_value(&[]));
-        m
-    }
-
-    /// One gradient step of [`Agent::ppo_iteration`] on a minibatch of its episodes, with their
-    /// pre-squash actions, old log-probabilities and values, advantages and returns.
-    fn ppo_step(
-        &mut self,
-        batch: &EpisodeBatch,
-        (u, old_log_prob, old_values): (&Tensor, &Tensor, &Tensor),
-        (advantages, returns): (&Tensor, &Tensor),
-        lr: f64,
-    ) -> Metrics {
-        let cfg = self.config.ppo;
-        let t = batch.steps();
-        let valid = &batch.valid;
-        let h = self.net.features(&batch.fields, true);
-        let h_now = h.narrow(1, 0, t);
-        let (mean, log_std) = self.net.policy(&h_now);
-        let log_prob = tanh_gaussian::log_prob(&mean, &log_std, u);
-        let policy_loss = crate::on_policy::clipped_surrogate_loss(
-            &log_prob,
-            old_log_prob,
-            advantages,
-            cfg.clip,
-            valid,
-        );
-        let (value_head, _) = self.ppo.as_ref().expect("a PPO agent");
-        let v = h_now.apply(value_head).squeeze_dim(-1);
-        let value_loss = if cfg.clip_value_loss {
-            crate::on_policy::clipped_value_loss(&v, old_values, returns, cfg.clip, valid)
-        } else {
-            crate::on_policy::value_loss(&v, returns, valid)
-        };
-        // The bonus is the pre-squash Gaussian's entropy: the estimate -log pi(a) of the taken
-        // actions would push density away from them without bound.
-        let gaussian_entropy = masked_mean(&tanh_gaussian::base_entropy(&log_std), valid);
-        let entropy = -masked_mean(&log_prob, valid).detach();
-        let pred = self.net.predict(&h_now);
-        let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy),
-            valid,
-        );
-        let loss = &policy_loss + cfg.value_coef * &value_loss
-            - cfg.entropy_coef * &gaussian_entropy
-            + self.config.prediction_loss_weight * &pred_loss;
-        self.flat.zero_grad();
-        loss.backward();
-        let grad_norm = self.flat.clip_grad_norm(cfg.max_grad_norm);
-        let (_, opt) = self.ppo.as_mut().expect("a PPO agent");
-        opt.step(lr);
-        let _guard = tch::no_grad_guard();
-        let log_ratio = (&log_prob - old_log_prob).clamp(-20.0, 20.0);
-        let approx_kl = masked_mean(&((log_ratio.exp() - 1.0) - &log_ratio), valid);
-        let clipped = (log_ratio.exp() - 1.0)
-            .abs()
-            .gt(cfg.clip)
-            .to_kind(Kind::Float);
-        let mut m = Metrics::new();
-        m.insert("losses/actor", policy_loss.double_value(&[]));
-        m.insert("losses/value", value_loss.double_value(&[]));
-        m.insert("losses/prediction", pred_loss.double_value(&[]));
-        m.insert("charts/entropy", entropy.double_value(&[]));
-        m.insert("charts/approx_kl", approx_kl.double_value(&[]));
-        m.insert(
-            "charts/clip_fraction",
-            masked_mean(&clipped, valid).double_value(&[]),
-        );
-        m.insert("charts/grad_norm", grad_norm);
-        if let Some(accuracy) = accuracy(&pred, &batch.targets, valid) {
-            m.insert("train/accuracy", accuracy);
-        }
-        m
     }
 
     fn critic_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
@@ -513,7 +387,8 @@ impl Agent {
         let alpha = self.log_alpha.exp().detach();
         let (next_action, next_log_pi) = tch::no_grad(|| {
             let (mean, log_std) = self.net.policy(&h_next);
-            tanh_gaussian::sample(&mean, &log_std)
+            let (_, a, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
+            (a, log_pi)
         });
         let flat = |x: &Tensor, w: i64| x.reshape([n, w]);
         let d = h.size()[2];
@@ -588,7 +463,7 @@ impl Agent {
             h_now.detach()
         };
         let (mean, log_std) = self.net.policy(&policy_features);
-        let (action, log_pi) = tanh_gaussian::sample(&mean, &log_std);
+        let (_, action, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
         let q = self.net.critic.forward(
             &critic_features.reshape([n, d]),
             &action.reshape([n, a]),
@@ -645,8 +520,11 @@ impl Agent {
         out.extend(self.actor_opt.state("opt.actor"));
         out.extend(self.critic_opt.state("opt.critic"));
         out.extend(self.alpha_opt.state("opt.alpha"));
-        if let Some((_, opt)) = &self.ppo {
+        if let Some(opt) = &self.ppo_opt {
             out.extend(opt.state("opt.ppo"));
+        }
+        if let Some(opt) = &self.ham_opt {
+            out.extend(opt.state("opt.ham"));
         }
         out.push((
             "counters".into(),
@@ -684,8 +562,11 @@ impl Agent {
         self.actor_opt.load_state("opt.actor", &map)?;
         self.critic_opt.load_state("opt.critic", &map)?;
         self.alpha_opt.load_state("opt.alpha", &map)?;
-        if let Some((_, opt)) = &mut self.ppo {
+        if let Some(opt) = &mut self.ppo_opt {
             opt.load_state("opt.ppo", &map)?;
+        }
+        if let Some(opt) = &mut self.ham_opt {
+            opt.load_state("opt.ham", &map)?;
         }
         let counters = map.get("counters").ok_or("checkpoint lacks `counters`")?;
         self.critic_updates = counters.int64_value(&[0]) as u64;

@@ -1,5 +1,6 @@
-//! AdamW over one flat parameter slice, with its state in plain tensors (so checkpoints hold
-//! it and a resumed run continues bit for bit), and the learning-rate and UTD schedules.
+//! AdamW and SGD with (Nesterov) momentum over one flat parameter slice, with their state in
+//! plain tensors (so checkpoints hold it and a resumed run continues bit for bit), and the
+//! learning-rate and UTD schedules.
 //!
 //! AdamW (Loshchilov & Hutter; optax's `adamw` defaults b1 0.9, b2 0.999, eps 1e-8, weight decay
 //! 1e-4 applied to every parameter):
@@ -132,6 +133,100 @@ impl AdamW {
     }
 }
 
+/// SGD with momentum `mu` as optax's `sgd(momentum, nesterov)` (HAM, NOTES.md: momentum 0.9,
+/// Nesterov):
+/// ```text
+/// t <- g + mu t,   p <- p - lr (g + mu t)   (Nesterov; plain momentum: p <- p - lr t)
+/// ```
+#[derive(Debug)]
+pub struct Sgd {
+    momentum: f64,
+    nesterov: bool,
+    params: Tensor,
+    grads: Tensor,
+    trace: Tensor,
+    steps: u64,
+}
+
+impl Sgd {
+    /// An optimiser over `params` whose gradients backward passes leave in `grads`.
+    pub fn new(params: Tensor, grads: Tensor, momentum: f64, nesterov: bool) -> Self {
+        assert_eq!(
+            params.size(),
+            grads.size(),
+            "parameters and gradients differ"
+        );
+        Self {
+            trace: params.zeros_like(),
+            momentum,
+            nesterov,
+            params,
+            grads,
+            steps: 0,
+        }
+    }
+
+    /// One update with learning rate `lr`.
+    pub fn step(&mut self, lr: f64) {
+        self.steps += 1;
+        tch::no_grad(|| {
+            let _ = self.trace.g_mul_scalar_(self.momentum);
+            let _ = self.trace.g_add_(&self.grads);
+            if self.nesterov {
+                let update = &self.grads + &self.trace * self.momentum;
+                let _ = self.params.g_add_(&(update * -lr));
+            } else {
+                let _ = self.params.g_add_(&(&self.trace * -lr));
+            }
+        });
+    }
+
+    /// The state as named tensors under `prefix` (for checkpoints).
+    pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        vec![
+            (
+                format!("{prefix}.steps"),
+                Tensor::from_slice(&[self.steps as i64]),
+            ),
+            (format!("{prefix}.trace"), self.trace.shallow_clone()),
+        ]
+    }
+
+    /// Restores a state made by [`Sgd::state`].
+    pub fn load_state(
+        &mut self,
+        prefix: &str,
+        state: &std::collections::HashMap<String, Tensor>,
+    ) -> Result<(), String> {
+        let get = |name: String| {
+            state
+                .get(&name)
+                .ok_or_else(|| format!("checkpoint lacks `{name}`"))
+        };
+        let steps = get(format!("{prefix}.steps"))?.int64_value(&[0]) as u64;
+        let trace = get(format!("{prefix}.trace"))?;
+        if trace.size() != self.trace.size() {
+            return Err(format!(
+                "optimiser state `{prefix}` has {:?} values, this network {:?}",
+                trace.size(),
+                self.trace.size()
+            ));
+        }
+        tch::no_grad(|| self.trace.copy_(trace));
+        self.steps = steps;
+        Ok(())
+    }
+}
+
+/// Exponential decay from `initial` to `final_value` over training (HAM's learning rate,
+/// 8e-4 to 3.7358e-4): `initial (final / initial)^progress`.
+pub fn exponential_decay(initial: f64, final_value: f64, progress: f64) -> f64 {
+    if initial <= 0.0 {
+        return initial;
+    }
+    initial * (final_value / initial).powf(progress.clamp(0.0, 1.0))
+}
+
 /// A value that ramps linearly from `start` to `end` over the first `fraction` of training, then
 /// stays (the UTD schedule: CrossQ 0.25 -> 3.5 over 45%, SAC 0.25 -> 1.5 over 40%).
 pub fn linear_ramp(start: f64, end: f64, fraction: f64, progress: f64) -> f64 {
@@ -227,7 +322,46 @@ mod tests {
     }
 
     #[test]
+    fn nesterov_sgd_matches_the_hand_update() {
+        let (p, g) = param(&[1.0, -0.5]);
+        let mut opt = Sgd::new(p.shallow_clone(), g.shallow_clone(), 0.9, true);
+        let (mut q, mut t) = ([1.0f64, -0.5], [0.0f64; 2]);
+        for _ in 0..4 {
+            g.shallow_clone().copy_(&(p.square() * 3.0)); // gradient of sum(p^3)
+            opt.step(0.1);
+            for i in 0..2 {
+                let grad = 3.0 * q[i] * q[i];
+                t[i] = grad + 0.9 * t[i];
+                q[i] -= 0.1 * (grad + 0.9 * t[i]);
+            }
+        }
+        let got = Vec::<f32>::try_from(&p).unwrap();
+        for (g, e) in got.iter().zip(q) {
+            assert!((*g as f64 - e).abs() < 1e-5, "{got:?} vs {q:?}");
+        }
+        // Plain momentum: the first step is -lr g, the second -lr (g2 + mu g1).
+        let (p, g) = param(&[2.0]);
+        let mut plain = Sgd::new(p.shallow_clone(), g.shallow_clone(), 0.5, false);
+        let _ = g.shallow_clone().fill_(1.0);
+        plain.step(0.1);
+        plain.step(0.1);
+        assert!((p.double_value(&[0]) - (2.0 - 0.1 - 0.1 * 1.5)).abs() < 1e-6);
+        // The state resumes the same trajectory.
+        let state: std::collections::HashMap<_, _> = plain.state("ham").into_iter().collect();
+        let q = p.copy();
+        let mut other = Sgd::new(q.shallow_clone(), g.shallow_clone(), 0.5, false);
+        other.load_state("ham", &state).unwrap();
+        plain.step(0.1);
+        other.step(0.1);
+        assert_eq!(p, q);
+    }
+
+    #[test]
     fn schedules() {
+        assert!((exponential_decay(8e-4, 3.7358e-4, 0.0) - 8e-4).abs() < 1e-15);
+        assert!((exponential_decay(8e-4, 3.7358e-4, 1.0) - 3.7358e-4).abs() < 1e-12);
+        let mid = exponential_decay(8e-4, 3.7358e-4, 0.5);
+        assert!((mid - (8e-4f64 * 3.7358e-4).sqrt()).abs() < 1e-12);
         assert_eq!(linear_ramp(0.25, 3.5, 0.45, 0.0), 0.25);
         assert!((linear_ramp(0.25, 3.5, 0.45, 0.225) - 1.875).abs() < 1e-12);
         assert_eq!(linear_ramp(0.25, 3.5, 0.45, 0.9), 3.5);

@@ -213,7 +213,7 @@ pub async fn run(
     let mut updates_at_status = agent.updates();
     let mut updates_per_s = 0.0;
     tokio::pin!(shutdown);
-    let on_policy = config.agent.algorithm == crate::agent::Algorithm::Ppo;
+    let on_policy = config.agent.algorithm.is_on_policy();
     if progress.weights_version > 0 || on_policy {
         // After a restart actors may hold older weights: send the restored ones at once. An
         // on-policy learner also starts by publishing, so its first batch is its own policy's.

@@ -6,8 +6,11 @@ use tap_learner::agent::*;
 use tap_learner::batch::{BatchTargets, EpisodeBatch};
 use tap_learner::optim::AdamWConfig;
 use tap_net::nn::critic::TwinCritic;
+use tap_net::nn::glimpse::GlimpseConfig;
+use tap_net::nn::lstm::LstmConfig;
 use tap_net::nn::network::{NetworkSpec, ObsField};
 use tap_net::nn::norm::RenormConfig;
+use tap_net::nn::policy_head::PolicyKind;
 use tap_net::nn::transformer::TransformerConfig;
 use tap_net::nn::vit::VitConfig;
 use tap_proto::{Episode, ObsColumn, ObsData, Targets};
@@ -49,6 +52,8 @@ fn spec(norm: RenormConfig) -> NetworkSpec {
         vit: VitConfig::default(),
         critic_norm: norm,
         lstm: None,
+        glimpse: None,
+        policy: PolicyKind::TanhGaussian,
     }
 }
 
@@ -69,6 +74,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         initial_log_alpha: 0.0,
         adamw: AdamWConfig::default(),
         ppo: Default::default(),
+        ham: Default::default(),
     }
 }
 
@@ -404,5 +410,98 @@ fn ppo_trains_perception_value_and_policy_and_checkpoints() {
     let a = agent.update(&on_policy_batch(3), 0.5);
     tch::manual_seed(9);
     let b = restored.update(&on_policy_batch(3), 0.5);
+    assert_eq!(a, b);
+}
+
+/// HAM's network on the test episodes: the glimpse network (time as the "location"), an LSTM,
+/// the clipped Gaussian location policy.
+fn ham_spec() -> NetworkSpec {
+    NetworkSpec {
+        lstm: Some(LstmConfig {
+            width: 32,
+            embedding: vec![],
+        }),
+        glimpse: Some(GlimpseConfig {
+            reading: 16,
+            location: 8,
+            location_fields: vec!["time_step".into()],
+        }),
+        policy: PolicyKind::ClippedGaussian,
+        ..spec(RenormConfig::batch_norm())
+    }
+}
+
+/// Episodes whose final prediction (the actor's) is right exactly when their actions are
+/// positive, whatever the label: REINFORCE must move the location policy towards positive
+/// actions.
+fn ham_batch(seed: u64) -> EpisodeBatch {
+    let episodes: Vec<Episode> = (0..8)
+        .map(|i| {
+            let label = ((seed + i) % 2) as u32;
+            let rewarded = (i / 2) % 2 == 0;
+            let mut e = episode(seed * 8 + i, label);
+            let sign = if rewarded { 0.5 } else { -0.5 };
+            e.actions.iter_mut().for_each(|a| *a = sign);
+            e.raw_actions = e.actions.clone();
+            let said = if rewarded { label } else { 1 - label };
+            e.prediction_dim = 2;
+            e.predictions = (0..e.steps)
+                .flat_map(|_| if said == 1 { [0.0, 1.0] } else { [1.0, 0.0] })
+                .collect();
+            e
+        })
+        .collect();
+    EpisodeBatch::from_episodes(&episodes, Device::Cpu).unwrap()
+}
+
+#[test]
+fn ham_reinforces_rewarded_locations_learns_to_classify_and_checkpoints() {
+    let _serial = serial();
+    let mut cfg = config(Algorithm::Ham);
+    cfg.lr_actor = 0.05;
+    cfg.ham.beta = 1.0;
+    let mut agent = Agent::new(ham_spec(), cfg.clone(), Device::Cpu, 5);
+    assert!(agent
+        .vs
+        .variables()
+        .keys()
+        .any(|k| k.starts_with("encoder.glimpse")));
+    let mean_action = |agent: &Agent| {
+        let b = ham_batch(0);
+        let h = agent.net.features(&b.fields, false).narrow(1, 0, b.steps());
+        agent.net.policy(&h).0.mean(Kind::Float).double_value(&[])
+    };
+    let before = mean_action(&agent);
+    let baseline_before = snapshot(&agent.vs, "critic_value");
+    let first = agent.update(&ham_batch(0), 0.0);
+    // Half the episodes end right: the mean final reward is 0.5.
+    assert!(
+        (first["train/final_correct"] - 0.5).abs() < 1e-6,
+        "{first:?}"
+    );
+    let mut last = BTreeMap::new();
+    for i in 0..40 {
+        last = agent.update(&ham_batch(i % 4), 0.0);
+    }
+    let after = mean_action(&agent);
+    assert!(
+        after > before + 0.2,
+        "the policy mean moves to rewarded actions: {before} -> {after}"
+    );
+    assert!(changed(&baseline_before, &agent.vs), "the baseline learns");
+    let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
+    assert!(end < start - 0.1, "the classifier learns: {start} -> {end}");
+    assert_eq!(agent.updates(), 41);
+    // Resuming gives the same next step, momentum included.
+    let state: Vec<(String, Tensor)> = agent
+        .state()
+        .into_iter()
+        .map(|(k, v)| (k, v.copy()))
+        .collect();
+    assert!(state.iter().any(|(k, _)| k == "opt.ham.trace"));
+    let mut restored = Agent::new(ham_spec(), cfg, Device::Cpu, 99);
+    restored.load_state(state).unwrap();
+    let a = agent.update(&ham_batch(1), 0.5);
+    let b = restored.update(&ham_batch(1), 0.5);
     assert_eq!(a, b);
 }

@@ -69,11 +69,12 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         backlog: args.backlog.unwrap_or(2 * envs),
         follow_rate_limiter: !args.ignore_rate_limiter,
     };
-    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;
+    // A configuration the task refuses fails before a session is opened.
     let policy: Box<dyn tap_actor::policy::Policy> = match &train {
         Some(t) => super::run_parts::actor_policy(t, envs, args.seed)?,
         None => Box::new(RandomPolicy::new(&spec, args.seed)),
     };
+    let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;
     let report = acting::run(config, session.clone(), policy, super::shutdown_signal()).await;
     let _ = session.close().await;
     let report = report?;

@@ -16,15 +16,13 @@ pub struct LearnerArgs {
 
 pub async fn run(args: LearnerArgs) -> Result<()> {
     let config = args.config.load()?;
+    // Everything the configuration can get wrong fails before a session is opened.
+    let learner = run_parts::learner_config(&config)?;
     run_parts::prepare_run_dir(&config)?;
     let zenoh = args.zenoh.or_local_default();
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "learner").await?;
-    let report = tap_learner::process::run(
-        run_parts::learner_config(&config)?,
-        session.clone(),
-        super::shutdown_signal(),
-    )
-    .await;
+    let report =
+        tap_learner::process::run(learner, session.clone(), super::shutdown_signal()).await;
     let _ = session.close().await;
     let report = report?;
     tracing::info!(

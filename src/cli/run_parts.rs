@@ -20,9 +20,11 @@ use tokio::task::JoinHandle;
 
 /// The task's spec.
 pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
-    Ok(registry::make(&config.task.id, Split::Train)?
+    let spec = registry::make(&config.task.id, Split::Train)?
         .spec()
-        .clone())
+        .clone();
+    crate::spec::check_against_task(config, &spec)?;
+    Ok(spec)
 }
 
 /// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
@@ -55,7 +57,7 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     // On-policy learners take each fresh episode once; the queue holds one batch, beyond which
     // actors wait for the learner (whatever they would act meanwhile, the policy's next
     // version makes stale).
-    let (sampling, rate_limiter) = if a.algorithm == Algorithm::Ppo {
+    let (sampling, rate_limiter) = if a.algorithm.is_on_policy() {
         let queue = RateLimiterConfig {
             samples_per_insert: Some(1.0),
             min_size_to_sample: 1,
@@ -107,13 +109,15 @@ pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<
     let env = env_spec(config)?;
     Ok(match config.agent.algorithm {
         Algorithm::Rnd => Box::new(RandomWithPredictions::new(config, &env, envs, seed)),
-        Algorithm::CrossQ | Algorithm::Sac | Algorithm::Ppo => Box::new(NetworkPolicy::new(
-            network_spec(config, &env),
-            envs,
-            ActionMode::Stochastic,
-            tch::Device::Cpu,
-            seed,
-        )),
+        Algorithm::CrossQ | Algorithm::Sac | Algorithm::Ppo | Algorithm::Ham => {
+            Box::new(NetworkPolicy::new(
+                network_spec(config, &env),
+                envs,
+                ActionMode::Stochastic,
+                tch::Device::Cpu,
+                seed,
+            ))
+        }
     })
 }
 

@@ -40,6 +40,8 @@ pub async fn run(args: TrainArgs) -> Result<()> {
     };
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let run_dir = config.run_dir();
+    // What only the task can show is wrong with the configuration fails before anything starts.
+    run_parts::env_spec(&config)?;
     run_parts::prepare_run_dir(&config)?;
     tracing::info!(run = %config.run.name, dir = %run_dir.display(), %endpoint, "training");
 

@@ -2,9 +2,11 @@
 //! parameters under a `VarStore` path, so the same code initialises or loads weights.
 
 pub mod critic;
+pub mod glimpse;
 pub mod lstm;
 pub mod network;
 pub mod norm;
+pub mod policy_head;
 pub mod tanh_gaussian;
 pub mod transformer;
 pub mod vit;

@@ -5,7 +5,8 @@
 //! e_t = concat over fields, in the task's key order: flatten(o_t^k) if it has < 101 values,
 //!       else ViT(o_t^k)                                       (u8 images are scaled to [0, 1])
 //! h_t = Transformer(e_0..e_t)                                 (causal)
-//! actor:     mean_t = Dense(h_t),  log_std_t = bound(Dense(h_t))   (tanh-Gaussian)
+//!       or LSTM(e_t or g_t = Glimpse(e_t), h_{t-1})             (TAP-*-LSTM, HAM)
+//! actor:     mean_t, log_std_t = Dense(h_t), Dense(h_t), bounded   (`policy_head`)
 //! predictor: p_t = Dense(h_t)
 //! critics:   Q_k(h_t, a_t), k = 1, 2                          (see `critic`)
 //! ```
@@ -13,8 +14,10 @@
 //! `VarStore`; [`TapNetwork::export_weights`] ships everything but the critics to the actors.
 
 use crate::nn::critic::TwinCritic;
+use crate::nn::glimpse::{GlimpseConfig, GlimpseNet};
 use crate::nn::lstm::{Lstm, LstmCache, LstmConfig};
 use crate::nn::norm::RenormConfig;
+use crate::nn::policy_head::PolicyKind;
 use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
 use crate::nn::vit::{Vit, VitConfig};
 use tap_proto::{NamedTensor, Weights};
@@ -64,6 +67,10 @@ pub struct NetworkSpec {
     pub vit: VitConfig,
     /// The critics' normalisation.
     pub critic_norm: RenormConfig,
+    /// `Some`: HAM's glimpse network between the field embeddings and the backbone.
+    pub glimpse: Option<GlimpseConfig>,
+    /// The actor head's distribution.
+    pub policy: PolicyKind,
 }
 
 impl NetworkSpec {
@@ -96,12 +103,54 @@ impl NetworkSpec {
                 )
             }
         };
+        // HAM's additions are suffixes, so the TAP architectures keep their names (and old
+        // checkpoints stay loadable).
+        let mut extras = String::new();
+        if let Some(g) = &self.glimpse {
+            extras += &format!(
+                "/g{}x{}:{}",
+                g.reading,
+                g.location,
+                g.location_fields.join("+")
+            );
+        }
+        if self.policy != PolicyKind::TanhGaussian {
+            extras += &format!("/{}", self.policy.tag());
+        }
         format!(
-            "tap2/{}/{backbone}/a{}p{}",
+            "tap2/{}/{backbone}/a{}p{}{extras}",
             fields.join(","),
             self.action_dim,
             self.prediction_dim
         )
+    }
+
+    /// Checks what only the task's fields can show (a glimpse network's location fields).
+    pub fn validate(&self) -> Result<(), String> {
+        let vs = nn::VarStore::new(Device::Cpu);
+        match &self.glimpse {
+            Some(g) => GlimpseNet::new(&vs.root(), &self.field_names(), &self.field_widths(), g)
+                .map(|_| ()),
+            None => Ok(()),
+        }
+    }
+
+    fn field_names(&self) -> Vec<&str> {
+        self.fields.iter().map(|f| f.name.as_str()).collect()
+    }
+
+    /// Each field's embedding width (flattened, or the ViT's).
+    fn field_widths(&self) -> Vec<i64> {
+        self.fields
+            .iter()
+            .map(|f| {
+                if f.len() < FLATTEN_BELOW {
+                    f.len()
+                } else {
+                    self.vit.width
+                }
+            })
+            .collect()
     }
 }
 
@@ -179,6 +228,7 @@ enum FieldEncoder {
 pub struct TapNetwork {
     spec: NetworkSpec,
     encoders: Vec<FieldEncoder>,
+    glimpse: Option<GlimpseNet>,
     /// The shared sequence model.
     pub backbone: Backbone,
     actor_mean: nn::Linear,
@@ -193,23 +243,39 @@ const ACTOR_SIDE: [&str; 4] = ["encoder", "backbone", "actor", "predictor"];
 
 impl TapNetwork {
     /// A network for `spec` with its parameters in `vs`.
+    ///
+    /// # Panics
+    /// If [`NetworkSpec::validate`] fails (the configuration layer checks it first).
     pub fn new(vs: &nn::VarStore, spec: NetworkSpec) -> Self {
         let root = vs.root();
-        let mut embedding = 0;
+        let mut widths = Vec::new();
         let encoders = spec
             .fields
             .iter()
             .map(|f| {
                 if f.len() < FLATTEN_BELOW {
-                    embedding += f.len();
+                    widths.push(f.len());
                     FieldEncoder::Flatten
                 } else {
                     let vit = Vit::new(&(&root / "encoder" / f.name.as_str()), spec.vit);
-                    embedding += vit.width();
+                    widths.push(vit.width());
                     FieldEncoder::Image(Box::new(vit))
                 }
             })
             .collect();
+        let glimpse = spec.glimpse.as_ref().map(|g| {
+            GlimpseNet::new(
+                &(&root / "encoder" / "glimpse"),
+                &spec.field_names(),
+                &widths,
+                g,
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+        });
+        let embedding = match &glimpse {
+            Some(g) => g.width(),
+            None => widths.iter().sum(),
+        };
         let backbone = match &spec.lstm {
             Some(config) => {
                 Backbone::Lstm(Lstm::new(&(&root / "backbone"), embedding, config.clone()))
@@ -234,6 +300,7 @@ impl TapNetwork {
             ),
             critic: TwinCritic::new(&(&root / "critic"), d, a, spec.critic_norm),
             encoders,
+            glimpse,
             spec,
         };
         init_dense_like_flax(vs);
@@ -281,7 +348,10 @@ impl TapNetwork {
                 }
             })
             .collect();
-        Tensor::cat(&parts, -1)
+        match &self.glimpse {
+            Some(g) => g.forward(&parts),
+            None => Tensor::cat(&parts, -1),
+        }
     }
 
     /// Backbone features `[B, T, d]` of whole episodes.
@@ -289,12 +359,17 @@ impl TapNetwork {
         self.backbone.forward(&self.embed(fields, train), train)
     }
 
-    /// The actor head: `(mean, log_std)`, each `[..., A]`, log-std bounded to [-5, 2].
+    /// The actor head: `(mean, log_std)`, each `[..., A]`, bounded as the spec's
+    /// [`PolicyKind`] says (TAP: log-std in [-5, 2]).
     pub fn policy(&self, h: &Tensor) -> (Tensor, Tensor) {
-        (
-            h.apply(&self.actor_mean),
-            super::tanh_gaussian::bound_log_std(&h.apply(&self.actor_log_std)),
-        )
+        self.spec
+            .policy
+            .parameters(&h.apply(&self.actor_mean), &h.apply(&self.actor_log_std))
+    }
+
+    /// The actor head's distribution.
+    pub fn policy_kind(&self) -> PolicyKind {
+        self.spec.policy
     }
 
     /// The predictor head: `[..., P]` logits or regression values.
@@ -454,6 +529,8 @@ mod tests {
             vit: VitConfig::default(),
             critic_norm: RenormConfig::batch_norm(),
             lstm: None,
+            glimpse: None,
+            policy: PolicyKind::TanhGaussian,
         }
     }
 
