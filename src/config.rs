@@ -430,23 +430,6 @@ mod tests {
     const CROSSQ: &str = include_str!("../configs/circle_square_crossq.toml");
 
     #[test]
-    fn shipped_configs_parse() {
-        for text in [
-            CROSSQ,
-            include_str!("../configs/circle_square_sac.toml"),
-            include_str!("../configs/circle_square_rnd.toml"),
-            include_str!("../configs/circle_square_crossq_lstm.toml"),
-            include_str!("../configs/circle_square_sac_lstm.toml"),
-            include_str!("../configs/circle_square_rnd_lstm.toml"),
-            include_str!("../configs/circle_square_ppo.toml"),
-            include_str!("../configs/circle_square_ppo_lstm.toml"),
-            include_str!("../configs/circle_square_ham.toml"),
-        ] {
-            TrainConfig::parse(text, &[]).unwrap();
-        }
-    }
-
-    #[test]
     fn overrides_and_clear_errors() {
         let c = TrainConfig::parse(
             CROSSQ,

@@ -127,3 +127,38 @@ pub fn agent_config(config: &TrainConfig) -> AgentConfig {
         ham: a.ham,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tap_actor::env::{registry, Split};
+
+    /// Every file in `configs/` parses, passes the checks against its task and builds its
+    /// network (the ViT for image tasks, the LSTM, HAM's glimpse network).
+    #[test]
+    fn every_shipped_config_builds_its_network() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
+        let mut built = Vec::new();
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let config = TrainConfig::load(&path, &[]).unwrap();
+            let env = registry::make(&config.task.id, Split::Train)
+                .unwrap()
+                .spec()
+                .clone();
+            check_against_task(&config, &env)
+                .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+            let net = tap_net::nn::network::TapNetwork::new(&vs, network_spec(&config, &env));
+            assert!(net.feature_width() > 0);
+            built.push(config.run.name);
+        }
+        for name in ["circle-square-ham", "tactile-mnist-crossq-lstm", "tactile-mnist-ppo"] {
+            assert!(built.iter().any(|b| b == name), "{name} in {built:?}");
+        }
+        assert_eq!(built.len(), 23, "{built:?}");
+    }
+}
