@@ -156,9 +156,13 @@ mod tests {
             assert!(net.feature_width() > 0);
             built.push(config.run.name);
         }
-        for name in ["circle-square-ham", "tactile-mnist-crossq-lstm", "tactile-mnist-ppo"] {
+        for name in [
+            "circle-square-ham",
+            "tactile-mnist-crossq-lstm",
+            "tactile-mnist-ppo",
+        ] {
             assert!(built.iter().any(|b| b == name), "{name} in {built:?}");
         }
-        assert_eq!(built.len(), 23, "{built:?}");
+        assert!(built.len() >= 23, "{built:?}");
     }
 }

@@ -292,3 +292,57 @@ fn a_ham_run_trains_on_policy_through_the_loop() {
         serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval["episodes"], 16);
 }
+
+/// TAP-SAC-LSTM on TactileMNIST through the real loop: the ViT before the LSTM, target
+/// networks, weights the actors load into their recurrent policy; a tiny budget that must run
+/// to the end, not learn.
+#[test]
+fn an_lstm_backbone_over_the_vit_runs_through_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/configs/tactile_mnist_sac_lstm.toml"
+    );
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+    let sets = [
+        "run.name=it-lstm",
+        &format!("run.dir=\"{runs}\""),
+        "run.device=\"cpu\"",
+        "task.total_env_steps=640",
+        "task.learning_starts=320",
+        "agent.utd_start=0.05",
+        "agent.utd_end=0.05",
+        "agent.weights_every=1",
+        "replay.capacity=100000",
+        "eval.episodes=8",
+        "eval.every_s=5.0",
+    ];
+    let mut args = vec!["train", "--config", config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let train = Proc::spawn("train", dir.path(), &args);
+    let status = train.wait(Duration::from_secs(900));
+    let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
+    assert!(status.success(), "tap train failed:\n{log}");
+    let run = dir.path().join("runs").join("it-lstm");
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("backbone = \"lstm\""), "{config}");
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    for name in ["losses/critic", "losses/prediction", "charts/alpha"] {
+        let values = metric(&csv, name);
+        assert!(!values.is_empty(), "no {name}:\n{log}");
+        assert!(values.iter().all(|v| v.is_finite()), "{name}: {values:?}");
+    }
+    let progress: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
+            .unwrap();
+    assert!(
+        progress["weights_version"].as_u64().unwrap() >= 1,
+        "{progress}"
+    );
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 8);
+}
