@@ -105,25 +105,10 @@ impl AdamW {
     }
 
     /// Restores a state made by [`AdamW::state`].
-    pub fn load_state(
-        &mut self,
-        prefix: &str,
-        state: &std::collections::HashMap<String, Tensor>,
-    ) -> Result<(), String> {
-        let get = |name: String| {
-            state
-                .get(&name)
-                .ok_or_else(|| format!("checkpoint lacks `{name}`"))
-        };
-        let steps = get(format!("{prefix}.steps"))?.int64_value(&[0]) as u64;
-        let (sm, sv) = (get(format!("{prefix}.m"))?, get(format!("{prefix}.v"))?);
-        if sm.size() != self.m.size() || sv.size() != self.v.size() {
-            return Err(format!(
-                "optimiser state `{prefix}` has {:?} values, this network {:?}",
-                sm.size(),
-                self.m.size()
-            ));
-        }
+    pub fn load_state(&mut self, prefix: &str, state: &SavedState) -> Result<(), String> {
+        let steps = saved_steps(state, prefix)?;
+        let sm = saved_like(state, prefix, "m", &self.m)?;
+        let sv = saved_like(state, prefix, "v", &self.v)?;
         tch::no_grad(|| {
             self.m.copy_(sm);
             self.v.copy_(sv);
@@ -193,29 +178,45 @@ impl Sgd {
     }
 
     /// Restores a state made by [`Sgd::state`].
-    pub fn load_state(
-        &mut self,
-        prefix: &str,
-        state: &std::collections::HashMap<String, Tensor>,
-    ) -> Result<(), String> {
-        let get = |name: String| {
-            state
-                .get(&name)
-                .ok_or_else(|| format!("checkpoint lacks `{name}`"))
-        };
-        let steps = get(format!("{prefix}.steps"))?.int64_value(&[0]) as u64;
-        let trace = get(format!("{prefix}.trace"))?;
-        if trace.size() != self.trace.size() {
-            return Err(format!(
-                "optimiser state `{prefix}` has {:?} values, this network {:?}",
-                trace.size(),
-                self.trace.size()
-            ));
-        }
+    pub fn load_state(&mut self, prefix: &str, state: &SavedState) -> Result<(), String> {
+        let steps = saved_steps(state, prefix)?;
+        let trace = saved_like(state, prefix, "trace", &self.trace)?;
         tch::no_grad(|| self.trace.copy_(trace));
         self.steps = steps;
         Ok(())
     }
+}
+
+type SavedState = std::collections::HashMap<String, Tensor>;
+
+/// The step count an optimiser's state saved under `prefix`.
+fn saved_steps(state: &SavedState, prefix: &str) -> Result<u64, String> {
+    let name = format!("{prefix}.steps");
+    let steps = state
+        .get(&name)
+        .ok_or_else(|| format!("checkpoint lacks `{name}`"))?;
+    Ok(steps.int64_value(&[0]) as u64)
+}
+
+/// The saved `prefix.field`, which must have the shape of `like` (the live optimiser's).
+fn saved_like<'a>(
+    state: &'a SavedState,
+    prefix: &str,
+    field: &str,
+    like: &Tensor,
+) -> Result<&'a Tensor, String> {
+    let name = format!("{prefix}.{field}");
+    let saved = state
+        .get(&name)
+        .ok_or_else(|| format!("checkpoint lacks `{name}`"))?;
+    if saved.size() != like.size() {
+        return Err(format!(
+            "optimiser state `{prefix}` has {:?} values, this network {:?}",
+            saved.size(),
+            like.size()
+        ));
+    }
+    Ok(saved)
 }
 
 /// Exponential decay from `initial` to `final_value` over training (HAM's learning rate,

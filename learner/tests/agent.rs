@@ -454,13 +454,17 @@ fn ham_batch(seed: u64) -> EpisodeBatch {
     EpisodeBatch::from_episodes(&episodes, Device::Cpu).unwrap()
 }
 
+/// The REINFORCE term alone (no classifier loss): the location policy moves towards the actions
+/// of the episodes whose final prediction was right, and the baseline learns.
 #[test]
-fn ham_reinforces_rewarded_locations_learns_to_classify_and_checkpoints() {
+fn ham_reinforces_the_locations_of_right_final_predictions() {
     let _serial = serial();
+    let seed: i64 = std::env::var("TAP_TEST_SEED").map_or(5, |s| s.parse().unwrap_or(5));
     let mut cfg = config(Algorithm::Ham);
-    cfg.lr_actor = 0.05;
+    cfg.lr_actor = 0.005;
     cfg.ham.beta = 1.0;
-    let mut agent = Agent::new(ham_spec(), cfg.clone(), Device::Cpu, 5);
+    cfg.prediction_loss_weight = 0.0;
+    let mut agent = Agent::new(ham_spec(), cfg, Device::Cpu, seed);
     assert!(agent
         .vs
         .variables()
@@ -479,20 +483,38 @@ fn ham_reinforces_rewarded_locations_learns_to_classify_and_checkpoints() {
         (first["train/final_correct"] - 0.5).abs() < 1e-6,
         "{first:?}"
     );
-    let mut last = BTreeMap::new();
-    for i in 0..40 {
-        last = agent.update(&ham_batch(i % 4), 0.0);
+    for i in 0..100 {
+        agent.update(&ham_batch(i % 4), 0.0);
     }
     let after = mean_action(&agent);
     assert!(
         after > before + 0.2,
-        "the policy mean moves to rewarded actions: {before} -> {after}"
+        "the policy mean moves to rewarded actions: {before:.3} -> {after:.3}"
     );
     assert!(changed(&baseline_before, &agent.vs), "the baseline learns");
+    assert_eq!(agent.updates(), 101);
+}
+
+/// The classifier's loss (and the baseline's) through Nesterov SGD: the classifier learns, and a
+/// checkpoint resumes to the identical next step, momentum included. The REINFORCE term is off:
+/// on these episodes, whose negative-advantage actions it pushes the mean away from without
+/// bound, its gradient through the shared LSTM collapsed the classifier to ln 2 (a 50/50
+/// prediction, HAM's failure in the paper) for 3 of 8 seeds at beta 0.4.
+#[test]
+fn ham_learns_to_classify_and_checkpoints() {
+    let _serial = serial();
+    let seed: i64 = std::env::var("TAP_TEST_SEED").map_or(5, |s| s.parse().unwrap_or(5));
+    let mut cfg = config(Algorithm::Ham);
+    cfg.lr_actor = 0.02;
+    cfg.ham.beta = 0.0;
+    let mut agent = Agent::new(ham_spec(), cfg.clone(), Device::Cpu, seed);
+    let first = agent.update(&ham_batch(0), 0.0);
+    let mut last = BTreeMap::new();
+    for i in 0..80 {
+        last = agent.update(&ham_batch(i % 4), 0.0);
+    }
     let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
     assert!(end < start - 0.1, "the classifier learns: {start} -> {end}");
-    assert_eq!(agent.updates(), 41);
-    // Resuming gives the same next step, momentum included.
     let state: Vec<(String, Tensor)> = agent
         .state()
         .into_iter()

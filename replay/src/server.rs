@@ -295,7 +295,8 @@ impl Core {
         if self.dead_records > self.table.len().max(64) {
             self.log
                 .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
-            tracing::info!(
+            // Debug: in the fifo mode a table one batch long compacts every few seconds.
+            tracing::debug!(
                 dropped = self.dead_records,
                 kept = self.table.len(),
                 "compacted the episode log"

@@ -1,4 +1,4 @@
-//! `tap compare`: runs side by side — one table of what each trained (task, algorithm, env
+//! `tap compare`: runs side by side — one table of what each trained (task, system, env
 //! steps, updates, wall time) and how well (its final evaluation, and the best and last
 //! evaluations during training), optionally as CSV, and their learning curves in one PNG.
 //!
@@ -34,7 +34,7 @@ pub struct CompareArgs {
 struct Row {
     run: String,
     task: String,
-    algorithm: String,
+    system: String,
     env_steps: f64,
     updates: f64,
     wall_s: f64,
@@ -60,7 +60,7 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
     Ok(Row {
         run: run.display().to_string(),
         task: config.task.id.clone(),
-        algorithm: format!("{:?}", config.agent.algorithm).to_lowercase(),
+        system: system_name(&config),
         wall_s,
         env_steps,
         updates,
@@ -69,6 +69,22 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         best: curve.iter().map(|p| p.1).reduce(f64::max),
         last: curve.last().map(|p| p.1),
     })
+}
+
+/// The paper's name for what a run trains: TAP-CrossQ, TAP-SAC, TAP-RND (each `-LSTM` with the
+/// LSTM backbone), PPO-TAP, PPO-LSTM, HAM.
+fn system_name(config: &crate::config::TrainConfig) -> String {
+    use tap_learner::agent::Algorithm;
+    let lstm = config.network.backbone == crate::config::BackboneKind::Lstm;
+    let tap = |name: &str| format!("TAP-{name}{}", if lstm { "-LSTM" } else { "" });
+    match config.agent.algorithm {
+        Algorithm::CrossQ => tap("CrossQ"),
+        Algorithm::Sac => tap("SAC"),
+        Algorithm::Rnd => tap("RND"),
+        Algorithm::Ppo if lstm => "PPO-LSTM".into(),
+        Algorithm::Ppo => "PPO-TAP".into(),
+        Algorithm::Ham => "HAM".into(),
+    }
 }
 
 fn cell(v: Option<f64>) -> String {
@@ -88,10 +104,10 @@ pub fn run(args: CompareArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
     println!(
-        "{:<width$}  {:<14} {:<9} {:>9} {:>9} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+        "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
         "run",
         "task",
-        "algorithm",
+        "system",
         "env steps",
         "updates",
         "wall",
@@ -102,10 +118,10 @@ pub fn run(args: CompareArgs) -> Result<()> {
     );
     for r in &rows {
         println!(
-            "{:<width$}  {:<14} {:<9} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+            "{:<width$}  {:<14} {:<15} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
             r.run,
             r.task,
-            r.algorithm,
+            r.system,
             r.env_steps,
             r.updates,
             wall(r.wall_s),
@@ -122,7 +138,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
     );
     if let Some(path) = &args.csv {
         let mut out = String::from(
-            "run,task,algorithm,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,best,last\n",
+            "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,best,last\n",
         );
         let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
         for r in &rows {
@@ -130,7 +146,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
                 "{},{},{},{},{},{},{},{},{},{}\n",
                 r.run,
                 r.task,
-                r.algorithm,
+                r.system,
                 r.env_steps,
                 r.updates,
                 r.wall_s,
@@ -183,8 +199,8 @@ mod tests {
         std::fs::write(dir.join("eval.json"), serde_json::to_vec(&report).unwrap()).unwrap();
         let row = read_row(&dir, "eval/final_accuracy").unwrap();
         assert_eq!(
-            (row.task.as_str(), row.algorithm.as_str()),
-            ("circle-square", "sac")
+            (row.task.as_str(), row.system.as_str()),
+            ("circle-square", "TAP-SAC")
         );
         assert_eq!(
             (row.wall_s, row.env_steps, row.updates),
@@ -198,5 +214,32 @@ mod tests {
             read_row(&dir, "eval/final_accuracy").is_err(),
             "a missing run is an error"
         );
+    }
+
+    #[test]
+    fn systems_are_named_as_in_the_paper() {
+        let name = |text: &str| system_name(&crate::config::TrainConfig::parse(text, &[]).unwrap());
+        let cases = [
+            (include_str!("../../configs/circle_square_ham.toml"), "HAM"),
+            (
+                include_str!("../../configs/circle_square_ppo.toml"),
+                "PPO-TAP",
+            ),
+            (
+                include_str!("../../configs/circle_square_ppo_lstm.toml"),
+                "PPO-LSTM",
+            ),
+            (
+                include_str!("../../configs/circle_square_crossq_lstm.toml"),
+                "TAP-CrossQ-LSTM",
+            ),
+            (
+                include_str!("../../configs/circle_square_rnd.toml"),
+                "TAP-RND",
+            ),
+        ];
+        for (text, expected) in cases {
+            assert_eq!(name(text), expected);
+        }
     }
 }

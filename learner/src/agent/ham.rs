@@ -11,9 +11,10 @@
 //! ```
 //! beta 0.4 (the "hybrid loss" weight), `c_v` 1, SGD with Nesterov momentum 0.9 and a learning
 //! rate decaying exponentially from 8e-4 to 3.7358e-4 (`agent.lr_schedule`). As in the official
-//! code the baseline regresses the reward-to-go, not the immediate reward. Where that code gives
-//! the actor, classifier and baseline separate LSTMs, here they share one (HAM's and RAM's own
-//! design), and the baseline sees stop-gradient features so its regression does not shape them.
+//! code the baseline regresses the reward-to-go, not the immediate reward, and classifier,
+//! policy and baseline share one LSTM (its `lstm` agent config: `model_config: [l1, l1, l1]`);
+//! here the baseline sees stop-gradient features, as in RAM, so its regression does not shape
+//! them.
 //! The final prediction is the one the actor made in the environment when the batch carries the
 //! actors' predictions (always, from `tap actor`), else the current classifier's.
 

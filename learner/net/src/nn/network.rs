@@ -469,8 +469,13 @@ fn init_dense_like_flax(vs: &nn::VarStore) {
     // The standard deviation of a unit normal truncated to [-2, 2].
     const TRUNCATED_STD: f64 = 0.879_625_661_034_239_8;
     let variables = vs.variables();
+    // In name order: `variables()` is a HashMap, whose order changes from process to process,
+    // and the draws must go to the same layers for a seed to give the same network every run.
+    let mut names: Vec<&String> = variables.keys().collect();
+    names.sort();
     tch::no_grad(|| {
-        for (name, weight) in &variables {
+        for name in names {
+            let weight = &variables[name];
             let Some(layer) = name.strip_suffix(".weight") else {
                 continue;
             };
@@ -590,6 +595,54 @@ mod tests {
             .variables()
             .keys()
             .any(|k| k.starts_with("backbone.lstm")));
+    }
+
+    /// Prints a seeded network's parameters, summarised (run in child processes by the test
+    /// below; a no-op otherwise).
+    #[test]
+    fn seeded_network_fingerprint() {
+        if std::env::var("TAP_NETWORK_FINGERPRINT").is_err() {
+            return;
+        }
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = TapNetwork::new(&vs, circle_square_spec());
+        let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, t) in variables {
+            let first = t.flatten(0, -1).get(0).double_value(&[]);
+            println!(
+                "FINGERPRINT {name} {first:.7} {:.5}",
+                t.sum(Kind::Float).double_value(&[])
+            );
+        }
+    }
+
+    #[test]
+    fn a_seed_gives_the_same_network_in_every_process() {
+        // Each process hashes `variables()` in its own order; the initialisation must not
+        // follow it. Two fresh processes, the same seed: the same parameters.
+        let fingerprint = || {
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args([
+                    "--exact",
+                    "nn::network::tests::seeded_network_fingerprint",
+                    "--nocapture",
+                    "--test-threads=1",
+                ])
+                .env("TAP_NETWORK_FINGERPRINT", "1")
+                .output()
+                .unwrap();
+            let text = String::from_utf8_lossy(&out.stdout).into_owned();
+            let lines: Vec<String> = text
+                .lines()
+                .filter(|l| l.starts_with("FINGERPRINT"))
+                .map(str::to_owned)
+                .collect();
+            assert!(lines.len() > 10, "{text}");
+            lines
+        };
+        assert_eq!(fingerprint(), fingerprint());
     }
 
     #[test]
