@@ -323,9 +323,9 @@ impl Agent {
     }
 
     /// The actions' pre-squash samples `u` the on-policy updates score: the actors' own, else
-    /// (episodes recorded without them) recovered from the stored actions, exactly for a
-    /// clipped Gaussian's unclipped ones and by atanh for the tanh-Gaussian (where saturated
-    /// actions then get wrong log-probabilities).
+    /// (episodes recorded without them) recovered from the stored actions, by atanh for the
+    /// tanh-Gaussian and as they are for the clipped Gaussian; either way a saturated or
+    /// clipped action then gets a wrong log-probability.
     fn raw_actions(&self, batch: &EpisodeBatch) -> Tensor {
         match (&batch.raw_actions, self.net.policy_kind()) {
             (Some(raw), _) => raw.shallow_clone(),

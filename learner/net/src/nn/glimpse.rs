@@ -39,16 +39,12 @@ pub struct GlimpseNet {
     is_location: Vec<bool>,
 }
 
-impl GlimpseNet {
-    /// A glimpse network over per-step field embeddings of `widths` (one per field, named
-    /// `names`); fails when a location field is missing or no field is left for the reading.
-    pub fn new(
-        path: &nn::Path,
-        names: &[&str],
-        widths: &[i64],
-        config: &GlimpseConfig,
-    ) -> Result<Self, String> {
-        if let Some(missing) = config
+impl GlimpseConfig {
+    /// Which fields are the location and the reading's and the location's input widths, for
+    /// fields `names` embedded `widths` wide; fails when a location field is missing or either
+    /// side would be empty.
+    pub fn split(&self, names: &[&str], widths: &[i64]) -> Result<(Vec<bool>, i64, i64), String> {
+        if let Some(missing) = self
             .location_fields
             .iter()
             .find(|f| !names.contains(&f.as_str()))
@@ -59,7 +55,7 @@ impl GlimpseNet {
         }
         let is_location: Vec<bool> = names
             .iter()
-            .map(|n| config.location_fields.iter().any(|f| f == n))
+            .map(|n| self.location_fields.iter().any(|f| f == n))
             .collect();
         let width_of = |location: bool| -> i64 {
             widths
@@ -73,9 +69,23 @@ impl GlimpseNet {
         if reading_in == 0 || location_in == 0 {
             return Err(format!(
                 "the glimpse network needs reading and location fields; location {:?} of {names:?}",
-                config.location_fields
+                self.location_fields
             ));
         }
+        Ok((is_location, reading_in, location_in))
+    }
+}
+
+impl GlimpseNet {
+    /// A glimpse network over per-step field embeddings of `widths` (one per field, named
+    /// `names`); fails as [`GlimpseConfig::split`] does.
+    pub fn new(
+        path: &nn::Path,
+        names: &[&str],
+        widths: &[i64],
+        config: &GlimpseConfig,
+    ) -> Result<Self, String> {
+        let (is_location, reading_in, location_in) = config.split(names, widths)?;
         Ok(Self {
             reading: nn::linear(
                 path / "reading",

@@ -127,9 +127,9 @@ impl NetworkSpec {
 
     /// Checks what only the task's fields can show (a glimpse network's location fields).
     pub fn validate(&self) -> Result<(), String> {
-        let vs = nn::VarStore::new(Device::Cpu);
         match &self.glimpse {
-            Some(g) => GlimpseNet::new(&vs.root(), &self.field_names(), &self.field_widths(), g)
+            Some(g) => g
+                .split(&self.field_names(), &self.field_widths())
                 .map(|_| ()),
             None => Ok(()),
         }
