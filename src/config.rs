@@ -150,12 +150,11 @@ pub struct NetworkSection {
     pub mlp_width: i64,
     /// Dropout.
     pub dropout: f64,
-    /// A LayerNorm on the backbone's output. The official implementation has none (its heads
-    /// see the raw residual stream, ~10x unit scale after `Dense * sqrt(128)`); here, without
-    /// it the full update diverges on scripted CircleSquare episodes (prediction loss 3 -> 14 in
-    /// 1,500 updates, `tap bench perception --agent --set network.final_layer_norm=false`),
-    /// with it the same run learns them (0.91 final accuracy). So it is on by default.
-    #[serde(default = "yes")]
+    /// A LayerNorm on the backbone's output. Off by default, as in the official implementation
+    /// (its heads see the raw residual stream, ~10x unit scale after `Dense * sqrt(128)`): a
+    /// faithful re-implementation learns CircleSquare with CrossQ from 26k env steps without it
+    /// and stays at chance through 50k with it (`docs/learning-curves.md`, sixth session).
+    #[serde(default)]
     pub final_layer_norm: bool,
     /// The sequence model: `transformer` (TAP) or `lstm` (TAP-*-LSTM; the fields above then
     /// only set the dropout of a tactile task's ViT).
@@ -226,7 +225,7 @@ impl Default for NetworkSection {
             heads: 8,
             mlp_width: 64,
             dropout: 0.1,
-            final_layer_norm: yes(),
+            final_layer_norm: false,
             backbone: BackboneKind::Transformer,
             lstm_width: default_lstm_width(),
             lstm_embedding: default_lstm_embedding(),
@@ -234,10 +233,6 @@ impl Default for NetworkSection {
             policy: PolicyHead::TanhGaussian,
         }
     }
-}
-
-fn yes() -> bool {
-    true
 }
 
 /// `[replay]`
@@ -290,6 +285,10 @@ fn four() -> usize {
 fn eight() -> u32 {
     8
 }
+fn yes() -> bool {
+    true
+}
+
 fn one_f() -> f64 {
     1.0
 }

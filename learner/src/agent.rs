@@ -234,7 +234,10 @@ impl Agent {
             Algorithm::CrossQ | Algorithm::Ppo | Algorithm::Ham => None,
             Algorithm::Sac | Algorithm::Rnd => {
                 let mut tvs = nn::VarStore::new(device);
-                let tnet = TapNetwork::new(&tvs, spec.clone());
+                let mut tnet = TapNetwork::new(&tvs, spec.clone());
+                // The official target pass runs in train mode and discards its statistics;
+                // the target's running statistics follow the online ones by Polyak averaging.
+                tnet.critic.freeze_statistics();
                 let tflat = FlatParams::new(&tvs, &GROUPS, false).expect("the same layout");
                 tvs.copy(&vs)
                     .expect("a target network of the same architecture");
@@ -376,8 +379,8 @@ impl Agent {
         let (b, a) = (batch.len(), batch.actions.size()[2]);
         let n = b * t;
         let h = self.net.features(&batch.fields, true);
+        let d = h.size()[2];
         let h_now = h.narrow(1, 0, t);
-        let h_next = h.narrow(1, 1, t).detach();
         let pred_loss = prediction_loss(
             &self.net.predict(&h_now),
             &batch.targets,
@@ -385,25 +388,49 @@ impl Agent {
         );
         let rewards = recompute_rewards(&batch.base_rewards, &pred_loss).view([n]);
         let alpha = self.log_alpha.exp().detach();
+        // Next actions for every observation o_0..o_T, as the official code samples them over
+        // the whole sequence (the critic pass below needs one for each row).
         let (next_action, next_log_pi) = tch::no_grad(|| {
-            let (mean, log_std) = self.net.policy(&h_next);
+            let (mean, log_std) = self.net.policy(&h);
             let (_, a, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
             (a, log_pi)
         });
         let flat = |x: &Tensor, w: i64| x.reshape([n, w]);
-        let d = h.size()[2];
         let (q_now, q_next) = match &mut self.target {
-            None => joint_q(
-                &mut self.net.critic,
-                (&flat(&h_now, d), &flat(&batch.actions, a)),
-                (&flat(&h_next, d), &flat(&next_action, a)),
-            ),
+            None => {
+                // CrossQ (the official `combined_q_evaluation`): one train-mode pass over
+                // (o_t, a_t) and (o_t, a'_t) for every observation t = 0..T of the episode,
+                // so the batch statistics see each state twice, as the official code's do; o_T's
+                // stored action is the policy's sample there (the episode records none).
+                let rows = b * (t + 1);
+                let stored = Tensor::cat(&[&batch.actions, &next_action.narrow(1, t, 1)], 1);
+                let (q_all, q_all_next) = joint_q(
+                    &mut self.net.critic,
+                    (&h.reshape([rows, d]), &stored.reshape([rows, a])),
+                    (&h.reshape([rows, d]), &next_action.reshape([rows, a])),
+                );
+                let by_step =
+                    |q: Tensor, from: i64| q.view([2, b, t + 1]).narrow(2, from, t).reshape([2, n]);
+                (by_step(q_all, 0), by_step(q_all_next, 1))
+            }
             Some(Target { net: target, .. }) => {
+                // SAC (the official code with `compute_targets_in_train_mode`): the target
+                // network in train mode (dropout, batch statistics it does not keep) over every
+                // observation o_0..o_T with the online policy's next actions; the online critic
+                // over o_0..o_{T-1} with the stored ones.
+                let rows = b * (t + 1);
                 let q_next = tch::no_grad(|| {
-                    let h_target = target.features(&batch.fields, false).narrow(1, 1, t);
+                    let h_target = target.features(&batch.fields, true);
                     target
                         .critic
-                        .forward(&flat(&h_target, d), &flat(&next_action, a), false)
+                        .forward(
+                            &h_target.reshape([rows, d]),
+                            &next_action.reshape([rows, a]),
+                            true,
+                        )
+                        .view([2, b, t + 1])
+                        .narrow(2, 1, t)
+                        .reshape([2, n])
                 });
                 let q_now =
                     self.net
@@ -412,6 +439,7 @@ impl Agent {
                 (q_now, q_next)
             }
         };
+        let next_log_pi = next_log_pi.narrow(1, 1, t).contiguous();
         let not_done = (-&batch.terminated + 1.0).view([n]);
         let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi.view([n]);
         let target = (&rewards + not_done * self.config.gamma * soft_next).detach();
@@ -446,30 +474,33 @@ impl Agent {
     fn actor_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
         let t = batch.steps();
         let (b, a) = (batch.len(), batch.actions.size()[2]);
-        let n = b * t;
         let d = self.net.feature_width();
         let h = self.net.features(&batch.fields, true);
         let h_now = h.narrow(1, 0, t);
+        // The official actor loss runs over every observation o_0..o_T and masks o_T out of
+        // the mean; o_T still enters the critic's hidden batch statistics.
+        let rows = b * (t + 1);
         // The critic sees stop-gradient features (NOTES: "the critic features are stop-gradient
         // in the actor loss"). The policy head sees live ones, as in the official code, where
         // -Q's gradient reaches the backbone through the sampled action; with
         // `policy_gradient_to_backbone` off it sees stop-gradient features too and only the
         // critic and prediction losses shape the backbone (`tap bench perception --agent`:
         // on scripted episodes that learns perception more steadily).
-        let critic_features = h_now.detach();
+        let critic_features = h.detach();
         let policy_features = if self.config.policy_gradient_to_backbone {
-            h_now.shallow_clone()
+            h.shallow_clone()
         } else {
-            h_now.detach()
+            h.detach()
         };
         let (mean, log_std) = self.net.policy(&policy_features);
         let (_, action, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
         let q = self.net.critic.forward(
-            &critic_features.reshape([n, d]),
-            &action.reshape([n, a]),
+            &critic_features.reshape([rows, d]),
+            &action.reshape([rows, a]),
             false,
         );
-        let min_q = q.min_dim(0, false).0.view([b, t]);
+        let min_q = q.min_dim(0, false).0.view([b, t + 1]).narrow(1, 0, t);
+        let log_pi = log_pi.narrow(1, 0, t);
         let alpha = self.log_alpha.exp().detach();
         let pred = self.net.predict(&h_now);
         let pred_loss = prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy);

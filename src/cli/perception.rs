@@ -259,3 +259,59 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The mean of `metric` over updates `range` (1-based, inclusive) of `log`.
+    fn window(log: &[tap_learner::agent::Metrics], metric: &str, range: (usize, usize)) -> f64 {
+        let values: Vec<f64> = log[range.0 - 1..range.1]
+            .iter()
+            .filter_map(|m| m.get(metric).copied())
+            .collect();
+        values.iter().sum::<f64>() / values.len().max(1) as f64
+    }
+
+    /// The shipped CrossQ update, from the untrained network, on uniformly random CircleSquare
+    /// episodes. Without a final LayerNorm (the official layout) the backbone's output has ~10x
+    /// unit scale, so the first policy is saturated (entropy estimate near -8) and the first
+    /// predictions are overconfident (loss ~2); the official update recovers from both within a
+    /// few hundred steps. Before the critic passes covered every observation o_0..o_T as the
+    /// official code's do (they covered o_0..o_{T-1} and o_1..o_T), this run diverged instead:
+    /// prediction loss 2.1 -> 3.2 and entropy -6 -> -8 by update 400, 12 and -17 by 2,000, while
+    /// a JAX re-implementation from the same weights and batches recovered (docs/learning-curves.md).
+    #[test]
+    fn the_crossq_update_recovers_from_the_saturated_first_policy() {
+        let config = crate::config::TrainConfig::load(
+            std::path::Path::new("configs/circle_square_crossq.toml"),
+            &[],
+        )
+        .expect("the shipped config");
+        let env_spec = CircleSquare::new().spec().clone();
+        let spec = crate::spec::network_spec(&config, &env_spec);
+        let mut rng = Pcg64::new(5, 3);
+        let train = episodes(1000, Glimpses::Random, &mut rng);
+        let device = tch::Device::Cpu;
+        let mut agent =
+            tap_learner::agent::Agent::new(spec, crate::spec::agent_config(&config), device, 0);
+        let log: Vec<_> = (0..400)
+            .map(|_| {
+                let batch = random_batch(&train, &mut rng, device).expect("a batch");
+                agent.update(&batch, 0.0)
+            })
+            .collect();
+        let start = window(&log, "charts/entropy", (1, 50));
+        assert!(
+            start < -4.0,
+            "the premise: the untrained policy is saturated (entropy estimate {start:.2})"
+        );
+        let entropy = window(&log, "charts/entropy", (351, 400));
+        let prediction = window(&log, "losses/prediction", (351, 400));
+        assert!(
+            entropy > -3.0 && prediction < 1.8,
+            "the update recovers: entropy estimate {start:.2} -> {entropy:.2} (> -3), prediction \
+             loss {prediction:.3} (< 1.8) over updates 351-400"
+        );
+    }
+}

@@ -72,6 +72,19 @@ impl Critic {
         h2.apply(&self.out).squeeze_dim(-1)
     }
 
+    /// Every normalisation keeps its running statistics in train mode (a target critic).
+    pub fn freeze_statistics(&mut self) {
+        for norm in [
+            &mut self.norm_state,
+            &mut self.norm_action,
+            &mut self.norm_in,
+            &mut self.norm1,
+            &mut self.norm2,
+        ] {
+            norm.freeze_statistics();
+        }
+    }
+
     /// `x: [N, F]` zero-padded or cut to `[N, width]`, as the official skip connection does.
     fn fit_width(x: &Tensor, width: i64) -> Tensor {
         let features = x.size()[1];
@@ -91,6 +104,13 @@ pub struct TwinCritic {
 }
 
 impl TwinCritic {
+    /// Both critics keep their running statistics in train mode (a target network).
+    pub fn freeze_statistics(&mut self) {
+        for critic in &mut self.critics {
+            critic.freeze_statistics();
+        }
+    }
+
     /// Two critics under `path/q0` and `path/q1`.
     pub fn new(path: &nn::Path, state_dim: i64, action_dim: i64, norm: RenormConfig) -> Self {
         Self {

@@ -75,8 +75,9 @@ pub struct NetworkSpec {
 
 impl NetworkSpec {
     /// Identifies the architecture in [`Weights`], so actors refuse weights they cannot load.
-    /// The leading `tap2` is the layout's revision (2: no final LayerNorms, the official
-    /// critic layout), so weights and checkpoints of an older layout are refused by name.
+    /// The leading `tap3` is the layout's revision (2: no final LayerNorms, the official
+    /// critic layout; 3: the log-std bound's slope 1 at 0), so weights and checkpoints of an
+    /// older layout, which would act differently, are refused by name.
     pub fn architecture(&self) -> String {
         let fields: Vec<String> = self
             .fields
@@ -118,7 +119,7 @@ impl NetworkSpec {
             extras += &format!("/{}", self.policy.tag());
         }
         format!(
-            "tap2/{}/{backbone}/a{}p{}{extras}",
+            "tap3/{}/{backbone}/a{}p{}{extras}",
             fields.join(","),
             self.action_dim,
             self.prediction_dim

@@ -62,6 +62,9 @@ pub struct BatchRenorm {
     running_mean: Tensor,
     running_var: Tensor,
     steps: Tensor,
+    /// Train mode leaves the running statistics and the step counter alone (a target network's
+    /// layers: the official code discards the statistics its target pass computes).
+    frozen: bool,
 }
 
 impl BatchRenorm {
@@ -74,7 +77,14 @@ impl BatchRenorm {
             running_mean: path.zeros_no_train("running_mean", &[channels]),
             running_var: path.ones_no_train("running_var", &[channels]),
             steps: path.zeros_no_train("steps", &[1]),
+            frozen: false,
         }
+    }
+
+    /// From now on, train mode normalises with batch statistics (and Batch Renormalization's
+    /// corrections) without updating the running statistics.
+    pub fn freeze_statistics(&mut self) {
+        self.frozen = true;
     }
 
     /// Train steps taken so far.
@@ -106,6 +116,9 @@ impl BatchRenorm {
             (mean.shallow_clone(), var.shallow_clone())
         };
         let y = (x - mu) / (v + eps).sqrt() * &self.gamma + &self.beta;
+        if self.frozen {
+            return y;
+        }
         tch::no_grad(|| {
             let m = self.config.momentum;
             self.running_mean

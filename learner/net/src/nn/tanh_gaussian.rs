@@ -5,7 +5,13 @@
 //! log pi(a) = sum_i [ log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2 + 1e-6) ]
 //! ```
 //! The log-std head is squashed into [LOG_STD_MIN, LOG_STD_MAX] = [-5, 2] with a scaled tanh, as
-//! the CrossQ/SAC reference code does, so its gradient never vanishes at a hard clip.
+//! the official code's `TANH` bounding function does, so its gradient never vanishes at a hard
+//! clip:
+//! ```text
+//! log_std = l + (tanh(2 x / (u - l)) + 1) / 2 * (u - l),   l = -5, u = 2
+//! ```
+//! The input scale `2 / (u - l)` keeps the slope at `x = 0` at 1 (the official comment: "to
+//! ensure that the derivative of x at 0 remains 1"): `log_std ~ -1.5 + x` near 0.
 
 use tch::{Kind, Tensor};
 
@@ -16,9 +22,10 @@ pub const LOG_STD_MAX: f64 = 2.0;
 /// Keeps `log(1 - tanh^2)` finite at saturated actions.
 const SQUASH_EPS: f64 = 1e-6;
 
-/// Maps an unbounded head output into [LOG_STD_MIN, LOG_STD_MAX].
+/// Maps an unbounded head output into [LOG_STD_MIN, LOG_STD_MAX], with slope 1 at 0.
 pub fn bound_log_std(raw: &Tensor) -> Tensor {
-    (raw.tanh() + 1.0) * (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) + LOG_STD_MIN
+    let range = LOG_STD_MAX - LOG_STD_MIN;
+    ((raw * (2.0 / range)).tanh() + 1.0) * (0.5 * range) + LOG_STD_MIN
 }
 
 /// Log-density of the pre-squash sample `u`, plus the tanh correction; sums the last dimension.
@@ -90,6 +97,13 @@ mod tests {
         let b = Vec::<f64>::try_from(bound_log_std(&raw)).unwrap();
         assert!((b[0] - LOG_STD_MIN).abs() < 1e-9 && (b[2] - LOG_STD_MAX).abs() < 1e-9);
         assert!((b[1] - (LOG_STD_MIN + LOG_STD_MAX) / 2.0).abs() < 1e-9);
+        // Slope 1 at 0, as the official bounding function keeps it.
+        let eps = 1e-4;
+        let near = Vec::<f64>::try_from(bound_log_std(&Tensor::from_slice(&[-eps, eps]))).unwrap();
+        assert!(((near[1] - near[0]) / (2.0 * eps) - 1.0).abs() < 1e-6);
+        // 3.5 (half the range) above 0: tanh(1) of the way up.
+        let one = Vec::<f64>::try_from(bound_log_std(&Tensor::from_slice(&[3.5f64]))).unwrap();
+        assert!((one[0] - (-1.5 + 3.5 * 1f64.tanh())).abs() < 1e-9);
         let mean = Tensor::zeros([1000, 3], (Kind::Float, tch::Device::Cpu));
         let log_std = Tensor::full([1000, 3], 1.5, (Kind::Float, tch::Device::Cpu));
         let (a, log_pi) = sample(&mean, &log_std);

@@ -4,7 +4,7 @@
 //! ```text
 //! h_0 = Dense(e_t) * sqrt(d) + PE(t)            (then dropout)
 //! h   = h + Drop(Attn(LN(h)))   causal: step t attends to steps <= t
-//! h   = h + Drop(MLP(LN(h)))    MLP: Dense(mlp) -> ReLU -> Dense(d)
+//! h   = h + Drop(MLP(LN(h)))    MLP: Dense(mlp) -> ReLU -> Drop -> Dense(d)
 //! out = h                        (LN(h) with `final_layer_norm`)
 //! ```
 //! The MLP's ReLU and the missing final LayerNorm follow the official implementation
@@ -31,8 +31,8 @@ pub struct TransformerConfig {
     pub mlp_width: i64,
     /// Dropout probability (0.1).
     pub dropout: f64,
-    /// A LayerNorm on the output (the official layout has none; see the `tap` config's
-    /// `network.final_layer_norm` for why it is on by default).
+    /// A LayerNorm on the output (off: the official layout has none; with it CrossQ does not
+    /// leave chance on CircleSquare, see the `tap` config's `network.final_layer_norm`).
     pub final_layer_norm: bool,
     /// Longest sequence (the task's step limit + 1).
     pub max_steps: i64,
@@ -46,7 +46,7 @@ impl Default for TransformerConfig {
             heads: 8,
             mlp_width: 64,
             dropout: 0.1,
-            final_layer_norm: true,
+            final_layer_norm: false,
             max_steps: 65,
         }
     }
@@ -141,6 +141,8 @@ impl Block {
         h.apply(&self.ln2)
             .apply(&self.fc1)
             .relu()
+            // The official `DefaultMLPBlock` drops out both the hidden layer and the output.
+            .dropout(self.dropout, train)
             .apply(&self.fc2)
             .dropout(self.dropout, train)
     }
