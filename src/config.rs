@@ -259,6 +259,22 @@ pub struct EvalSection {
     pub episodes: u32,
     /// Seconds between evaluations during training (at most one per weights version).
     pub every_s: f64,
+    /// How the evaluation policy acts: `deterministic` (the distribution's mode) or
+    /// `stochastic` (sampled actions, as the official code's evaluation environment acts; its
+    /// published curves are of the sampling training policy).
+    #[serde(default)]
+    pub policy: EvalPolicy,
+}
+
+/// The evaluation policy's actions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalPolicy {
+    /// The mode of the action distribution (TAP: `tanh(mean)`).
+    #[default]
+    Deterministic,
+    /// Actions sampled from the distribution.
+    Stochastic,
 }
 
 impl Default for EvalSection {
@@ -266,6 +282,7 @@ impl Default for EvalSection {
         Self {
             episodes: 128,
             every_s: 30.0,
+            policy: EvalPolicy::Deterministic,
         }
     }
 }
@@ -450,6 +467,17 @@ mod tests {
         assert!(format!("{err:#}").contains("dqn"), "{err:#}");
         let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
+    }
+
+    #[test]
+    fn the_evaluation_policy_is_deterministic_unless_asked_to_sample() {
+        let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(c.eval.policy, EvalPolicy::Deterministic);
+        assert!(!c.network.final_layer_norm, "the official layout");
+        let c = TrainConfig::parse(CROSSQ, &["eval.policy=\"stochastic\"".into()]).unwrap();
+        assert_eq!(c.eval.policy, EvalPolicy::Stochastic);
+        let err = TrainConfig::parse(CROSSQ, &["eval.policy=\"greedy\"".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("greedy"), "{err:#}");
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! `tap eval`: evaluates a run's checkpoint on the task's evaluation split with the
-//! deterministic policy: average and final accuracy (or errors), per-step accuracy and
+//! deterministic policy (or, with `--stochastic`, sampled actions): average and final accuracy (or errors), per-step accuracy and
 //! correct-label probability (the paper's Fig. 5), as a table and as CSV.
 
 use super::run_parts;
@@ -20,11 +20,18 @@ pub struct EvalArgs {
     /// Episodes to evaluate (default: the config's eval.episodes).
     #[arg(long)]
     episodes: Option<usize>,
+    /// Sample the actions (as the official code's evaluation does) instead of the config's
+    /// `eval.policy`.
+    #[arg(long)]
+    stochastic: bool,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let config_path = args.checkpoint.join("config.toml");
-    let config = TrainConfig::load(&config_path, &[])?;
+    let mut config = TrainConfig::load(&config_path, &[])?;
+    if args.stochastic {
+        config.eval.policy = crate::config::EvalPolicy::Stochastic;
+    }
     let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
     evaluate_run(&args.checkpoint, &config, episodes)
 }
