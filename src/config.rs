@@ -5,6 +5,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use tap_actor::network_policy::ActionMode;
 use tap_learner::agent::{Algorithm, LrSchedule};
 
 /// Everything a training run needs.
@@ -263,18 +264,7 @@ pub struct EvalSection {
     /// `stochastic` (sampled actions, as the official code's evaluation environment acts; its
     /// published curves are of the sampling training policy).
     #[serde(default)]
-    pub policy: EvalPolicy,
-}
-
-/// The evaluation policy's actions.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EvalPolicy {
-    /// The mode of the action distribution (TAP: `tanh(mean)`).
-    #[default]
-    Deterministic,
-    /// Actions sampled from the distribution.
-    Stochastic,
+    pub policy: ActionMode,
 }
 
 impl Default for EvalSection {
@@ -282,7 +272,7 @@ impl Default for EvalSection {
         Self {
             episodes: 128,
             every_s: 30.0,
-            policy: EvalPolicy::Deterministic,
+            policy: ActionMode::Deterministic,
         }
     }
 }
@@ -472,10 +462,10 @@ mod tests {
     #[test]
     fn the_evaluation_policy_is_deterministic_unless_asked_to_sample() {
         let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
-        assert_eq!(c.eval.policy, EvalPolicy::Deterministic);
+        assert_eq!(c.eval.policy, ActionMode::Deterministic);
         assert!(!c.network.final_layer_norm, "the official layout");
         let c = TrainConfig::parse(CROSSQ, &["eval.policy=\"stochastic\"".into()]).unwrap();
-        assert_eq!(c.eval.policy, EvalPolicy::Stochastic);
+        assert_eq!(c.eval.policy, ActionMode::Stochastic);
         let err = TrainConfig::parse(CROSSQ, &["eval.policy=\"greedy\"".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("greedy"), "{err:#}");
     }

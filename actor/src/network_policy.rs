@@ -14,12 +14,14 @@ use tap_net::nn::network::{BackboneCache, NetworkSpec, TapNetwork};
 use tap_proto::Weights;
 use tch::{nn, Device, Kind, Tensor};
 
-/// How actions are chosen from the policy distribution.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// How actions are chosen from the policy distribution (also the config's `eval.policy`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ActionMode {
-    /// Sample (training).
+    /// Sample (training; the official code's evaluation too).
     Stochastic,
-    /// The mode, `tanh(mean)` for TAP (evaluation).
+    /// The mode, `tanh(mean)` for TAP (evaluation by default).
+    #[default]
     Deterministic,
 }
 

@@ -395,22 +395,25 @@ impl Agent {
             let (_, a, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
             (a, log_pi)
         });
-        let flat = |x: &Tensor, w: i64| x.reshape([n, w]);
+        // Critic passes over every observation come back `[2, B * (T + 1)]`; `by_step` keeps
+        // steps `from..from + T` of each episode as `[2, B * T]`.
+        let rows = b * (t + 1);
+        let by_step =
+            |q: Tensor, from: i64| q.view([2, b, t + 1]).narrow(2, from, t).reshape([2, n]);
+        let h_rows = h.reshape([rows, d]);
+        let next_rows = next_action.reshape([rows, a]);
         let (q_now, q_next) = match &mut self.target {
             None => {
                 // CrossQ (the official `combined_q_evaluation`): one train-mode pass over
                 // (o_t, a_t) and (o_t, a'_t) for every observation t = 0..T of the episode,
                 // so the batch statistics see each state twice, as the official code's do; o_T's
                 // stored action is the policy's sample there (the episode records none).
-                let rows = b * (t + 1);
                 let stored = Tensor::cat(&[&batch.actions, &next_action.narrow(1, t, 1)], 1);
                 let (q_all, q_all_next) = joint_q(
                     &mut self.net.critic,
-                    (&h.reshape([rows, d]), &stored.reshape([rows, a])),
-                    (&h.reshape([rows, d]), &next_action.reshape([rows, a])),
+                    (&h_rows, &stored.reshape([rows, a])),
+                    (&h_rows, &next_rows),
                 );
-                let by_step =
-                    |q: Tensor, from: i64| q.view([2, b, t + 1]).narrow(2, from, t).reshape([2, n]);
                 (by_step(q_all, 0), by_step(q_all_next, 1))
             }
             Some(Target { net: target, .. }) => {
@@ -418,30 +421,21 @@ impl Agent {
                 // network in train mode (dropout, batch statistics it does not keep) over every
                 // observation o_0..o_T with the online policy's next actions; the online critic
                 // over o_0..o_{T-1} with the stored ones.
-                let rows = b * (t + 1);
                 let q_next = tch::no_grad(|| {
-                    let h_target = target.features(&batch.fields, true);
-                    target
-                        .critic
-                        .forward(
-                            &h_target.reshape([rows, d]),
-                            &next_action.reshape([rows, a]),
-                            true,
-                        )
-                        .view([2, b, t + 1])
-                        .narrow(2, 1, t)
-                        .reshape([2, n])
+                    let h_target = target.features(&batch.fields, true).reshape([rows, d]);
+                    by_step(target.critic.forward(&h_target, &next_rows, true), 1)
                 });
-                let q_now =
-                    self.net
-                        .critic
-                        .forward(&flat(&h_now, d), &flat(&batch.actions, a), true);
+                let q_now = self.net.critic.forward(
+                    &h_now.reshape([n, d]),
+                    &batch.actions.reshape([n, a]),
+                    true,
+                );
                 (q_now, q_next)
             }
         };
-        let next_log_pi = next_log_pi.narrow(1, 1, t).contiguous();
+        let next_log_pi = next_log_pi.narrow(1, 1, t).reshape([n]);
         let not_done = (-&batch.terminated + 1.0).view([n]);
-        let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi.view([n]);
+        let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi;
         let target = (&rewards + not_done * self.config.gamma * soft_next).detach();
         let valid = batch.valid.view([n]);
         let critic_loss = masked_mean(&(q_now.get(0) - &target).square(), &valid)

@@ -1,6 +1,7 @@
-//! `tap eval`: evaluates a run's checkpoint on the task's evaluation split with the
-//! deterministic policy (or, with `--stochastic`, sampled actions): average and final accuracy (or errors), per-step accuracy and
-//! correct-label probability (the paper's Fig. 5), as a table and as CSV.
+//! `tap eval`: evaluates a run's checkpoint on the task's evaluation split with the run's
+//! `eval.policy` (deterministic unless set; `--stochastic` samples the actions): average and
+//! final accuracy (or errors), per-step accuracy and correct-label probability (the paper's
+//! Fig. 5), as a table and as CSV.
 
 use super::run_parts;
 use crate::config::TrainConfig;
@@ -30,7 +31,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let config_path = args.checkpoint.join("config.toml");
     let mut config = TrainConfig::load(&config_path, &[])?;
     if args.stochastic {
-        config.eval.policy = crate::config::EvalPolicy::Stochastic;
+        config.eval.policy = tap_actor::network_policy::ActionMode::Stochastic;
     }
     let episodes = args.episodes.unwrap_or(config.eval.episodes as usize);
     evaluate_run(&args.checkpoint, &config, episodes)

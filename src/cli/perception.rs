@@ -278,9 +278,10 @@ mod tests {
     /// unit scale, so the first policy is saturated (entropy estimate near -8) and the first
     /// predictions are overconfident (loss ~2); the official update recovers from both within a
     /// few hundred steps. Before the critic passes covered every observation o_0..o_T as the
-    /// official code's do (they covered o_0..o_{T-1} and o_1..o_T), this run diverged instead:
-    /// prediction loss 2.1 -> 3.2 and entropy -6 -> -8 by update 400, 12 and -17 by 2,000, while
-    /// a JAX re-implementation from the same weights and batches recovered (docs/learning-curves.md).
+    /// official code's do (they covered o_0..o_{T-1} and o_1..o_T), this test failed: entropy
+    /// estimate -9.6 -> -8.3, prediction loss 3.05 over updates 351-400 (and 12 / -17 by 2,000
+    /// updates on the same kind of data, where a JAX re-implementation from the same weights
+    /// and batches recovered; docs/learning-curves.md).
     #[test]
     fn the_crossq_update_recovers_from_the_saturated_first_policy() {
         let config = crate::config::TrainConfig::load(

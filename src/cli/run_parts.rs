@@ -170,14 +170,10 @@ impl Policy for RandomWithPredictions {
 /// The evaluation policy (`eval.policy`: the distribution's mode, or sampled actions).
 pub fn eval_policy(config: &TrainConfig, envs: usize) -> Result<Box<dyn Policy>> {
     let env = env_spec(config)?;
-    let mode = match config.eval.policy {
-        crate::config::EvalPolicy::Deterministic => ActionMode::Deterministic,
-        crate::config::EvalPolicy::Stochastic => ActionMode::Stochastic,
-    };
     Ok(Box::new(NetworkPolicy::new(
         network_spec(config, &env),
         envs,
-        mode,
+        config.eval.policy,
         tch::Device::Cpu,
         config.run.seed,
     )))
