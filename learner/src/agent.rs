@@ -151,6 +151,9 @@ pub struct Agent {
     ppo_opt: Option<AdamW>,
     /// HAM's one optimiser over every parameter.
     ham_opt: Option<Sgd>,
+    /// The critics' trainable parameters, taken out of autograd for the actor loss's critic
+    /// pass (see [`Agent::actor_step`]).
+    critic_params: Vec<Tensor>,
 }
 
 /// The parameter groups of the flat layout, in order: the critic optimiser owns groups 0..=1,
@@ -281,7 +284,14 @@ impl Agent {
                 config.ham.nesterov,
             )
         });
+        let critic_params = vs
+            .variables()
+            .into_iter()
+            .filter(|(name, t)| name.starts_with("critic.") && t.requires_grad())
+            .map(|(_, t)| t)
+            .collect();
         Self {
+            critic_params,
             value_head,
             ppo_opt,
             ham_opt,
@@ -488,11 +498,16 @@ impl Agent {
         };
         let (mean, log_std) = self.net.policy(&policy_features);
         let (_, action, log_pi) = self.net.policy_kind().sample_raw(&mean, &log_std);
+        // The actor loss needs dQ/da, never dQ/d(critic): with the critics' parameters out of
+        // autograd for this pass, backward skips their weight gradients (a third of the pass's
+        // backward arithmetic), which the actor optimiser would not use anyway.
+        set_requires_grad(&self.critic_params, false);
         let q = self.net.critic.forward(
             &critic_features.reshape([rows, d]),
             &action.reshape([rows, a]),
             false,
         );
+        set_requires_grad(&self.critic_params, true);
         let min_q = q.min_dim(0, false).0.view([b, t + 1]).narrow(1, 0, t);
         let log_pi = log_pi.narrow(1, 0, t);
         let alpha = self.log_alpha.exp().detach();
@@ -597,6 +612,12 @@ impl Agent {
         self.critic_updates = counters.int64_value(&[0]) as u64;
         self.actor_updates = counters.int64_value(&[1]) as u64;
         Ok(())
+    }
+}
+
+fn set_requires_grad(params: &[Tensor], on: bool) {
+    for p in params {
+        let _ = p.set_requires_grad(on);
     }
 }
 

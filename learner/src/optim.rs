@@ -36,7 +36,7 @@ impl Default for AdamWConfig {
 }
 
 /// The optimiser over one flat parameter slice (see [`crate::flat`]): its moment estimates and
-/// the step count. Seven tensor ops a step, whatever the number of parameters.
+/// the step count. Eleven in-place tensor ops a step, whatever the number of parameters.
 #[derive(Debug)]
 pub struct AdamW {
     config: AdamWConfig,
@@ -45,6 +45,9 @@ pub struct AdamW {
     m: Tensor,
     v: Tensor,
     steps: u64,
+    /// Two work buffers of the slice's size, so a step allocates nothing: fresh megabyte-sized
+    /// temporaries each step cost more in page faults than the arithmetic (`docs/benchmarks.md`).
+    scratch: [Tensor; 2],
 }
 
 impl AdamW {
@@ -59,6 +62,7 @@ impl AdamW {
         Self {
             m: params.zeros_like(),
             v: params.zeros_like(),
+            scratch: [params.zeros_like(), params.zeros_like()],
             config,
             params,
             grads,
@@ -80,15 +84,22 @@ impl AdamW {
         let bias2 = 1.0 - c.beta2.powf(k);
         tch::no_grad(|| {
             let g = &self.grads;
+            let [denom, step] = &mut self.scratch;
             // m <- b1 m + (1 - b1) g   (lerp towards g by 1 - b1)
             let _ = self.m.lerp_(g, 1.0 - c.beta1);
             // v <- b2 v + (1 - b2) g^2
             let _ = self.v.g_mul_scalar_(c.beta2);
-            let _ = self.v.addcmul_(&(g * (1.0 - c.beta2)), g);
+            let _ = step.copy_(g);
+            let _ = step.g_mul_scalar_(1.0 - c.beta2);
+            let _ = self.v.addcmul_(step, g);
             // p <- p - lr wd p - lr (m / bias1) / (sqrt(v / bias2) + eps)
-            let denom = self.v.sqrt() / bias2.sqrt() + c.eps;
+            let _ = self.v.sqrt_out(denom);
+            let _ = denom.g_div_scalar_(bias2.sqrt());
+            let _ = denom.g_add_scalar_(c.eps);
+            let _ = step.copy_(&self.m);
+            let _ = step.g_mul_scalar_(-lr / bias1);
             let _ = self.params.g_mul_scalar_(1.0 - lr * c.weight_decay);
-            let _ = self.params.addcdiv_(&(&self.m * (-lr / bias1)), &denom);
+            let _ = self.params.addcdiv_(step, denom);
         });
     }
 

@@ -248,6 +248,24 @@ fn gradients_reach_the_backbone_from_both_losses() {
             !changed(&critic_weights, &agent.vs),
             "the actor step leaves the critic alone"
         );
+        // Nor does its backward compute the critics' weight gradients (only dQ/da): the last
+        // step was the actor's, after every gradient was zeroed.
+        let critic_grad: f64 = agent
+            .vs
+            .variables()
+            .iter()
+            .filter(|(k, t)| k.starts_with("critic.") && t.requires_grad())
+            .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
+            .sum();
+        assert_eq!(critic_grad, 0.0, "{algorithm:?}: critic weight gradients");
+        let actor_grad: f64 = agent
+            .vs
+            .variables()
+            .iter()
+            .filter(|(k, _)| k.starts_with("actor."))
+            .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
+            .sum();
+        assert!(actor_grad > 0.0, "{algorithm:?}: the actor head's gradient");
     }
 }
 

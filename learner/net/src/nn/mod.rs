@@ -2,6 +2,7 @@
 //! parameters under a `VarStore` path, so the same code initialises or loads weights.
 
 pub mod critic;
+pub mod dropout;
 pub mod glimpse;
 pub mod lstm;
 pub mod network;

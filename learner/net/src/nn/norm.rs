@@ -96,13 +96,28 @@ impl BatchRenorm {
     pub fn forward(&mut self, x: &Tensor, train: bool) -> Tensor {
         let eps = self.config.eps;
         if !train {
-            return (x - &self.running_mean) / (&self.running_var + eps).sqrt() * &self.gamma
-                + &self.beta;
+            // gamma * (x - mu_ra) / sqrt(var_ra + eps) + beta, fused.
+            return x
+                .native_batch_norm(
+                    Some(&self.gamma),
+                    Some(&self.beta),
+                    Some(&self.running_mean),
+                    Some(&self.running_var),
+                    false,
+                    0.0,
+                    eps,
+                )
+                .0;
+        }
+        let warm = self.config.warmup_steps.is_some_and(|w| self.steps() >= w);
+        if !warm {
+            return self.batch_norm(x);
         }
         let mean = x.mean_dim(0, false, Kind::Float);
-        let var = x.var_dim(0, false, false);
-        let warm = self.config.warmup_steps.is_some_and(|w| self.steps() >= w);
-        let (mu, v) = if warm {
+        // The biased variance as the mean square deviation: libtorch's `var_dim` over the batch
+        // dimension (a strided Welford reduction) costs about 50 times as much here.
+        let var = (x - &mean).square().mean_dim(0, false, Kind::Float);
+        let (mu, v) = {
             let sigma_ra = (&self.running_var + eps).sqrt();
             let sigma_b = (&var + eps).sqrt();
             let r = (sigma_b / &sigma_ra)
@@ -112,22 +127,48 @@ impl BatchRenorm {
                 .detach()
                 .clamp(-self.config.d_max, self.config.d_max);
             (&mean - &d * var.sqrt() / &r, &var / (&r * &r))
-        } else {
-            (mean.shallow_clone(), var.shallow_clone())
         };
         let y = (x - mu) / (v + eps).sqrt() * &self.gamma + &self.beta;
+        self.update_statistics(&mean, &var);
+        y
+    }
+
+    /// Train mode before (or without) the renormalisation corrections: plain batch
+    /// normalisation, `y = gamma * (x - mu_B) / sqrt(var_B + eps) + beta`, as libtorch's fused
+    /// kernel (one op forward, one backward, instead of about ten of each; on these small
+    /// tensors the op count is what costs, see `docs/benchmarks.md`). libtorch's own running
+    /// update would use the unbiased variance, so the statistics are updated here with the
+    /// biased one the reference code keeps, recovered from the kernel's `1 / sqrt(var_B + eps)`.
+    fn batch_norm(&mut self, x: &Tensor) -> Tensor {
+        let eps = self.config.eps;
+        let (y, mean, inv_std) = x.native_batch_norm(
+            Some(&self.gamma),
+            Some(&self.beta),
+            None::<&Tensor>,
+            None::<&Tensor>,
+            true,
+            0.0,
+            eps,
+        );
+        if !self.frozen {
+            let var = tch::no_grad(|| (inv_std.square().reciprocal() - eps).clamp_min(0.0));
+            self.update_statistics(&mean, &var);
+        }
+        y
+    }
+
+    /// `mu_ra <- m mu_ra + (1 - m) mu_B`, `var_ra <- m var_ra + (1 - m) var_B`, one more step;
+    /// nothing for a frozen layer.
+    fn update_statistics(&mut self, mean: &Tensor, var: &Tensor) {
         if self.frozen {
-            return y;
+            return;
         }
         tch::no_grad(|| {
             let m = self.config.momentum;
-            self.running_mean
-                .copy_(&(&self.running_mean * m + mean.detach() * (1.0 - m)));
-            self.running_var
-                .copy_(&(&self.running_var * m + var.detach() * (1.0 - m)));
+            let _ = self.running_mean.lerp_(&mean.detach(), 1.0 - m);
+            let _ = self.running_var.lerp_(&var.detach(), 1.0 - m);
             let _ = self.steps.g_add_scalar_(1.0);
         });
-        y
     }
 }
 
@@ -205,6 +246,49 @@ mod tests {
         out.backward();
         // The sum of a batch-normalised column does not depend on x.
         close(&values(&x.grad()), &[0.0; 4], 1e-5);
+    }
+
+    #[test]
+    fn the_fused_kernel_has_the_explicit_formulas_values_and_gradients() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut bn = BatchRenorm::new(vs.root(), 5, RenormConfig::batch_norm());
+        tch::no_grad(|| {
+            let _ = bn
+                .gamma
+                .copy_(&Tensor::from_slice(&[0.5f32, 1.0, 2.0, -1.0, 3.0]));
+            let _ = bn
+                .beta
+                .copy_(&Tensor::from_slice(&[0.1f32, -0.2, 0.0, 1.0, 0.3]));
+        });
+        let x =
+            (Tensor::randn([7, 5], (Kind::Float, Device::Cpu)) * 3.0 + 1.0).set_requires_grad(true);
+        let upstream = Tensor::randn([7, 5], (Kind::Float, Device::Cpu));
+        let y = bn.forward(&x, true);
+        (&y * &upstream).sum(Kind::Float).backward();
+        let (fused_dx, fused_dgamma) = (x.grad().copy(), bn.gamma.grad().copy());
+        let _ = x.grad().zero_();
+        let _ = bn.gamma.grad().zero_();
+        // The explicit formula, differentiated by autograd.
+        let mean = x.mean_dim(0, false, Kind::Float);
+        let var = x.var_dim(0, false, false);
+        let explicit = (&x - &mean) / (&var + 1e-3).sqrt() * &bn.gamma + &bn.beta;
+        (&explicit * &upstream).sum(Kind::Float).backward();
+        close(&values(&y), &values(&explicit), 1e-5);
+        close(&values(&fused_dx), &values(&x.grad()), 1e-4);
+        close(&values(&fused_dgamma), &values(&bn.gamma.grad()), 1e-4);
+        // Running statistics with the biased variance: 0.99 * (0, 1) + 0.01 * (mean, var).
+        close(&values(&bn.running_mean), &values(&(&mean * 0.01)), 1e-6);
+        close(
+            &values(&bn.running_var),
+            &values(&(&var * 0.01 + 0.99)),
+            1e-5,
+        );
+        // Eval mode, fused, against the explicit running-statistics formula.
+        let x = Tensor::randn([3, 5], (Kind::Float, Device::Cpu));
+        let explicit =
+            (&x - &bn.running_mean) / (&bn.running_var + 1e-3).sqrt() * &bn.gamma + &bn.beta;
+        close(&values(&bn.forward(&x, false)), &values(&explicit), 1e-5);
     }
 
     #[test]

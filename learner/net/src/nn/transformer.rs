@@ -15,6 +15,7 @@
 //! step of every sequence from a key/value cache, so acting costs one step of compute per step;
 //! it equals the full forward pass in eval mode (tested).
 
+use crate::nn::dropout::dropout;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
@@ -131,20 +132,16 @@ impl Block {
         if let Some(blocked) = blocked {
             scores = scores.masked_fill(blocked, f64::NEG_INFINITY);
         }
-        let att = scores.softmax(-1, Kind::Float).dropout(self.dropout, train);
-        self.merge_heads(&att.matmul(v))
-            .apply(&self.proj)
-            .dropout(self.dropout, train)
+        let att = dropout(&scores.softmax(-1, Kind::Float), self.dropout, train);
+        let out = self.merge_heads(&att.matmul(v)).apply(&self.proj);
+        dropout(&out, self.dropout, train)
     }
 
     fn mlp(&self, h: &Tensor, train: bool) -> Tensor {
-        h.apply(&self.ln2)
-            .apply(&self.fc1)
-            .relu()
-            // The official `DefaultMLPBlock` drops out both the hidden layer and the output.
-            .dropout(self.dropout, train)
-            .apply(&self.fc2)
-            .dropout(self.dropout, train)
+        let hidden = h.apply(&self.ln2).apply(&self.fc1).relu();
+        // The official `DefaultMLPBlock` drops out both the hidden layer and the output.
+        let out = dropout(&hidden, self.dropout, train).apply(&self.fc2);
+        dropout(&out, self.dropout, train)
     }
 
     /// `h: [B, T, width]`; `blocked: [T, T]` true where attention is not allowed (None: all).
@@ -216,7 +213,7 @@ impl Transformer {
     fn embed(&self, x: &Tensor, pe: &Tensor, train: bool) -> Tensor {
         let d = self.config.width;
         let h = x.apply(&self.input) * (d as f64).sqrt() + pe;
-        h.dropout(self.config.dropout, train)
+        dropout(&h, self.config.dropout, train)
     }
 
     /// All steps of `x: [B, T, E]` at once (training, evaluation of whole episodes).

@@ -5,6 +5,7 @@
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
+use crate::nn::dropout::dropout;
 use crate::nn::transformer::Block;
 use tch::{nn, Kind, Tensor};
 
@@ -122,7 +123,7 @@ impl Vit {
             ],
             1,
         ) + &self.position;
-        let mut h = tokens.dropout(c.dropout, train);
+        let mut h = dropout(&tokens, c.dropout, train);
         for block in &self.blocks {
             h = block.forward(&h, None, train);
         }

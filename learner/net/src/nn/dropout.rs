@@ -1,0 +1,120 @@
+//! Dropout with a fast CPU mask.
+//!
+//! `y = x * m / (1 - p)`, `m_i ~ Bernoulli(1 - p)` independently, in train mode; `y = x`
+//! otherwise: libtorch's (inverted) dropout. On the CPU libtorch draws the mask one element at a
+//! time from its Mersenne Twister (`bernoulli_`), which made dropout about 70% of a training
+//! forward pass of the transformer (`docs/benchmarks.md`); here the mask comes from SplitMix64,
+//! two 32-bit draws per 64-bit word, seeded for each mask by one draw from libtorch's default
+//! generator, so `tch::manual_seed` still fixes every mask. On other devices libtorch's own
+//! dropout runs (its GPU generator is fast, and a host-made mask would cost a copy).
+
+use tch::{Device, Kind, Tensor};
+
+/// Dropout of probability `p` in train mode, the identity otherwise.
+pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
+    if !train || p <= 0.0 {
+        return x.shallow_clone();
+    }
+    if x.device() != Device::Cpu || x.kind() != Kind::Float || p >= 1.0 {
+        return x.dropout(p, train);
+    }
+    let seed = Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]);
+    let mask = keep_mask(x.numel(), p, seed as u64);
+    x * Tensor::from_slice(&mask).view(x.size().as_slice())
+}
+
+/// `n` values, each `1 / (1 - p)` with probability `1 - p` and 0 otherwise.
+fn keep_mask(n: usize, p: f64, seed: u64) -> Vec<f32> {
+    // A 32-bit draw `u` drops its element when `u < p * 2^32`: p to within 2^-32.
+    let threshold = (p * 4_294_967_296.0).round() as u64;
+    let keep = (1.0 / (1.0 - p)) as f32;
+    let value = |u: u64| if u >= threshold { keep } else { 0.0 };
+    let mut state = seed;
+    let mut mask = Vec::with_capacity(n + 1);
+    for _ in 0..n.div_ceil(2) {
+        let word = splitmix64(&mut state);
+        mask.push(value(word & 0xffff_ffff));
+        mask.push(value(word >> 32));
+    }
+    mask.truncate(n);
+    mask
+}
+
+/// SplitMix64 (Steele, Lea and Flood 2014): one 64-bit output per call.
+fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drops_a_fraction_p_and_scales_the_rest() {
+        tch::manual_seed(0);
+        let x = Tensor::ones([200, 500], (Kind::Float, Device::Cpu));
+        let y = dropout(&x, 0.1, true);
+        let dropped = y
+            .eq(0.0)
+            .to_kind(Kind::Float)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        // 100k Bernoulli(0.1) draws: standard error 0.00095.
+        assert!((dropped - 0.1).abs() < 0.004, "dropped {dropped}");
+        let kept = y.ne(0.0);
+        let kept_values = y.masked_select(&kept);
+        let (lo, hi) = (
+            kept_values.min().double_value(&[]),
+            kept_values.max().double_value(&[]),
+        );
+        assert!((lo - 1.0 / 0.9).abs() < 1e-6 && (hi - 1.0 / 0.9).abs() < 1e-6);
+        let mean = y.mean(Kind::Float).double_value(&[]);
+        assert!(
+            (mean - 1.0).abs() < 0.005,
+            "the expectation is kept: {mean}"
+        );
+        // Neighbouring elements (the two halves of one draw) are independent.
+        let pairs = y.view([-1, 2]);
+        let both = pairs
+            .eq(0.0)
+            .all_dim(1, false)
+            .to_kind(Kind::Float)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        assert!(
+            (both - 0.01).abs() < 0.003,
+            "both of a pair dropped: {both}"
+        );
+    }
+
+    #[test]
+    fn the_torch_seed_fixes_the_mask_and_eval_mode_is_the_identity() {
+        let x = Tensor::randn([37, 11], (Kind::Float, Device::Cpu));
+        tch::manual_seed(7);
+        let a = dropout(&x, 0.3, true);
+        let b = dropout(&x, 0.3, true);
+        tch::manual_seed(7);
+        let a2 = dropout(&x, 0.3, true);
+        assert_eq!((&a - &a2).abs().max().double_value(&[]), 0.0);
+        assert!((&a - &b).abs().max().double_value(&[]) > 0.0, "fresh masks");
+        assert_eq!(
+            (dropout(&x, 0.3, false) - &x).abs().max().double_value(&[]),
+            0.0
+        );
+    }
+
+    #[test]
+    fn the_gradient_is_the_mask() {
+        tch::manual_seed(1);
+        let x = Tensor::randn([64, 9], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let y = dropout(&x, 0.25, true);
+        y.sum(Kind::Float).backward();
+        // Where x is nonzero (almost surely everywhere), y / x is the mask value.
+        let ratio = &y.detach() / &x.detach();
+        assert!((x.grad() - ratio).abs().max().double_value(&[]) < 1e-4);
+    }
+}
