@@ -89,14 +89,14 @@ impl AdamW {
             let _ = self.m.lerp_(g, 1.0 - c.beta1);
             // v <- b2 v + (1 - b2) g^2
             let _ = self.v.g_mul_scalar_(c.beta2);
-            let _ = step.copy_(g);
+            step.copy_(g);
             let _ = step.g_mul_scalar_(1.0 - c.beta2);
             let _ = self.v.addcmul_(step, g);
             // p <- p - lr wd p - lr (m / bias1) / (sqrt(v / bias2) + eps)
             let _ = self.v.sqrt_out(denom);
             let _ = denom.g_div_scalar_(bias2.sqrt());
             let _ = denom.g_add_scalar_(c.eps);
-            let _ = step.copy_(&self.m);
+            step.copy_(&self.m);
             let _ = step.g_mul_scalar_(-lr / bias1);
             let _ = self.params.g_mul_scalar_(1.0 - lr * c.weight_decay);
             let _ = self.params.addcdiv_(step, denom);

@@ -254,11 +254,9 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let mut bn = BatchRenorm::new(vs.root(), 5, RenormConfig::batch_norm());
         tch::no_grad(|| {
-            let _ = bn
-                .gamma
+            bn.gamma
                 .copy_(&Tensor::from_slice(&[0.5f32, 1.0, 2.0, -1.0, 3.0]));
-            let _ = bn
-                .beta
+            bn.beta
                 .copy_(&Tensor::from_slice(&[0.1f32, -0.2, 0.0, 1.0, 0.3]));
         });
         let x =
