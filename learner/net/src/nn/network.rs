@@ -480,10 +480,8 @@ fn init_dense_like_flax(vs: &nn::VarStore) {
             let Some(layer) = name.strip_suffix(".weight") else {
                 continue;
             };
-            // Dense weights: `[out, in]` (tch's Linear) or `[members, in, out]` (the critics'
-            // ensemble); either way the fan-in is dimension 1.
             let size = weight.size();
-            if !(2..=3).contains(&size.len()) {
+            if size.len() != 2 {
                 continue;
             }
             let std = (1.0 / size[1] as f64).sqrt() / TRUNCATED_STD;
