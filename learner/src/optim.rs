@@ -36,7 +36,7 @@ impl Default for AdamWConfig {
 }
 
 /// The optimiser over one flat parameter slice (see [`crate::flat`]): its moment estimates and
-/// the step count. Eleven in-place tensor ops a step, whatever the number of parameters.
+/// the step count. Twelve in-place tensor ops a step, whatever the number of parameters.
 #[derive(Debug)]
 pub struct AdamW {
     config: AdamWConfig,
