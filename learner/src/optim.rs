@@ -9,6 +9,7 @@
 //! p <- p - lr * ( (m / (1 - b1^k)) / (sqrt(v / (1 - b2^k)) + eps) + wd * p )
 //! ```
 
+use tap_net::host::{is_host_f32, values_mut};
 use tch::Tensor;
 
 /// AdamW hyperparameters.
@@ -36,7 +37,8 @@ impl Default for AdamWConfig {
 }
 
 /// The optimiser over one flat parameter slice (see [`crate::flat`]): its moment estimates and
-/// the step count. Twelve in-place tensor ops a step, whatever the number of parameters.
+/// the step count. On the CPU a step is one pass over memory; elsewhere twelve in-place tensor
+/// ops, whatever the number of parameters.
 #[derive(Debug)]
 pub struct AdamW {
     config: AdamWConfig,
@@ -77,11 +79,74 @@ impl AdamW {
 
     /// One update with learning rate `lr` from the gradients now in the gradient slice.
     pub fn step(&mut self, lr: f64) {
-        let c = self.config;
+        let scalars = self.next_step(lr);
+        if !self.apply_on_host(&scalars) {
+            self.apply_with_tensor_ops(&scalars);
+        }
+    }
+
+    /// Counts the step and returns its scalars.
+    fn next_step(&mut self, lr: f64) -> StepScalars {
         self.steps += 1;
         let k = self.steps as f64;
-        let bias1 = 1.0 - c.beta1.powf(k);
-        let bias2 = 1.0 - c.beta2.powf(k);
+        StepScalars {
+            lr,
+            bias1: 1.0 - self.config.beta1.powf(k),
+            bias2: 1.0 - self.config.beta2.powf(k),
+        }
+    }
+
+    /// The step as one pass over memory in Rust, for host tensors (returns false, doing
+    /// nothing, otherwise). Twelve libtorch kernels each read and write the whole slice; on the
+    /// CPU this loop reads it once and was 3 ms of a 30 ms update (`docs/benchmarks.md`). The
+    /// arithmetic is [`AdamW::apply_with_tensor_ops`]'s, in f32, in the same order (tested).
+    fn apply_on_host(&mut self, s: &StepScalars) -> bool {
+        let tensors = [&self.params, &self.grads, &self.m, &self.v];
+        if !tensors.iter().all(|t| is_host_f32(t)) || !disjoint(&tensors) {
+            return false;
+        }
+        // SAFETY: four pairwise disjoint buffers (checked above), and nothing else runs on them
+        // during the step: the learner thread is here, not in a forward or backward pass.
+        let slices = unsafe {
+            (
+                values_mut(&self.params),
+                values_mut(&self.grads),
+                values_mut(&self.m),
+                values_mut(&self.v),
+            )
+        };
+        let (Some(p), Some(g), Some(m), Some(v)) = slices else {
+            return false;
+        };
+        let c = self.config;
+        let (lerp, b2, one_minus_b2) = (
+            (1.0 - c.beta1) as f32,
+            c.beta2 as f32,
+            (1.0 - c.beta2) as f32,
+        );
+        let (sqrt_bias2, eps) = (s.bias2.sqrt() as f32, c.eps as f32);
+        let (step_size, decay) = (
+            (-s.lr / s.bias1) as f32,
+            (1.0 - s.lr * c.weight_decay) as f32,
+        );
+        for (((p, &g), m), v) in p
+            .iter_mut()
+            .zip(g.iter())
+            .zip(m.iter_mut())
+            .zip(v.iter_mut())
+        {
+            *m += lerp * (g - *m);
+            *v = *v * b2 + g * one_minus_b2 * g;
+            let denom = v.sqrt() / sqrt_bias2 + eps;
+            *p = *p * decay + (*m * step_size) / denom;
+        }
+        true
+    }
+
+    /// The step as libtorch ops (any device).
+    fn apply_with_tensor_ops(&mut self, s: &StepScalars) {
+        let c = self.config;
+        let lr = s.lr;
         tch::no_grad(|| {
             let g = &self.grads;
             let [denom, step] = &mut self.scratch;
@@ -94,10 +159,10 @@ impl AdamW {
             let _ = self.v.addcmul_(step, g);
             // p <- p - lr wd p - lr (m / bias1) / (sqrt(v / bias2) + eps)
             let _ = self.v.sqrt_out(denom);
-            let _ = denom.g_div_scalar_(bias2.sqrt());
+            let _ = denom.g_div_scalar_(s.bias2.sqrt());
             let _ = denom.g_add_scalar_(c.eps);
             step.copy_(&self.m);
-            let _ = step.g_mul_scalar_(-lr / bias1);
+            let _ = step.g_mul_scalar_(-lr / s.bias1);
             let _ = self.params.g_mul_scalar_(1.0 - lr * c.weight_decay);
             let _ = self.params.addcdiv_(step, denom);
         });
@@ -127,6 +192,28 @@ impl AdamW {
         self.steps = steps;
         Ok(())
     }
+}
+
+/// The per-step scalars of AdamW: the learning rate and both bias corrections.
+struct StepScalars {
+    lr: f64,
+    bias1: f64,
+    bias2: f64,
+}
+
+/// Whether the tensors' memory ranges are pairwise disjoint.
+fn disjoint(tensors: &[&Tensor]) -> bool {
+    let ranges: Vec<(usize, usize)> = tensors
+        .iter()
+        .map(|t| {
+            let start = t.data_ptr() as usize;
+            (start, start + t.numel() * std::mem::size_of::<f32>())
+        })
+        .collect();
+    ranges
+        .iter()
+        .enumerate()
+        .all(|(i, a)| ranges[i + 1..].iter().all(|b| a.1 <= b.0 || b.1 <= a.0))
 }
 
 /// SGD with momentum `mu` as optax's `sgd(momentum, nesterov)` (HAM, NOTES.md: momentum 0.9,
@@ -309,6 +396,60 @@ mod tests {
         for (g, e) in got.iter().zip(q) {
             assert!((*g as f64 - e).abs() < 1e-5, "{got:?} vs {q:?}");
         }
+    }
+
+    #[test]
+    fn the_host_loop_agrees_with_the_tensor_ops() {
+        tch::manual_seed(3);
+        let start = Tensor::randn([1000], (Kind::Float, Device::Cpu));
+        let (p1, p2) = (start.copy(), start.copy());
+        let (g1, g2) = (p1.zeros_like(), p2.zeros_like());
+        let mut host = AdamW::new(
+            p1.shallow_clone(),
+            g1.shallow_clone(),
+            AdamWConfig::default(),
+        );
+        let mut ops = AdamW::new(
+            p2.shallow_clone(),
+            g2.shallow_clone(),
+            AdamWConfig::default(),
+        );
+        for k in 0..20 {
+            let grad = Tensor::randn([1000], (Kind::Float, Device::Cpu)) * (1.0 + k as f64);
+            g1.shallow_clone().copy_(&grad);
+            g2.shallow_clone().copy_(&grad);
+            let lr = 0.01 / (1.0 + k as f64);
+            let s1 = host.next_step(lr);
+            assert!(
+                host.apply_on_host(&s1),
+                "a CPU f32 slice takes the host loop"
+            );
+            let s2 = ops.next_step(lr);
+            ops.apply_with_tensor_ops(&s2);
+        }
+        let moved = (&p2 - &start).abs().max().double_value(&[]);
+        assert!(moved > 1e-3, "the parameters moved ({moved})");
+        for (a, b, what) in [
+            (&p1, &p2, "params"),
+            (&host.m, &ops.m, "m"),
+            (&host.v, &ops.v, "v"),
+        ] {
+            let diff = (a - b).abs().max().double_value(&[]);
+            let scale = b.abs().max().double_value(&[]);
+            assert!(diff <= 1e-6 * scale.max(1.0), "{what}: {diff} apart");
+        }
+    }
+
+    #[test]
+    fn overlapping_slices_take_the_tensor_ops() {
+        let flat = Tensor::zeros([10], (Kind::Float, Device::Cpu));
+        let mut opt = AdamW::new(
+            flat.narrow(0, 0, 6),
+            flat.narrow(0, 4, 6),
+            AdamWConfig::default(),
+        );
+        let s = opt.next_step(0.1);
+        assert!(!opt.apply_on_host(&s));
     }
 
     #[test]

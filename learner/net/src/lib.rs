@@ -2,7 +2,9 @@
 //!
 //! # Layout
 //! - [`device`]: choosing where tensors live (`--device auto|cpu|cuda[:N]`).
+//! - [`host`]: the values of CPU tensors as Rust slices, for hand-written element-wise loops.
 //! - [`nn`]: the building blocks (normalisation layers, the tanh-Gaussian head, the causal
 //!   transformer, the ViT, the critics) and [`nn::network::TapNetwork`], which assembles them.
 pub mod device;
+pub mod host;
 pub mod nn;

@@ -8,6 +8,7 @@
 //! generator, so `tch::manual_seed` still fixes every mask. On other devices libtorch's own
 //! dropout runs (its GPU generator is fast, and a host-made mask would cost a copy).
 
+use crate::host::values_mut;
 use tch::{Device, Kind, Tensor};
 
 /// Dropout of probability `p` in train mode, the identity otherwise.
@@ -19,25 +20,32 @@ pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
         return x.dropout(p, train);
     }
     let seed = Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]);
-    let mask = keep_mask(x.numel(), p, seed as u64);
-    x * Tensor::from_slice(&mask).view(x.size().as_slice())
+    let mask = Tensor::empty(x.size(), (Kind::Float, Device::Cpu));
+    // SAFETY: `mask` is fresh, contiguous and owned here; nothing else sees it yet.
+    match unsafe { values_mut(&mask) } {
+        Some(values) => fill_keep_mask(values, p, seed as u64),
+        None => return x.dropout(p, train),
+    }
+    x * mask
 }
 
-/// `n` values, each `1 / (1 - p)` with probability `1 - p` and 0 otherwise.
-fn keep_mask(n: usize, p: f64, seed: u64) -> Vec<f32> {
+/// Fills `mask` with values each `1 / (1 - p)` with probability `1 - p` and 0 otherwise
+/// (written in place: a mask built in a `Vec` and copied into a tensor cost a second pass).
+fn fill_keep_mask(mask: &mut [f32], p: f64, seed: u64) {
     // A 32-bit draw `u` drops its element when `u < p * 2^32`: p to within 2^-32.
     let threshold = (p * 4_294_967_296.0).round() as u64;
     let keep = (1.0 / (1.0 - p)) as f32;
     let value = |u: u64| if u >= threshold { keep } else { 0.0 };
     let mut state = seed;
-    let mut mask = Vec::with_capacity(n + 1);
-    for _ in 0..n.div_ceil(2) {
+    let mut pairs = mask.chunks_exact_mut(2);
+    for pair in &mut pairs {
         let word = splitmix64(&mut state);
-        mask.push(value(word & 0xffff_ffff));
-        mask.push(value(word >> 32));
+        pair[0] = value(word & 0xffff_ffff);
+        pair[1] = value(word >> 32);
     }
-    mask.truncate(n);
-    mask
+    if let [last] = pairs.into_remainder() {
+        *last = value(splitmix64(&mut state) & 0xffff_ffff);
+    }
 }
 
 /// SplitMix64 (Steele, Lea and Flood 2014): one 64-bit output per call.

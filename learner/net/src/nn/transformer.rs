@@ -68,6 +68,13 @@ pub fn sinusoidal_encoding(max_steps: i64, width: i64, device: Device) -> Tensor
         .to_device(device)
 }
 
+/// The causal attention bias `[T, T]`: 0 where step i may attend to step j (j <= i), -inf where
+/// it may not (j > i).
+pub fn causal_bias(t: i64, device: Device) -> Tensor {
+    let future = Tensor::ones([t, t], (Kind::Bool, device)).triu(1);
+    Tensor::zeros([t, t], (Kind::Float, device)).masked_fill(&future, f64::NEG_INFINITY)
+}
+
 /// One pre-LayerNorm block: multi-head self-attention and an MLP, each with a residual.
 #[derive(Debug)]
 pub struct Block {
@@ -99,41 +106,49 @@ impl Block {
         }
     }
 
-    fn split_heads(&self, x: &Tensor) -> Tensor {
-        let (b, t, _) = x.size3().expect("[B, T, d]");
-        x.view([b, t, self.heads, self.width / self.heads])
-            .transpose(1, 2)
-    }
-
     fn merge_heads(&self, x: &Tensor) -> Tensor {
         let (b, _, t, _) = x.size4().expect("[B, H, T, dh]");
         x.transpose(1, 2).contiguous().view([b, t, self.width])
     }
 
+    /// Queries, keys and values `[B, H, T, dh]`, each contiguous: one copy of the projection
+    /// laid out `[3, B, H, T, dh]`, so the attention's batched matmuls need no copies of their
+    /// own (three per pass, and three more in backward, when each head was a strided view).
     fn qkv(&self, h: &Tensor) -> (Tensor, Tensor, Tensor) {
-        let qkv = h.apply(&self.ln1).apply(&self.qkv).chunk(3, -1);
-        (
-            self.split_heads(&qkv[0]),
-            self.split_heads(&qkv[1]),
-            self.split_heads(&qkv[2]),
-        )
+        let (b, t, _) = h.size3().expect("[B, T, d]");
+        let dh = self.width / self.heads;
+        let qkv = h
+            .apply(&self.ln1)
+            .apply(&self.qkv)
+            .view([b, t, 3, self.heads, dh])
+            .permute([2, 0, 3, 1, 4])
+            .contiguous();
+        (qkv.get(0), qkv.get(1), qkv.get(2))
     }
 
+    /// Attention of `q: [B, H, Tq, dh]` over `k, v: [B, H, Tk, dh]`; `bias` (0 where allowed,
+    /// -inf where not) broadcasts against `[B * H, Tq, Tk]`, None allows everything.
     fn attend(
         &self,
         q: &Tensor,
         k: &Tensor,
         v: &Tensor,
-        blocked: Option<&Tensor>,
+        bias: Option<&Tensor>,
         train: bool,
     ) -> Tensor {
-        let scale = 1.0 / ((self.width / self.heads) as f64).sqrt();
-        let mut scores = q.matmul(&k.transpose(-2, -1)) * scale;
-        if let Some(blocked) = blocked {
-            scores = scores.masked_fill(blocked, f64::NEG_INFINITY);
-        }
+        let (b, h, tq, dh) = q.size4().expect("[B, H, T, dh]");
+        let tk = k.size()[2];
+        let scale = 1.0 / (dh as f64).sqrt();
+        let q = q.reshape([b * h, tq, dh]);
+        let k_t = k.reshape([b * h, tk, dh]).transpose(1, 2);
+        // scale * q k^T + bias in one kernel.
+        let scores = match bias {
+            Some(bias) => bias.baddbmm(&q, &k_t, 1.0, scale),
+            None => q.bmm(&k_t) * scale,
+        };
         let att = dropout(&scores.softmax(-1, Kind::Float), self.dropout, train);
-        let out = self.merge_heads(&att.matmul(v)).apply(&self.proj);
+        let heads = att.bmm(&v.reshape([b * h, tk, dh])).view([b, h, tq, dh]);
+        let out = self.merge_heads(&heads).apply(&self.proj);
         dropout(&out, self.dropout, train)
     }
 
@@ -144,10 +159,11 @@ impl Block {
         dropout(&out, self.dropout, train)
     }
 
-    /// `h: [B, T, width]`; `blocked: [T, T]` true where attention is not allowed (None: all).
-    pub fn forward(&self, h: &Tensor, blocked: Option<&Tensor>, train: bool) -> Tensor {
+    /// `h: [B, T, width]`; `bias: [T, T]` 0 where attention is allowed and -inf where not
+    /// (None: all allowed; see [`causal_bias`]).
+    pub fn forward(&self, h: &Tensor, bias: Option<&Tensor>, train: bool) -> Tensor {
         let (q, k, v) = self.qkv(h);
-        let h = h + self.attend(&q, &k, &v, blocked, train);
+        let h = h + self.attend(&q, &k, &v, bias, train);
         &h + self.mlp(&h, train)
     }
 }
@@ -220,10 +236,9 @@ impl Transformer {
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
         let (_, t, _) = x.size3().expect("[B, T, E]");
         let mut h = self.embed(x, &self.position.narrow(0, 0, t), train);
-        // true above the diagonal: step i must not see step j > i.
-        let future = Tensor::ones([t, t], (Kind::Bool, x.device())).triu(1);
+        let bias = causal_bias(t, x.device());
         for block in &self.blocks {
-            h = block.forward(&h, Some(&future), train);
+            h = block.forward(&h, Some(&bias), train);
         }
         self.output(h)
     }
@@ -270,12 +285,15 @@ impl Transformer {
         let index = positions
             .view([b, 1, 1, 1])
             .expand([b, heads, 1, dh], false);
-        let hidden = visible.logical_not();
+        let bias = Tensor::zeros([b, 1, 1, max], (Kind::Float, device))
+            .masked_fill(&visible.logical_not(), f64::NEG_INFINITY)
+            .expand([b, heads, 1, max], false)
+            .reshape([b * heads, 1, max]);
         for (l, block) in self.blocks.iter().enumerate() {
             let (q, k, v) = block.qkv(&h);
             let _ = cache.keys[l].scatter_(2, &index, &k);
             let _ = cache.values[l].scatter_(2, &index, &v);
-            h = &h + block.attend(&q, &cache.keys[l], &cache.values[l], Some(&hidden), false);
+            h = &h + block.attend(&q, &cache.keys[l], &cache.values[l], Some(&bias), false);
             h = &h + block.mlp(&h, false);
         }
         for l in cache.lengths.iter_mut() {
@@ -347,6 +365,39 @@ mod tests {
             "sequence 1 at step 0"
         );
         assert_eq!((cache.len(0), cache.len(1)), (2, 1));
+    }
+
+    #[test]
+    fn a_block_matches_attention_written_out_head_by_head() {
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let block = Block::new(&(vs.root() / "b"), 16, 4, 8, 0.1);
+        let (b, t, d, heads) = (2, 5, 16, 4);
+        let dh = d / heads;
+        let x = Tensor::randn([b, t, d], (Kind::Float, Device::Cpu));
+        let got = block.forward(&x, Some(&causal_bias(t, Device::Cpu)), false);
+        // The textbook layout: q, k, v as the thirds of one projection, head i the i-th dh
+        // columns of each, softmax(q k^T / sqrt(dh)) over steps j <= i.
+        let qkv = x.apply(&block.ln1).apply(&block.qkv);
+        let mut outputs = Vec::new();
+        for head in 0..heads {
+            let cols = |part: i64| qkv.narrow(2, part * d + head * dh, dh);
+            let (q, k, v) = (cols(0), cols(1), cols(2));
+            let scores = q.matmul(&k.transpose(1, 2)) / (dh as f64).sqrt();
+            let future = Tensor::ones([t, t], (Kind::Bool, Device::Cpu)).triu(1);
+            let att = scores
+                .masked_fill(&future, f64::NEG_INFINITY)
+                .softmax(-1, Kind::Float);
+            outputs.push(att.matmul(&v));
+        }
+        let h = &x + Tensor::cat(&outputs, 2).apply(&block.proj);
+        let mlp = h
+            .apply(&block.ln2)
+            .apply(&block.fc1)
+            .relu()
+            .apply(&block.fc2);
+        let expected = &h + mlp;
+        assert!(max_abs(&(got - expected)) < 1e-5);
     }
 
     #[test]
