@@ -109,10 +109,10 @@ impl AdamW {
         // during the step: the learner thread is here, not in a forward or backward pass.
         let slices = unsafe {
             (
-                values_mut(&self.params),
-                values_mut(&self.grads),
-                values_mut(&self.m),
-                values_mut(&self.v),
+                values_mut(&mut self.params),
+                values_mut(&mut self.grads),
+                values_mut(&mut self.m),
+                values_mut(&mut self.v),
             )
         };
         let (Some(p), Some(g), Some(m), Some(v)) = slices else {

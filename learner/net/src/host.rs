@@ -11,11 +11,13 @@ pub fn is_host_f32(t: &Tensor) -> bool {
 
 /// The values of `t` as a mutable slice, or None when `t` is not [`is_host_f32`].
 ///
+/// `&mut` ties the slice to this handle, but tensors share storage behind handles, hence:
+///
 /// # Safety
 /// While the slice lives, nothing else may read or write `t`'s memory: no other slice of an
 /// overlapping tensor, no libtorch op on a tensor sharing its storage, and `t` must not be
 /// resized or freed.
-pub unsafe fn values_mut(t: &Tensor) -> Option<&mut [f32]> {
+pub unsafe fn values_mut(t: &mut Tensor) -> Option<&mut [f32]> {
     if !is_host_f32(t) {
         return None;
     }

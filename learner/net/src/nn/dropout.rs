@@ -20,9 +20,9 @@ pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
         return x.dropout(p, train);
     }
     let seed = Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]);
-    let mask = Tensor::empty(x.size(), (Kind::Float, Device::Cpu));
+    let mut mask = Tensor::empty(x.size(), (Kind::Float, Device::Cpu));
     // SAFETY: `mask` is fresh, contiguous and owned here; nothing else sees it yet.
-    match unsafe { values_mut(&mask) } {
+    match unsafe { values_mut(&mut mask) } {
         Some(values) => fill_keep_mask(values, p, seed as u64),
         None => return x.dropout(p, train),
     }

@@ -123,7 +123,10 @@ impl Block {
             .view([b, t, 3, self.heads, dh])
             .permute([2, 0, 3, 1, 4])
             .contiguous();
-        (qkv.get(0), qkv.get(1), qkv.get(2))
+        // `unbind`, not three `get`s: its backward stacks the three gradients in one op, where
+        // each select's backward writes its slice into a zeroed copy of the whole projection.
+        let [q, k, v]: [Tensor; 3] = qkv.unbind(0).try_into().expect("three parts");
+        (q, k, v)
     }
 
     /// Attention of `q: [B, H, Tq, dh]` over `k, v: [B, H, Tk, dh]`; `bias` (0 where allowed,
