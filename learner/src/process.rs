@@ -231,10 +231,12 @@ pub async fn run(
             samples_per_insert: (!on_policy).then(|| ratio(progress.env_steps)),
             min_policy_version: on_policy.then_some(progress.weights_version),
         };
+        let asked = Instant::now();
         let reply = tokio::select! {
             _ = &mut shutdown => break,
             r = client::sample(&session, &keys, &request, slack) => r,
         };
+        let sample_ms = asked.elapsed().as_secs_f64() * 1e3;
         let episodes = match reply {
             Ok(SampleReply::Batch {
                 episodes,
@@ -264,7 +266,12 @@ pub async fn run(
         };
         let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
         // Updates run on this thread: libtorch uses its own thread pool inside each call.
+        let started = Instant::now();
         let mut metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
+        // Where the learner's time goes: waiting for the replay (the rate limiter's pace, or
+        // the round trip) and computing the update.
+        metrics.insert("timing/update_ms", started.elapsed().as_secs_f64() * 1e3);
+        metrics.insert("timing/sample_ms", sample_ms);
         // How many weight versions the batch's oldest episode lags behind what the learner
         // had published when it asked (0 throughout for an on-policy learner).
         let oldest = batch.policy_versions.iter().copied().min().unwrap_or(0);
