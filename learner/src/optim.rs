@@ -50,6 +50,9 @@ pub struct AdamW {
     /// Two work buffers of the slice's size, so a step allocates nothing: fresh megabyte-sized
     /// temporaries each step cost more in page faults than the arithmetic (`docs/benchmarks.md`).
     scratch: [Tensor; 2],
+    /// Whether steps run as the host loop: all four slices are contiguous CPU f32 and pairwise
+    /// disjoint. Fixed at construction (the tensors are never replaced, only written).
+    on_host: bool,
 }
 
 impl AdamW {
@@ -61,14 +64,18 @@ impl AdamW {
             grads.size(),
             "parameters and gradients differ"
         );
+        let (m, v) = (params.zeros_like(), params.zeros_like());
+        let slices = [&params, &grads, &m, &v];
+        let on_host = slices.iter().all(|t| is_host_f32(t)) && disjoint(&slices);
         Self {
-            m: params.zeros_like(),
-            v: params.zeros_like(),
             scratch: [params.zeros_like(), params.zeros_like()],
+            m,
+            v,
             config,
             params,
             grads,
             steps: 0,
+            on_host,
         }
     }
 
@@ -101,12 +108,11 @@ impl AdamW {
     /// CPU this loop reads it once and was 3 ms of a 30 ms update (`docs/benchmarks.md`). The
     /// arithmetic is [`AdamW::apply_with_tensor_ops`]'s, in f32, in the same order (tested).
     fn apply_on_host(&mut self, s: &StepScalars) -> bool {
-        let tensors = [&self.params, &self.grads, &self.m, &self.v];
-        if !tensors.iter().all(|t| is_host_f32(t)) || !disjoint(&tensors) {
+        if !self.on_host {
             return false;
         }
-        // SAFETY: four pairwise disjoint buffers (checked above), and nothing else runs on them
-        // during the step: the learner thread is here, not in a forward or backward pass.
+        // SAFETY: four pairwise disjoint buffers (checked in `new`), and nothing else runs on
+        // them during the step: the learner thread is here, not in a forward or backward pass.
         let slices = unsafe {
             (
                 values_mut(&mut self.params),

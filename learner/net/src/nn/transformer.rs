@@ -200,6 +200,8 @@ pub struct Transformer {
     blocks: Vec<Block>,
     ln_out: Option<nn::LayerNorm>,
     position: Tensor,
+    /// [`causal_bias`] of `max_steps`; a forward pass over `T` steps uses its `[T, T]` corner.
+    causal: Tensor,
 }
 
 impl Transformer {
@@ -220,6 +222,7 @@ impl Transformer {
                 .final_layer_norm
                 .then(|| nn::layer_norm(path / "ln_out", vec![d], Default::default())),
             position: sinusoidal_encoding(config.max_steps, d, path.device()),
+            causal: causal_bias(config.max_steps, path.device()),
         }
     }
 
@@ -239,7 +242,7 @@ impl Transformer {
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
         let (_, t, _) = x.size3().expect("[B, T, E]");
         let mut h = self.embed(x, &self.position.narrow(0, 0, t), train);
-        let bias = causal_bias(t, x.device());
+        let bias = self.causal.narrow(0, 0, t).narrow(1, 0, t);
         for block in &self.blocks {
             h = block.forward(&h, Some(&bias), train);
         }
@@ -279,17 +282,16 @@ impl Transformer {
         let positions = Tensor::from_slice(&cache.lengths).to_device(device);
         let pe = self.position.index_select(0, &positions).unsqueeze(1);
         let mut h = self.embed(&x.unsqueeze(1), &pe, false);
-        // Slot t of sequence i is visible when t <= length_i.
-        let visible = Tensor::arange(max, (Kind::Int64, device))
-            .view([1, 1, 1, max])
-            .le_tensor(&positions.view([b, 1, 1, 1]));
         let heads = self.config.heads;
         let dh = self.config.width / heads;
         let index = positions
             .view([b, 1, 1, 1])
             .expand([b, heads, 1, dh], false);
-        let bias = Tensor::zeros([b, 1, 1, max], (Kind::Float, device))
-            .masked_fill(&visible.logical_not(), f64::NEG_INFINITY)
+        // Slot t of sequence i is visible when t <= length_i: row length_i of the causal bias.
+        let bias = self
+            .causal
+            .index_select(0, &positions)
+            .view([b, 1, 1, max])
             .expand([b, heads, 1, max], false)
             .reshape([b * heads, 1, max]);
         for (l, block) in self.blocks.iter().enumerate() {
