@@ -242,7 +242,9 @@ impl Transformer {
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
         let (_, t, _) = x.size3().expect("[B, T, E]");
         let mut h = self.embed(x, &self.position.narrow(0, 0, t), train);
-        let bias = self.causal.narrow(0, 0, t).narrow(1, 0, t);
+        // One small copy keeps the bias contiguous, as it was when built per pass (whether a
+        // strided corner costs `baddbmm` more was within this machine's noise).
+        let bias = self.causal.narrow(0, 0, t).narrow(1, 0, t).contiguous();
         for block in &self.blocks {
             h = block.forward(&h, Some(&bias), train);
         }
