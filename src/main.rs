@@ -13,6 +13,7 @@ static ALLOCATOR: heap::CountingAllocator = heap::CountingAllocator;
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    heap::keep_freed_memory();
     let args = cli::Cli::parse();
     cli::init_tracing(args.verbose);
     match cli::run(args) {
