@@ -44,6 +44,11 @@ pub struct RunSection {
     /// Learner device: auto, cpu, cuda or cuda:N.
     #[serde(default = "default_device")]
     pub device: String,
+    /// libtorch's intra-op threads in this process; 0 chooses: `OMP_NUM_THREADS` if set, else
+    /// one where the process shares the machine with other roles (`tap train`, actors,
+    /// evaluators) and libtorch's default (every core) for `tap learner`.
+    #[serde(default)]
+    pub torch_threads: usize,
 }
 
 /// `[task]`

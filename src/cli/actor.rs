@@ -50,6 +50,10 @@ pub struct ActorArgs {
 pub async fn run(args: ActorArgs) -> Result<()> {
     let zenoh = args.zenoh.or_local_default();
     let train = args.config.load()?;
+    super::run_parts::set_torch_threads(
+        train.as_ref().map_or(0, |t| t.run.torch_threads),
+        super::run_parts::TorchThreads::Shared,
+    );
     let (run, task) = match &train {
         Some(t) => (t.run.name.clone(), t.task.id.clone()),
         None => (args.run, args.task),

@@ -19,6 +19,7 @@ pub struct EvaluatorArgs {
 
 pub async fn run(args: EvaluatorArgs) -> Result<()> {
     let config = args.config.load()?;
+    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Shared);
     let zenoh = args.zenoh.or_local_default();
     let eval = run_parts::evaluator_config(&config);
     let policy = run_parts::eval_policy(&config, eval.envs)?;

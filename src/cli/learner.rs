@@ -16,6 +16,7 @@ pub struct LearnerArgs {
 
 pub async fn run(args: LearnerArgs) -> Result<()> {
     let config = args.config.load()?;
+    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Alone);
     // Everything the configuration can get wrong fails before a session is opened.
     let learner = run_parts::learner_config(&config)?;
     run_parts::prepare_run_dir(&config)?;

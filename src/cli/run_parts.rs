@@ -82,6 +82,46 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
 }
 
 /// The learner of a run.
+/// How a process uses the machine, for its libtorch thread count.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TorchThreads {
+    /// Shares the cores with other roles: `tap train` (every role in one process), actors and
+    /// evaluators (many small inference calls, often several processes per host).
+    Shared,
+    /// Has the host to itself: `tap learner`.
+    Alone,
+}
+
+/// Sets libtorch's intra-op threads for this process: `run.torch_threads` when given, else
+/// `OMP_NUM_THREADS` when set (libtorch reads it), else one thread for a [`TorchThreads::Shared`]
+/// process and libtorch's default for a learner alone.
+///
+/// Why one: libtorch's OpenMP threads wait for each other at every parallel operation, so a
+/// core taken by an actor stalls the whole team. Measured (ninth session, this 2-core machine,
+/// `tap train` of the CircleSquare CrossQ config at a fixed UTD of 3.5 for 120 s): 62.6 ms per
+/// update with one thread, 120.5 ms with libtorch's default of two, 92.7 ms with two and
+/// `OMP_WAIT_POLICY=PASSIVE`.
+pub fn set_torch_threads(configured: usize, process: TorchThreads) {
+    let omp_set = std::env::var_os("OMP_NUM_THREADS").is_some();
+    if let Some(n) = torch_threads(configured, process, omp_set) {
+        tch::set_num_threads(i32::try_from(n).unwrap_or(i32::MAX));
+    }
+    tracing::debug!(
+        threads = tch::get_num_threads(),
+        "libtorch intra-op threads"
+    );
+}
+
+/// The thread count [`set_torch_threads`] sets, `None` for libtorch's own choice.
+fn torch_threads(configured: usize, process: TorchThreads, omp_set: bool) -> Option<usize> {
+    match configured {
+        0 if omp_set => None,
+        0 if process == TorchThreads::Shared => Some(1),
+        0 => None,
+        n => Some(n),
+    }
+}
+
 pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
     let env = env_spec(config)?;
     let a = &config.agent;
@@ -305,5 +345,23 @@ impl Parts {
         for s in self.sessions {
             let _ = s.close().await;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{torch_threads, TorchThreads};
+
+    #[test]
+    fn the_thread_count_follows_the_config_then_the_environment_then_the_role() {
+        // A configured count always wins.
+        assert_eq!(torch_threads(3, TorchThreads::Shared, true), Some(3));
+        assert_eq!(torch_threads(3, TorchThreads::Alone, false), Some(3));
+        // Unset: the user's OMP_NUM_THREADS stays in charge.
+        assert_eq!(torch_threads(0, TorchThreads::Shared, true), None);
+        assert_eq!(torch_threads(0, TorchThreads::Alone, true), None);
+        // Neither: one thread where roles share the cores, libtorch's default alone.
+        assert_eq!(torch_threads(0, TorchThreads::Shared, false), Some(1));
+        assert_eq!(torch_threads(0, TorchThreads::Alone, false), None);
     }
 }

@@ -31,6 +31,7 @@ pub struct TrainArgs {
 
 pub async fn run(args: TrainArgs) -> Result<()> {
     let config = TrainConfig::load(&args.config, &args.set)?;
+    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Shared);
     let port = if args.port == 0 {
         std::net::TcpListener::bind("127.0.0.1:0")?
             .local_addr()?
