@@ -108,6 +108,7 @@ async fn only_credentialed_roles_publish_and_read() {
             &endpoint,
         ],
     );
+    common::wait_listening(&endpoint, Duration::from_secs(60));
 
     // The system, each role with its own credentials.
     let config = concat!(
@@ -166,9 +167,18 @@ async fn only_credentialed_roles_publish_and_read() {
 
     // 1. The system trains through the router: episodes stored, the learner samples and
     //    updates, and its weights reach the actor (later episodes carry a policy version > 0).
-    let observer = session_as(&endpoint, &secrets, Some(("observer", "observer")))
-        .await
-        .expect("the observer's credentials are accepted");
+    // The router may still be busy with the five processes starting beside it (each loading
+    // libtorch on 2 cores): a refused login fails every try, a slow one only the first.
+    let observer = {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            match session_as(&endpoint, &secrets, Some(("observer", "observer"))).await {
+                Ok(session) => break session,
+                Err(e) if Instant::now() < deadline => eprintln!("observer, trying again: {e}"),
+                Err(e) => panic!("the observer's credentials are accepted: {e}"),
+            }
+        }
+    };
     let keys = RunKeys::new(RUN).unwrap();
     let status_sub = observer
         .declare_subscriber(keys.learner_status())
