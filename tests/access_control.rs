@@ -108,7 +108,6 @@ async fn only_credentialed_roles_publish_and_read() {
             &endpoint,
         ],
     );
-    common::wait_listening(&endpoint, Duration::from_secs(60));
 
     // The system, each role with its own credentials.
     let config = concat!(
@@ -167,8 +166,9 @@ async fn only_credentialed_roles_publish_and_read() {
 
     // 1. The system trains through the router: episodes stored, the learner samples and
     //    updates, and its weights reach the actor (later episodes carry a policy version > 0).
-    // The router may still be busy with the five processes starting beside it (each loading
-    // libtorch on 2 cores): a refused login fails every try, a slow one only the first.
+    // The router may not be listening yet, or still be busy with the five processes starting
+    // beside it (each loading libtorch on 2 cores), past one try's 3-s connect timeout: a
+    // refused login fails every try, a slow start only the first ones.
     let observer = {
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {

@@ -81,7 +81,6 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     })
 }
 
-/// The learner of a run.
 /// How a process uses the machine, for its libtorch thread count.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TorchThreads {
@@ -97,10 +96,10 @@ pub enum TorchThreads {
 /// process and libtorch's default for a learner alone.
 ///
 /// Why one: libtorch's OpenMP threads wait for each other at every parallel operation, so a
-/// core taken by an actor stalls the whole team. Measured (ninth session, this 2-core machine,
-/// `tap train` of the CircleSquare CrossQ config at a fixed UTD of 3.5 for 120 s): 62.6 ms per
-/// update with one thread, 120.5 ms with libtorch's default of two, 92.7 ms with two and
-/// `OMP_WAIT_POLICY=PASSIVE`.
+/// core taken by an actor stalls the whole team. Measured (ninth session, a 2-core machine,
+/// `tap train` of the CircleSquare CrossQ config at a fixed UTD of 3.5, four alternated
+/// 100-120 s pairs, `docs/benchmarks.md`): 69 ms per update with one thread against 100 ms with
+/// libtorch's default of two (92.7 ms with two and `OMP_WAIT_POLICY=PASSIVE`).
 pub fn set_torch_threads(configured: usize, process: TorchThreads) {
     let omp_set = std::env::var_os("OMP_NUM_THREADS").is_some();
     if let Some(n) = torch_threads(configured, process, omp_set) {
@@ -115,13 +114,12 @@ pub fn set_torch_threads(configured: usize, process: TorchThreads) {
 /// The thread count [`set_torch_threads`] sets, `None` for libtorch's own choice.
 fn torch_threads(configured: usize, process: TorchThreads, omp_set: bool) -> Option<usize> {
     match configured {
-        0 if omp_set => None,
-        0 if process == TorchThreads::Shared => Some(1),
-        0 => None,
+        0 => (process == TorchThreads::Shared && !omp_set).then_some(1),
         n => Some(n),
     }
 }
 
+/// The learner of a run.
 pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
     let env = env_spec(config)?;
     let a = &config.agent;

@@ -20,21 +20,6 @@ pub fn free_port() -> u16 {
         .expect("binding a loopback port")
 }
 
-/// Waits until something accepts TCP connections on `endpoint` (`tcp/HOST:PORT`), e.g. a router
-/// just spawned: on a loaded 2-core machine its start can take longer than a session's connect
-/// timeout, and a test that connects at once would fail for that alone.
-pub fn wait_listening(endpoint: &str, timeout: Duration) {
-    let address = endpoint.strip_prefix("tcp/").unwrap_or(endpoint);
-    let started = Instant::now();
-    while std::net::TcpStream::connect(address).is_err() {
-        assert!(
-            started.elapsed() < timeout,
-            "nothing listened on {endpoint} within {timeout:?}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 /// A running `tap` process; killed (SIGKILL) when dropped, its log kept in the test folder.
 pub struct Proc {
     pub name: String,
