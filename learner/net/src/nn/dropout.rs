@@ -99,8 +99,39 @@ mod tests {
         );
     }
 
+    /// The seed check alone in a child process (a no-op unless the test below starts it):
+    /// `tch::manual_seed` sets one generator for the whole process, and the other tests, run on
+    /// threads beside this one, draw from it between the seed and the masks.
     #[test]
-    fn the_torch_seed_fixes_the_mask_and_eval_mode_is_the_identity() {
+    fn seeded_masks_in_a_process_of_their_own() {
+        if std::env::var("TAP_DROPOUT_SEED_CHECK").is_err() {
+            return;
+        }
+        the_torch_seed_fixes_the_mask();
+        println!("SEED CHECK PASSED");
+    }
+
+    #[test]
+    fn the_torch_seed_fixes_the_mask_in_a_fresh_process() {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "nn::dropout::tests::seeded_masks_in_a_process_of_their_own",
+                "--nocapture",
+                "--test-threads=1",
+            ])
+            .env("TAP_DROPOUT_SEED_CHECK", "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && text.contains("SEED CHECK PASSED"),
+            "{text}"
+        );
+    }
+
+    fn the_torch_seed_fixes_the_mask() {
         let x = Tensor::randn([37, 11], (Kind::Float, Device::Cpu));
         tch::manual_seed(7);
         let a = dropout(&x, 0.3, true);
@@ -109,6 +140,11 @@ mod tests {
         let a2 = dropout(&x, 0.3, true);
         assert_eq!((&a - &a2).abs().max().double_value(&[]), 0.0);
         assert!((&a - &b).abs().max().double_value(&[]) > 0.0, "fresh masks");
+    }
+
+    #[test]
+    fn eval_mode_is_the_identity() {
+        let x = Tensor::randn([37, 11], (Kind::Float, Device::Cpu));
         assert_eq!(
             (dropout(&x, 0.3, false) - &x).abs().max().double_value(&[]),
             0.0
