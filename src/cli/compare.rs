@@ -3,8 +3,11 @@
 //! evaluations during training), optionally as CSV, and their learning curves in one PNG.
 //!
 //! Everything is read from the run folders `tap train` / `tap learner` write: `config.toml`,
-//! `metrics.csv` and, when `tap eval` or the end of training wrote it, `eval.json`.
+//! `metrics.csv` and, when `tap eval` or the end of training wrote it, `eval.json`. With
+//! `--reference`, published curves (the official implementation's, `docs/reference/`) are read
+//! off at each run's env steps, so a run stopped early still compares at the budget it reached.
 
+use super::reference::ReferenceCurve;
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -27,6 +30,9 @@ pub struct CompareArgs {
     /// Moving-average window (points) of the plotted curves.
     #[arg(long, default_value_t = 10)]
     smooth: usize,
+    /// Published curves: tabulated at each run's env steps, and drawn dashed in the plot.
+    #[command(flatten)]
+    reference: super::plot::ReferenceArgs,
 }
 
 /// One run's row.
@@ -102,6 +108,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
         .iter()
         .map(|r| read_row(r, &args.metric))
         .collect::<Result<Vec<_>>>()?;
+    let references = args.reference.load()?;
     let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
     println!(
         "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
@@ -136,6 +143,9 @@ pub fn run(args: CompareArgs) -> Result<()> {
          training)",
         args.metric
     );
+    for line in reference_lines(&rows, &references) {
+        println!("{line}");
+    }
     if let Some(path) = &args.csv {
         let mut out = String::from(
             "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,best,last\n",
@@ -164,9 +174,28 @@ pub fn run(args: CompareArgs) -> Result<()> {
         if args.metric != "train/accuracy" {
             metrics.insert(0, "train/accuracy".into());
         }
-        super::plot::draw(&args.runs, &metrics, args.smooth, None, (900, 520), out)?;
+        let curves = super::plot::run_curves(&args.runs, &metrics, args.smooth)?;
+        super::plot::draw(&curves, &references, None, (900, 520), out)?;
     }
     Ok(())
+}
+
+/// For each run, each reference curve's mean +- std at the env steps the run reached.
+fn reference_lines(rows: &[Row], references: &[ReferenceCurve]) -> Vec<String> {
+    let mut lines = Vec::new();
+    for r in rows {
+        for reference in references {
+            let value = reference.at(r.env_steps).map_or_else(
+                || "outside the reference's range".to_string(),
+                |(mean, std)| format!("{mean:.3} +- {std:.3}"),
+            );
+            lines.push(format!(
+                "{}: reference {} at {:.0} env steps: {value}",
+                r.run, reference.name, r.env_steps
+            ));
+        }
+    }
+    lines
 }
 
 #[cfg(test)]
@@ -213,6 +242,27 @@ mod tests {
         assert!(
             read_row(&dir, "eval/final_accuracy").is_err(),
             "a missing run is an error"
+        );
+    }
+
+    #[test]
+    fn references_are_read_off_at_each_runs_env_steps() {
+        let reference = super::super::reference::parse(
+            "method,curve,env_steps,mean,std\ncrossq,train_final,0,0.5,0.1\ncrossq,train_final,1000,0.9,0.1\n",
+        )
+        .unwrap();
+        let row = |run: &str, env_steps: f64| Row {
+            run: run.into(),
+            env_steps,
+            ..Default::default()
+        };
+        let lines = reference_lines(&[row("a", 250.0), row("b", 2000.0)], &reference);
+        assert_eq!(
+            lines,
+            [
+                "a: reference crossq/train_final at 250 env steps: 0.600 +- 0.100",
+                "b: reference crossq/train_final at 2000 env steps: outside the reference's range"
+            ]
         );
     }
 

@@ -11,6 +11,7 @@ mod evaluator;
 mod learner;
 mod perception;
 mod plot;
+mod reference;
 mod render;
 mod replay;
 mod router;

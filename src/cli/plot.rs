@@ -2,12 +2,15 @@
 //! the event files for everything else).
 //!
 //! One line per (run, metric), against env steps; optional moving-average smoothing; axes with
-//! numeric ticks (a 3x5 pixel font for digits). Colours are fixed per line, in the order given
-//! (printed to stdout, so a caption can name them).
+//! numeric ticks and a legend (a 3x5 pixel font). Colours are fixed per line, in the order given
+//! (also printed to stdout, so a caption can name them). Published curves (`--reference`, see
+//! [`super::reference`]) are drawn dashed, with their mean +- one standard deviation as thin
+//! lines of the same colour.
 
+use super::reference::ReferenceCurve;
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `tap plot`.
 #[derive(Args, Debug)]
@@ -30,6 +33,39 @@ pub struct PlotArgs {
     /// Image width and height in pixels.
     #[arg(long, default_values_t = [900, 520], num_args = 2)]
     size: Vec<usize>,
+    #[command(flatten)]
+    reference: ReferenceArgs,
+}
+
+/// Published curves to draw beside the runs' (shared by `tap plot` and `tap compare`).
+#[derive(Args, Debug)]
+pub struct ReferenceArgs {
+    /// A reference-curve CSV (`method,curve,env_steps,mean,std`), e.g.
+    /// `docs/reference/circle-square-official.csv`, the official implementation's curves.
+    #[arg(long = "reference")]
+    pub file: Option<PathBuf>,
+    /// Only these series of the reference file (`method/curve`, e.g. `crossq/train_final`;
+    /// repeatable); all of them if none is given.
+    #[arg(long = "reference-series", requires = "file")]
+    pub series: Vec<String>,
+}
+
+impl ReferenceArgs {
+    /// The chosen reference curves (none without `--reference`).
+    pub fn load(&self) -> Result<Vec<ReferenceCurve>> {
+        self.file
+            .as_deref()
+            .map_or(Ok(Vec::new()), |f| super::reference::load(f, &self.series))
+    }
+}
+
+/// One line to draw: a label and its `(env_steps, value)` points.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Curve {
+    /// What the legend calls it.
+    pub label: String,
+    /// The points, by env steps.
+    pub points: Vec<(f64, f64)>,
 }
 
 const COLOURS: [[u8; 3]; 8] = [
@@ -43,9 +79,44 @@ const COLOURS: [[u8; 3]; 8] = [
     [127, 127, 127],
 ];
 
-/// 3x5 glyphs of `0-9 . -`, one row per `u8` (low 3 bits, left = 4).
+/// 3x5 glyphs of `0-9 A-Z k . - / _ ( ) : + =` (and a blank), one row per `u8` (low 3 bits,
+/// left = 4).
 fn glyph(c: char) -> Option<[u8; 5]> {
     Some(match c {
+        'A' => [2, 5, 7, 5, 5],
+        'B' => [6, 5, 6, 5, 6],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
+        'G' => [3, 4, 5, 5, 3],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'J' => [1, 1, 1, 5, 2],
+        'K' => [5, 5, 6, 5, 5],
+        'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'Q' => [2, 5, 5, 6, 3],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'X' => [5, 5, 2, 5, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        'Z' => [7, 1, 2, 4, 7],
+        '/' => [1, 1, 2, 4, 4],
+        '_' => [0, 0, 0, 0, 7],
+        '(' => [1, 2, 2, 2, 1],
+        ')' => [4, 2, 2, 2, 4],
+        ':' => [0, 2, 0, 2, 0],
+        '+' => [0, 2, 7, 2, 0],
+        '=' => [0, 7, 0, 7, 0],
+        ' ' => [0; 5],
         '0' => [7, 5, 5, 5, 7],
         '1' => [2, 6, 2, 2, 7],
         '2' => [7, 1, 7, 4, 7],
@@ -63,6 +134,14 @@ fn glyph(c: char) -> Option<[u8; 5]> {
     })
 }
 
+/// How a line is drawn: two pixels wide, two wide in 6-pixel dashes, or one wide.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Stroke {
+    Solid,
+    Dashed,
+    Thin,
+}
+
 struct Canvas {
     w: usize,
     h: usize,
@@ -78,13 +157,30 @@ impl Canvas {
     }
 
     fn line(&mut self, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+        self.stroke(a, b, c, Stroke::Solid);
+    }
+
+    /// A line in `stroke`'s pattern; the dash phase `k / 6` restarts with each segment.
+    fn stroke(&mut self, a: (f64, f64), b: (f64, f64), c: [u8; 3], stroke: Stroke) {
         let n = (a.0 - b.0).abs().max((a.1 - b.1).abs()).ceil().max(1.0) as i64;
         for k in 0..=n {
+            if stroke == Stroke::Dashed && (k / 6) % 2 == 1 {
+                continue;
+            }
             let t = k as f64 / n as f64;
             let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
-            // Two pixels wide.
             self.put(x.round() as i64, y.round() as i64, c);
-            self.put(x.round() as i64, y.round() as i64 + 1, c);
+            if stroke != Stroke::Thin {
+                self.put(x.round() as i64, y.round() as i64 + 1, c);
+            }
+        }
+    }
+
+    fn rect(&mut self, x: (i64, i64), y: (i64, i64), c: [u8; 3]) {
+        for yy in y.0..y.1 {
+            for xx in x.0..x.1 {
+                self.put(xx, yy, c);
+            }
         }
     }
 
@@ -168,26 +264,21 @@ fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 }
 
 pub fn run(args: PlotArgs) -> Result<()> {
+    let curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
+    let references = args.reference.load()?;
     draw(
-        &args.runs,
-        &args.metrics,
-        args.smooth,
+        &curves,
+        &references,
         args.y_range.as_deref(),
         (args.size[0], args.size[1]),
         &args.out,
     )
 }
 
-/// Draws one line per (run, metric) into the PNG `out` (see the module doc).
-pub fn draw(
-    runs: &[PathBuf],
-    metrics: &[String],
-    window: usize,
-    y_range: Option<&[f64]>,
-    size: (usize, usize),
-    out: &std::path::Path,
-) -> Result<()> {
-    let mut lines = Vec::new();
+/// One curve per (run, metric) from the runs' `metrics.csv`, smoothed over `window` points; a
+/// metric a run never wrote is skipped with a message.
+pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result<Vec<Curve>> {
+    let mut curves = Vec::new();
     for run in runs {
         let path = run.join("metrics.csv");
         let csv = std::fs::read_to_string(&path)
@@ -198,15 +289,35 @@ pub fn draw(
                 eprintln!("{}: no `{metric}` values", path.display());
                 continue;
             }
-            lines.push((format!("{} {metric}", run.display()), points));
+            curves.push(Curve {
+                label: format!("{} {metric}", run.display()),
+                points,
+            });
         }
     }
-    if lines.is_empty() {
+    Ok(curves)
+}
+
+/// Draws `curves` and, dashed, `references` into the PNG `out` (see the module doc); the x axis
+/// spans both.
+pub fn draw(
+    curves: &[Curve],
+    references: &[ReferenceCurve],
+    y_range: Option<&[f64]>,
+    size: (usize, usize),
+    out: &Path,
+) -> Result<()> {
+    if curves.is_empty() && references.is_empty() {
         bail!("nothing to plot");
     }
-    let all = lines.iter().flat_map(|(_, p)| p.iter());
+    let run_points = curves.iter().flat_map(|c| c.points.iter().copied());
+    let reference_points = references.iter().flat_map(|r| {
+        r.points
+            .iter()
+            .flat_map(|p| [(p.0, p.1 - p.2), (p.0, p.1 + p.2)])
+    });
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in all {
+    for (x, y) in run_points.chain(reference_points) {
         x0 = x0.min(x);
         x1 = x1.max(x);
         y0 = y0.min(y);
@@ -244,8 +355,38 @@ pub fn draw(
         );
         canvas.text(5, py(fy) as i64 - 5, &tick_label(fy), 2);
     }
-    for (i, (name, points)) in lines.iter().enumerate() {
+    let mut legend = Vec::new();
+    // References first, so the runs are drawn over them.
+    for (i, reference) in references.iter().enumerate() {
+        let colour = COLOURS[(curves.len() + i) % COLOURS.len()];
+        let faint = colour.map(|c| ((c as u16 + 2 * 255) / 3) as u8);
+        for pair in reference.points.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            for sign in [-1.0, 1.0] {
+                canvas.stroke(
+                    (px(a.0), py(a.1 + sign * a.2)),
+                    (px(b.0), py(b.1 + sign * b.2)),
+                    faint,
+                    Stroke::Thin,
+                );
+            }
+            canvas.stroke(
+                (px(a.0), py(a.1)),
+                (px(b.0), py(b.1)),
+                colour,
+                Stroke::Dashed,
+            );
+        }
+        let label = format!("reference {} (mean +- std)", reference.name);
+        println!(
+            "rgb{colour:?}, dashed: {label} ({} points)",
+            reference.points.len()
+        );
+        legend.push((colour, label));
+    }
+    for (i, curve) in curves.iter().enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
+        let points = &curve.points;
         for pair in points.windows(2) {
             canvas.line(
                 (px(pair[0].0), py(pair[0].1)),
@@ -260,8 +401,10 @@ pub fn draw(
                 colour,
             );
         }
-        println!("rgb{colour:?}: {name} ({} points)", points.len());
+        println!("rgb{colour:?}: {} ({} points)", curve.label, points.len());
+        legend.push((colour, curve.label.clone()));
     }
+    draw_legend(&mut canvas, &legend, (left as i64 + 8, top as i64 + 8));
     std::fs::write(out, crate::png::encode(w, h, 3, &canvas.rgb))
         .with_context(|| format!("writing {}", out.display()))?;
     println!(
@@ -271,9 +414,67 @@ pub fn draw(
     Ok(())
 }
 
+/// The legend at `at` (top left): a swatch and the label, upper-cased, per line, on white.
+fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64)) {
+    let row = 14;
+    let chars = entries
+        .iter()
+        .map(|e| e.1.chars().count())
+        .max()
+        .unwrap_or(0) as i64;
+    let (x, y) = at;
+    canvas.rect(
+        (x - 4, x + 28 + chars * 8 + 4),
+        (y - 4, y + row * entries.len() as i64),
+        [255; 3],
+    );
+    for (k, (colour, label)) in entries.iter().enumerate() {
+        let yy = y + row * k as i64;
+        canvas.rect((x, x + 20), (yy + 4, yy + 6), *colour);
+        canvas.text(x + 28, yy, &label.to_uppercase(), 2);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn legend_labels_have_glyphs() {
+        let label = "runs/cs-crossq-v12 eval/final_accuracy reference sac/train_avg (mean +- std)";
+        for c in label.to_uppercase().chars() {
+            assert!(glyph(c).is_some(), "no glyph for {c:?}");
+        }
+    }
+
+    #[test]
+    fn runs_and_references_are_drawn() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("plot.png");
+        let curve = Curve {
+            label: "run".into(),
+            points: vec![(0.0, 0.5), (100.0, 0.7)],
+        };
+        let reference = ReferenceCurve {
+            name: "a/b".into(),
+            points: vec![(0.0, 0.5, 0.1), (200.0, 0.9, 0.05)],
+        };
+        draw(
+            std::slice::from_ref(&curve),
+            std::slice::from_ref(&reference),
+            None,
+            (300, 200),
+            &out,
+        )
+        .unwrap();
+        let with_reference = std::fs::read(&out).unwrap();
+        draw(&[curve], &[], None, (300, 200), &out).unwrap();
+        let without = std::fs::read(&out).unwrap();
+        assert!(with_reference.starts_with(b"\x89PNG"));
+        assert_ne!(with_reference, without, "the reference changes the picture");
+        draw(&[], &[reference], None, (300, 200), &out).unwrap();
+        assert!(draw(&[], &[], None, (300, 200), &out).is_err());
+    }
 
     #[test]
     fn series_and_smoothing() {
