@@ -404,7 +404,35 @@ pub fn draw(
         println!("rgb{colour:?}: {} ({} points)", curve.label, points.len());
         legend.push((colour, curve.label.clone()));
     }
-    draw_legend(&mut canvas, &legend, (left as i64 + 8, top as i64 + 8));
+    // The legend goes into the plot's corner that covers the fewest drawn points.
+    let drawn: Vec<(f64, f64)> = curves
+        .iter()
+        .flat_map(|c| c.points.iter().map(|p| (px(p.0), py(p.1))))
+        .chain(
+            references
+                .iter()
+                .flat_map(|r| r.points.iter().map(|p| (px(p.0), py(p.1)))),
+        )
+        .collect();
+    let (lw, lh) = legend_size(&legend);
+    let (x_lo, x_hi) = (left as i64 + 8, w as i64 - right as i64 - 8 - lw);
+    let (y_lo, y_hi) = (top as i64 + 8, h as i64 - bottom as i64 - 8 - lh);
+    let corners = [(x_lo, y_lo), (x_hi, y_lo), (x_lo, y_hi), (x_hi, y_hi)];
+    let covered = |&(x, y): &(i64, i64)| {
+        drawn
+            .iter()
+            .filter(|p| {
+                (x as f64..(x + lw) as f64).contains(&p.0)
+                    && (y as f64..(y + lh) as f64).contains(&p.1)
+            })
+            .count()
+    };
+    let at = corners
+        .iter()
+        .min_by_key(|c| covered(c))
+        .copied()
+        .unwrap_or((x_lo, y_lo));
+    draw_legend(&mut canvas, &legend, at);
     std::fs::write(out, crate::png::encode(w, h, 3, &canvas.rgb))
         .with_context(|| format!("writing {}", out.display()))?;
     println!(
@@ -414,22 +442,28 @@ pub fn draw(
     Ok(())
 }
 
-/// The legend at `at` (top left): a swatch and the label, upper-cased, per line, on white.
-fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64)) {
-    let row = 14;
+/// The legend with its top left corner at `at`: a swatch and the label, upper-cased, per line,
+/// on white.
+/// Height of one legend row, in pixels.
+const LEGEND_ROW: i64 = 14;
+
+/// The legend's width and height in pixels, its white margin included.
+fn legend_size(entries: &[([u8; 3], String)]) -> (i64, i64) {
     let chars = entries
         .iter()
         .map(|e| e.1.chars().count())
         .max()
         .unwrap_or(0) as i64;
+    (28 + chars * 8 + 8, LEGEND_ROW * entries.len() as i64 + 4)
+}
+
+fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64)) {
+    let (lw, lh) = legend_size(entries);
     let (x, y) = at;
-    canvas.rect(
-        (x - 4, x + 28 + chars * 8 + 4),
-        (y - 4, y + row * entries.len() as i64),
-        [255; 3],
-    );
+    canvas.rect((x, x + lw), (y, y + lh), [255; 3]);
+    let (x, y) = (x + 4, y + 4);
     for (k, (colour, label)) in entries.iter().enumerate() {
-        let yy = y + row * k as i64;
+        let yy = y + LEGEND_ROW * k as i64;
         canvas.rect((x, x + 20), (yy + 4, yy + 6), *colour);
         canvas.text(x + 28, yy, &label.to_uppercase(), 2);
     }
