@@ -208,13 +208,26 @@ impl Policy for RandomWithPredictions {
 /// The evaluation policy (`eval.policy`: the distribution's mode, or sampled actions).
 pub fn eval_policy(config: &TrainConfig, envs: usize) -> Result<Box<dyn Policy>> {
     let env = env_spec(config)?;
-    Ok(Box::new(NetworkPolicy::new(
-        network_spec(config, &env),
-        envs,
-        config.eval.policy,
-        tch::Device::Cpu,
-        config.run.seed,
-    )))
+    Ok(match config.agent.algorithm {
+        // TAP-RND is the random-action baseline in evaluation too: the SAC update also trains
+        // its actor head (off-policy, on the random episodes), but acting with it would make
+        // the baseline an active policy.
+        Algorithm::Rnd => Box::new(RandomWithPredictions::new(
+            config,
+            &env,
+            envs,
+            config.run.seed ^ 0xe7a1,
+        )),
+        Algorithm::CrossQ | Algorithm::Sac | Algorithm::Ppo | Algorithm::Ham => {
+            Box::new(NetworkPolicy::new(
+                network_spec(config, &env),
+                envs,
+                config.eval.policy,
+                tch::Device::Cpu,
+                config.run.seed,
+            ))
+        }
+    })
 }
 
 /// The evaluator of a run.
@@ -349,6 +362,38 @@ impl Parts {
 #[cfg(test)]
 mod tests {
     use super::{torch_threads, TorchThreads};
+
+    /// Two episodes' first actions from the same observation, after real weights arrived.
+    fn first_actions_twice(config_text: &str) -> (Vec<f32>, Vec<f32>) {
+        let config = crate::config::TrainConfig::parse(config_text, &[]).unwrap();
+        let env = super::env_spec(&config).unwrap();
+        let spec = crate::spec::network_spec(&config, &env);
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let _net = tap_net::nn::network::TapNetwork::new(&vs, spec.clone());
+        let weights = tap_net::nn::network::TapNetwork::export_weights(&vs, &spec, 1);
+        let mut policy = super::eval_policy(&config, 1).unwrap();
+        policy.apply_weights(&weights).unwrap();
+        let mut task = tap_actor::env::registry::make(&config.task.id, super::Split::Eval).unwrap();
+        let mut obs = tap_actor::env::Observation::zeros(&env);
+        task.reset(&mut rand_pcg::Pcg64::new(3, 3), &mut obs);
+        let dims = env.action_dim;
+        let mut predictions = vec![0.0; policy.prediction_dim()];
+        let mut act = || {
+            let mut actions = vec![0.0; dims];
+            policy.begin_episode(0);
+            policy.act(std::slice::from_ref(&obs), &mut actions, &mut predictions);
+            actions
+        };
+        (act(), act())
+    }
+
+    #[test]
+    fn rnd_evaluates_with_random_actions_the_others_with_their_policy() {
+        let (a, b) = first_actions_twice(include_str!("../../configs/circle_square_rnd.toml"));
+        assert_ne!(a, b, "TAP-RND acts at random in evaluation");
+        let (a, b) = first_actions_twice(include_str!("../../configs/circle_square_sac.toml"));
+        assert_eq!(a, b, "SAC's deterministic evaluation policy");
+    }
 
     #[test]
     fn the_thread_count_follows_the_config_then_the_environment_then_the_role() {
