@@ -404,7 +404,6 @@ pub fn draw(
         println!("rgb{colour:?}: {} ({} points)", curve.label, points.len());
         legend.push((colour, curve.label.clone()));
     }
-    // The legend goes into the plot's corner that covers the fewest drawn points.
     let drawn: Vec<(f64, f64)> = curves
         .iter()
         .flat_map(|c| c.points.iter().map(|p| (px(p.0), py(p.1))))
@@ -414,24 +413,11 @@ pub fn draw(
                 .flat_map(|r| r.points.iter().map(|p| (px(p.0), py(p.1)))),
         )
         .collect();
-    let (lw, lh) = legend_size(&legend);
-    let (x_lo, x_hi) = (left as i64 + 8, w as i64 - right as i64 - 8 - lw);
-    let (y_lo, y_hi) = (top as i64 + 8, h as i64 - bottom as i64 - 8 - lh);
-    let corners = [(x_lo, y_lo), (x_hi, y_lo), (x_lo, y_hi), (x_hi, y_hi)];
-    let covered = |&(x, y): &(i64, i64)| {
-        drawn
-            .iter()
-            .filter(|p| {
-                (x as f64..(x + lw) as f64).contains(&p.0)
-                    && (y as f64..(y + lh) as f64).contains(&p.1)
-            })
-            .count()
-    };
-    let at = corners
-        .iter()
-        .min_by_key(|c| covered(c))
-        .copied()
-        .unwrap_or((x_lo, y_lo));
+    let area = (
+        (left as i64, w as i64 - right as i64),
+        (top as i64, h as i64 - bottom as i64),
+    );
+    let at = legend_corner(&drawn, legend_size(&legend), area);
     draw_legend(&mut canvas, &legend, at);
     std::fs::write(out, crate::png::encode(w, h, 3, &canvas.rgb))
         .with_context(|| format!("writing {}", out.display()))?;
@@ -442,10 +428,33 @@ pub fn draw(
     Ok(())
 }
 
-/// The legend with its top left corner at `at`: a swatch and the label, upper-cased, per line,
-/// on white.
 /// Height of one legend row, in pixels.
 const LEGEND_ROW: i64 = 14;
+
+/// The top left corner, 8 pixels inside one of the plot `area`'s corners (x range, y range),
+/// where a legend of `size` covers the fewest `drawn` points (the first such in the order top
+/// left, top right, bottom left, bottom right).
+fn legend_corner(
+    drawn: &[(f64, f64)],
+    size: (i64, i64),
+    area: ((i64, i64), (i64, i64)),
+) -> (i64, i64) {
+    let (lw, lh) = size;
+    let ((x0, x1), (y0, y1)) = area;
+    let (left, right) = (x0 + 8, x1 - 8 - lw);
+    let (top, bottom) = (y0 + 8, y1 - 8 - lh);
+    let covered = |&(x, y): &(i64, i64)| {
+        let (xs, ys) = (x as f64..(x + lw) as f64, y as f64..(y + lh) as f64);
+        drawn
+            .iter()
+            .filter(|p| xs.contains(&p.0) && ys.contains(&p.1))
+            .count()
+    };
+    [(left, top), (right, top), (left, bottom), (right, bottom)]
+        .into_iter()
+        .min_by_key(covered)
+        .unwrap_or((left, top))
+}
 
 /// The legend's width and height in pixels, its white margin included.
 fn legend_size(entries: &[([u8; 3], String)]) -> (i64, i64) {
@@ -457,6 +466,8 @@ fn legend_size(entries: &[([u8; 3], String)]) -> (i64, i64) {
     (28 + chars * 8 + 8, LEGEND_ROW * entries.len() as i64 + 4)
 }
 
+/// The legend with its top left corner at `at`: a swatch and the label, upper-cased, per line,
+/// on white.
 fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64)) {
     let (lw, lh) = legend_size(entries);
     let (x, y) = at;
@@ -472,6 +483,16 @@ fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_legend_avoids_the_drawn_points() {
+        let area = ((0, 100), (0, 100));
+        // Nothing drawn: top left; points there: top right; the top full: bottom left.
+        assert_eq!(legend_corner(&[], (20, 10), area), (8, 8));
+        assert_eq!(legend_corner(&[(10.0, 10.0)], (20, 10), area), (72, 8));
+        let top = [(10.0, 10.0), (80.0, 10.0)];
+        assert_eq!(legend_corner(&top, (20, 10), area), (8, 82));
+    }
 
     #[test]
     fn legend_labels_have_glyphs() {

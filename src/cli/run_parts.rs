@@ -141,9 +141,21 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
     })
 }
 
-/// The acting policy of actor `index`: the network (random until weights arrive), or uniform
-/// random actions for TAP-RND.
+/// The acting policy of actor `index`: the network sampling its actions (random until weights
+/// arrive), or uniform random actions for TAP-RND.
 pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<dyn Policy>> {
+    policy(config, envs, ActionMode::Stochastic, seed)
+}
+
+/// The network acting in `mode`, except for TAP-RND, which acts at random in training and in
+/// evaluation alike: the SAC update also trains its actor head (off-policy, on the random
+/// episodes), but acting with it would make the random-action baseline an active policy.
+fn policy(
+    config: &TrainConfig,
+    envs: usize,
+    mode: ActionMode,
+    seed: u64,
+) -> Result<Box<dyn Policy>> {
     let env = env_spec(config)?;
     Ok(match config.agent.algorithm {
         Algorithm::Rnd => Box::new(RandomWithPredictions::new(config, &env, envs, seed)),
@@ -151,7 +163,7 @@ pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<
             Box::new(NetworkPolicy::new(
                 network_spec(config, &env),
                 envs,
-                ActionMode::Stochastic,
+                mode,
                 tch::Device::Cpu,
                 seed,
             ))
@@ -205,29 +217,10 @@ impl Policy for RandomWithPredictions {
     }
 }
 
-/// The evaluation policy (`eval.policy`: the distribution's mode, or sampled actions).
+/// The evaluation policy (`eval.policy`: the distribution's mode, or sampled actions; random
+/// actions for TAP-RND).
 pub fn eval_policy(config: &TrainConfig, envs: usize) -> Result<Box<dyn Policy>> {
-    let env = env_spec(config)?;
-    Ok(match config.agent.algorithm {
-        // TAP-RND is the random-action baseline in evaluation too: the SAC update also trains
-        // its actor head (off-policy, on the random episodes), but acting with it would make
-        // the baseline an active policy.
-        Algorithm::Rnd => Box::new(RandomWithPredictions::new(
-            config,
-            &env,
-            envs,
-            config.run.seed ^ 0xe7a1,
-        )),
-        Algorithm::CrossQ | Algorithm::Sac | Algorithm::Ppo | Algorithm::Ham => {
-            Box::new(NetworkPolicy::new(
-                network_spec(config, &env),
-                envs,
-                config.eval.policy,
-                tch::Device::Cpu,
-                config.run.seed,
-            ))
-        }
-    })
+    policy(config, envs, config.eval.policy, config.run.seed)
 }
 
 /// The evaluator of a run.

@@ -8,3 +8,5 @@
 pub mod device;
 pub mod host;
 pub mod nn;
+#[cfg(test)]
+mod test_process;

@@ -113,22 +113,11 @@ mod tests {
 
     #[test]
     fn the_torch_seed_fixes_the_mask_in_a_fresh_process() {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args([
-                "--exact",
-                "nn::dropout::tests::seeded_masks_in_a_process_of_their_own",
-                "--nocapture",
-                "--test-threads=1",
-            ])
-            .env("TAP_DROPOUT_SEED_CHECK", "1")
-            .output()
-            .unwrap();
-        let text = String::from_utf8_lossy(&out.stdout).into_owned()
-            + &String::from_utf8_lossy(&out.stderr);
-        assert!(
-            out.status.success() && text.contains("SEED CHECK PASSED"),
-            "{text}"
+        let text = crate::test_process::run_alone(
+            "nn::dropout::tests::seeded_masks_in_a_process_of_their_own",
+            "TAP_DROPOUT_SEED_CHECK",
         );
+        assert!(text.contains("SEED CHECK PASSED"), "{text}");
     }
 
     fn the_torch_seed_fixes_the_mask() {

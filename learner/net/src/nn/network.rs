@@ -624,17 +624,10 @@ mod tests {
         // Each process hashes `variables()` in its own order; the initialisation must not
         // follow it. Two fresh processes, the same seed: the same parameters.
         let fingerprint = || {
-            let out = std::process::Command::new(std::env::current_exe().unwrap())
-                .args([
-                    "--exact",
-                    "nn::network::tests::seeded_network_fingerprint",
-                    "--nocapture",
-                    "--test-threads=1",
-                ])
-                .env("TAP_NETWORK_FINGERPRINT", "1")
-                .output()
-                .unwrap();
-            let text = String::from_utf8_lossy(&out.stdout).into_owned();
+            let text = crate::test_process::run_alone(
+                "nn::network::tests::seeded_network_fingerprint",
+                "TAP_NETWORK_FINGERPRINT",
+            );
             let lines: Vec<String> = text
                 .lines()
                 .filter(|l| l.starts_with("FINGERPRINT"))
