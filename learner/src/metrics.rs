@@ -123,27 +123,40 @@ pub struct MetricsLog {
     csv: BufWriter<File>,
     events: EventWriter,
     started: Instant,
+    /// The wall time the run had logged before this process started (0 for a new run).
+    wall_before: f64,
 }
 
 impl MetricsLog {
     /// Opens `dir/metrics.csv` (appending, so a resumed run continues it) and a new event file.
+    /// A resumed run's `wall_s` goes on from the last row's, so its rows stay in time order
+    /// and a plot against wall time shows the run's total training time.
     pub fn open(dir: &Path) -> io::Result<Self> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join("metrics.csv");
-        let fresh = !path.exists();
+        let wall_before = match std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&path)
+        {
+            Ok(mut file) => continue_csv(&mut file)?,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e),
+        };
         let mut csv = BufWriter::new(
             std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)
                 .open(&path)?,
         );
-        if fresh {
+        if wall_before.is_none() {
             writeln!(csv, "wall_s,env_steps,updates,name,value")?;
         }
         Ok(Self {
             csv,
             events: EventWriter::create(&dir.join("tensorboard"))?,
             started: Instant::now(),
+            wall_before: wall_before.unwrap_or(0.0),
         })
     }
 
@@ -158,7 +171,7 @@ impl MetricsLog {
         writeln!(
             self.csv,
             "{:.3},{env_steps},{updates},{name},{value}",
-            self.started.elapsed().as_secs_f64()
+            self.wall_before + self.started.elapsed().as_secs_f64()
         )?;
         self.events.scalar(name, env_steps, value)
     }
@@ -168,6 +181,42 @@ impl MetricsLog {
         self.csv.flush()?;
         self.events.flush()
     }
+}
+
+/// Readies an existing metrics.csv for appending and returns the wall time of its last complete
+/// row (`Some(0.0)` when it has only the header), or `None` when it holds no complete line.
+/// A row cut short by a crash mid-write is removed, so the next row starts on a line of its own.
+fn continue_csv(file: &mut File) -> io::Result<Option<f64>> {
+    use std::io::{Read, Seek, SeekFrom};
+    let len = file.metadata()?.len();
+    // Rows are short: the last 64 KiB hold the last complete one (else the whole file is read).
+    let mut from = len.saturating_sub(64 * 1024);
+    let (tail, end) = loop {
+        file.seek(SeekFrom::Start(from))?;
+        let mut tail = Vec::new();
+        file.read_to_end(&mut tail)?;
+        match tail.iter().rposition(|&b| b == b'\n') {
+            Some(end) => break (tail, end),
+            None if from > 0 => from = 0,
+            None => {
+                // No newline at all: at most a partial header from a process that died at once.
+                file.set_len(0)?;
+                return Ok(None);
+            }
+        }
+    };
+    file.set_len(from + end as u64 + 1)?;
+    let complete = &tail[..end];
+    let last = match complete.iter().rposition(|&b| b == b'\n') {
+        Some(i) => &complete[i + 1..],
+        None => complete,
+    };
+    let wall = std::str::from_utf8(last)
+        .ok()
+        .and_then(|line| line.split(',').next())
+        .and_then(|field| field.parse::<f64>().ok())
+        .unwrap_or(0.0);
+    Ok(Some(wall))
 }
 
 #[cfg(test)]
@@ -213,5 +262,43 @@ mod tests {
         }
         assert_eq!(records, 2);
         assert!(bytes.windows(13).any(|w| w == b"losses/critic"));
+    }
+
+    #[test]
+    fn a_resumed_log_continues_the_wall_clock_and_drops_a_cut_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
+        // A run that logged until 120.5 s, then died in the middle of a row.
+        std::fs::write(
+            &path,
+            "wall_s,env_steps,updates,name,value\n3.000,10,1,a,0.5\n120.500,900,80,a,0.25\n121.0,9",
+        )
+        .unwrap();
+        let mut log = MetricsLog::open(dir.path()).unwrap();
+        log.write(950, 81, "a", 0.125).unwrap();
+        log.flush().unwrap();
+        let csv = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 4, "{csv}");
+        assert_eq!(lines[2], "120.500,900,80,a,0.25");
+        assert!(lines[3].ends_with(",950,81,a,0.125"), "{csv}");
+        let wall: f64 = lines[3].split(',').next().unwrap().parse().unwrap();
+        assert!((120.5..130.0).contains(&wall), "{wall}");
+    }
+
+    #[test]
+    fn a_log_with_only_a_partial_header_starts_afresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
+        std::fs::write(&path, "wall_s,env_st").unwrap();
+        let mut log = MetricsLog::open(dir.path()).unwrap();
+        log.write(1, 0, "a", 1.0).unwrap();
+        log.flush().unwrap();
+        let csv = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            csv.starts_with("wall_s,env_steps,updates,name,value\n"),
+            "{csv}"
+        );
+        assert_eq!(csv.lines().count(), 2, "{csv}");
     }
 }
