@@ -90,7 +90,7 @@ pub struct AgentSection {
     pub policy_delay: u64,
     /// Actor updates per round.
     pub policy_updates: u64,
-    /// Target-network Polyak rate (sac, rnd).
+    /// Target-network Polyak rate (sac).
     pub tau: f64,
     /// Critic normalisation: batch_norm or batch_renorm.
     pub critic_norm: CriticNorm,

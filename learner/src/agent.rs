@@ -25,7 +25,13 @@
 //! ```
 //! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
 //! only enters as a next state. The shared encoder and backbone are updated by both the critic
-//! and the actor optimiser (NOTES). TAP-RND runs the SAC update while its actors act at random.
+//! and the actor optimiser (NOTES). TAP-RND trains no action policy (paper, Sec. IV-A; the
+//! official `random_act` settings: `disable_critic_update`, actor-loss coefficient `a_coef = 0`,
+//! no target networks): its actors act at random, and each round of actor updates is
+//! ```text
+//! L_RND = w_pred mean_t l_t
+//! ```
+//! through the actor optimiser alone, on the same schedule as the actor updates above.
 //!
 //! The on-policy comparison systems have their own modules: [`ppo`] (PPO-TAP, PPO-LSTM) and
 //! [`ham`] (HAM).
@@ -52,7 +58,7 @@ pub enum Algorithm {
     CrossQ,
     /// TAP-SAC: target networks, Batch Renormalization.
     Sac,
-    /// Random actions, perception trained as in TAP-SAC.
+    /// Random actions; only the prediction loss trains (no critic, no policy term).
     Rnd,
     /// PPO-TAP: on-policy (the replay in its fifo mode), GAE, the clipped surrogate, a value
     /// head on the shared backbone, the prediction loss trained jointly.
@@ -105,7 +111,7 @@ pub struct AgentConfig {
     pub policy_delay: u64,
     /// Actor updates in each round.
     pub policy_updates: u64,
-    /// Target-network Polyak rate (SAC, RND).
+    /// Target-network Polyak rate (SAC).
     pub tau: f64,
     /// Weight of the prediction loss in the actor loss.
     pub prediction_loss_weight: f64,
@@ -234,8 +240,8 @@ impl Agent {
         });
         let flat = FlatParams::new(&vs, &GROUPS, true).expect("every parameter in a group");
         let target = match config.algorithm {
-            Algorithm::CrossQ | Algorithm::Ppo | Algorithm::Ham => None,
-            Algorithm::Sac | Algorithm::Rnd => {
+            Algorithm::CrossQ | Algorithm::Rnd | Algorithm::Ppo | Algorithm::Ham => None,
+            Algorithm::Sac => {
                 let mut tvs = nn::VarStore::new(device);
                 let mut tnet = TapNetwork::new(&tvs, spec.clone());
                 // The official target pass runs in train mode and discards its statistics;
@@ -359,7 +365,8 @@ impl Agent {
     }
 
     /// One critic update (and, every `policy_delay`, actor and temperature updates) from
-    /// `batch`; `progress` in [0, 1] drives the learning-rate schedule.
+    /// `batch`; `progress` in [0, 1] drives the learning-rate schedule. TAP-RND's update has no
+    /// critic step and its actor steps train the prediction loss alone.
     pub fn update(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
         let on_policy = match self.config.algorithm {
             Algorithm::Ppo => Some(self.ppo_iteration(batch, progress)),
@@ -370,18 +377,50 @@ impl Agent {
             self.critic_updates += 1;
             return metrics;
         }
-        let mut metrics = self.critic_step(batch, progress);
+        let random_actions = self.config.algorithm == Algorithm::Rnd;
+        let mut metrics = if random_actions {
+            Metrics::new()
+        } else {
+            self.critic_step(batch, progress)
+        };
         self.critic_updates += 1;
         if self
             .critic_updates
             .is_multiple_of(self.config.policy_delay.max(1))
         {
             for _ in 0..self.config.policy_updates.max(1) {
-                metrics.extend(self.actor_step(batch, progress));
+                metrics.extend(if random_actions {
+                    self.prediction_step(batch, progress)
+                } else {
+                    self.actor_step(batch, progress)
+                });
                 self.actor_updates += 1;
             }
         }
         metrics
+    }
+
+    /// TAP-RND's actor step: `L_RND = w_pred mean_t l_t` (the official actor loss with
+    /// `a_coef = 0`: the policy and entropy terms, and so the critic and the temperature, drop
+    /// out), through the actor optimiser, so the encoder, backbone and predictor learn from
+    /// the prediction loss only.
+    fn prediction_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let h = self.net.features(&batch.fields, true);
+        let pred = self.net.predict(&h.narrow(1, 0, batch.steps()));
+        let pred_loss = prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy);
+        let pred_term = masked_mean(&pred_loss, &batch.valid);
+        let loss = &pred_term * self.config.prediction_loss_weight;
+        self.zero_all_grads();
+        loss.backward();
+        let lr = self.lr(self.config.lr_actor, progress);
+        self.actor_opt.step(lr);
+        let mut m = Metrics::new();
+        m.insert("losses/prediction", pred_term.double_value(&[]));
+        m.insert("charts/lr_actor", lr);
+        if let Some(accuracy) = accuracy(&pred, &batch.targets, &batch.valid) {
+            m.insert("train/accuracy", accuracy);
+        }
+        m
     }
 
     fn critic_step(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {

@@ -345,6 +345,36 @@ fn checkpoints_restore_identical_outputs_and_updates() {
 }
 
 #[test]
+fn rnd_trains_perception_alone() {
+    // The official `random_act`: no critic update, actor-loss coefficient 0, so only the
+    // prediction loss trains (encoder, backbone, predictor), through the actor optimiser.
+    let _serial = serial();
+    let mut cfg = config(Algorithm::Rnd);
+    cfg.adamw.weight_decay = 0.0; // so a parameter without gradient stays exactly where it is
+    let mut agent = Agent::new(spec(RenormConfig::batch_renorm()), cfg, Device::Cpu, 5);
+    let critic = snapshot(&agent.vs, "critic");
+    let actor = snapshot(&agent.vs, "actor");
+    let backbone = snapshot(&agent.vs, "backbone");
+    let predictor = snapshot(&agent.vs, "predictor");
+    let alpha = agent.alpha();
+    let first = agent.update(&batch(0), 0.0);
+    assert!(!first.contains_key("losses/critic"), "{first:?}");
+    assert!(!first.contains_key("losses/actor"), "{first:?}");
+    let mut last = BTreeMap::new();
+    for i in 0..150 {
+        last = agent.update(&batch(i % 10), 0.0);
+    }
+    assert_eq!(agent.updates(), 151);
+    assert!(!changed(&critic, &agent.vs), "the critic (and its statistics) untouched");
+    assert!(!changed(&actor, &agent.vs), "no policy is trained");
+    assert_eq!(agent.alpha(), alpha, "nor the temperature");
+    assert!(changed(&backbone, &agent.vs) && changed(&predictor, &agent.vs));
+    let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
+    assert!(end < start - 0.1 && end < 0.3, "the prediction loss falls: {start} -> {end}");
+    assert!(last["train/accuracy"] > 0.7, "{last:?}");
+}
+
+#[test]
 fn perception_learns_on_an_easy_task() {
     let _serial = serial();
     let mut agent = Agent::new(
