@@ -365,12 +365,18 @@ fn rnd_trains_perception_alone() {
         last = agent.update(&batch(i % 10), 0.0);
     }
     assert_eq!(agent.updates(), 151);
-    assert!(!changed(&critic, &agent.vs), "the critic (and its statistics) untouched");
+    assert!(
+        !changed(&critic, &agent.vs),
+        "the critic (and its statistics) untouched"
+    );
     assert!(!changed(&actor, &agent.vs), "no policy is trained");
     assert_eq!(agent.alpha(), alpha, "nor the temperature");
     assert!(changed(&backbone, &agent.vs) && changed(&predictor, &agent.vs));
     let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
-    assert!(end < start - 0.1 && end < 0.3, "the prediction loss falls: {start} -> {end}");
+    assert!(
+        end < start - 0.1 && end < 0.3,
+        "the prediction loss falls: {start} -> {end}"
+    );
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
 }
 
