@@ -7,7 +7,7 @@
 //! `Summary{value: 1 repeated Value{tag: 1 string, simple_value: 2 float}}`.
 
 use std::fs::File;
-use std::io::{self, BufWriter, Write};
+use std::io::{self, BufWriter, Seek, Write};
 use std::path::Path;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -134,21 +134,15 @@ impl MetricsLog {
     pub fn open(dir: &Path) -> io::Result<Self> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join("metrics.csv");
-        let wall_before = match std::fs::OpenOptions::new()
+        let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
-            .open(&path)
-        {
-            Ok(mut file) => continue_csv(&mut file)?,
-            Err(e) if e.kind() == io::ErrorKind::NotFound => None,
-            Err(e) => return Err(e),
-        };
-        let mut csv = BufWriter::new(
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&path)?,
-        );
+            .create(true)
+            .truncate(false)
+            .open(&path)?;
+        let wall_before = continue_csv(&mut file)?;
+        file.seek(io::SeekFrom::End(0))?;
+        let mut csv = BufWriter::new(file);
         if wall_before.is_none() {
             writeln!(csv, "wall_s,env_steps,updates,name,value")?;
         }
@@ -184,10 +178,11 @@ impl MetricsLog {
 }
 
 /// Readies an existing metrics.csv for appending and returns the wall time of its last complete
-/// row (`Some(0.0)` when it has only the header), or `None` when it holds no complete line.
+/// row (`Some(0.0)` when it has only the header), or `None` when it holds no complete line (a
+/// new, empty file included).
 /// A row cut short by a crash mid-write is removed, so the next row starts on a line of its own.
 fn continue_csv(file: &mut File) -> io::Result<Option<f64>> {
-    use std::io::{Read, Seek, SeekFrom};
+    use std::io::{Read, SeekFrom};
     let len = file.metadata()?.len();
     // Rows are short: the last 64 KiB hold the last complete one (else the whole file is read).
     let mut from = len.saturating_sub(64 * 1024);

@@ -148,8 +148,8 @@ pub fn actor_policy(config: &TrainConfig, envs: usize, seed: u64) -> Result<Box<
 }
 
 /// The network acting in `mode`, except for TAP-RND, which acts at random in training and in
-/// evaluation alike: the SAC update also trains its actor head (off-policy, on the random
-/// episodes), but acting with it would make the random-action baseline an active policy.
+/// evaluation alike (its actor head is never trained: acting with it would make the
+/// random-action baseline a policy of untrained weights).
 fn policy(
     config: &TrainConfig,
     envs: usize,
