@@ -1,13 +1,14 @@
 //! The replay's on-policy mode (`tap replay --sampling fifo`) through a real process: batches
 //! are the oldest episodes of the requested policy version or newer, each handed out once;
-//! older episodes are discarded and counted; the stats say which mode the table is in.
+//! older episodes are discarded and counted; admission tells actors which versions the learner
+//! still trains on; the stats say which mode the table is in.
 
 mod common;
 
 use common::*;
 use std::time::Duration;
 use tap_proto::keys::RunKeys;
-use tap_proto::{encode, fixtures, Episode, SampleReply, SampleRequest};
+use tap_proto::{encode, fixtures, AdmitReply, AdmitRequest, Episode, SampleReply, SampleRequest};
 
 const RUN: &str = "it-fifo";
 
@@ -31,6 +32,19 @@ async fn take(
         SampleReply::Batch { episodes, .. } => Some(episodes),
         SampleReply::NotReady { .. } => None,
     }
+}
+
+/// Asks admission for one episode of `policy_version` (as actor `a1`).
+async fn admit(session: &zenoh::Session, keys: &RunKeys, policy_version: u64) -> AdmitReply {
+    let request = AdmitRequest {
+        actor_id: "a1".into(),
+        episodes: 1,
+        policy_version,
+        max_wait_ms: 200,
+    };
+    tap_proto::client::admit(session, keys, &request, Duration::from_secs(5))
+        .await
+        .expect("the replay answers")
 }
 
 fn ids(episodes: &[Episode]) -> Vec<u64> {
@@ -66,6 +80,22 @@ async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     // The two oldest of version >= 2; versions 1 are discarded on the way.
     let batch = take(&session, &keys, 2, 2, 1000).await.expect("a batch");
     assert_eq!(ids(&batch), [2, 3]);
+    // The learner trains on version 2 now and publishes 3 next: admission tells actors to keep
+    // only episodes of version 3 on, and grants nothing to one of version 2.
+    assert_eq!(
+        admit(&session, &keys, 2).await,
+        AdmitReply::OnPolicy {
+            granted: 0,
+            min_policy_version: 3
+        }
+    );
+    assert_eq!(
+        admit(&session, &keys, 3).await,
+        AdmitReply::OnPolicy {
+            granted: 1,
+            min_policy_version: 3
+        }
+    );
     // Only one fresh episode is left: a batch of two waits, then is refused, and loses nothing.
     assert!(take(&session, &keys, 2, 2, 300).await.is_none());
     let batch = take(&session, &keys, 1, 3, 1000)

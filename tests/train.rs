@@ -64,6 +64,25 @@ impl TrainRun {
     }
 }
 
+/// On-policy pacing (`tap_actor::acting`): actors against an on-policy learner send only
+/// episodes of the policy it will train on next, so nearly all of the budget's env steps reach an
+/// update. (Before pacing, actors went on acting with each old policy while the learner
+/// trained, and about a third of the budget was trained on.) `progress` is the run's
+/// `checkpoint/progress.json`: one weights version before the first update, one per update and
+/// one after the last; a CircleSquare episode is 16 steps.
+fn assert_budget_trained_on(progress: &serde_json::Value, batch_episodes: u64, log: &str) {
+    let updates = progress["weights_version"]
+        .as_u64()
+        .unwrap()
+        .saturating_sub(2);
+    let used = updates * batch_episodes * 16;
+    let counted = progress["env_steps"].as_u64().unwrap();
+    assert!(
+        used as f64 >= 0.85 * counted as f64,
+        "{updates} updates of {batch_episodes} episodes used {used} of {counted} env steps\n{log}"
+    );
+}
+
 #[test]
 fn a_short_training_run_learns_and_evaluates() {
     let t = TrainRun::new(
@@ -229,6 +248,7 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
         progress["weights_version"].as_u64().unwrap() >= 3,
         "{progress}"
     );
+    assert_budget_trained_on(&progress, 16, log);
     let eval = t.json("eval.json");
     assert_eq!(eval["episodes"], 16);
 }
@@ -250,23 +270,30 @@ fn a_ham_run_trains_on_policy_through_the_loop() {
     );
     let log = &t.log;
     let csv = t.csv();
-    // HAM's own numbers: the baseline's loss, the share of right final predictions (how many
-    // steps fit in the budget depends on the machine's load: episodes acted meanwhile are
-    // discarded).
+    // HAM's own numbers: the baseline's loss, the share of right final predictions. The
+    // metrics are averaged over each second of training, so how many rows a run writes depends
+    // on the machine; how many HAM steps it took is in the weights version (one per step).
     for name in ["losses/value", "losses/actor", "train/final_correct"] {
         let values = metric(&csv, name);
-        assert!(values.len() >= 2, "{name}: {values:?}\n{log}");
+        assert!(!values.is_empty(), "no {name}:\n{log}");
         assert!(values.iter().all(|v| v.is_finite()), "{name}: {values:?}");
     }
+    let progress = t.json("checkpoint/progress.json");
+    assert!(
+        progress["weights_version"].as_u64().unwrap() >= 4,
+        "{progress}\n{log}"
+    );
+    assert_budget_trained_on(&progress, 16, log);
     let correct = metric(&csv, "train/final_correct");
     assert!(
         correct.iter().all(|c| (0.0..=1.0).contains(c)),
         "{correct:?}"
     );
-    // The learning rate decays from 8e-4 towards 3.7358e-4.
+    // The learning rate decays from 8e-4 towards 3.7358e-4 with the run's progress: below its
+    // start from the first step on (the first batch already moved the progress), never rising.
     let lr = metric(&csv, "charts/lr_actor");
     assert!(
-        lr[0] <= 8e-4 + 1e-12 && lr.last().unwrap() < &lr[0],
+        lr.iter().all(|&r| r < 8e-4 && r > 3.7358e-4) && lr.windows(2).all(|w| w[1] <= w[0]),
         "{lr:?}"
     );
     let lag = metric(&csv, "charts/batch_policy_lag");

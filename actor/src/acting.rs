@@ -10,6 +10,15 @@
 //! The channel is bounded, so when the replay is gone or its rate limiter grants no insert the
 //! publisher waits, the channel fills, and stepping pauses: episodes are held, never dropped.
 //! Only whole episodes are ever sent, so a killed actor leaves nothing partial behind.
+//!
+//! # On-policy pacing
+//! A replay feeding an on-policy learner (its `fifo` mode, [`AdmitReply::OnPolicy`]) trains on
+//! each policy version's episodes once, so anything acted with an older version is waste: it
+//! would cost env steps of the run's budget and be discarded. Against such a replay the actor
+//! drops (and counts) episodes older than the version the learner still trains on or than the
+//! newest weights it has received, stops stepping while it waits for room in the queue (which
+//! holds a full batch then) or while its policy is older than that version, and restarts every
+//! environment when new weights arrive (their unfinished episodes could only end stale).
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
 use crate::policy::Policy;
@@ -63,6 +72,8 @@ pub struct ActorReport {
     pub weights_refused: u64,
     /// Rejected incoming messages.
     pub rejected: u64,
+    /// Episodes dropped unsent: acted with a policy an on-policy learner no longer trains on.
+    pub episodes_dropped_stale: u64,
 }
 
 /// A default actor id: host name and process id, restricted to key-safe characters.
@@ -98,6 +109,34 @@ struct Shared {
     weights_applied: AtomicU64,
     weights_refused: AtomicU64,
     rejects: Mutex<RejectCounter>,
+    /// The newest weights version received (applied or still in the mailbox).
+    weights_received: AtomicU64,
+    /// On-policy pacing (the module's doc): the replay said it feeds an on-policy learner.
+    on_policy: AtomicBool,
+    /// The oldest policy version that learner still trains on, as the replay last said.
+    keep_from_version: AtomicU64,
+    /// The publisher holds an episode of a useful policy and waits for room in the queue.
+    awaiting_room: AtomicBool,
+    episodes_dropped_stale: AtomicU64,
+}
+
+impl Shared {
+    /// On-policy pacing: episodes of an older policy than this are waste. Once weights newer
+    /// than an episode's arrived, its learner has trained on that version's batch already.
+    fn oldest_useful_version(&self) -> Option<u64> {
+        self.on_policy.load(Ordering::SeqCst).then(|| {
+            self.keep_from_version
+                .load(Ordering::SeqCst)
+                .max(self.weights_received.load(Ordering::SeqCst))
+        })
+    }
+}
+
+/// What the publisher does with the episode it holds.
+enum Held {
+    Publish,
+    DropStale,
+    ShutDown,
 }
 
 /// Runs the actor until `shutdown` resolves or `max_episodes` are published.
@@ -158,6 +197,9 @@ pub async fn run(
                 let bytes = sample.payload().to_bytes();
                 match decode::<Weights>(&bytes, MAX_MESSAGE_BYTES) {
                     Ok(w) => {
+                        shared
+                            .weights_received
+                            .fetch_max(w.version, Ordering::SeqCst);
                         if let Ok(mut slot) = shared.weights.lock() {
                             // Only the newest matters; an older one arriving late is ignored.
                             if slot.as_ref().is_none_or(|old| old.version < w.version) {
@@ -211,6 +253,7 @@ pub async fn run(
                 tracing::info!(
                     env_steps = steps,
                     episodes = published,
+                    dropped_stale = shared.episodes_dropped_stale.load(Ordering::Relaxed),
                     steps_per_s = steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
                     "actor progress"
                 );
@@ -222,15 +265,20 @@ pub async fn run(
             },
         };
         // Hold the episode until a replay is alive and has granted an insert.
-        let mut shutting_down = false;
-        loop {
+        let held = loop {
             let epoch = shared.replay_epoch.load(Ordering::SeqCst);
             if epoch != grants.epoch {
                 grants = Grants::new(epoch, !config.follow_rate_limiter);
             }
+            if shared
+                .oldest_useful_version()
+                .is_some_and(|v| episode.policy_version < v)
+            {
+                break Held::DropStale;
+            }
             let alive = shared.replay_alive.load(Ordering::SeqCst);
             if alive && (grants.unlimited || grants.credits > 0) {
-                break;
+                break Held::Publish;
             }
             if !announced_wait {
                 // A missing replay is news; the rate limiter holding an episode is the normal
@@ -244,33 +292,57 @@ pub async fn run(
             }
             if !alive {
                 tokio::select! {
-                    _ = &mut shutdown => { shutting_down = true; break; }
+                    _ = &mut shutdown => break Held::ShutDown,
                     _ = tokio::time::sleep(Duration::from_millis(20)) => {}
                 }
                 continue;
             }
+            // The replay answers at once while the queue has room; while it holds the request,
+            // a full batch of this policy's episodes is waiting and more acting is waste.
+            shared
+                .awaiting_room
+                .store(shared.on_policy.load(Ordering::SeqCst), Ordering::SeqCst);
             let request = AdmitRequest {
                 actor_id: config.actor_id.clone(),
                 episodes: (1 + rx.len()).min(64) as u32,
+                policy_version: episode.policy_version,
                 max_wait_ms: 1000,
             };
             let answer = tokio::select! {
-                _ = &mut shutdown => { shutting_down = true; break; }
+                _ = &mut shutdown => break Held::ShutDown,
                 a = client::admit(&session, &keys, &request, Duration::from_secs(2)) => a,
             };
             match answer {
                 Ok(AdmitReply::Unlimited) => grants.unlimited = true,
                 Ok(AdmitReply::Granted(n)) => grants.credits = u64::from(n),
+                Ok(AdmitReply::OnPolicy {
+                    granted,
+                    min_policy_version,
+                }) => {
+                    grants.credits = u64::from(granted);
+                    shared
+                        .keep_from_version
+                        .store(min_policy_version, Ordering::SeqCst);
+                    shared.on_policy.store(true, Ordering::SeqCst);
+                }
                 Err(e) => {
                     tracing::debug!("asking for insert grants: {e}");
                     tokio::time::sleep(Duration::from_millis(100)).await;
                 }
             }
-        }
-        if shutting_down {
-            break;
-        }
+        };
+        shared.awaiting_room.store(false, Ordering::SeqCst);
         announced_wait = false;
+        match held {
+            Held::Publish => {}
+            Held::DropStale => {
+                shared
+                    .episodes_dropped_stale
+                    .fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            Held::ShutDown => break,
+        }
         grants.credits = grants.credits.saturating_sub(1);
         publisher
             .put(encode(&episode))
@@ -294,6 +366,7 @@ pub async fn run(
         weights_applied: shared.weights_applied.load(Ordering::SeqCst),
         weights_refused: shared.weights_refused.load(Ordering::SeqCst),
         rejected,
+        episodes_dropped_stale: shared.episodes_dropped_stale.load(Ordering::SeqCst),
     })
 }
 
@@ -341,6 +414,10 @@ fn step_loop(
                         applied_version = w.version;
                         shared.weights_applied.fetch_add(1, Ordering::Relaxed);
                         tracing::debug!(version = w.version, "applied new weights");
+                        if shared.on_policy.load(Ordering::SeqCst) {
+                            // Unfinished episodes would end with the old version in them.
+                            events = envs.reset().to_vec();
+                        }
                     }
                     Err(e) => {
                         shared.weights_refused.fetch_add(1, Ordering::Relaxed);
@@ -348,6 +425,14 @@ fn step_loop(
                     }
                 }
             }
+        }
+        if shared.on_policy.load(Ordering::SeqCst)
+            && (shared.awaiting_room.load(Ordering::SeqCst)
+                || applied_version < shared.keep_from_version.load(Ordering::SeqCst))
+        {
+            // Whatever this policy acted now would be dropped: wait for the learner.
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
         }
         for (i, event) in events.iter().enumerate() {
             if *event == EnvEvent::Reset {

@@ -37,4 +37,4 @@ pub use net::ZenohArgs;
 
 /// The protocol version every binary message carries. Bump it on any change of a message's
 /// layout; receivers reject other versions.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;

@@ -268,6 +268,9 @@ pub struct AdmitRequest {
     pub actor_id: String,
     /// Episodes it wants to publish.
     pub episodes: u32,
+    /// The oldest policy version among them (a replay in the `fifo` mode grants nothing to
+    /// episodes its learner will not train on).
+    pub policy_version: u64,
     /// How long the replay may hold the request while no insert is allowed.
     pub max_wait_ms: u32,
 }
@@ -279,6 +282,16 @@ pub enum AdmitReply {
     Unlimited,
     /// This many inserts are reserved for the actor (0: none allowed within the wait).
     Granted(u32),
+    /// The replay feeds an on-policy learner (its `fifo` mode): it keeps only episodes acted
+    /// with `min_policy_version` or a newer policy (the version the learner last asked for, or
+    /// the next one once it took its batch), so an actor drops older ones instead of sending
+    /// them, and stops acting while its policy is older (its next episodes would be dropped too).
+    OnPolicy {
+        /// Inserts reserved for the actor (0: the queue holds a full batch).
+        granted: u32,
+        /// The oldest policy version the learner will still train on.
+        min_policy_version: u64,
+    },
 }
 
 /// The result of evaluating a policy on a task's evaluation split (JSON on `tap/<run>/eval`).

@@ -126,6 +126,9 @@ struct Core {
     table: Table,
     /// Episodes the `fifo` mode discarded because an older policy acted them.
     episodes_discarded_stale: u64,
+    /// The `fifo` mode: the oldest policy version its learner will still train on, which
+    /// admission replies tell the actors (they drop older episodes rather than send them).
+    keep_from_version: u64,
     limiter: RateLimiter,
     log: EpisodeLog,
     /// Counters of episodes compacted out of the log plus those evicted since (for the header).
@@ -201,6 +204,7 @@ impl Core {
         Ok(Self {
             table,
             episodes_discarded_stale: 0,
+            keep_from_version: 0,
             limiter,
             log,
             episodes_evicted: dropped.base_episodes,
@@ -227,6 +231,14 @@ impl Core {
     fn take_fifo(&mut self, n: usize, min_version: u64) -> Option<Vec<Arc<StoredEpisode>>> {
         let taken = self.table.take_oldest(n, min_version);
         self.episodes_discarded_stale += taken.stale.len() as u64;
+        // The learner asks for the version it has just published; once it has its batch it
+        // trains and publishes a newer one, so the batch's version is already stale for the
+        // episodes still to come (a learner that asks for an older version again, after a
+        // restart, resets this with its request).
+        self.keep_from_version = match taken.batch.iter().map(|e| e.policy_version).max() {
+            Some(v) => v + 1,
+            None => min_version,
+        };
         // Every episode leaving the queue counts as a sample, so a ratio of 1 bounds the queue
         // to the error buffer: actors wait instead of acting with a policy about to change.
         self.limiter
@@ -437,14 +449,21 @@ impl Shared {
             notified.as_mut().enable();
             {
                 let mut core = self.core();
-                if let Some(batch) = core.take_fifo(n, min_version) {
+                let taken = core.take_fifo(n, min_version);
+                if let Some(batch) = taken {
                     core.state.episodes_sampled += batch.len() as u64;
                     core.state.sample_batches += 1;
                     let transitions = core.transitions_inserted;
                     drop(core);
+                    // The queue has room again and the version to keep has moved: the actors
+                    // waiting for admission hear it now, not at their deadline.
+                    self.room.notify_waiters();
                     let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
                     return encode_sample_batch(&frames, transitions);
                 }
+                drop(core);
+                // Discarded stale episodes made room, or the request moved the version to keep.
+                self.room.notify_waiters();
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
                 let core = self.core();
@@ -537,20 +556,40 @@ impl Shared {
     async fn admit(&self, request: AdmitRequest) -> AdmitReply {
         let wait = Duration::from_millis(u64::from(request.max_wait_ms)).min(MAX_SAMPLE_WAIT);
         let deadline = tokio::time::Instant::now() + wait;
+        let fifo = self.config.sampling == Sampling::Fifo;
+        let reply = |granted: u64, keep_from_version: u64| {
+            let granted = u32::try_from(granted).unwrap_or(u32::MAX);
+            if fifo {
+                AdmitReply::OnPolicy {
+                    granted,
+                    min_policy_version: keep_from_version,
+                }
+            } else {
+                AdmitReply::Granted(granted)
+            }
+        };
         loop {
             let room = self.room.notified();
             tokio::pin!(room);
             room.as_mut().enable();
-            match self
-                .core()
-                .grant(&request.actor_id, u64::from(request.episodes))
             {
-                None => return AdmitReply::Unlimited,
-                Some(0) => {}
-                Some(n) => return AdmitReply::Granted(n as u32),
+                let mut core = self.core();
+                let keep = core.keep_from_version;
+                if fifo && request.policy_version < keep {
+                    // The actor holds episodes the learner will not train on: no grant.
+                    return reply(0, keep);
+                }
+                match core.grant(&request.actor_id, u64::from(request.episodes)) {
+                    // No ratio: the queue is unbounded, but the actors still need the version.
+                    None if fifo => return reply(u64::from(request.episodes), keep),
+                    None => return AdmitReply::Unlimited,
+                    Some(0) => {}
+                    Some(n) => return reply(n, keep),
+                }
             }
             if tokio::time::timeout_at(deadline, room).await.is_err() {
-                return AdmitReply::Granted(0);
+                let keep = self.core().keep_from_version;
+                return reply(0, keep);
             }
         }
     }

@@ -88,6 +88,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         weights_applied = report.weights_applied,
         weights_refused = report.weights_refused,
         rejected = report.rejected,
+        dropped_stale = report.episodes_dropped_stale,
         "actor stopped"
     );
     Ok(())

@@ -334,6 +334,7 @@ impl Parts {
                 Ok(Ok(r)) => tracing::info!(
                     env_steps = r.env_steps,
                     episodes = r.episodes_published,
+                    dropped_stale = r.episodes_dropped_stale,
                     "actor stopped"
                 ),
                 Ok(Err(e)) => tracing::error!("actor: {e:#}"),
