@@ -25,12 +25,26 @@ async fn take(
         samples_per_insert: None,
         min_policy_version: Some(min_version),
     };
-    match tap_proto::client::sample(session, keys, &request, Duration::from_secs(5))
-        .await
-        .expect("the replay answers")
+    match retry(|| tap_proto::client::sample(session, keys, &request, Duration::from_secs(5))).await
     {
         SampleReply::Batch { episodes, .. } => Some(episodes),
         SampleReply::NotReady { .. } => None,
+    }
+}
+
+/// A query's answer; after a replay restart this session may need a moment to reach it again.
+async fn retry<T, E: std::fmt::Debug, F: std::future::Future<Output = Result<T, E>>>(
+    query: impl Fn() -> F,
+) -> T {
+    let started = std::time::Instant::now();
+    loop {
+        match query().await {
+            Ok(answer) => return answer,
+            Err(e) if started.elapsed() > Duration::from_secs(20) => {
+                panic!("the replay does not answer: {e:?}")
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
     }
 }
 
@@ -42,9 +56,7 @@ async fn admit(session: &zenoh::Session, keys: &RunKeys, policy_version: u64) ->
         policy_version,
         max_wait_ms: 200,
     };
-    tap_proto::client::admit(session, keys, &request, Duration::from_secs(5))
-        .await
-        .expect("the replay answers")
+    retry(|| tap_proto::client::admit(session, keys, &request, Duration::from_secs(5))).await
 }
 
 fn ids(episodes: &[Episode]) -> Vec<u64> {
@@ -130,6 +142,66 @@ async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     assert_eq!(s.episodes_discarded_stale, 2, "{s:#?}");
     assert_eq!((s.episodes_stored, s.sample_batches), (0, 3));
     assert!(replay.is_running());
+    drop(session);
+    assert!(replay.terminate().success());
+}
+
+/// A fifo replay killed (SIGKILL) after handing out a batch comes back with only what it had
+/// not handed out (each episode once, across crashes too), and its queue takes inserts again:
+/// its bound is on what it holds, not on counters from its last checkpoint.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_fifo_replay_neither_serves_twice_nor_locks_actors_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let queue = [
+        "--sampling",
+        "fifo",
+        "--samples-per-insert",
+        "1",
+        "--error-buffer",
+        "4",
+    ];
+    let replay = start_replay(dir.path(), &endpoint, RUN, &queue);
+    let keys = RunKeys::new(RUN).unwrap();
+    let session = test_session(&endpoint).await;
+    wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the replay",
+        |_| true,
+    );
+    for id in 0..3 {
+        let mut e = fixtures::episode("a1", id, 16);
+        e.policy_version = 1;
+        put(&session, keys.episodes("a1"), encode(&e)).await;
+    }
+    wait_stats(&endpoint, RUN, Duration::from_secs(20), "3 episodes", |s| {
+        s.episodes_inserted == 3
+    });
+    let batch = take(&session, &keys, 2, 1, 1000).await.expect("a batch");
+    assert_eq!(ids(&batch), [0, 1]);
+    replay.kill9();
+
+    let replay = start_replay(dir.path(), &endpoint, RUN, &queue);
+    let s = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the restart",
+        |_| true,
+    );
+    assert_eq!((s.episodes_stored, s.episodes_inserted), (1, 3), "{s:#?}");
+    let batch = take(&session, &keys, 1, 1, 1000)
+        .await
+        .expect("the untaken one");
+    assert_eq!(ids(&batch), [2]);
+    assert!(take(&session, &keys, 1, 0, 300).await.is_none());
+    // The queue, empty now, admits actors.
+    match admit(&session, &keys, 1).await {
+        AdmitReply::OnPolicy { granted, .. } => assert!(granted >= 1, "granted {granted}"),
+        other => panic!("{other:?}"),
+    }
     drop(session);
     assert!(replay.terminate().success());
 }

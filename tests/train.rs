@@ -342,3 +342,92 @@ fn an_lstm_backbone_over_the_vit_runs_through_the_loop() {
     let eval = t.json("eval.json");
     assert_eq!(eval["episodes"], 8);
 }
+
+/// A `tap train` run killed (SIGKILL) before its learner's first checkpoint goes on after a
+/// restart: the learner comes back above the last weights version it broadcast
+/// (`checkpoint/published_version`), not from 1 again (actors ignore versions no newer than what
+/// they hold, and the on-policy replay would take the dead learner's episodes for the new
+/// one's), and the on-policy replay's queue admits actors again (its bound once came from
+/// checkpointed counters that missed the takes since, which locked both sides out). HAM on
+/// CircleSquare: on-policy, one broadcast per step.
+#[test]
+fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = format!(
+        "{}/configs/circle_square_ham.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let runs = dir.path().join("runs");
+    let sets = [
+        "run.name=it-resume".to_owned(),
+        format!("run.dir=\"{}\"", runs.display()),
+        "run.device=\"cpu\"".to_owned(),
+        "task.envs_per_actor=8".to_owned(),
+        "agent.batch_episodes=16".to_owned(),
+        "agent.checkpoint_every=1000000".to_owned(),
+        "network.lstm_width=64".to_owned(),
+        "eval.episodes=8".to_owned(),
+    ];
+    let mut args = vec!["train", "--config", &config, "--no-progress"];
+    for s in &sets {
+        args.extend(["--set", s]);
+    }
+    let published = runs.join("it-resume/checkpoint/published_version");
+    let version = || -> u64 {
+        std::fs::read_to_string(&published)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+            .unwrap_or(0)
+    };
+    let wait_for = |what: &str, proc: &Proc, done: &dyn Fn() -> bool| {
+        let started = std::time::Instant::now();
+        while !done() {
+            assert!(
+                started.elapsed() < Duration::from_secs(300),
+                "timed out waiting for {what}:\n{}",
+                proc.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+
+    let first = Proc::spawn("first", dir.path(), &args);
+    wait_for("five broadcasts", &first, &|| version() >= 5);
+    first.kill9();
+    let before = version();
+    assert!(
+        !runs.join("it-resume/checkpoint/progress.json").exists(),
+        "a checkpoint was written: the test needs the learner to die before its first"
+    );
+
+    let second = Proc::spawn("second", dir.path(), &args);
+    wait_for("broadcasts above the last one", &second, &|| {
+        version() > before + 2
+    });
+    let log = second.log_text();
+    let status = second.terminate();
+    assert!(status.success(), "{log}");
+    assert!(
+        log.contains(&format!("published={before}")),
+        "the restarted learner did not start above version {before}:\n{log}"
+    );
+    let progress: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(runs.join("it-resume/checkpoint/progress.json")).unwrap(),
+    )
+    .unwrap();
+    // One version per update and two more (before the first, after the last), on top of the
+    // first learner's: the restarted one's updates are the metrics' last row's (it had no
+    // checkpoint, so it counts from 0).
+    let csv = std::fs::read_to_string(runs.join("it-resume/metrics.csv")).unwrap();
+    let updates: u64 = csv
+        .lines()
+        .last()
+        .and_then(|l| l.split(',').nth(2))
+        .and_then(|u| u.parse().ok())
+        .unwrap();
+    let version = progress["weights_version"].as_u64().unwrap();
+    assert!(
+        version >= before + updates + 2,
+        "version {version} after {updates} updates, the first learner broadcast {before}"
+    );
+}

@@ -17,7 +17,7 @@
 //! would cost env steps of the run's budget and be discarded. Against such a replay the actor
 //! drops (and counts) episodes older than the version the learner still trains on or than the
 //! newest weights it has received, stops stepping while it waits for room in the queue (which
-//! holds a full batch then) or while its policy is older than that version, and restarts every
+//! holds a full batch then) or, for a while, for weights of that version, and restarts every
 //! environment when new weights arrive (their unfinished episodes could only end stale).
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
@@ -121,16 +121,18 @@ struct Shared {
 }
 
 impl Shared {
-    /// On-policy pacing: episodes of an older policy than this are waste. Once weights newer
-    /// than an episode's arrived, its learner has trained on that version's batch already.
-    fn oldest_useful_version(&self) -> Option<u64> {
-        self.on_policy.load(Ordering::SeqCst).then(|| {
-            self.keep_from_version
-                .load(Ordering::SeqCst)
-                .max(self.weights_received.load(Ordering::SeqCst))
-        })
+    /// On-policy pacing: weights newer than the episode's have arrived, so its learner has
+    /// trained on that version's batch already.
+    fn superseded(&self, episode: &Episode) -> bool {
+        self.on_policy.load(Ordering::SeqCst)
+            && episode.policy_version < self.weights_received.load(Ordering::SeqCst)
     }
 }
+
+/// How long stepping waits for weights of the version the replay keeps before it acts anyway:
+/// its episodes' admission refreshes that version (a restarted replay or learner may have moved
+/// it back), so waiting forever could wait for weights that never come.
+const WEIGHTS_WAIT: Duration = Duration::from_secs(2);
 
 /// What the publisher does with the episode it holds.
 enum Held {
@@ -270,10 +272,7 @@ pub async fn run(
             if epoch != grants.epoch {
                 grants = Grants::new(epoch, !config.follow_rate_limiter);
             }
-            if shared
-                .oldest_useful_version()
-                .is_some_and(|v| episode.policy_version < v)
-            {
+            if shared.superseded(&episode) {
                 break Held::DropStale;
             }
             let alive = shared.replay_alive.load(Ordering::SeqCst);
@@ -324,6 +323,9 @@ pub async fn run(
                         .keep_from_version
                         .store(min_policy_version, Ordering::SeqCst);
                     shared.on_policy.store(true, Ordering::SeqCst);
+                    if episode.policy_version < min_policy_version {
+                        break Held::DropStale;
+                    }
                 }
                 Err(e) => {
                     tracing::debug!("asking for insert grants: {e}");
@@ -405,6 +407,7 @@ fn step_loop(
     let mut predictions = vec![0f32; n * pdim];
     let mut next_episode_id = 0u64;
     let mut applied_version = 0u64;
+    let mut weights_wait: Option<Instant> = None;
     let mut events = envs.reset().to_vec();
     while !shared.stop.load(Ordering::Relaxed) {
         if let Some(w) = shared.weights.lock().ok().and_then(|mut s| s.take()) {
@@ -418,6 +421,7 @@ fn step_loop(
                             // Unfinished episodes would end with the old version in them.
                             events = envs.reset().to_vec();
                         }
+                        weights_wait = None;
                     }
                     Err(e) => {
                         shared.weights_refused.fetch_add(1, Ordering::Relaxed);
@@ -426,13 +430,18 @@ fn step_loop(
                 }
             }
         }
-        if shared.on_policy.load(Ordering::SeqCst)
-            && (shared.awaiting_room.load(Ordering::SeqCst)
-                || applied_version < shared.keep_from_version.load(Ordering::SeqCst))
-        {
+        if shared.on_policy.load(Ordering::SeqCst) {
             // Whatever this policy acted now would be dropped: wait for the learner.
-            std::thread::sleep(Duration::from_millis(1));
-            continue;
+            let no_room = shared.awaiting_room.load(Ordering::SeqCst);
+            let old_policy = applied_version < shared.keep_from_version.load(Ordering::SeqCst);
+            let waited = old_policy.then(|| *weights_wait.get_or_insert_with(Instant::now));
+            if no_room || waited.is_some_and(|since| since.elapsed() < WEIGHTS_WAIT) {
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+            if !old_policy {
+                weights_wait = None;
+            }
         }
         for (i, event) in events.iter().enumerate() {
             if *event == EnvEvent::Reset {

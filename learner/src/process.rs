@@ -76,6 +76,40 @@ struct Progress {
     weights_version: u64,
 }
 
+/// The newest weights version this run has broadcast, kept beside the checkpoint. A learner
+/// that resumes from a checkpoint older than its last broadcast goes on above it: actors ignore
+/// versions no newer than what they hold, and an on-policy replay would hand the restarted
+/// learner the dead one's episodes as its own.
+fn published_version_path(dir: &Path) -> PathBuf {
+    dir.join("checkpoint").join("published_version")
+}
+
+/// The newest version broadcast before (0 if none is recorded).
+fn read_published_version(dir: &Path) -> Result<u64> {
+    let path = published_version_path(dir);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => text
+            .trim()
+            .parse()
+            .with_context(|| format!("reading {}: not a version", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(anyhow!("reading {}: {e}", path.display())),
+    }
+}
+
+/// Records `version` before it goes out, through a temporary file and a rename, so a killed
+/// learner leaves the old number or the new one. (No fsync per broadcast: it guards against
+/// the process dying, not the machine.)
+fn write_published_version(dir: &Path, version: u64) -> Result<()> {
+    let path = published_version_path(dir);
+    let folder = path.parent().unwrap_or(dir);
+    std::fs::create_dir_all(folder).with_context(|| format!("creating {}", folder.display()))?;
+    let tmp = folder.join("published_version.tmp");
+    std::fs::write(&tmp, format!("{version}\n"))
+        .and_then(|()| std::fs::rename(&tmp, &path))
+        .with_context(|| format!("writing {}", path.display()))
+}
+
 fn checkpoint_paths(dir: &Path) -> (PathBuf, PathBuf) {
     (
         dir.join("checkpoint").join("agent.ot"),
@@ -181,6 +215,15 @@ pub async fn run(
         }
         None => Progress::default(),
     };
+    let published = read_published_version(&config.dir)?;
+    if published > progress.weights_version {
+        tracing::info!(
+            checkpoint = progress.weights_version,
+            published,
+            "weights versions go on above the last broadcast"
+        );
+        progress.weights_version = published;
+    }
     let mut log = MetricsLog::open(&config.dir).context("opening the metrics files")?;
     let _token = session
         .liveliness()
@@ -217,11 +260,8 @@ pub async fn run(
     if progress.weights_version > 0 || on_policy {
         // After a restart actors may hold older weights: send the restored ones at once. An
         // on-policy learner also starts by publishing, so its first batch is its own policy's.
-        let weights = next_weights(&agent, &config.spec, &mut progress);
-        weights_pub
-            .put(weights)
-            .await
-            .map_err(zerr("publishing weights"))?;
+        let weights = next_weights(&agent, &config, &mut progress)?;
+        broadcast(&weights_pub, weights).await?;
     }
     while progress.env_steps < config.total_env_steps {
         // Off-policy: the UTD schedule's ratio; on-policy: episodes of the latest weights.
@@ -285,11 +325,8 @@ pub async fn run(
             || on_policy
             || updates.is_multiple_of(config.weights_every)
         {
-            let weights = next_weights(&agent, &config.spec, &mut progress);
-            weights_pub
-                .put(weights)
-                .await
-                .map_err(zerr("publishing weights"))?;
+            let weights = next_weights(&agent, &config, &mut progress)?;
+            broadcast(&weights_pub, weights).await?;
         }
         if updates.is_multiple_of(config.checkpoint_every) {
             tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
@@ -324,11 +361,8 @@ pub async fn run(
     }
     save_checkpoint(&config.dir, &agent, &progress)?;
     // Final weights, so evaluation sees the last update.
-    let weights = next_weights(&agent, &config.spec, &mut progress);
-    weights_pub
-        .put(weights)
-        .await
-        .map_err(zerr("publishing weights"))?;
+    let weights = next_weights(&agent, &config, &mut progress)?;
+    broadcast(&weights_pub, weights).await?;
     save_checkpoint(&config.dir, &agent, &progress)?;
     let finished = progress.env_steps >= config.total_env_steps;
     let status = LearnerStatus {
@@ -349,15 +383,23 @@ pub async fn run(
     })
 }
 
-/// The next weights version, encoded for the broadcast (synchronous: the agent is not `Sync`, so
-/// it must not be held across an await).
-fn next_weights(agent: &Agent, spec: &NetworkSpec, progress: &mut Progress) -> Vec<u8> {
+/// The next weights version, recorded ([`write_published_version`]) and encoded for the
+/// broadcast (synchronous: the agent is not `Sync`, so it must not be held across an await).
+fn next_weights(agent: &Agent, config: &LearnerConfig, progress: &mut Progress) -> Result<Vec<u8>> {
     progress.weights_version += 1;
-    encode(&TapNetwork::export_weights(
+    write_published_version(&config.dir, progress.weights_version)?;
+    Ok(encode(&TapNetwork::export_weights(
         &agent.vs,
-        spec,
+        &config.spec,
         progress.weights_version,
-    ))
+    )))
+}
+
+async fn broadcast(publisher: &zenoh::pubsub::Publisher<'_>, weights: Vec<u8>) -> Result<()> {
+    publisher
+        .put(weights)
+        .await
+        .map_err(|e| anyhow!("publishing weights: {e}"))
 }
 
 /// Writes an evaluation report into the metrics.

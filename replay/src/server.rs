@@ -188,11 +188,17 @@ impl Core {
         }
         let episodes_inserted = restored.header.base_episodes + restored_episodes;
         let table_len_restored = table.len();
-        let limiter = RateLimiter::new(
-            config.rate_limiter,
-            episodes_inserted,
-            restored.state.limiter,
-        );
+        let limiter = match config.sampling {
+            Sampling::Uniform => RateLimiter::new(
+                config.rate_limiter,
+                episodes_inserted,
+                restored.state.limiter,
+            ),
+            // The queue's bound is on what it holds now. Counters from the last checkpoint miss
+            // the takes since, and would keep actors out of a queue the learner cannot take a
+            // batch from: both sides would wait forever.
+            Sampling::Fifo => RateLimiter::new(config.rate_limiter, table.len(), None),
+        };
         if restored_episodes > 0 {
             tracing::info!(
                 episodes = restored_episodes,
@@ -232,13 +238,10 @@ impl Core {
         let taken = self.table.take_oldest(n, min_version);
         self.episodes_discarded_stale += taken.stale.len() as u64;
         // The learner asks for the version it has just published; once it has its batch it
-        // trains and publishes a newer one, so the batch's version is already stale for the
-        // episodes still to come (a learner that asks for an older version again, after a
-        // restart, resets this with its request).
-        self.keep_from_version = match taken.batch.iter().map(|e| e.policy_version).max() {
-            Some(v) => v + 1,
-            None => min_version,
-        };
+        // trains and publishes a newer one, so that version is stale for the episodes still to
+        // come. (From the request, not the batch: episodes restored from disk may carry a
+        // dead learner's newer versions.)
+        self.keep_from_version = min_version + u64::from(!taken.batch.is_empty());
         // Every episode leaving the queue counts as a sample, so a ratio of 1 bounds the queue
         // to the error buffer: actors wait instead of acting with a policy about to change.
         self.limiter
@@ -246,6 +249,13 @@ impl Core {
         for old in taken.stale.iter().chain(&taken.batch) {
             self.dead_records += 1;
             count_dropped(&mut self.dropped, old);
+        }
+        // Each episode once, across crashes too: a taken episode left in the log would come
+        // back at restart as fresh. The queue is one batch long, so the rewrite is small.
+        if self.dead_records > 0 {
+            if let Err(e) = self.compact_log() {
+                tracing::error!("compacting the episode log after a take failed: {e:#}");
+            }
         }
         (!taken.batch.is_empty()).then_some(taken.batch)
     }
@@ -305,16 +315,21 @@ impl Core {
         }
         // Compact once the log holds more dead episodes than live ones.
         if self.dead_records > self.table.len().max(64) {
-            self.log
-                .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
-            // Debug: in the fifo mode a table one batch long compacts every few seconds.
-            tracing::debug!(
-                dropped = self.dead_records,
-                kept = self.table.len(),
-                "compacted the episode log"
-            );
-            self.dead_records = 0;
+            self.compact_log()?;
         }
+        Ok(())
+    }
+
+    /// Rewrites the log with only the table's episodes (the header keeps the all-time counts).
+    fn compact_log(&mut self) -> Result<()> {
+        self.log
+            .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
+        tracing::debug!(
+            dropped = self.dead_records,
+            kept = self.table.len(),
+            "compacted the episode log"
+        );
+        self.dead_records = 0;
         Ok(())
     }
 
