@@ -1,7 +1,8 @@
 //! Authentication and access control (deploy/zenoh/router-secure.json5) with real processes on
 //! loopback: a `tap router` that requires user/password authentication and enforces the
 //! per-role rules, a replay, a learner and an actor each with its role's credentials. The system
-//! must train through it (episodes stored, the learner samples and its weights reach the actor),
+//! must train through it (episodes stored, the learner samples and its weights reach the actor,
+//! and an actor that joins later),
 //! while a session without credentials, or with a wrong password, cannot connect, and a session
 //! with another role's credentials can neither publish episodes or weights nor read them.
 
@@ -125,7 +126,8 @@ async fn only_credentialed_roles_publish_and_read() {
         "network.layers=1".into(),
         "network.heads=2".into(),
         "network.mlp_width=16".into(),
-        "agent.weights_every=5".into(),
+        // Out of reach: after its first update the learner broadcasts only to actors that join.
+        "agent.weights_every=1000000".into(),
     ];
     let with_sets = |mut args: Vec<String>| {
         for s in &sets {
@@ -223,6 +225,35 @@ async fn only_credentialed_roles_publish_and_read() {
     }
     let stats = last_stats.expect("stats");
     assert!(stats.episodes_stored > 0);
+
+    // 1b. An actor that joins later acts on the learner's weights at once: the learner watches
+    //     the actors' liveliness and sends a new one its last weights again.
+    let mut late_args = base("actor");
+    late_args.extend(["--id".into(), "a2".into()]);
+    let mut late = role("late-actor", with_sets(late_args), "actor");
+    let started = Instant::now();
+    loop {
+        let stats = tap_proto::client::stats(&observer, &keys, Duration::from_secs(1))
+            .await
+            .ok()
+            .flatten();
+        let a2 = stats.as_ref().and_then(|s| s.actors.get("a2"));
+        if a2.is_some_and(|a| a.episodes > 0 && a.last_policy_version > 0) {
+            break;
+        }
+        assert!(
+            late.is_running(),
+            "the late actor exited:\n{}",
+            late.log_text()
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "the late actor acts without weights: {a2:?}\nlearner:\n{}\nlate actor:\n{}",
+            learner.log_text(),
+            late.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
 
     // 2. No credentials, or a wrong password: the handshake is refused.
     let refused = session_as(&endpoint, &secrets, None).await;

@@ -158,12 +158,6 @@ pub async fn run(
     let shared = Arc::new(Shared::default());
     let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
 
-    let _token = session
-        .liveliness()
-        .declare_token(keys.alive(Role::Actor, &config.actor_id))
-        .await
-        .map_err(zerr("declaring the liveliness token"))?;
-
     let replay_watch = {
         let shared = shared.clone();
         let live = Arc::new(Mutex::new(std::collections::BTreeSet::<String>::new()));
@@ -219,6 +213,14 @@ pub async fn run(
             .await
             .map_err(zerr("subscribing to weights"))?
     };
+
+    // Announced once the weights subscriber exists: the learner answers a new token with its
+    // last weights, which must find the subscriber.
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive(Role::Actor, &config.actor_id))
+        .await
+        .map_err(zerr("declaring the liveliness token"))?;
 
     let publisher = session
         .declare_publisher(keys.episodes(&config.actor_id))

@@ -17,12 +17,16 @@ use anyhow::{anyhow, Context, Result};
 use std::collections::BTreeMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{client, encode, EvalReport, LearnerStatus, SampleReply, SampleRequest};
 use tch::{Device, Tensor};
+use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
 
 /// How the learner runs.
 #[derive(Clone, Debug)]
@@ -243,6 +247,25 @@ pub async fn run(
         .declare_subscriber(keys.eval())
         .await
         .map_err(zerr("subscribing to evaluations"))?;
+    // An actor that joins holds no weights: it gets the last broadcast again, at once, rather
+    // than acting at random until the next one (up to `weights_every` updates away; for an
+    // on-policy learner waiting on its episodes, never). The same version: the other actors
+    // hold it already and ignore it.
+    let actor_joined = Arc::new(AtomicBool::new(false));
+    let _actor_watch = {
+        let joined = actor_joined.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys.alive_any(Role::Actor))
+            .callback(move |sample| {
+                if sample.kind() == SampleKind::Put {
+                    joined.store(true, Ordering::SeqCst);
+                }
+            })
+            .await
+            .map_err(zerr("watching the actors' liveliness"))?
+    };
+    let mut last_broadcast = Broadcast::new(weights_pub);
     let mut last_eval = None;
     let slack = Duration::from_secs(5);
     let (utd0, utd1, ramp) = config.utd;
@@ -261,9 +284,12 @@ pub async fn run(
         // After a restart actors may hold older weights: send the restored ones at once. An
         // on-policy learner also starts by publishing, so its first batch is its own policy's.
         let weights = next_weights(&agent, &config, &mut progress)?;
-        broadcast(&weights_pub, weights).await?;
+        last_broadcast.put(weights).await?;
     }
     while progress.env_steps < config.total_env_steps {
+        if actor_joined.swap(false, Ordering::SeqCst) {
+            last_broadcast.repeat().await?;
+        }
         // Off-policy: the UTD schedule's ratio; on-policy: episodes of the latest weights.
         let request = SampleRequest {
             batch_size: config.batch_episodes,
@@ -326,7 +352,7 @@ pub async fn run(
             || updates.is_multiple_of(config.weights_every)
         {
             let weights = next_weights(&agent, &config, &mut progress)?;
-            broadcast(&weights_pub, weights).await?;
+            last_broadcast.put(weights).await?;
         }
         if updates.is_multiple_of(config.checkpoint_every) {
             tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
@@ -362,7 +388,7 @@ pub async fn run(
     save_checkpoint(&config.dir, &agent, &progress)?;
     // Final weights, so evaluation sees the last update.
     let weights = next_weights(&agent, &config, &mut progress)?;
-    broadcast(&weights_pub, weights).await?;
+    last_broadcast.put(weights).await?;
     save_checkpoint(&config.dir, &agent, &progress)?;
     let finished = progress.env_steps >= config.total_env_steps;
     let status = LearnerStatus {
@@ -395,11 +421,40 @@ fn next_weights(agent: &Agent, config: &LearnerConfig, progress: &mut Progress) 
     )))
 }
 
-async fn broadcast(publisher: &zenoh::pubsub::Publisher<'_>, weights: Vec<u8>) -> Result<()> {
-    publisher
-        .put(weights)
-        .await
-        .map_err(|e| anyhow!("publishing weights: {e}"))
+/// The weights publisher and what it sent last (a cheap, shared copy), for actors that join.
+struct Broadcast<'a> {
+    publisher: zenoh::pubsub::Publisher<'a>,
+    last: Option<ZBytes>,
+}
+
+impl<'a> Broadcast<'a> {
+    fn new(publisher: zenoh::pubsub::Publisher<'a>) -> Self {
+        Self {
+            publisher,
+            last: None,
+        }
+    }
+
+    async fn put(&mut self, weights: Vec<u8>) -> Result<()> {
+        let bytes = ZBytes::from(weights);
+        self.last = Some(bytes.clone());
+        self.send(bytes).await
+    }
+
+    /// Sends the last weights again (nothing before the first).
+    async fn repeat(&self) -> Result<()> {
+        match &self.last {
+            Some(bytes) => self.send(bytes.clone()).await,
+            None => Ok(()),
+        }
+    }
+
+    async fn send(&self, bytes: ZBytes) -> Result<()> {
+        self.publisher
+            .put(bytes)
+            .await
+            .map_err(|e| anyhow!("publishing weights: {e}"))
+    }
 }
 
 /// Writes an evaluation report into the metrics.
