@@ -15,21 +15,14 @@ const RUN: &str = "it-bad";
 async fn bad_messages_are_rejected_and_counted() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let mut replay = start_replay(
+    let (mut replay, session) = ready_replay(
         dir.path(),
         &endpoint,
         RUN,
         &["--max-message-bytes", "100000"],
-    );
+    )
+    .await;
     let keys = RunKeys::new(RUN).unwrap();
-    let session = test_session(&endpoint).await;
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
 
     let put = |key: String, bytes: Vec<u8>| {
         let session = session.clone();

@@ -67,16 +67,9 @@ fn ids(episodes: &[Episode]) -> Vec<u64> {
 async fn fifo_hands_out_fresh_episodes_once_oldest_first() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let mut replay = start_replay(dir.path(), &endpoint, RUN, &["--sampling", "fifo"]);
+    let (mut replay, session) =
+        ready_replay(dir.path(), &endpoint, RUN, &["--sampling", "fifo"]).await;
     let keys = RunKeys::new(RUN).unwrap();
-    let session = test_session(&endpoint).await;
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
 
     // Episodes 0..5 of one actor, acted with policy versions 1, 1, 2, 2, 3.
     for (id, version) in [(0, 1), (1, 1), (2, 2), (3, 2), (4, 3)] {
@@ -161,16 +154,8 @@ async fn a_killed_fifo_replay_neither_serves_twice_nor_locks_actors_out() {
         "--error-buffer",
         "4",
     ];
-    let replay = start_replay(dir.path(), &endpoint, RUN, &queue);
+    let (replay, session) = ready_replay(dir.path(), &endpoint, RUN, &queue).await;
     let keys = RunKeys::new(RUN).unwrap();
-    let session = test_session(&endpoint).await;
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
     for id in 0..3 {
         let mut e = fixtures::episode("a1", id, 16);
         e.policy_version = 1;

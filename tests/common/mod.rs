@@ -183,6 +183,22 @@ pub fn start_replay(dir: &Path, endpoint: &str, run: &str, extra: &[&str]) -> Pr
     Proc::spawn("replay", dir, &args)
 }
 
+/// A replay on `endpoint` storing in `dir/replay` and a test session beside it, once the replay
+/// publishes its stats.
+pub async fn ready_replay(
+    dir: &Path,
+    endpoint: &str,
+    run: &str,
+    extra: &[&str],
+) -> (Proc, zenoh::Session) {
+    let replay = start_replay(dir, endpoint, run, extra);
+    let session = test_session(endpoint).await;
+    wait_stats(endpoint, run, Duration::from_secs(30), "the replay", |_| {
+        true
+    });
+    (replay, session)
+}
+
 /// Starts an actor.
 pub fn start_actor(dir: &Path, endpoint: &str, run: &str, id: &str, extra: &[&str]) -> Proc {
     let mut args = vec!["actor", "--run", run, "--connect", endpoint, "--id", id];
