@@ -253,6 +253,57 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
     assert_eq!(eval["episodes"], 16);
 }
 
+/// On-policy pacing while the learner is busy: PPO iterations that each take longer than the
+/// actor's wait for new weights (2 s), on a 4-env actor. The actor acts about one round of
+/// episodes per wait to hear from the replay again, not for the whole iteration.
+#[test]
+fn actors_wait_out_long_on_policy_iterations() {
+    let t = TrainRun::new(
+        "circle_square_ppo",
+        "it-ppo-slow",
+        &[
+            "task.id=\"circle-square-easy\"",
+            "task.total_env_steps=1536",
+            "task.envs_per_actor=4",
+            "agent.batch_episodes=16",
+            "agent.ppo.minibatch_episodes=16",
+            "agent.ppo.epochs=400",
+            "network.width=32",
+            "network.layers=1",
+            "network.heads=4",
+            "network.mlp_width=32",
+            "eval.episodes=8",
+            "eval.every_s=600.0",
+        ],
+        Duration::from_secs(600),
+    );
+    let log = &t.log;
+    let stopped = log
+        .lines()
+        .find(|l| l.contains("actor stopped"))
+        .unwrap_or_else(|| panic!("no actor report:\n{log}"));
+    let field = |name: &str| -> u64 {
+        stopped
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in {stopped}"))
+    };
+    let acted = field("env_steps");
+    let progress = t.json("checkpoint/progress.json");
+    let counted = progress["env_steps"].as_u64().unwrap();
+    let csv = t.csv();
+    let update_ms = metric(&csv, "timing/update_ms");
+    assert!(
+        update_ms.iter().any(|&ms| ms > 2000.0),
+        "the iterations were too quick to test the wait: {update_ms:?}"
+    );
+    assert!(
+        acted <= 3 * counted,
+        "the actor acted {acted} env steps for a budget of {counted}:\n{log}"
+    );
+}
+
 #[test]
 fn a_ham_run_trains_on_policy_through_the_loop() {
     let t = TrainRun::new(

@@ -115,6 +115,8 @@ struct Shared {
     on_policy: AtomicBool,
     /// The oldest policy version that learner still trains on, as the replay last said.
     keep_from_version: AtomicU64,
+    /// Admission replies that said it (each one refreshes it).
+    keep_replies: AtomicU64,
     /// The publisher holds an episode of a useful policy and waits for room in the queue.
     awaiting_room: AtomicBool,
     episodes_dropped_stale: AtomicU64,
@@ -129,9 +131,10 @@ impl Shared {
     }
 }
 
-/// How long stepping waits for weights of the version the replay keeps before it acts anyway:
-/// its episodes' admission refreshes that version (a restarted replay or learner may have moved
-/// it back), so waiting forever could wait for weights that never come.
+/// How long stepping waits for weights of the version the replay keeps, after the replay last
+/// said which it keeps, before it acts anyway: the admission of what it acts then says it again
+/// (a restarted replay or learner may have moved it back), so waiting forever could wait for
+/// weights that never come. An iteration longer than this costs one round of episodes per wait.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(2);
 
 /// What the publisher does with the episode it holds.
@@ -324,6 +327,7 @@ pub async fn run(
                     shared
                         .keep_from_version
                         .store(min_policy_version, Ordering::SeqCst);
+                    shared.keep_replies.fetch_add(1, Ordering::SeqCst);
                     shared.on_policy.store(true, Ordering::SeqCst);
                     if episode.policy_version < min_policy_version {
                         break Held::DropStale;
@@ -409,7 +413,8 @@ fn step_loop(
     let mut predictions = vec![0f32; n * pdim];
     let mut next_episode_id = 0u64;
     let mut applied_version = 0u64;
-    let mut weights_wait: Option<Instant> = None;
+    // Since when stepping waits for newer weights, and the admission replies seen by then.
+    let mut weights_wait: Option<(Instant, u64)> = None;
     let mut events = envs.reset().to_vec();
     while !shared.stop.load(Ordering::Relaxed) {
         if let Some(w) = shared.weights.lock().ok().and_then(|mut s| s.take()) {
@@ -436,7 +441,15 @@ fn step_loop(
             // Whatever this policy acted now would be dropped: wait for the learner.
             let no_room = shared.awaiting_room.load(Ordering::SeqCst);
             let old_policy = applied_version < shared.keep_from_version.load(Ordering::SeqCst);
-            let waited = old_policy.then(|| *weights_wait.get_or_insert_with(Instant::now));
+            let replies = shared.keep_replies.load(Ordering::SeqCst);
+            let waited = old_policy.then(|| {
+                let (since, seen) = weights_wait.get_or_insert((Instant::now(), replies));
+                if *seen != replies {
+                    // The replay has just said it again: wait afresh.
+                    (*since, *seen) = (Instant::now(), replies);
+                }
+                *since
+            });
             if no_room || waited.is_some_and(|since| since.elapsed() < WEIGHTS_WAIT) {
                 std::thread::sleep(Duration::from_millis(1));
                 continue;

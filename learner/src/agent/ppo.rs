@@ -7,7 +7,9 @@ use tap_net::nn::tanh_gaussian::base_entropy;
 use tch::{Device, Kind, Tensor};
 
 /// PPO's hyperparameters; the defaults are the official code's `config/algorithm/ppo.yaml`
-/// (clip 0.2, lambda 0.95, value 0.5, entropy 0.01, clipped value loss, gradient norm 0.5).
+/// (clip 0.2, lambda 0.95, policy 1, value 0.5, entropy 0.01, clipped value loss, gradient norm
+/// 0.5). Its CircleSquare experiments override most of them with tuned values
+/// (`configs/circle_square_ppo.toml`).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
@@ -22,6 +24,8 @@ pub struct PpoConfig {
     /// Clip the value loss around the old values as PPO's paper does (the reference's
     /// `clip_vloss`).
     pub clip_value_loss: bool,
+    /// Weight of the clipped surrogate (the reference's `pg_coef`).
+    pub policy_coef: f64,
     /// Weight of the value loss.
     pub value_coef: f64,
     /// Weight of the entropy bonus (the pre-squash Gaussian's entropy).
@@ -38,6 +42,7 @@ impl Default for PpoConfig {
             epochs: 4,
             minibatch_episodes: 0,
             clip_value_loss: true,
+            policy_coef: 1.0,
             value_coef: 0.5,
             entropy_coef: 0.01,
             max_grad_norm: 0.5,
@@ -52,7 +57,7 @@ impl Agent {
     /// (`crate::on_policy`), then `epochs` passes over shuffled minibatches of episodes, each
     /// step on
     /// ```text
-    /// L = L_clip(pi / pi_old, A) + c_v L_value - c_e H(N(mean, std)) + w_pred mean_t l_t
+    /// L = c_pg L_clip(pi / pi_old, A) + c_v L_value - c_e H(N(mean, std)) + w_pred mean_t l_t
     /// ```
     /// where `pi_old` and `V_old` are this batch's values under the parameters before the first
     /// step (evaluation mode, as the actors act), on the actors' pre-squash samples.
@@ -160,7 +165,7 @@ impl Agent {
             &prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy),
             valid,
         );
-        let loss = &policy_loss + cfg.value_coef * &value_loss
+        let loss = cfg.policy_coef * &policy_loss + cfg.value_coef * &value_loss
             - cfg.entropy_coef * &gaussian_entropy
             + self.config.prediction_loss_weight * &pred_loss;
         self.flat.zero_grad();
