@@ -19,6 +19,30 @@ fn metric(csv: &str, name: &str) -> Vec<f64> {
         .collect()
 }
 
+/// `tap train` of `config` as run `name` in the run folder `runs`, on the CPU, with `sets`.
+fn train_args(config: &str, name: &str, runs: &std::path::Path, sets: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = ["train", "--config", config, "--no-progress"]
+        .map(String::from)
+        .into();
+    let fixed = [
+        format!("run.name={name}"),
+        format!("run.dir=\"{}\"", runs.display()),
+        "run.device=\"cpu\"".to_owned(),
+    ];
+    for s in fixed.into_iter().chain(sets.iter().map(|s| s.to_string())) {
+        args.extend(["--set".to_owned(), s]);
+    }
+    args
+}
+
+/// A small transformer, for runs that must go through the loop rather than learn the task.
+const SMALL_TRANSFORMER: [&str; 4] = [
+    "network.width=32",
+    "network.layers=1",
+    "network.heads=4",
+    "network.mlp_width=32",
+];
+
 /// A finished `tap train` run: the configuration `configs/<config>.toml` with `run.name`, a
 /// fresh `run.dir`, the CPU and `sets`; the test fails with the run's log unless it succeeds.
 struct TrainRun {
@@ -34,15 +58,8 @@ impl TrainRun {
         let dir = tempfile::tempdir().unwrap();
         let config = format!("{}/configs/{config}.toml", env!("CARGO_MANIFEST_DIR"));
         let runs = dir.path().join("runs");
-        let fixed = [
-            format!("run.name={name}"),
-            format!("run.dir=\"{}\"", runs.display()),
-            "run.device=\"cpu\"".to_owned(),
-        ];
-        let mut args = vec!["train", "--config", &config, "--no-progress"];
-        for s in fixed.iter().map(String::as_str).chain(sets.iter().copied()) {
-            args.extend(["--set", s]);
-        }
+        let args = train_args(&config, name, &runs, sets);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let status = Proc::spawn("train", dir.path(), &args).wait(limit);
         let log = std::fs::read_to_string(dir.path().join("train.log")).unwrap();
         assert!(status.success(), "tap train failed:\n{log}");
@@ -89,25 +106,25 @@ fn a_short_training_run_learns_and_evaluates() {
         "circle_square_crossq",
         "it-train",
         &[
-            "task.id=\"circle-square-easy\"",
-            "task.total_env_steps=6000",
-            "task.learning_starts=800",
-            "task.envs_per_actor=8",
-            "agent.utd_start=0.4",
-            "agent.utd_end=0.4",
-            "network.width=32",
-            "network.layers=1",
-            "network.heads=4",
-            "network.mlp_width=32",
-            "network.dropout=0.0",
-            "agent.lr_actor=1e-3",
-            "agent.lr_critic=3e-4",
-            // The policy term kept off the backbone: with it on (the reference's default) this
-            // short run learned in two of three tries and stayed at chance once (loss 0.689).
-            "agent.policy_gradient_to_backbone=false",
-            "eval.episodes=64",
-            "eval.every_s=1.0",
-        ],
+            &SMALL_TRANSFORMER[..],
+            &[
+                "task.id=\"circle-square-easy\"",
+                "task.total_env_steps=6000",
+                "task.learning_starts=800",
+                "task.envs_per_actor=8",
+                "agent.utd_start=0.4",
+                "agent.utd_end=0.4",
+                "network.dropout=0.0",
+                "agent.lr_actor=1e-3",
+                "agent.lr_critic=3e-4",
+                // The policy term kept off the backbone: with it on (the reference's default) this
+                // short run learned in two of three tries and stayed at chance once (loss 0.689).
+                "agent.policy_gradient_to_backbone=false",
+                "eval.episodes=64",
+                "eval.every_s=1.0",
+            ],
+        ]
+        .concat(),
         Duration::from_secs(900),
     );
     let run = &t.run;
@@ -183,18 +200,18 @@ fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
         "tactile_mnist_crossq",
         "it-tactile",
         &[
-            "task.total_env_steps=640",
-            "task.learning_starts=320",
-            "agent.utd_start=0.05",
-            "agent.utd_end=0.05",
-            "network.width=32",
-            "network.layers=1",
-            "network.heads=4",
-            "network.mlp_width=32",
-            "replay.capacity=100000",
-            "eval.episodes=8",
-            "eval.every_s=5.0",
-        ],
+            &SMALL_TRANSFORMER[..],
+            &[
+                "task.total_env_steps=640",
+                "task.learning_starts=320",
+                "agent.utd_start=0.05",
+                "agent.utd_end=0.05",
+                "replay.capacity=100000",
+                "eval.episodes=8",
+                "eval.every_s=5.0",
+            ],
+        ]
+        .concat(),
         Duration::from_secs(900),
     );
     let log = &t.log;
@@ -216,19 +233,19 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
         "circle_square_ppo",
         "it-ppo",
         &[
-            "task.id=\"circle-square-easy\"",
-            "task.total_env_steps=4000",
-            "task.envs_per_actor=8",
-            "agent.batch_episodes=16",
-            "agent.ppo.minibatch_episodes=8",
-            "agent.ppo.epochs=2",
-            "network.width=32",
-            "network.layers=1",
-            "network.heads=4",
-            "network.mlp_width=32",
-            "eval.episodes=16",
-            "eval.every_s=2.0",
-        ],
+            &SMALL_TRANSFORMER[..],
+            &[
+                "task.id=\"circle-square-easy\"",
+                "task.total_env_steps=4000",
+                "task.envs_per_actor=8",
+                "agent.batch_episodes=16",
+                "agent.ppo.minibatch_episodes=8",
+                "agent.ppo.epochs=2",
+                "eval.episodes=16",
+                "eval.every_s=2.0",
+            ],
+        ]
+        .concat(),
         Duration::from_secs(600),
     );
     let log = &t.log;
@@ -262,19 +279,19 @@ fn actors_wait_out_long_on_policy_iterations() {
         "circle_square_ppo",
         "it-ppo-slow",
         &[
-            "task.id=\"circle-square-easy\"",
-            "task.total_env_steps=1536",
-            "task.envs_per_actor=4",
-            "agent.batch_episodes=16",
-            "agent.ppo.minibatch_episodes=16",
-            "agent.ppo.epochs=400",
-            "network.width=32",
-            "network.layers=1",
-            "network.heads=4",
-            "network.mlp_width=32",
-            "eval.episodes=8",
-            "eval.every_s=600.0",
-        ],
+            &SMALL_TRANSFORMER[..],
+            &[
+                "task.id=\"circle-square-easy\"",
+                "task.total_env_steps=1536",
+                "task.envs_per_actor=4",
+                "agent.batch_episodes=16",
+                "agent.ppo.minibatch_episodes=16",
+                "agent.ppo.epochs=400",
+                "eval.episodes=8",
+                "eval.every_s=600.0",
+            ],
+        ]
+        .concat(),
         Duration::from_secs(600),
     );
     let log = &t.log;
@@ -410,19 +427,14 @@ fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
     );
     let runs = dir.path().join("runs");
     let sets = [
-        "run.name=it-resume".to_owned(),
-        format!("run.dir=\"{}\"", runs.display()),
-        "run.device=\"cpu\"".to_owned(),
-        "task.envs_per_actor=8".to_owned(),
-        "agent.batch_episodes=16".to_owned(),
-        "agent.checkpoint_every=1000000".to_owned(),
-        "network.lstm_width=64".to_owned(),
-        "eval.episodes=8".to_owned(),
+        "task.envs_per_actor=8",
+        "agent.batch_episodes=16",
+        "agent.checkpoint_every=1000000",
+        "network.lstm_width=64",
+        "eval.episodes=8",
     ];
-    let mut args = vec!["train", "--config", &config, "--no-progress"];
-    for s in &sets {
-        args.extend(["--set", s]);
-    }
+    let args = train_args(&config, "it-resume", &runs, &sets);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let published = runs.join("it-resume/checkpoint/published_version");
     let version = || -> u64 {
         std::fs::read_to_string(&published)

@@ -137,6 +137,44 @@ impl Shared {
 /// weights that never come. An iteration longer than this costs one round of episodes per wait.
 const WEIGHTS_WAIT: Duration = Duration::from_secs(2);
 
+/// On-policy pacing on the stepping side: whether acting now would only make episodes the
+/// publisher drops.
+#[derive(Default)]
+struct OnPolicyWait {
+    /// Since when stepping waits for newer weights, and the admission replies seen by then.
+    weights: Option<(Instant, u64)>,
+}
+
+impl OnPolicyWait {
+    /// True while the publisher waits for room in the queue, or while the applied policy is
+    /// older than the version the replay keeps, for up to [`WEIGHTS_WAIT`] after the replay
+    /// last said so. Always false against an off-policy replay.
+    fn holds(&mut self, shared: &Shared, applied_version: u64) -> bool {
+        if !shared.on_policy.load(Ordering::SeqCst) {
+            return false;
+        }
+        if shared.awaiting_room.load(Ordering::SeqCst) {
+            return true;
+        }
+        if applied_version >= shared.keep_from_version.load(Ordering::SeqCst) {
+            self.weights = None;
+            return false;
+        }
+        let replies = shared.keep_replies.load(Ordering::SeqCst);
+        let (since, seen) = self.weights.get_or_insert((Instant::now(), replies));
+        if *seen != replies {
+            // The replay has just said it again: wait afresh.
+            (*since, *seen) = (Instant::now(), replies);
+        }
+        since.elapsed() < WEIGHTS_WAIT
+    }
+
+    /// New weights: any wait starts over.
+    fn weights_applied(&mut self) {
+        self.weights = None;
+    }
+}
+
 /// What the publisher does with the episode it holds.
 enum Held {
     Publish,
@@ -413,8 +451,7 @@ fn step_loop(
     let mut predictions = vec![0f32; n * pdim];
     let mut next_episode_id = 0u64;
     let mut applied_version = 0u64;
-    // Since when stepping waits for newer weights, and the admission replies seen by then.
-    let mut weights_wait: Option<(Instant, u64)> = None;
+    let mut on_policy_wait = OnPolicyWait::default();
     let mut events = envs.reset().to_vec();
     while !shared.stop.load(Ordering::Relaxed) {
         if let Some(w) = shared.weights.lock().ok().and_then(|mut s| s.take()) {
@@ -428,7 +465,7 @@ fn step_loop(
                             // Unfinished episodes would end with the old version in them.
                             events = envs.reset().to_vec();
                         }
-                        weights_wait = None;
+                        on_policy_wait.weights_applied();
                     }
                     Err(e) => {
                         shared.weights_refused.fetch_add(1, Ordering::Relaxed);
@@ -437,26 +474,9 @@ fn step_loop(
                 }
             }
         }
-        if shared.on_policy.load(Ordering::SeqCst) {
-            // Whatever this policy acted now would be dropped: wait for the learner.
-            let no_room = shared.awaiting_room.load(Ordering::SeqCst);
-            let old_policy = applied_version < shared.keep_from_version.load(Ordering::SeqCst);
-            let replies = shared.keep_replies.load(Ordering::SeqCst);
-            let waited = old_policy.then(|| {
-                let (since, seen) = weights_wait.get_or_insert((Instant::now(), replies));
-                if *seen != replies {
-                    // The replay has just said it again: wait afresh.
-                    (*since, *seen) = (Instant::now(), replies);
-                }
-                *since
-            });
-            if no_room || waited.is_some_and(|since| since.elapsed() < WEIGHTS_WAIT) {
-                std::thread::sleep(Duration::from_millis(1));
-                continue;
-            }
-            if !old_policy {
-                weights_wait = None;
-            }
+        if on_policy_wait.holds(shared, applied_version) {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
         }
         for (i, event) in events.iter().enumerate() {
             if *event == EnvEvent::Reset {

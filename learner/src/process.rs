@@ -101,16 +101,30 @@ fn read_published_version(dir: &Path) -> Result<u64> {
     }
 }
 
-/// Records `version` before it goes out, through a temporary file and a rename, so a killed
-/// learner leaves the old number or the new one. (No fsync per broadcast: it guards against
-/// the process dying, not the machine.)
+/// Records `version` before it goes out, so a killed learner leaves the old number or the new
+/// one. (No fsync per broadcast: it guards against the process dying, not the machine.)
 fn write_published_version(dir: &Path, version: u64) -> Result<()> {
     let path = published_version_path(dir);
-    let folder = path.parent().unwrap_or(dir);
-    std::fs::create_dir_all(folder).with_context(|| format!("creating {}", folder.display()))?;
-    let tmp = folder.join("published_version.tmp");
-    std::fs::write(&tmp, format!("{version}\n"))
-        .and_then(|()| std::fs::rename(&tmp, &path))
+    if let Some(folder) = path.parent() {
+        std::fs::create_dir_all(folder)
+            .with_context(|| format!("creating {}", folder.display()))?;
+    }
+    replace_file(&path, format!("{version}\n").as_bytes(), false)
+}
+
+/// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader (or a
+/// restart after a crash) sees the old file or the new one, whole; `durable` syncs the
+/// temporary file first, so a power loss cannot leave the new name empty.
+fn replace_file(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes)
+        .and_then(|()| match durable {
+            true => std::fs::File::open(&tmp).and_then(|f| f.sync_all()),
+            false => Ok(()),
+        })
+        .and_then(|()| std::fs::rename(&tmp, path))
         .with_context(|| format!("writing {}", path.display()))
 }
 
@@ -132,12 +146,7 @@ fn save_checkpoint(dir: &Path, agent: &Agent, progress: &Progress) -> Result<()>
     Tensor::save_multi(&state, &tmp).map_err(|e| anyhow!("saving {}: {e}", tmp.display()))?;
     std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
     std::fs::rename(&tmp, &tensors)?;
-    let json = serde_json::to_vec_pretty(progress)?;
-    let tmp = folder.join("progress.json.tmp");
-    std::fs::write(&tmp, json)?;
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
-    std::fs::rename(&tmp, &counters)?;
-    Ok(())
+    replace_file(&counters, &serde_json::to_vec_pretty(progress)?, true)
 }
 
 /// Loads the run's checkpoint into `agent`, if there is one.

@@ -462,23 +462,21 @@ impl Shared {
             let notified = self.inserted.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            {
+            let taken = {
                 let mut core = self.core();
-                let taken = core.take_fifo(n, min_version);
-                if let Some(batch) = taken {
+                core.take_fifo(n, min_version).map(|batch| {
                     core.state.episodes_sampled += batch.len() as u64;
                     core.state.sample_batches += 1;
-                    let transitions = core.transitions_inserted;
-                    drop(core);
-                    // The queue has room again and the version to keep has moved: the actors
-                    // waiting for admission hear it now, not at their deadline.
-                    self.room.notify_waiters();
-                    let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
-                    return encode_sample_batch(&frames, transitions);
-                }
-                drop(core);
-                // Discarded stale episodes made room, or the request moved the version to keep.
-                self.room.notify_waiters();
+                    (batch, core.transitions_inserted)
+                })
+            };
+            // A take, or the stale episodes it discarded, made room, and the request or the
+            // take moved the version to keep: waiting admissions hear it now, not at their
+            // deadline.
+            self.room.notify_waiters();
+            if let Some((batch, transitions)) = taken {
+                let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
+                return encode_sample_batch(&frames, transitions);
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
                 let core = self.core();
