@@ -214,9 +214,12 @@ fn render_draws_a_tactile_episode_and_sensor_render_renders_a_height_map() {
         .status()
         .unwrap();
     assert!(status.success());
+    // The plate with the sensor's path and the tactile frames: real pictures, not one colour.
     for png in ["plate.png", "tactile.png"] {
-        let bytes = std::fs::read(out.join(png)).unwrap();
-        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+        let (w, h, pixels) = decode_png(&out.join(png));
+        assert!(w >= 64 && h >= 64, "{png}: {w}x{h}");
+        let distinct: std::collections::BTreeSet<&[u8]> = pixels.chunks(3).collect();
+        assert!(distinct.len() > 50, "{png}: {} colours", distinct.len());
     }
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("episode.json")).unwrap()).unwrap();
@@ -265,6 +268,19 @@ fn render_draws_a_tactile_episode_and_sensor_render_renders_a_height_map() {
         .flatten()
         .flatten()
         .all(|v| (0.0..=1.0).contains(v)));
+    // The PNG is the same image, each value rounded to a byte, and the bump shows in it.
+    let (w, h, pixels) = decode_png(&dir.path().join("img.png"));
+    assert_eq!((w, h), (64, 64));
+    let from_json: Vec<u8> = img
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|v| (v * 255.0).round() as u8)
+        .collect();
+    assert_eq!(pixels, from_json);
+    let centre = &pixels[(32 * 64 + 32) * 3..][..3];
+    let corner = &pixels[..3];
+    assert_ne!(centre, corner, "the pressed bump is not in the image");
     // A ragged height map is refused with a message.
     std::fs::write(&hm_path, "[[0.0, 1.0], [0.0]]").unwrap();
     let bad = tap()
@@ -275,4 +291,15 @@ fn render_draws_a_tactile_episode_and_sensor_render_renders_a_height_map() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("rows of different lengths"));
+}
+
+/// A PNG file's width, height and RGB bytes.
+fn decode_png(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let mut reader = png::Decoder::new(file).read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb, "{}", path.display());
+    pixels.truncate(info.buffer_size());
+    (info.width, info.height, pixels)
 }

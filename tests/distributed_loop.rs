@@ -257,3 +257,88 @@ async fn replay_and_actors_survive_kills_and_restarts() {
     drop(session);
     assert!(replay.terminate().success());
 }
+
+/// A uniform replay killed with SIGKILL while actors publish, with no checkpoint since it
+/// started (`--checkpoint-secs` out of reach), comes back from its episode log alone with every
+/// episode it had reported stored, each whole, and the same per-actor counts as the log holds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_killed_mid_run_restores_every_episode_from_its_log() {
+    const RUN: &str = "it-kill";
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let no_checkpoint = ["--checkpoint-secs", "3600"];
+    let replay = start_replay(dir.path(), &endpoint, RUN, &no_checkpoint);
+    let actors: Vec<Proc> = ["a1", "a2"]
+        .iter()
+        .zip(["1", "2"])
+        .map(|(id, seed)| {
+            start_actor(
+                dir.path(),
+                &endpoint,
+                RUN,
+                id,
+                &["--envs", "8", "--seed", seed],
+            )
+        })
+        .collect();
+    let seen = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(60),
+        "60 episodes",
+        |s| s.episodes_stored >= 60,
+    );
+    replay.kill9();
+
+    // What the log holds is at least what the replay had reported stored before it died.
+    let on_disk = tap_replay::server::read_stored(&dir.path().join("replay"), 1_000_000).unwrap();
+    assert!(
+        on_disk.len() as u64 >= seen.episodes_stored,
+        "{} episodes on disk, {} reported stored",
+        on_disk.len(),
+        seen.episodes_stored
+    );
+    assert!(on_disk.iter().all(|e| e.steps == 16 && e.terminated[15]));
+    let counts: BTreeMap<String, u64> = by_actor(&on_disk)
+        .into_iter()
+        .map(|(actor, ids)| (actor, ids.len() as u64))
+        .collect();
+
+    // The actors are stopped first, so that the restarted replay holds the log and nothing else.
+    for actor in actors {
+        actor.kill9();
+    }
+    let replay = start_replay(dir.path(), &endpoint, RUN, &no_checkpoint);
+    let back = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "the restarted replay",
+        |_| true,
+    );
+    assert_eq!(back.episodes_stored, on_disk.len() as u64);
+    assert_eq!(back.storage.restored_episodes, on_disk.len() as u64);
+    assert_eq!(back.transitions_stored, 16 * on_disk.len() as u64);
+    for (actor, n) in &counts {
+        assert_eq!(back.actors[actor].episodes, *n, "{actor}");
+    }
+    let session = test_session(&endpoint).await;
+    let keys = RunKeys::new(RUN).unwrap();
+    let request = SampleRequest {
+        batch_size: 8,
+        max_wait_ms: 2000,
+        samples_per_insert: None,
+        min_policy_version: None,
+    };
+    match tap_proto::client::sample(&session, &keys, &request, Duration::from_secs(5))
+        .await
+        .expect("sampling")
+    {
+        SampleReply::Batch { episodes, .. } => {
+            episodes.iter().for_each(check_circle_square_episode)
+        }
+        SampleReply::NotReady { reason } => panic!("not ready: {reason}"),
+    }
+    drop(session);
+    assert!(replay.terminate().success());
+}

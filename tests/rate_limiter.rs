@@ -119,3 +119,65 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
     drop(session);
     assert!(replay.terminate().success());
 }
+
+/// The ratio a learner's sample request carries (`SampleRequest::samples_per_insert`, its UTD
+/// schedule) is what the replay then applies to the inserts that follow: started at 2 samples
+/// per insert, a request carrying 0.5 makes the 4 samples it takes room for 8 inserts, where
+/// the replay's own ratio would have let 2 through.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sample_request_sets_the_ratio_for_the_inserts_that_follow() {
+    const RUN: &str = "it-ratio";
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let replay = start_replay(
+        dir.path(),
+        &endpoint,
+        RUN,
+        &[
+            "--samples-per-insert",
+            "2",
+            "--min-size",
+            "4",
+            "--error-buffer",
+            "8",
+        ],
+    );
+    let keys = RunKeys::new(RUN).unwrap();
+    let actor = start_actor(
+        dir.path(),
+        &endpoint,
+        RUN,
+        "a1",
+        &["--envs", "1", "--backlog", "1"],
+    );
+    // diff = 2 * inserts - samples in [0, 16]: held at 8 inserts.
+    wait_stats(&endpoint, RUN, Duration::from_secs(30), "8 inserts", |s| {
+        s.episodes_inserted >= 8
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(stats_once(&endpoint, RUN).unwrap().episodes_inserted, 8);
+
+    let session = test_session(&endpoint).await;
+    let request = SampleRequest {
+        batch_size: 4,
+        max_wait_ms: 0,
+        samples_per_insert: Some(0.5),
+        min_policy_version: None,
+    };
+    let reply = tap_proto::client::sample(&session, &keys, &request, Duration::from_secs(5))
+        .await
+        .unwrap();
+    assert!(matches!(reply, SampleReply::Batch { ref episodes, .. } if episodes.len() == 4));
+    // diff 16 - 4 = 12: room for 4 / 0.5 = 8 more inserts at the new ratio.
+    wait_stats(&endpoint, RUN, Duration::from_secs(20), "16 inserts", |s| {
+        s.episodes_inserted >= 16
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    let s = stats_once(&endpoint, RUN).unwrap();
+    assert_eq!(s.rate_limiter.samples_per_insert, Some(0.5));
+    assert_eq!(s.episodes_inserted, 16, "inserts at the request's ratio");
+    assert!(!s.rate_limiter.can_insert);
+    drop(session);
+    assert!(actor.terminate().success());
+    assert!(replay.terminate().success());
+}

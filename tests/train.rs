@@ -352,9 +352,12 @@ fn a_ham_run_trains_on_policy_through_the_loop() {
         "{progress}\n{log}"
     );
     assert_budget_trained_on(&progress, 16, log);
+    // The share of right final predictions on the hard task after a few dozen steps: about
+    // chance (1/2), neither stuck at 0 or 1 nor constant.
     let correct = metric(&csv, "train/final_correct");
+    let mean = correct.iter().sum::<f64>() / correct.len() as f64;
     assert!(
-        correct.iter().all(|c| (0.0..=1.0).contains(c)),
+        (0.25..=0.8).contains(&mean) && correct.windows(2).any(|w| w[0] != w[1]),
         "{correct:?}"
     );
     // The learning rate decays from 8e-4 towards 3.7358e-4 with the run's progress: below its
@@ -402,10 +405,13 @@ fn an_lstm_backbone_over_the_vit_runs_through_the_loop() {
         assert!(!values.is_empty(), "no {name}:\n{log}");
         assert!(values.iter().all(|v| v.is_finite()), "{name}: {values:?}");
     }
+    // One broadcast per update (`weights_every = 1`), and one more after the last.
+    let updates = last_updates(&csv);
     let progress = t.json("checkpoint/progress.json");
+    assert!(updates >= 1, "no update:\n{log}");
     assert!(
-        progress["weights_version"].as_u64().unwrap() >= 1,
-        "{progress}"
+        progress["weights_version"].as_u64().unwrap() > updates,
+        "{progress} after {updates} updates"
     );
     let eval = t.json("eval.json");
     assert_eq!(eval["episodes"], 8);
@@ -492,5 +498,98 @@ fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
     assert!(
         version >= before + updates + 2,
         "version {version} after {updates} updates, the first learner broadcast {before}"
+    );
+}
+
+/// The updates of the last row of a `metrics.csv` (0 if it has none).
+fn last_updates(csv: &str) -> u64 {
+    csv.lines()
+        .last()
+        .and_then(|l| l.split(',').nth(2))
+        .and_then(|u| u.parse().ok())
+        .unwrap_or(0)
+}
+
+/// A `tap train` run stopped with SIGINT writes its checkpoint on the way out (periodic
+/// checkpoints are out of reach here, so the one it leaves can only come from the signal), and
+/// a second `tap train` of the same run resumes from that checkpoint: it starts at the updates
+/// the first one had made and goes on counting from there.
+#[test]
+fn a_run_stopped_by_sigint_checkpoints_and_a_restart_resumes_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = format!(
+        "{}/configs/circle_square_crossq.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let runs = dir.path().join("runs");
+    let run = runs.join("it-sigint");
+    let sets: Vec<&str> = SMALL_TRANSFORMER
+        .iter()
+        .copied()
+        .chain([
+            "task.total_env_steps=1000000",
+            "task.learning_starts=400",
+            "agent.checkpoint_every=100000000",
+            "eval.episodes=8",
+        ])
+        .collect();
+    let args = train_args(&config, "it-sigint", &runs, &sets);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let metrics = || std::fs::read_to_string(run.join("metrics.csv")).unwrap_or_default();
+    let wait_for = |what: &str, proc: &Proc, done: &dyn Fn() -> bool| {
+        let started = std::time::Instant::now();
+        while !done() {
+            assert!(
+                started.elapsed() < Duration::from_secs(300),
+                "timed out waiting for {what}:\n{}",
+                proc.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+
+    let first = Proc::spawn("first", dir.path(), &args);
+    wait_for("50 updates", &first, &|| last_updates(&metrics()) >= 50);
+    assert!(
+        !run.join("checkpoint/progress.json").exists(),
+        "a periodic checkpoint was written: the test needs the signal's alone"
+    );
+    first.signal("INT");
+    let log = first.log_text();
+    let status = first.wait(Duration::from_secs(60));
+    assert!(status.success(), "{log}");
+    let progress: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
+            .unwrap();
+    let stopped_at = last_updates(&metrics());
+    let rows_before = metrics().lines().count();
+    assert!(progress["env_steps"].as_u64().unwrap() > 400, "{progress}");
+
+    let second = Proc::spawn("second", dir.path(), &args);
+    wait_for("updates beyond the first run's", &second, &|| {
+        last_updates(&metrics()) > stopped_at + 20
+    });
+    let log = second.log_text();
+    assert!(second.terminate().success(), "{log}");
+    let resumed: u64 = log
+        .lines()
+        .find(|l| l.contains("resumed from checkpoint"))
+        .and_then(|l| l.split("updates=").nth(1))
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no resume from the checkpoint:\n{log}"));
+    // The checkpoint holds every update the first run logged, and the second counts on from it.
+    assert!(
+        resumed >= stopped_at,
+        "resumed at {resumed}, the first run logged {stopped_at}"
+    );
+    let rows_after: Vec<u64> = metrics()
+        .lines()
+        .skip(rows_before)
+        .filter_map(|l| l.split(',').nth(2)?.parse().ok())
+        .collect();
+    assert!(
+        !rows_after.is_empty() && rows_after.iter().all(|&u| u > resumed),
+        "rows after the restart: {rows_after:?} (resumed at {resumed})"
     );
 }

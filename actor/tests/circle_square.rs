@@ -1,4 +1,4 @@
-//! CircleSquare against hand-computed values (NOTES.md, "CircleSquare").
+//! CircleSquare against hand-computed values (`docs/reference/official-implementation.md`, "CircleSquare").
 
 use rand_pcg::Pcg64;
 use serde_json::json;

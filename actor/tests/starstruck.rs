@@ -3,7 +3,7 @@
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use tap_actor::env::registry::make;
-use tap_actor::env::starstruck::{Scene, STEP_LIMIT};
+use tap_actor::env::starstruck::{Scene, Shape, STEP_LIMIT};
 use tap_actor::env::{Observation, Split, Target};
 
 #[test]
@@ -16,10 +16,14 @@ fn episodes_count_stars_and_reproduce() {
     env.reset(&mut rng, &mut obs);
     let episode = env.episode();
     let scene = Scene::generate(Split::Eval, episode["scene"].as_u64().unwrap());
-    assert_eq!(
-        episode["label"].as_u64().unwrap() as usize,
-        scene.stars() - 1
-    );
+    let stars = scene
+        .objects
+        .iter()
+        .filter(|(shape, _)| *shape == Shape::Star)
+        .count();
+    assert!((1..=3).contains(&stars), "{stars} stars");
+    // The class of one star is 0.
+    assert_eq!(episode["label"].as_u64().unwrap() as usize, stars - 1);
     let mut frames = vec![obs.fields[0].clone()];
     let mut target = Target::Class(9);
     for t in 0..STEP_LIMIT {
@@ -46,4 +50,27 @@ fn episodes_count_stars_and_reproduce() {
         train.reset_to(&episode, &mut obs).is_err(),
         "eval scenes stay out of training"
     );
+}
+
+#[test]
+fn scenes_hold_one_to_three_stars_apart_among_up_to_five_distractors() {
+    let mut per_label = [0usize; 3];
+    for index in 0..300 {
+        let scene = Scene::generate(Split::Train, index);
+        let stars = scene
+            .objects
+            .iter()
+            .filter(|(shape, _)| *shape == Shape::Star)
+            .count();
+        assert!((1..=3).contains(&stars), "scene {index}: {stars} stars");
+        assert!(scene.objects.len() - stars <= 5, "scene {index}");
+        per_label[stars - 1] += 1;
+        for (i, (_, a)) in scene.objects.iter().enumerate() {
+            for (_, b) in &scene.objects[i + 1..] {
+                assert!((a.x - b.x).hypot(a.y - b.y) > 0.02, "scene {index}");
+            }
+        }
+    }
+    // Star counts are uniform over 1-3: each class about 100 of 300 times.
+    assert!(per_label.iter().all(|&n| n > 70), "{per_label:?}");
 }

@@ -98,6 +98,14 @@ fn episodes_feel_the_digit_and_reproduce_from_their_description() {
         images.push(obs.fields[0].clone());
         positions.push(p);
     }
+    // z over [0, 20 mm] in [-1, 1]: the sensor rests 2.125 mm below the highest point under it,
+    // so between the bare plate (2.125 mm, -0.7875) and a 5 mm stroke's top (7.125 mm,
+    // -0.2875), and this sweep crosses the digit.
+    assert!(
+        z_values.iter().all(|z| (-788..=-287).contains(z)),
+        "{z_values:?}"
+    );
+    assert!(z_values.contains(&-288), "never on a stroke: {z_values:?}");
     // The sensor moved 1.5 cm per step until the plate's edge stopped it.
     assert!(positions[8][0] > positions[0][0]);
     assert!(positions[16][1] > positions[8][1]);

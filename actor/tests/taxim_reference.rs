@@ -20,9 +20,21 @@ fn fixture(name: &str) -> NpyArray {
     NpyArray::read(&path).expect("a committed fixture")
 }
 
+/// How a render compares with the reference's.
+struct Comparison {
+    /// Values (pixel x channel) where the gel is deformed.
+    deformed: usize,
+    /// Mean absolute difference over the deformed values.
+    mean: f64,
+    /// Share of the deformed values off by more than 1/255.
+    off: f64,
+    /// Mean absolute difference over the untouched values.
+    untouched_mean: f64,
+}
+
 /// Renders `case` and compares with the reference: asserts the gradient magnitudes agree and
-/// returns `(mean difference, share of values off by more than 1/255)` over deformed pixels.
-fn compare(case: &str, shadow: bool) -> (f64, f64) {
+/// that no value is far off.
+fn compare(case: &str, shadow: bool) -> Comparison {
     let hm = fixture(&format!("{case}_hm.npy"));
     let expected = fixture(&format!(
         "{case}_{}.npy",
@@ -46,6 +58,7 @@ fn compare(case: &str, shadow: bool) -> (f64, f64) {
     );
     let got = taxim.render(&values, shadow);
     let mut diffs = Vec::new();
+    let mut untouched = Vec::new();
     let mut loose = 0.0f64;
     let mut worst = 0.0f64;
     for p in 0..h * w {
@@ -56,6 +69,7 @@ fn compare(case: &str, shadow: bool) -> (f64, f64) {
                 worst = worst.max(d);
             } else {
                 loose = loose.max(d);
+                untouched.push(d);
             }
         }
     }
@@ -63,32 +77,61 @@ fn compare(case: &str, shadow: bool) -> (f64, f64) {
     assert!(worst < 0.03, "{case}: a deformed pixel differs by {worst}");
     let mean = diffs.iter().sum::<f64>() / diffs.len().max(1) as f64;
     let off = diffs.iter().filter(|&&d| d > 1.0 / 255.0).count() as f64 / diffs.len().max(1) as f64;
+    let untouched_mean = untouched.iter().sum::<f64>() / untouched.len().max(1) as f64;
     eprintln!(
-        "{case} shadow={shadow}: {} deformed values, mean {mean:.6}, >1/255: {off:.4}; untouched worst {loose:.4}",
+        "{case} shadow={shadow}: {} deformed values, mean {mean:.6}, >1/255: {off:.4}; untouched mean {untouched_mean:.6}, worst {loose:.4}",
         diffs.len()
     );
-    (mean, off)
+    Comparison {
+        deformed: diffs.len(),
+        mean,
+        off,
+        untouched_mean,
+    }
 }
 
 #[test]
 fn matches_the_reference_at_64_px() {
-    for case in ["flat64", "sphere64", "box64", "ridge64"] {
+    for case in ["sphere64", "box64", "ridge64"] {
         for shadow in [false, true] {
-            let (mean, off) = compare(case, shadow);
-            assert!(mean < 2e-3, "{case}: mean difference {mean}");
+            let c = compare(case, shadow);
+            assert!(c.deformed > 1000, "{case}: {} deformed values", c.deformed);
+            assert!(c.mean < 2e-3, "{case}: mean difference {}", c.mean);
             assert!(
-                off < 0.05,
-                "{case}: {off} of the values differ by more than 1/255"
+                c.off < 0.05,
+                "{case}: {} of the values differ by more than 1/255",
+                c.off
             );
+            assert!(c.untouched_mean < 0.01, "{case}: {}", c.untouched_mean);
         }
+    }
+}
+
+/// An undeformed gel has no deformed pixel to compare, so the whole image is compared: the
+/// background frame, with the reference's rounding noise in the gradient direction.
+#[test]
+fn the_flat_gel_matches_the_reference_everywhere() {
+    for shadow in [false, true] {
+        let c = compare("flat64", shadow);
+        assert_eq!(c.deformed, 0);
+        assert!(
+            c.untouched_mean < 0.01,
+            "mean difference {}",
+            c.untouched_mean
+        );
     }
 }
 
 #[test]
 fn matches_the_reference_with_shadows_at_240_by_320() {
     for shadow in [false, true] {
-        let (mean, off) = compare("sphere240x320", shadow);
-        assert!(mean < 2e-3, "mean difference {mean}");
-        assert!(off < 0.01, "{off} of the values differ by more than 1/255");
+        let c = compare("sphere240x320", shadow);
+        assert!(c.deformed > 10_000, "{} deformed values", c.deformed);
+        assert!(c.mean < 2e-3, "mean difference {}", c.mean);
+        assert!(
+            c.off < 0.01,
+            "{} of the values differ by more than 1/255",
+            c.off
+        );
     }
 }

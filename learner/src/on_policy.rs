@@ -3,7 +3,7 @@
 //!
 //! - PPO (Schulman et al. 2017): generalised advantage estimation (GAE, their eq. 11) and the
 //!   clipped surrogate objective (eq. 7), with a squared-error value loss;
-//! - HAM (Fleer et al. 2020; NOTES.md "HAM baseline"): REINFORCE on the reward-to-go with a
+//! - HAM (Fleer et al. 2020; `docs/reference/official-implementation.md` "HAM baseline"): REINFORCE on the reward-to-go with a
 //!   learned baseline, as the official code computes it (the baseline is fit to the
 //!   reward-to-go, not to the immediate reward).
 //!
@@ -129,7 +129,7 @@ pub fn reward_to_go(rewards: &Tensor, valid: &Tensor, gamma: f64) -> Tensor {
 
 /// REINFORCE with a learned baseline: `(-sg(G - b) log pi, (G - b)^2)` averaged over valid
 /// steps — the policy term (no gradient reaches the baseline through it) and the baseline's
-/// regression loss. HAM's hybrid loss weighs them with the classifier's loss (NOTES.md).
+/// regression loss. HAM's hybrid loss weighs them with the classifier's loss (`docs/reference/official-implementation.md`).
 pub fn reinforce_with_baseline(
     log_prob: &Tensor,
     returns: &Tensor,

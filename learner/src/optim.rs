@@ -222,7 +222,7 @@ fn disjoint(tensors: &[&Tensor]) -> bool {
         .all(|(i, a)| ranges[i + 1..].iter().all(|b| a.1 <= b.0 || b.1 <= a.0))
 }
 
-/// SGD with momentum `mu` as optax's `sgd(momentum, nesterov)` (HAM, NOTES.md: momentum 0.9,
+/// SGD with momentum `mu` as optax's `sgd(momentum, nesterov)` (HAM, `docs/reference/official-implementation.md`: momentum 0.9,
 /// Nesterov):
 /// ```text
 /// t <- g + mu t,   p <- p - lr (g + mu t)   (Nesterov; plain momentum: p <- p - lr t)

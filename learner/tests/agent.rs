@@ -172,30 +172,33 @@ fn crossq_joint_pass_shares_batch_statistics() {
         Tensor::randn([6, 4], opts) + 3.0,
         Tensor::randn([6, 2], opts),
     );
+    // Two more critics with the same parameters and statistics: one for a single pass over the
+    // concatenation, one for two separate passes.
+    let copy_of = |vs: &nn::VarStore| {
+        let mut other = nn::VarStore::new(Device::Cpu);
+        let critic = TwinCritic::new(&other.root(), 4, 2, RenormConfig::batch_norm());
+        other.copy(vs).expect("same layout");
+        (other, critic)
+    };
+    let (_vs_joint, mut one_pass) = copy_of(&vs);
+    let (_vs_separate, mut two_passes) = copy_of(&vs);
     let (q_now, q_next) = joint_q(&mut critic, (&s, &a), (&s2, &a2));
     assert_eq!((q_now.size(), q_next.size()), (vec![2, 6], vec![2, 6]));
     assert!(!q_next.requires_grad() && q_now.requires_grad());
-    // The same as one pass over the concatenation ...
-    let vs2 = nn::VarStore::new(Device::Cpu);
-    let mut copy = TwinCritic::new(&vs2.root(), 4, 2, RenormConfig::batch_norm());
-    let mut vs2 = vs2;
-    let fresh = nn::VarStore::new(Device::Cpu);
-    let mut fresh_critic = TwinCritic::new(&fresh.root(), 4, 2, RenormConfig::batch_norm());
-    vs2.copy(&fresh).unwrap();
-    let joint = copy.forward(
+    let max_diff = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
+    // Exactly one train-mode pass over the concatenation of (s, a) and (s', a') ...
+    let joint = one_pass.forward(
         &Tensor::cat(&[&s, &s2], 0),
         &Tensor::cat(&[&a, &a2], 0),
         true,
     );
-    // ... and not the same as two separate passes (batch normalisation saw both halves).
-    let separate = fresh_critic.forward(&s, &a, true);
-    assert!(
-        (joint.narrow(1, 0, 6) - separate)
-            .abs()
-            .max()
-            .double_value(&[])
-            > 1e-3
-    );
+    assert!(max_diff(&q_now, &joint.narrow(1, 0, 6)) < 1e-6);
+    assert!(max_diff(&q_next, &joint.narrow(1, 6, 6)) < 1e-6);
+    // ... which two separate passes are not: batch normalisation saw both halves.
+    let separate_now = two_passes.forward(&s, &a, true);
+    let separate_next = two_passes.forward(&s2, &a2, true);
+    assert!(max_diff(&q_now, &separate_now) > 1e-3);
+    assert!(max_diff(&q_next, &separate_next) > 1e-3);
 }
 
 #[test]

@@ -275,13 +275,11 @@ mod tests {
 
     /// The shipped CrossQ update, from the untrained network, on uniformly random CircleSquare
     /// episodes. Without a final LayerNorm (the official layout) the backbone's output has ~10x
-    /// unit scale, so the first policy is saturated (entropy estimate near -8) and the first
-    /// predictions are overconfident (loss ~2); the official update recovers from both within a
-    /// few hundred steps. Before the critic passes covered every observation o_0..o_T as the
-    /// official code's do (they covered o_0..o_{T-1} and o_1..o_T), this test failed: entropy
-    /// estimate -9.6 -> -8.3, prediction loss 3.05 over updates 351-400 (and 12 / -17 by 2,000
-    /// updates on the same kind of data, where a JAX re-implementation from the same weights
-    /// and batches recovered; docs/learning-curves.md).
+    /// unit scale, so the first policy is saturated (entropy estimate near -10) and the first
+    /// predictions are overconfident (loss ~3 nats, chance ln 2); the official update recovers
+    /// from both within a few hundred steps. Critic passes that leave out an observation (over
+    /// o_0..o_{T-1} and o_1..o_T rather than every o_0..o_T, as the official code has it) do
+    /// not: measured, entropy estimate -9.6 -> -8.3 and prediction loss 3.05 by update 400.
     #[test]
     fn the_crossq_update_recovers_from_the_saturated_first_policy() {
         let config = crate::config::TrainConfig::load(
@@ -296,23 +294,29 @@ mod tests {
         let device = tch::Device::Cpu;
         let mut agent =
             tap_learner::agent::Agent::new(spec, crate::spec::agent_config(&config), device, 0);
-        let log: Vec<_> = (0..400)
+        let log: Vec<_> = (0..800)
             .map(|_| {
                 let batch = random_batch(&train, &mut rng, device).expect("a batch");
                 agent.update(&batch, 0.0)
             })
             .collect();
         let start = window(&log, "charts/entropy", (1, 50));
+        let first_loss = window(&log, "losses/prediction", (1, 50));
+        let chance = std::f64::consts::LN_2;
         assert!(
-            start < -4.0,
-            "the premise: the untrained policy is saturated (entropy estimate {start:.2})"
+            start < -4.0 && first_loss > chance + 1.5,
+            "the premise: the untrained policy is saturated (entropy estimate {start:.2}) and \
+             its predictions overconfident (loss {first_loss:.3}, chance {chance:.3})"
         );
-        let entropy = window(&log, "charts/entropy", (351, 400));
-        let prediction = window(&log, "losses/prediction", (351, 400));
+        // Measured: entropy estimate -9.9 -> 0.83, prediction loss 2.94 -> 0.84 over updates
+        // 751-800 (random glimpses seldom show the shape, so this early the loss stays near
+        // chance: the recovery is from confident errors to calibrated guesses).
+        let entropy = window(&log, "charts/entropy", (751, 800));
+        let prediction = window(&log, "losses/prediction", (751, 800));
         assert!(
-            entropy > -3.0 && prediction < 1.8,
+            entropy > -3.0 && prediction < chance + 0.25,
             "the update recovers: entropy estimate {start:.2} -> {entropy:.2} (> -3), prediction \
-             loss {prediction:.3} (< 1.8) over updates 351-400"
+             loss {first_loss:.3} -> {prediction:.3} (< ln 2 + 0.25) over updates 751-800"
         );
     }
 }

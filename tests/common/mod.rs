@@ -162,23 +162,19 @@ pub fn wait_stats(
     panic!("timed out waiting for {what}; last stats: {last:#?}");
 }
 
-/// Starts a replay server on `endpoint` storing in `dir/replay`.
+/// Starts a replay server on `endpoint` storing in `dir/replay`; `extra` flags replace the
+/// test defaults of the same name (stats every 0.2 s, a checkpoint every 0.5 s).
 pub fn start_replay(dir: &Path, endpoint: &str, run: &str, extra: &[&str]) -> Proc {
     let storage = dir.join("replay");
     let storage = storage.to_str().expect("utf-8 path");
     let mut args = vec![
-        "replay",
-        "--run",
-        run,
-        "--listen",
-        endpoint,
-        "--dir",
-        storage,
-        "--stats-secs",
-        "0.2",
-        "--checkpoint-secs",
-        "0.5",
+        "replay", "--run", run, "--listen", endpoint, "--dir", storage,
     ];
+    for (flag, value) in [("--stats-secs", "0.2"), ("--checkpoint-secs", "0.5")] {
+        if !extra.contains(&flag) {
+            args.extend([flag, value]);
+        }
+    }
     args.extend_from_slice(extra);
     Proc::spawn("replay", dir, &args)
 }

@@ -1,4 +1,4 @@
-//! CircleSquare, exactly as ap-gym 0.5.0 defines it (`NOTES.md`, "CircleSquare").
+//! CircleSquare, exactly as ap-gym 0.5.0 defines it (`docs/reference/official-implementation.md`, "CircleSquare").
 //!
 //! A 28x28 grayscale image holds a 9x9 square (label 0) or a radius-4 disk (label 1) of value 1
 //! on a background gradient `1 - |p - c| / sqrt(28^2 + 28^2)` that points to the object's centre

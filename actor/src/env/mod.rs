@@ -1,6 +1,6 @@
 //! The environment interface and batched stepping.
 //!
-//! Semantics follow ap-gym 0.5.0 (see `NOTES.md`, "Active-perception API"): every episode
+//! Semantics follow ap-gym 0.5.0 (see `docs/reference/official-implementation.md`, "Active-perception API"): every episode
 //! *terminates* at its step limit (no truncation); each observation carries `time_step`
 //! (`t / step_limit * 2 - 1`); the reward an environment returns is its *base* reward only (the
 //! motion penalty): the prediction loss is added by the learner at replay time with its current

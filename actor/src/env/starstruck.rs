@@ -1,4 +1,4 @@
-//! Starstruck (`NOTES.md`; tactile-mnist 0.12.0 `Starstruck-v0`): count the stars among the
+//! Starstruck (`docs/reference/official-implementation.md`; tactile-mnist 0.12.0 `Starstruck-v0`): count the stars among the
 //! objects on a 12 cm plate by touch, in 32 steps; 3 classes (1, 2 or 3 stars).
 //!
 //! A scene: 1-3 five-pointed stars (outer radius 10 mm, inner 5 mm) and 0-5 distractors, each a

@@ -1,4 +1,4 @@
-//! What every tactile task shares (`NOTES.md`, "Tactile environments"; tactile-mnist 0.12.0's
+//! What every tactile task shares (`docs/reference/official-implementation.md`, "Tactile environments"; tactile-mnist 0.12.0's
 //! `TactilePerceptionVectorEnv`): the sensor on its plate, its motion, its observation and the
 //! object-pose noise.
 //!

@@ -1,4 +1,4 @@
-//! TactileMNIST (`NOTES.md`; tactile-mnist 0.12.0 `TactileMNIST-v0`): a 3-D digit on a 12 cm
+//! TactileMNIST (`docs/reference/official-implementation.md`; tactile-mnist 0.12.0 `TactileMNIST-v0`): a 3-D digit on a 12 cm
 //! plate, felt with a GelSight Mini for 16 steps; predict its class (10, cross-entropy).
 //! Training episodes use the 60k MNIST training digits, evaluation episodes the 10k test digits.
 //!

@@ -1,4 +1,4 @@
-//! Toolbox (`NOTES.md`; tactile-mnist 0.12.0 `Toolbox-v0`): find the pose of a wrench on a
+//! Toolbox (`docs/reference/official-implementation.md`; tactile-mnist 0.12.0 `Toolbox-v0`): find the pose of a wrench on a
 //! 0.30 m plate by touch, in 64 steps. Target `[x / (cell/2), y / (cell/2), cos yaw, sin yaw]`
 //! with the origin at the centre of the handle; loss = mean squared error. Evaluation reports
 //! the position error (m) and the angle error (rad) of the decoded pose.

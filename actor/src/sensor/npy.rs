@@ -1,10 +1,8 @@
-//! NumPy `.npy` files: reading the plain (non-pickled) arrays the calibration ships as, and
-//! writing f32 arrays (`tap sensor render --out x.npy`).
-//!
-//! Format 1.0-3.0: magic `\x93NUMPY`, version, header length (u16 or u32, little endian), a
-//! Python-literal dict `{'descr': '<f8', 'fortran_order': False, 'shape': (480, 640), }`, then
-//! the raw values in C order.
+//! NumPy `.npy` files through the `npyz` crate: reading the plain (non-pickled) arrays the
+//! calibration ships as, converted to f64, and writing f32 arrays (`tap sensor render --out
+//! x.npy`).
 
+use npyz::WriterBuilder;
 use std::fmt;
 use std::path::Path;
 
@@ -47,68 +45,41 @@ impl NpyArray {
         Self::parse(&bytes).map_err(|NpyError(e)| NpyError(format!("{}: {e}", path.display())))
     }
 
-    /// Parses the bytes of a `.npy` file.
+    /// Parses the bytes of a `.npy` file: little-endian f8, f4, i8, i4 or u1 values in C order.
     pub fn parse(bytes: &[u8]) -> Result<Self, NpyError> {
-        let err = |m: &str| NpyError(m.to_string());
-        if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-            return Err(err("not a .npy file (bad magic)"));
+        let err = |e: &dyn fmt::Display| NpyError(format!("not a readable .npy array: {e}"));
+        let file = npyz::NpyFile::new(bytes).map_err(|e| err(&e))?;
+        if file.order() != npyz::Order::C {
+            return Err(NpyError("Fortran-ordered arrays are not supported".into()));
         }
-        let (header_len, start) = match bytes[6] {
-            1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-            2 | 3 => {
-                if bytes.len() < 12 {
-                    return Err(err("truncated header"));
-                }
-                (
-                    u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-                    12,
-                )
-            }
-            v => return Err(NpyError(format!("unsupported .npy version {v}"))),
-        };
-        let header = bytes
-            .get(start..start + header_len)
-            .ok_or_else(|| err("truncated header"))?;
-        let header = std::str::from_utf8(header).map_err(|_| err("header is not text"))?;
-        let descr = dict_value(header, "descr")
-            .and_then(|v| v.strip_prefix('\'')?.split('\'').next())
-            .ok_or_else(|| err("header lacks 'descr'"))?;
-        if dict_value(header, "fortran_order").is_some_and(|v| v.starts_with("True")) {
-            return Err(err("Fortran-ordered arrays are not supported"));
-        }
-        let shape_text = dict_value(header, "shape")
-            .and_then(|v| v.strip_prefix('(')?.split(')').next())
-            .ok_or_else(|| err("header lacks 'shape'"))?;
-        let shape = shape_text
-            .split(',')
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-            .map(|s| s.parse::<usize>().map_err(|_| err("bad shape")))
+        let shape = file
+            .shape()
+            .iter()
+            .map(|&d| usize::try_from(d).map_err(|_| NpyError(format!("dimension {d}"))))
             .collect::<Result<Vec<_>, _>>()?;
+        let descr = file.dtype().descr();
         let count: usize = shape.iter().product();
-        let data = &bytes[start + header_len..];
-        let (width, convert): (usize, fn(&[u8]) -> f64) = match descr {
-            "<f8" => (8, |b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))),
-            "<f4" => (4, |b| {
-                f64::from(f32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
-            }),
-            "<i8" => (8, |b| {
-                i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64
-            }),
-            "<i4" => (4, |b| {
-                f64::from(i32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
-            }),
-            "|u1" | "<u1" => (1, |b| f64::from(b[0])),
+        fn widen<T: npyz::Deserialize>(
+            file: npyz::NpyFile<&[u8]>,
+            f: fn(T) -> f64,
+        ) -> std::io::Result<Vec<f64>> {
+            Ok(file.into_vec::<T>()?.into_iter().map(f).collect())
+        }
+        let values = match descr.as_str() {
+            "'<f8'" => widen::<f64>(file, |v| v),
+            "'<f4'" => widen::<f32>(file, f64::from),
+            "'<i8'" => widen::<i64>(file, |v| v as f64),
+            "'<i4'" => widen::<i32>(file, f64::from),
+            "'|u1'" | "'<u1'" => widen::<u8>(file, f64::from),
             other => return Err(NpyError(format!("unsupported dtype {other}"))),
-        };
-        if data.len() != count * width {
+        }
+        .map_err(|e| err(&e))?;
+        if values.len() != count {
             return Err(NpyError(format!(
-                "{} data bytes for shape {shape:?} of {descr} (expected {})",
-                data.len(),
-                count * width
+                "{} values for shape {shape:?} (expected {count})",
+                values.len()
             )));
         }
-        let values = data.chunks_exact(width).map(convert).collect();
         Ok(Self { shape, values })
     }
 
@@ -124,32 +95,25 @@ impl NpyArray {
     }
 }
 
-/// The text after `'key':` in a header dict.
-fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
-    let at = header.find(&format!("'{key}'"))?;
-    let rest = &header[at + key.len() + 2..];
-    Some(rest.trim_start().strip_prefix(':')?.trim_start())
-}
-
-/// The bytes of a `.npy` file (version 1.0) holding `values` (f32, C order) shaped `shape`.
+/// The bytes of a `.npy` file holding `values` (f32, C order) shaped `shape`.
 pub fn encode_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_text = if dims.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
-    };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
-    // Pad so the data starts on a multiple of 64 bytes, ending the header with a newline.
-    let unpadded = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
+    let mut out = Vec::new();
+    let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    // Writing into a Vec fails only if `values` does not fill the shape, a caller's bug.
+    let written = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(&mut out)
+        .begin_nd()
+        .and_then(|mut w| {
+            w.extend(values.iter().copied())?;
+            w.finish()
+        });
+    assert!(
+        written.is_ok(),
+        "{} values for shape {shape:?}",
+        values.len()
+    );
     out
 }
 
@@ -161,7 +125,6 @@ mod tests {
     fn f32_round_trip() {
         let values = [1.5f32, -2.0, 0.25, 8.0, 0.0, 3.0];
         let bytes = encode_f32(&[2, 3], &values);
-        assert_eq!((bytes.len() - 24) % 64, 0, "header padded to 64 bytes");
         let a = NpyArray::parse(&bytes).unwrap();
         assert_eq!(a.shape, [2, 3]);
         assert_eq!(a.values, values.map(f64::from));
@@ -188,7 +151,6 @@ mod tests {
         assert!(NpyArray::parse(b"hello").is_err());
         let mut bytes = encode_f32(&[4], &[0.0; 4]);
         bytes.truncate(bytes.len() - 1);
-        let e = NpyArray::parse(&bytes).unwrap_err();
-        assert!(e.0.contains("data bytes"), "{e}");
+        assert!(NpyArray::parse(&bytes).is_err());
     }
 }

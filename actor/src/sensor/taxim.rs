@@ -1,6 +1,6 @@
 //! Taxim, the example-based optical model of a GelSight sensor (Si & Yuan 2022), as the `taxim`
 //! 1.4.1 package computes it (its JAX backend, which tactile-mnist uses), with the GelSight Mini
-//! calibration that package ships (`NOTES.md`, "Optical model").
+//! calibration that package ships (`docs/reference/official-implementation.md`, "Optical model").
 //!
 //! A render takes the height map of the object under the gel, in mm relative to the gel's
 //! furthest point (negative = pressed into the gel), and returns RGB in [0, 1]:
@@ -83,7 +83,7 @@ struct ParamsFile {
     sensor: SensorParams,
 }
 
-/// A calibration, as the files of `shared/data/taxim/gelsight_mini/` (what `scripts/setup.sh`
+/// A calibration, as the files of `.deps/data/taxim/gelsight_mini/` (what `scripts/setup.sh`
 /// converts from the PyPI package) hold it.
 #[derive(Clone, Debug)]
 pub struct Calibration {

@@ -1,5 +1,5 @@
 //! The touch model: what the GelSight Mini's gel meets when it is lowered onto the plate
-//! (`NOTES.md`, "Touch model"; tactile-mnist 0.12.0's `touch`).
+//! (`docs/reference/official-implementation.md`, "Touch model"; tactile-mnist 0.12.0's `touch`).
 //!
 //! Every object of these tasks is a solid standing on the plate whose top surface is a function
 //! of (x, y): a digit extruded from its image, stars and boxes, a wrench. So each object is

@@ -1,4 +1,4 @@
-//! HAM, the Haptic Attention Model (Fleer et al. 2020; NOTES.md "HAM baseline"; the official
+//! HAM, the Haptic Attention Model (Fleer et al. 2020; `docs/reference/official-implementation.md` "HAM baseline"; the official
 //! code's `ham.py` and `config/algorithm/ham.yaml`): one gradient step per batch of fresh whole
 //! episodes.
 //!

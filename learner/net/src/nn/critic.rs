@@ -1,4 +1,4 @@
-//! The twin critics (`NOTES.md`, "Heads"): each normalises its state-feature and action inputs,
+//! The twin critics (`docs/reference/official-implementation.md`, "Agent"): each normalises its state-feature and action inputs,
 //! concatenates them, and applies two 256-wide layers with normalisation, ReLU and a skip
 //! connection, then Dense(1). The layout is the official implementation's
 //! (`agent/critic_head.py`, `QFunctionCriticHead` + `DenseQFunctionBackbone` with

@@ -1,4 +1,4 @@
-//! HAM's glimpse network (NOTES.md "HAM baseline": "a glimpse net, 64 units for the reading, 64
+//! HAM's glimpse network (`docs/reference/official-implementation.md` "HAM baseline": "a glimpse net, 64 units for the reading, 64
 //! for the location"; Fleer et al. 2020 after Mnih et al.'s RAM): what the sensor read and where
 //! it read it are embedded separately, then side by side feed the LSTM.
 //!

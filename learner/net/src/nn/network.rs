@@ -1,5 +1,5 @@
 //! The TAP network, defined once: the per-step observation embedding, the shared causal
-//! transformer, and the heads (`NOTES.md`, "Agent").
+//! transformer, and the heads (`docs/reference/official-implementation.md`, "Agent").
 //!
 //! ```text
 //! e_t = concat over fields, in the task's key order: flatten(o_t^k) if it has < 101 values,

@@ -1,5 +1,5 @@
 //! Batch normalisation and Batch Renormalization, as in the CrossQ reference code
-//! (`NOTES.md`, "BatchRenorm, as in the CrossQ reference code").
+//! (`docs/reference/official-implementation.md`, "BatchRenorm, as in the CrossQ reference code").
 //!
 //! For input `x: [N, C]`, in train mode with batch statistics `mu_B`, `var_B` (biased):
 //! ```text
@@ -238,14 +238,41 @@ mod tests {
             .map(|x| (x - mu) / (v + eps).sqrt())
             .collect();
         close(&values(&y), &expected, 1e-5);
-        // r and d are stop-gradient: the gradient is that of a fixed affine map of (x - mu_B).
+        // r and d are stop-gradient: the gradient through the warmed-up layer is that of the
+        // formula with r and d held constant, and not that of the formula differentiated
+        // through them. (Neither is clipped here: r = 1.85, d = 2.93.)
+        let (mean_ra, var_ra) = (values(&brn.running_mean)[0], values(&brn.running_var)[0]);
+        let upstream = Tensor::from_slice(&[0.3f32, -1.0, 2.0, 0.5]).view([4, 1]);
         let x = batch().set_requires_grad(true);
-        let vs2 = nn::VarStore::new(Device::Cpu);
-        let mut other = BatchRenorm::new(vs2.root(), 1, RenormConfig::batch_norm());
-        let out = other.forward(&x, true).sum(Kind::Float);
-        out.backward();
-        // The sum of a batch-normalised column does not depend on x.
-        close(&values(&x.grad()), &[0.0; 4], 1e-5);
+        (brn.forward(&x, true) * &upstream)
+            .sum(Kind::Float)
+            .backward();
+        let got = values(&x.grad());
+        let explicit_gradient = |through_r_and_d: bool| {
+            let x = batch().set_requires_grad(true);
+            let mean = x.mean_dim(0, false, Kind::Float);
+            let var = (&x - &mean).square().mean_dim(0, false, Kind::Float);
+            let sigma_ra = (var_ra + eps).sqrt();
+            let mut r = (&var + eps).sqrt() / sigma_ra;
+            let mut d = (&mean - mean_ra) / sigma_ra;
+            if !through_r_and_d {
+                r = r.detach();
+                d = d.detach();
+            }
+            let mu = &mean - &d * var.sqrt() / &r;
+            let v = &var / (&r * &r);
+            (((&x - mu) / (v + eps).sqrt()) * &upstream)
+                .sum(Kind::Float)
+                .backward();
+            values(&x.grad())
+        };
+        close(&got, &explicit_gradient(false), 1e-5);
+        let through = explicit_gradient(true);
+        let apart = got.iter().zip(&through).map(|(a, b)| (a - b).abs());
+        assert!(
+            apart.fold(0.0, f64::max) > 1e-2,
+            "{got:?} is also the gradient through r and d ({through:?})"
+        );
     }
 
     #[test]

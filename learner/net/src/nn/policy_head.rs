@@ -2,7 +2,7 @@
 //!
 //! - TAP's tanh-squashed Gaussian (`crate::nn::tanh_gaussian`): `a = tanh(u)`,
 //!   `u ~ N(mean, std^2)`, log-std bounded to [-5, 2].
-//! - HAM's Gaussian location policy (NOTES.md "HAM baseline": "Gaussian location policy (mean
+//! - HAM's Gaussian location policy (`docs/reference/official-implementation.md` "HAM baseline": "Gaussian location policy (mean
 //!   tanh)"; the official `ham` agent config: the mean bounded by tanh, the standard deviation by
 //!   a sigmoid, so `log std <= 0`):
 //!   ```text
@@ -126,12 +126,19 @@ mod tests {
         tch::manual_seed(0);
         let kind = PolicyKind::ClippedGaussian;
         let mean = Tensor::full([4000, 2], 0.9, (Kind::Float, Device::Cpu));
-        let log_std = Tensor::full([4000, 2], 0.0, (Kind::Float, Device::Cpu));
+        let log_std = Tensor::full([4000, 2], -0.5, (Kind::Float, Device::Cpu));
         let (u, a, log_pi) = kind.sample_raw(&mean, &log_std);
         assert!(a.abs().max().double_value(&[]) <= 1.0);
         assert!(u.abs().max().double_value(&[]) > 1.0);
-        let again = kind.log_prob(&mean, &log_std, &u);
-        assert!((again - &log_pi).abs().max().double_value(&[]) < 1e-6);
+        // log pi is the unclipped sample's density under N(0.9, exp(-0.5)^2) in each of the 2
+        // dimensions, computed here by hand.
+        let sigma = (-0.5f64).exp();
+        let by_hand = (((&u - 0.9) / sigma).square() * -0.5
+            - sigma.ln()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln())
+        .sum_dim_intlist(-1, false, Kind::Float);
+        assert_eq!(log_pi.size(), [4000]);
+        assert!((by_hand - &log_pi).abs().max().double_value(&[]) < 1e-5);
         assert_eq!(kind.mode(&mean), mean);
         // The sample's mean is the distribution's.
         let m = u.mean(Kind::Float).double_value(&[]);

@@ -1,4 +1,4 @@
-//! The tanh-squashed Gaussian policy distribution (SAC, `NOTES.md` "SAC details").
+//! The tanh-squashed Gaussian policy distribution (SAC, `docs/reference/official-implementation.md` "SAC variant").
 //!
 //! `u ~ N(mean, exp(log_std)^2)`, `a = tanh(u)`, and by the change of variables
 //! ```text

@@ -1,4 +1,4 @@
-//! The shared causal transformer (`NOTES.md`, "Agent"): pre-LayerNorm blocks of causal
+//! The shared causal transformer (`docs/reference/official-implementation.md`, "Agent"): pre-LayerNorm blocks of causal
 //! multi-head self-attention and an MLP, over per-step embeddings of one episode.
 //!
 //! ```text

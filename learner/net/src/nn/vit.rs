@@ -1,4 +1,4 @@
-//! The vision transformer for tactile images (`NOTES.md`, "ViT for tactile images"): 32x32 RGB
+//! The vision transformer for tactile images (`docs/reference/official-implementation.md`, "ViT for tactile images"): 32x32 RGB
 //! input, 8x8 patches (16 of them), width 32, 4 blocks of 8 heads with MLP 32, a CLS token and
 //! learned position embeddings; the CLS output is the image embedding, taken from the residual
 //! stream without a final LayerNorm (the official configuration's `add_final_layer_norm: false`).
