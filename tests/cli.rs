@@ -115,6 +115,19 @@ fn bad_arguments_are_one_clear_error() {
             "network.glimpse.location_fields: glimpse location field `sensor_pos`",
         ),
     ];
+    // `tap train` reads TAP_CONFIG, as every command with --config does.
+    let out = tap()
+        .args(["train", "--no-progress"])
+        .env("TAP_CONFIG", "/nonexistent/from-the-environment.toml")
+        .env_remove("TAP_SET")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("/nonexistent/from-the-environment.toml"),
+        "{err}"
+    );
     for (args, expected) in cases {
         let out = tap()
             .args(args)
@@ -176,6 +189,23 @@ fn stats_shows_a_live_table() {
         "one table per snapshot:\n{text}"
     );
     assert!(text.contains("a1") && text.contains("yes"), "{text}");
+    // Without --run or --config, the run is the one live replay's.
+    let out = tap()
+        .args(["stats", "--once", "--connect", &endpoint])
+        .env_remove("TAP_CONFIG")
+        .env_remove("TAP_SET")
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        table.contains("it-cli") && table.contains("inserts/s"),
+        "{table}"
+    );
     assert!(actor.terminate().success());
     assert!(replay.terminate().success());
     // Without a replay, stats says so instead of hanging.

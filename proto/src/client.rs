@@ -55,6 +55,28 @@ async fn query<Req: WireMessage, Rep: WireMessage>(
     }
 }
 
+/// The runs whose replay servers are alive now (their liveliness tokens), sorted.
+pub async fn live_runs(
+    session: &zenoh::Session,
+    timeout: Duration,
+) -> Result<Vec<String>, ClientError> {
+    let replies = session
+        .liveliness()
+        .get(crate::keys::LIVE_REPLAYS)
+        .timeout(timeout)
+        .await
+        .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+    let mut runs = std::collections::BTreeSet::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Some(run) = crate::keys::run_of(sample.key_expr().as_str()) {
+                runs.insert(run.to_owned());
+            }
+        }
+    }
+    Ok(runs.into_iter().collect())
+}
+
 /// Asks the replay for a batch; waits up to `request.max_wait_ms` for the rate limiter, plus
 /// `slack` for the round trip.
 pub async fn sample(

@@ -129,6 +129,18 @@ impl RunKeys {
     }
 }
 
+/// The liveliness tokens of every run's replay servers, whatever the run.
+pub const LIVE_REPLAYS: &str = "tap/*/alive/replay/*";
+
+/// The run a key of the `tap/<run>/...` space belongs to.
+pub fn run_of(key: &str) -> Option<&str> {
+    let mut chunks = key.split('/');
+    match (chunks.next(), chunks.next()) {
+        (Some("tap"), Some(run)) if !run.is_empty() => Some(run),
+        _ => None,
+    }
+}
+
 impl fmt::Display for RunKeys {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "tap/{}", self.run)

@@ -12,7 +12,7 @@ use tap_proto::{ReplayStats, ZenohArgs};
 pub struct StatsArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
-    /// Run name (default: the run of `--config`, else `default`).
+    /// Run name (default: the run of `--config`, else the run of the one live replay).
     #[arg(long)]
     run: Option<String>,
     /// With `--config`: show its run.
@@ -30,12 +30,11 @@ pub struct StatsArgs {
 }
 
 pub async fn run(args: StatsArgs) -> Result<()> {
-    let run = match (&args.run, args.config.load()?) {
-        (Some(run), _) => run.clone(),
-        (None, Some(config)) => config.run.name,
-        (None, None) => "default".into(),
+    let named = match (&args.run, args.config.load()?) {
+        (Some(run), _) => Some(run.clone()),
+        (None, Some(config)) => Some(config.run.name),
+        (None, None) => None,
     };
-    let keys = RunKeys::new(&run).map_err(|e| anyhow!(e))?;
     let mut zenoh = args.zenoh.or_local_default();
     let timeout = Duration::from_secs_f64(args.timeout.max(0.1));
     // A client's open waits for its router; give up when the user said.
@@ -47,13 +46,17 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         .await
         .map_err(|e| {
             anyhow!(
-                "no stats: nothing answers at {:?} within {:.1} s (is `tap replay --run {}` \
-                 running?): {e:#}",
+                "no stats: nothing answers at {:?} within {:.1} s (is `tap replay` running?): \
+                 {e:#}",
                 zenoh.connect,
                 timeout.as_secs_f64(),
-                run
             )
         })?;
+    let run = match named {
+        Some(run) => run,
+        None => the_live_run(&session, timeout, &zenoh.connect).await?,
+    };
+    let keys = RunKeys::new(&run).map_err(|e| anyhow!(e))?;
     let observer_id = format!("stats-{}", std::process::id());
     let _token = session
         .liveliness()
@@ -111,6 +114,36 @@ pub async fn run(args: StatsArgs) -> Result<()> {
     Ok(())
 }
 
+/// The run of the one replay alive behind `session`, looked for until `timeout`; an error that
+/// names the runs when there are several, or says that none is live.
+async fn the_live_run(
+    session: &zenoh::Session,
+    timeout: Duration,
+    endpoints: &[String],
+) -> Result<String> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let runs = tap_proto::client::live_runs(session, Duration::from_secs(1))
+            .await
+            .map_err(|e| anyhow!("looking for live replays: {e}"))?;
+        match runs.as_slice() {
+            [run] => return Ok(run.clone()),
+            [] if tokio::time::Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(200)).await
+            }
+            [] => bail!(
+                "no replay is live at {endpoints:?} within {:.1} s (name a run with --run)",
+                timeout.as_secs_f64()
+            ),
+            several => bail!(
+                "replays of {} runs are live ({}): name one with --run",
+                several.len(),
+                several.join(", ")
+            ),
+        }
+    }
+}
+
 fn parse(bytes: &[u8]) -> Result<ReplayStats> {
     serde_json::from_slice(bytes).context("the stats topic carried something that is not stats")
 }
@@ -166,11 +199,11 @@ pub fn render_table(s: &ReplayStats) -> String {
     line("samples/s", format!("{:.1} episodes", s.samples_per_s));
     let ratio = l
         .samples_per_insert
-        .map_or("none (min size only)".to_string(), |r| format!("{r}"));
+        .map_or("none (min size only)".to_string(), |r| format!("{r:.2}"));
     line(
         "rate limiter",
         format!(
-            "samples/insert {ratio}, min size {}, error buffer {}, diff {:.1}",
+            "samples/insert {ratio}, min size {}, error buffer {:.1}, diff {:.1}",
             l.min_size_to_sample, l.error_buffer, l.diff
         ),
     );
@@ -214,4 +247,25 @@ pub fn render_table(s: &ReplayStats) -> String {
         ));
     }
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_rounds_its_rates() {
+        let mut stats = ReplayStats::default();
+        stats.rate_limiter.samples_per_insert = Some(69.628_586_666_666_66);
+        stats.rate_limiter.error_buffer = 1234.567_89;
+        stats.inserts_per_s = 37.619_123;
+        let table = render_table(&stats);
+        assert!(table.contains("samples/insert 69.63,"), "{table}");
+        assert!(table.contains("error buffer 1234.6,"), "{table}");
+        assert!(table.contains("37.6 episodes"), "{table}");
+        assert!(
+            !table.contains("69.6285") && !table.contains("37.619"),
+            "{table}"
+        );
+    }
 }

@@ -16,11 +16,14 @@ use tap_proto::{LearnerStatus, ReplayStats, ZenohArgs};
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// The training configuration (TOML; see configs/).
-    #[arg(long, default_value = "configs/circle_square_crossq.toml")]
+    #[arg(
+        long,
+        env = "TAP_CONFIG",
+        default_value = "configs/circle_square_crossq.toml"
+    )]
     config: PathBuf,
-    /// Override a configuration field, e.g. `--set task.total_env_steps=20000`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
+    #[command(flatten)]
+    overrides: super::config_args::Overrides,
     /// Loopback port of the embedded replay/router (0: any free port).
     #[arg(long, default_value_t = 0)]
     port: u16,
@@ -30,7 +33,7 @@ pub struct TrainArgs {
 }
 
 pub async fn run(args: TrainArgs) -> Result<()> {
-    let config = TrainConfig::load(&args.config, &args.set)?;
+    let config = TrainConfig::load(&args.config, &args.overrides.set)?;
     run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Shared);
     let port = if args.port == 0 {
         std::net::TcpListener::bind("127.0.0.1:0")?
@@ -72,7 +75,7 @@ pub async fn run(args: TrainArgs) -> Result<()> {
     };
     bar.set_style(
         ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} env steps ({per_sec}) {msg}",
+            "{elapsed_precise} [{bar:20}] {human_pos}/{human_len} env steps {wide_msg}",
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
@@ -132,18 +135,53 @@ pub async fn run(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// One line on the run's state, short enough for the progress bar on an 80-column terminal
+/// (`{wide_msg}` cuts it to the width that is left).
 fn summary(status: &LearnerStatus, stats: &ReplayStats, eval: &tap_proto::EvalReport) -> String {
     let m = |k: &str| status.metrics.get(k).copied();
-    let acc = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+    let value = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
     format!(
-        "| {:.1} updates/s | {:.0} env steps/s | policy v{} | eval avg/final acc {}/{} (v{}) | train acc {} | pred loss {}",
+        "| {:.1} upd/s | {:.0} steps/s | v{} | eval {}/{} | train acc {} | loss {}",
         status.updates_per_s,
         stats.transitions_per_s,
         status.weights_version,
-        acc(eval.avg_accuracy),
-        acc(eval.final_accuracy),
-        eval.policy_version,
-        m("train/accuracy").map_or("-".into(), |v| format!("{v:.3}")),
-        m("losses/prediction").map_or("-".into(), |v| format!("{v:.3}")),
+        value(eval.avg_accuracy),
+        value(eval.final_accuracy),
+        value(m("train/accuracy")),
+        value(m("losses/prediction")),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_progress_line_is_short_and_rounded() {
+        let mut status = LearnerStatus {
+            updates_per_s: 37.619_123,
+            weights_version: 12_345,
+            ..LearnerStatus::default()
+        };
+        status.metrics.insert("train/accuracy".into(), 0.876_543_21);
+        status
+            .metrics
+            .insert("losses/prediction".into(), 0.512_345_6);
+        let stats = ReplayStats {
+            transitions_per_s: 1_234.567_8,
+            ..ReplayStats::default()
+        };
+        let eval = tap_proto::EvalReport {
+            avg_accuracy: Some(0.812_345),
+            final_accuracy: Some(0.934_567),
+            ..tap_proto::EvalReport::default()
+        };
+        let line = summary(&status, &stats, &eval);
+        assert_eq!(
+            line,
+            "| 37.6 upd/s | 1235 steps/s | v12345 | eval 0.81/0.93 | train acc 0.88 | loss 0.51"
+        );
+        // With the bar's elapsed time, bar and counts, an 80-column terminal holds the rest.
+        assert!(line.len() <= 90, "{} columns", line.len());
+    }
 }
