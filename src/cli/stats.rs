@@ -257,7 +257,7 @@ mod tests {
     fn the_table_rounds_its_rates() {
         let mut stats = ReplayStats::default();
         stats.rate_limiter.samples_per_insert = Some(69.628_586_666_666_66);
-        stats.rate_limiter.error_buffer = 1234.567_89;
+        stats.rate_limiter.error_buffer = 1_234.567_89;
         stats.inserts_per_s = 37.619_123;
         let table = render_table(&stats);
         assert!(table.contains("samples/insert 69.63,"), "{table}");
