@@ -3,8 +3,8 @@
 //! Notation: `h_t` backbone features after `o_0..o_t`, `a_t` the stored action, `y_t` the
 //! target, `l_t = loss(pred(h_t), y_t)` the prediction loss (cross-entropy or MSE).
 //!
-//! Reward, recomputed at replay time with the *current* predictor (paper, Sec. III; NOTES
-//! "Reward at replay time"):
+//! Reward, recomputed at replay time with the *current* predictor (paper, Sec. III;
+//! `docs/reference/official-implementation.md`, "Agent"):
 //! ```text
 //! r_t = base_reward_t - sg(l_t)
 //! ```
@@ -25,7 +25,7 @@
 //! ```
 //! Means run over real (not padded) transitions `t = 0..T-1`; the terminal observation `o_T`
 //! only enters as a next state. The shared encoder and backbone are updated by both the critic
-//! and the actor optimiser (NOTES). TAP-RND trains no action policy (paper, Sec. IV-A; the
+//! and the actor optimiser (`docs/reference/official-implementation.md`, "Agent"). TAP-RND trains no action policy (paper, Sec. IV-A; the
 //! official `random_act` settings: `disable_critic_update`, actor-loss coefficient `a_coef = 0`,
 //! no target networks): its actors act at random, and each round of actor updates is
 //! ```text
@@ -45,8 +45,10 @@ pub use ppo::PpoConfig;
 use crate::batch::{BatchTargets, EpisodeBatch};
 use crate::flat::FlatParams;
 use crate::optim::{exponential_decay, warmup_cosine, AdamW, AdamWConfig, Sgd};
+use crate::utd::UtdSchedule;
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
+pub use tap_net::nn::norm::CriticNorm;
 use tap_net::nn::policy_head::PolicyKind;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -92,10 +94,12 @@ pub enum LrSchedule {
     },
 }
 
-/// Hyperparameters of the update.
-#[derive(Clone, Debug, PartialEq)]
+/// The `[agent]` section of a training configuration: the update's hyperparameters and the
+/// learner's schedule. Unknown fields are refused by name.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AgentConfig {
-    /// The algorithm.
+    /// crossq, sac, rnd, ppo or ham.
     pub algorithm: Algorithm,
     /// Discount.
     pub gamma: f64,
@@ -105,7 +109,8 @@ pub struct AgentConfig {
     pub lr_critic: f64,
     /// Temperature learning rate.
     pub lr_alpha: f64,
-    /// Learning-rate schedule (applies to all three).
+    /// Learning-rate schedule (applies to all three): "constant" or
+    /// `{ warmup_cosine = { warmup = 0.15 } }`.
     pub lr_schedule: LrSchedule,
     /// Critic updates per round of actor updates.
     pub policy_delay: u64,
@@ -113,22 +118,81 @@ pub struct AgentConfig {
     pub policy_updates: u64,
     /// Target-network Polyak rate (SAC).
     pub tau: f64,
+    /// The critics' normalisation: batch_norm or batch_renorm.
+    pub critic_norm: CriticNorm,
+    /// BatchRenorm warm-up steps.
+    #[serde(default = "default_renorm_warmup")]
+    pub renorm_warmup: u64,
     /// Weight of the prediction loss in the actor loss.
+    #[serde(default = "one")]
     pub prediction_loss_weight: f64,
     /// Whether the policy term's gradient (through the sampled action and the entropy) reaches
     /// the shared backbone. The official implementation lets it (only the critic's state input
     /// is stop-gradient); off, only the critic and prediction losses train the backbone.
+    #[serde(default = "yes")]
     pub policy_gradient_to_backbone: bool,
     /// Divide the cross-entropy by ln(K) (ap-gym 0.5.0's image tasks; off for the paper's numbers).
+    #[serde(default)]
     pub normalize_cross_entropy: bool,
-    /// Initial log temperature.
+    /// Episodes per batch.
+    #[serde(default = "eight")]
+    pub batch_episodes: u32,
+    /// Update-to-data ratio at the start of training (critic updates per env step).
+    pub utd_start: f64,
+    /// Update-to-data ratio after the ramp.
+    pub utd_end: f64,
+    /// Fraction of training over which the UTD ramps.
+    pub utd_ramp: f64,
+    /// Broadcast weights every this many updates.
+    #[serde(default = "default_weights_every")]
+    pub weights_every: u64,
+    /// Checkpoint every this many updates.
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every: u64,
+    /// Initial log temperature (not a configuration field: the official 0).
+    #[serde(skip)]
     pub initial_log_alpha: f64,
-    /// The optimiser.
+    /// The optimiser's constants (not a configuration field: the official ones).
+    #[serde(skip)]
     pub adamw: AdamWConfig,
-    /// PPO's settings (the `ppo` algorithm only).
+    /// PPO's settings (`algorithm = "ppo"`; one update is one PPO iteration on a batch of
+    /// fresh episodes).
+    #[serde(default)]
     pub ppo: PpoConfig,
-    /// HAM's settings (the `ham` algorithm only).
+    /// HAM's settings (`algorithm = "ham"`; one update is one step on a batch of fresh
+    /// episodes).
+    #[serde(default)]
     pub ham: HamConfig,
+}
+
+impl AgentConfig {
+    /// The update-to-data schedule.
+    pub fn utd(&self) -> UtdSchedule {
+        UtdSchedule {
+            start: self.utd_start,
+            end: self.utd_end,
+            ramp: self.utd_ramp,
+        }
+    }
+}
+
+fn default_renorm_warmup() -> u64 {
+    100_000
+}
+fn one() -> f64 {
+    1.0
+}
+fn yes() -> bool {
+    true
+}
+fn eight() -> u32 {
+    8
+}
+fn default_weights_every() -> u64 {
+    50
+}
+fn default_checkpoint_every() -> u64 {
+    5000
 }
 
 /// One update's numbers, by metric name.
@@ -164,7 +228,7 @@ pub struct Agent {
 
 /// The parameter groups of the flat layout, in order: the critic optimiser owns groups 0..=1,
 /// the actor optimiser groups 1..=2, so each is one contiguous slice and both update the shared
-/// encoder and backbone (NOTES "The shared encoder is updated by both ... optimisers").
+/// encoder and backbone (`docs/reference/official-implementation.md`, "Agent").
 const GROUPS: [&[&str]; 3] = [
     &["critic"],
     &["encoder", "backbone"],
@@ -523,7 +587,7 @@ impl Agent {
         // The official actor loss runs over every observation o_0..o_T and masks o_T out of
         // the mean; o_T still enters the critic's hidden batch statistics.
         let rows = b * (t + 1);
-        // The critic sees stop-gradient features (NOTES: "the critic features are stop-gradient
+        // The critic sees stop-gradient features (`docs/reference/official-implementation.md`, "Agent": "the critic features are stop-gradient
         // in the actor loss"). The policy head sees live ones, as in the official code, where
         // -Q's gradient reaches the backbone through the sampled action; with
         // `policy_gradient_to_backbone` off it sees stop-gradient features too and only the

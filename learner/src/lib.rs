@@ -10,3 +10,4 @@ pub mod metrics;
 pub mod on_policy;
 pub mod optim;
 pub mod process;
+pub mod utd;

@@ -128,12 +128,13 @@ pub struct MetricsLog {
 }
 
 impl MetricsLog {
-    /// Opens `dir/metrics.csv` (appending, so a resumed run continues it) and a new event file.
+    /// Opens the run's `metrics.csv` (appending, so a resumed run continues it) and a new event
+    /// file.
     /// A resumed run's `wall_s` goes on from the last row's, so its rows stay in time order
     /// and a plot against wall time shows the run's total training time.
-    pub fn open(dir: &Path) -> io::Result<Self> {
-        std::fs::create_dir_all(dir)?;
-        let path = dir.join("metrics.csv");
+    pub fn open(dir: &tap_proto::RunDir) -> io::Result<Self> {
+        std::fs::create_dir_all(dir.root())?;
+        let path = dir.metrics_csv();
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -148,7 +149,7 @@ impl MetricsLog {
         }
         Ok(Self {
             csv,
-            events: EventWriter::create(&dir.join("tensorboard"))?,
+            events: EventWriter::create(&dir.tensorboard())?,
             started: Instant::now(),
             wall_before: wall_before.unwrap_or(0.0),
         })
@@ -227,7 +228,7 @@ mod tests {
     #[test]
     fn writes_csv_and_readable_records() {
         let dir = tempfile::tempdir().unwrap();
-        let mut log = MetricsLog::open(dir.path()).unwrap();
+        let mut log = MetricsLog::open(&tap_proto::RunDir::new(dir.path())).unwrap();
         log.write(100, 3, "losses/critic", 0.5).unwrap();
         log.flush().unwrap();
         let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
@@ -269,7 +270,7 @@ mod tests {
             "wall_s,env_steps,updates,name,value\n3.000,10,1,a,0.5\n120.500,900,80,a,0.25\n121.0,9",
         )
         .unwrap();
-        let mut log = MetricsLog::open(dir.path()).unwrap();
+        let mut log = MetricsLog::open(&tap_proto::RunDir::new(dir.path())).unwrap();
         log.write(950, 81, "a", 0.125).unwrap();
         log.flush().unwrap();
         let csv = std::fs::read_to_string(&path).unwrap();
@@ -286,7 +287,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("metrics.csv");
         std::fs::write(&path, "wall_s,env_st").unwrap();
-        let mut log = MetricsLog::open(dir.path()).unwrap();
+        let mut log = MetricsLog::open(&tap_proto::RunDir::new(dir.path())).unwrap();
         log.write(1, 0, "a", 1.0).unwrap();
         log.flush().unwrap();
         let csv = std::fs::read_to_string(&path).unwrap();

@@ -7,12 +7,11 @@
 //! applies to the inserts that follow; the learner updates on every batch it is given and the
 //! limiter holds actors and learner to the schedule. The replay's minimum size is the
 //! `learning_starts` env steps; the first weights go out with the first update, so actors act at
-//! random before (NOTES: 5,000 random-action steps).
+//! random before (`docs/reference/official-implementation.md`, "Agent": 5,000 random-action steps).
 
 use crate::agent::{Agent, AgentConfig};
 use crate::batch::EpisodeBatch;
 use crate::metrics::MetricsLog;
-use crate::optim::linear_ramp;
 use anyhow::{anyhow, Context, Result};
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -22,7 +21,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
 use tap_proto::keys::{Role, RunKeys};
-use tap_proto::{client, encode, EvalReport, LearnerStatus, SampleReply, SampleRequest};
+use tap_proto::{client, encode, EvalReport, LearnerStatus, RunDir, SampleReply, SampleRequest};
 use tch::{Device, Tensor};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
@@ -33,18 +32,17 @@ use zenoh::sample::SampleKind;
 pub struct LearnerConfig {
     /// Run name.
     pub run: String,
-    /// Folder for checkpoints and metrics.
-    pub dir: PathBuf,
+    /// The run folder: checkpoints and metrics.
+    pub dir: RunDir,
     /// The network.
     pub spec: NetworkSpec,
-    /// The update's hyperparameters.
+    /// The update's hyperparameters and the learner's schedule (batch size, UTD, broadcast
+    /// and checkpoint periods).
     pub agent: AgentConfig,
     /// Device.
     pub device: Device,
     /// Seed.
     pub seed: u64,
-    /// Episodes per batch.
-    pub batch_episodes: u32,
     /// Env steps before learning starts (the replay's minimum size enforces it; the learner
     /// also skips batches before it).
     pub learning_starts: u64,
@@ -52,12 +50,6 @@ pub struct LearnerConfig {
     pub steps_per_episode: u64,
     /// Env steps to train for.
     pub total_env_steps: u64,
-    /// UTD at the start, after the ramp, and the ramp's fraction of training.
-    pub utd: (f64, f64, f64),
-    /// Broadcast weights every this many updates.
-    pub weights_every: u64,
-    /// Checkpoint every this many updates.
-    pub checkpoint_every: u64,
 }
 
 /// What the learner did.
@@ -80,17 +72,13 @@ struct Progress {
     weights_version: u64,
 }
 
-/// The newest weights version this run has broadcast, kept beside the checkpoint. A learner
-/// that resumes from a checkpoint older than its last broadcast goes on above it: actors ignore
-/// versions no newer than what they hold, and an on-policy replay would hand the restarted
-/// learner the dead one's episodes as its own.
-fn published_version_path(dir: &Path) -> PathBuf {
-    dir.join("checkpoint").join("published_version")
-}
-
-/// The newest version broadcast before (0 if none is recorded).
-fn read_published_version(dir: &Path) -> Result<u64> {
-    let path = published_version_path(dir);
+/// The newest version broadcast before (0 if none is recorded). The newest weights version a
+/// run has broadcast is kept beside the checkpoint: a learner that resumes from a checkpoint
+/// older than its last broadcast goes on above it, since actors ignore versions no newer than
+/// what they hold and an on-policy replay would hand the restarted learner the dead one's
+/// episodes as its own.
+fn read_published_version(dir: &RunDir) -> Result<u64> {
+    let path = dir.published_version();
     match std::fs::read_to_string(&path) {
         Ok(text) => text
             .trim()
@@ -103,13 +91,14 @@ fn read_published_version(dir: &Path) -> Result<u64> {
 
 /// Records `version` before it goes out, so a killed learner leaves the old number or the new
 /// one. (No fsync per broadcast: it guards against the process dying, not the machine.)
-fn write_published_version(dir: &Path, version: u64) -> Result<()> {
-    let path = published_version_path(dir);
-    if let Some(folder) = path.parent() {
-        std::fs::create_dir_all(folder)
-            .with_context(|| format!("creating {}", folder.display()))?;
-    }
-    replace_file(&path, format!("{version}\n").as_bytes(), false)
+fn write_published_version(dir: &RunDir, version: u64) -> Result<()> {
+    let folder = dir.checkpoint();
+    std::fs::create_dir_all(&folder).with_context(|| format!("creating {}", folder.display()))?;
+    replace_file(
+        &dir.published_version(),
+        format!("{version}\n").as_bytes(),
+        false,
+    )
 }
 
 /// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader (or a
@@ -128,30 +117,22 @@ fn replace_file(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-fn checkpoint_paths(dir: &Path) -> (PathBuf, PathBuf) {
-    (
-        dir.join("checkpoint").join("agent.ot"),
-        dir.join("checkpoint").join("progress.json"),
-    )
-}
-
 /// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
 /// and the counters last, so a crash leaves the previous checkpoint or the new one.
-fn save_checkpoint(dir: &Path, agent: &Agent, progress: &Progress) -> Result<()> {
-    let (tensors, counters) = checkpoint_paths(dir);
-    let folder = tensors.parent().unwrap_or(dir);
-    std::fs::create_dir_all(folder).with_context(|| format!("creating {}", folder.display()))?;
-    let tmp = folder.join("agent.tmp.ot");
+fn save_checkpoint(dir: &RunDir, agent: &Agent, progress: &Progress) -> Result<()> {
+    let folder = dir.checkpoint();
+    std::fs::create_dir_all(&folder).with_context(|| format!("creating {}", folder.display()))?;
+    let tmp = dir.checkpoint_tensors_partial();
     let state: Vec<(String, Tensor)> = agent.state();
     Tensor::save_multi(&state, &tmp).map_err(|e| anyhow!("saving {}: {e}", tmp.display()))?;
     std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
-    std::fs::rename(&tmp, &tensors)?;
-    replace_file(&counters, &serde_json::to_vec_pretty(progress)?, true)
+    std::fs::rename(&tmp, dir.checkpoint_tensors())?;
+    replace_file(&dir.progress(), &serde_json::to_vec_pretty(progress)?, true)
 }
 
 /// Loads the run's checkpoint into `agent`, if there is one.
-fn load_checkpoint(dir: &Path, agent: &mut Agent) -> Result<Option<Progress>> {
-    let (tensors, counters) = checkpoint_paths(dir);
+fn load_checkpoint(dir: &RunDir, agent: &mut Agent) -> Result<Option<Progress>> {
+    let (tensors, counters) = (dir.checkpoint_tensors(), dir.progress());
     if !tensors.exists() || !counters.exists() {
         return Ok(None);
     }
@@ -167,7 +148,7 @@ fn load_checkpoint(dir: &Path, agent: &mut Agent) -> Result<Option<Progress>> {
 
 /// Loads only the network of a run's checkpoint (for evaluation).
 pub fn load_network(
-    dir: &Path,
+    dir: &RunDir,
     spec: &NetworkSpec,
     config: &AgentConfig,
     device: Device,
@@ -177,7 +158,7 @@ pub fn load_network(
         Some(_) => Ok(agent),
         None => Err(anyhow!(
             "no checkpoint under {}",
-            dir.join("checkpoint").display()
+            dir.checkpoint().display()
         )),
     }
 }
@@ -277,11 +258,10 @@ pub async fn run(
     let mut last_broadcast = Broadcast::new(weights_pub);
     let mut last_eval = None;
     let slack = Duration::from_secs(5);
-    let (utd0, utd1, ramp) = config.utd;
+    let utd = config.agent.utd();
     let ratio = |env_steps: u64| {
         let p = (env_steps as f64 / config.total_env_steps as f64).min(1.0);
-        linear_ramp(utd0, utd1, ramp, p)
-            * (config.steps_per_episode * u64::from(config.batch_episodes)) as f64
+        utd.samples_per_insert(p, config.steps_per_episode, config.agent.batch_episodes)
     };
     let mut averages = Averages::default();
     let mut status_at = Instant::now();
@@ -301,7 +281,7 @@ pub async fn run(
         }
         // Off-policy: the UTD schedule's ratio; on-policy: episodes of the latest weights.
         let request = SampleRequest {
-            batch_size: config.batch_episodes,
+            batch_size: config.agent.batch_episodes,
             max_wait_ms: 1000,
             samples_per_insert: (!on_policy).then(|| ratio(progress.env_steps)),
             min_policy_version: on_policy.then_some(progress.weights_version),
@@ -358,12 +338,12 @@ pub async fn run(
         let updates = agent.updates();
         if progress.weights_version == 0
             || on_policy
-            || updates.is_multiple_of(config.weights_every)
+            || updates.is_multiple_of(config.agent.weights_every)
         {
             let weights = next_weights(&agent, &config, &mut progress)?;
             last_broadcast.put(weights).await?;
         }
-        if updates.is_multiple_of(config.checkpoint_every) {
+        if updates.is_multiple_of(config.agent.checkpoint_every) {
             tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
         }
         while let Ok(Some(sample)) = evals.try_recv() {

@@ -27,6 +27,7 @@ pub mod fixtures;
 pub mod keys;
 pub mod messages;
 pub mod net;
+pub mod run_dir;
 pub mod validate;
 
 pub use codec::{
@@ -34,6 +35,7 @@ pub use codec::{
 };
 pub use messages::*;
 pub use net::ZenohArgs;
+pub use run_dir::RunDir;
 
 /// The protocol version every binary message carries. Bump it on any change of a message's
 /// layout; receivers reject other versions.

@@ -44,15 +44,15 @@ pub struct ActorArgs {
     /// With `--config`: act with its network (random until the learner's first weights
     /// arrive); its run name and task replace --run and --task.
     #[command(flatten)]
-    config: super::config_args::OptionalConfigArgs,
+    config: tap_run::config_args::OptionalConfigArgs,
 }
 
 pub async fn run(args: ActorArgs) -> Result<()> {
     let zenoh = args.zenoh.or_local_default();
     let train = args.config.load()?;
-    super::run_parts::set_torch_threads(
+    tap_run::process::set_torch_threads(
         train.as_ref().map_or(0, |t| t.run.torch_threads),
-        super::run_parts::TorchThreads::Shared,
+        tap_run::process::TorchThreads::Shared,
     );
     let (run, task) = match &train {
         Some(t) => (t.run.name.clone(), t.task.id.clone()),
@@ -75,7 +75,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
     };
     // A configuration the task refuses fails before a session is opened.
     let policy: Box<dyn tap_actor::policy::Policy> = match &train {
-        Some(t) => super::run_parts::actor_policy(t, envs, args.seed)?,
+        Some(t) => tap_run::parts::actor_policy(t, envs, args.seed)?,
         None => Box::new(RandomPolicy::new(&spec, args.seed)),
     };
     let session = super::open_session(&zenoh, tap_proto::net::MEMBER_MODE, "actor").await?;

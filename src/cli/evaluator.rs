@@ -2,10 +2,10 @@
 //! process or container. It follows the weight broadcast and publishes an evaluation report
 //! (deterministic policy, the evaluation split) on `tap/<run>/eval`, which the learner logs.
 
-use super::run_parts;
 use anyhow::Result;
 use clap::Args;
 use tap_proto::ZenohArgs;
+use tap_run::parts as run_parts;
 
 /// Arguments of `tap evaluator`.
 #[derive(Args, Debug)]
@@ -14,12 +14,15 @@ pub struct EvaluatorArgs {
     zenoh: ZenohArgs,
     /// The training configuration (its `[eval]` section sets episodes and interval).
     #[command(flatten)]
-    config: super::config_args::ConfigArgs,
+    config: tap_run::config_args::ConfigArgs,
 }
 
 pub async fn run(args: EvaluatorArgs) -> Result<()> {
     let config = args.config.load()?;
-    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Shared);
+    tap_run::process::set_torch_threads(
+        config.run.torch_threads,
+        tap_run::process::TorchThreads::Shared,
+    );
     let zenoh = args.zenoh.or_local_default();
     let eval = run_parts::evaluator_config(&config);
     let policy = run_parts::eval_policy(&config, eval.envs)?;

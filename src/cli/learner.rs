@@ -1,9 +1,9 @@
 //! `tap learner`: the learner alone, connecting to a replay server.
 
-use super::run_parts;
 use anyhow::Result;
 use clap::Args;
 use tap_proto::ZenohArgs;
+use tap_run::parts as run_parts;
 
 /// Arguments of `tap learner`.
 #[derive(Args, Debug)]
@@ -11,12 +11,15 @@ pub struct LearnerArgs {
     #[command(flatten)]
     zenoh: ZenohArgs,
     #[command(flatten)]
-    config: super::config_args::ConfigArgs,
+    config: tap_run::config_args::ConfigArgs,
 }
 
 pub async fn run(args: LearnerArgs) -> Result<()> {
     let config = args.config.load()?;
-    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Alone);
+    tap_run::process::set_torch_threads(
+        config.run.torch_threads,
+        tap_run::process::TorchThreads::Alone,
+    );
     // Everything the configuration can get wrong fails before a session is opened.
     let learner = run_parts::learner_config(&config)?;
     run_parts::prepare_run_dir(&config)?;

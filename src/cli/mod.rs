@@ -1,24 +1,17 @@
 //! Argument parsing and dispatch for every subcommand.
 
 mod actor;
-mod bench;
-mod bench_net;
-mod compare;
-mod config_args;
 mod env;
 mod eval;
 mod evaluator;
 mod learner;
-mod perception;
-mod plot;
-mod reference;
-mod render;
 mod replay;
 mod router;
-mod run_parts;
 mod sensor;
 mod stats;
 mod train;
+
+use tap_analysis::{bench, compare, plot, render};
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};

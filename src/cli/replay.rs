@@ -55,7 +55,7 @@ pub struct ReplayArgs {
     /// exactly as `tap train` sets them (the learner's UTD schedule then moves the ratio);
     /// `--dir` and `--id` still apply, the other sizing flags are ignored.
     #[command(flatten)]
-    config: super::config_args::OptionalConfigArgs,
+    config: tap_run::config_args::OptionalConfigArgs,
 }
 
 fn seconds(what: &str, s: f64) -> Result<Duration> {
@@ -70,7 +70,7 @@ fn seconds(what: &str, s: f64) -> Result<Duration> {
 /// the flags.
 fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
     if let Some(train) = args.config.load()? {
-        let mut config = super::run_parts::replay_config(&train)?;
+        let mut config = tap_run::parts::replay_config(&train)?;
         if let Some(dir) = &args.dir {
             config.dir = dir.clone();
         }

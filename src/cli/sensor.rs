@@ -101,7 +101,7 @@ fn read_height_map(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
 fn write_image(path: &Path, h: usize, w: usize, rgb: &[f32]) -> Result<()> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     let bytes = match ext {
-        "png" => crate::png::encode(w, h, 3, &crate::png::to_bytes(rgb)),
+        "png" => tap_analysis::png::encode(w, h, 3, &tap_analysis::png::to_bytes(rgb)),
         "npy" => encode_f32(&[h, w, 3], rgb),
         "json" => {
             let rows: Vec<Vec<&[f32]>> = rgb

@@ -17,7 +17,7 @@ pub struct StatsArgs {
     run: Option<String>,
     /// With `--config`: show its run.
     #[command(flatten)]
-    config: super::config_args::OptionalConfigArgs,
+    config: tap_run::config_args::OptionalConfigArgs,
     /// Print one snapshot and exit.
     #[arg(long)]
     once: bool,

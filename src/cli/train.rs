@@ -2,8 +2,6 @@
 //! learner, the actors and an evaluation actor, each with its own zenoh session, talking over
 //! loopback TCP exactly as separate processes would. Ends with an evaluation table.
 
-use super::run_parts::{self, Parts};
-use crate::config::TrainConfig;
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -11,6 +9,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 use tap_proto::keys::RunKeys;
 use tap_proto::{LearnerStatus, ReplayStats, ZenohArgs};
+use tap_run::config::TrainConfig;
+use tap_run::parts::{self as run_parts, Parts};
 
 /// Arguments of `tap train`.
 #[derive(Args, Debug)]
@@ -23,7 +23,7 @@ pub struct TrainArgs {
     )]
     config: PathBuf,
     #[command(flatten)]
-    overrides: super::config_args::Overrides,
+    overrides: tap_run::config_args::Overrides,
     /// Loopback port of the embedded replay/router (0: any free port).
     #[arg(long, default_value_t = 0)]
     port: u16,
@@ -34,7 +34,10 @@ pub struct TrainArgs {
 
 pub async fn run(args: TrainArgs) -> Result<()> {
     let config = TrainConfig::load(&args.config, &args.overrides.set)?;
-    run_parts::set_torch_threads(config.run.torch_threads, run_parts::TorchThreads::Shared);
+    tap_run::process::set_torch_threads(
+        config.run.torch_threads,
+        tap_run::process::TorchThreads::Shared,
+    );
     let port = if args.port == 0 {
         std::net::TcpListener::bind("127.0.0.1:0")?
             .local_addr()?
@@ -47,7 +50,7 @@ pub async fn run(args: TrainArgs) -> Result<()> {
     // What only the task can show is wrong with the configuration fails before anything starts.
     run_parts::env_spec(&config)?;
     run_parts::prepare_run_dir(&config)?;
-    tracing::info!(run = %config.run.name, dir = %run_dir.display(), %endpoint, "training");
+    tracing::info!(run = %config.run.name, dir = %run_dir.root().display(), %endpoint, "training");
 
     let mut parts = Parts::start(
         &config,

@@ -10,8 +10,9 @@
 
 use tch::{nn, Tensor};
 
-/// Sizes of the glimpse network and which fields are the location.
-#[derive(Clone, Debug, PartialEq)]
+/// Sizes of the glimpse network and which fields are the location (`[network.glimpse]`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GlimpseConfig {
     /// Units embedding the reading.
     pub reading: i64,

@@ -49,6 +49,17 @@ impl ObsField {
     }
 }
 
+/// The sequence model over the steps (`network.backbone`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackboneKind {
+    /// The causal transformer (TAP).
+    #[default]
+    Transformer,
+    /// An LSTM (the TAP-*-LSTM ablations, PPO-LSTM, HAM).
+    Lstm,
+}
+
 /// Everything that fixes the network's shape.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NetworkSpec {

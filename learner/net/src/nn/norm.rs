@@ -53,6 +53,29 @@ impl RenormConfig {
     }
 }
 
+/// Which normalisation the critics use (`agent.critic_norm`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticNorm {
+    /// Plain batch normalisation (CrossQ).
+    BatchNorm,
+    /// Batch Renormalization (SAC), its corrections on after `warmup_steps` train steps.
+    BatchRenorm,
+}
+
+impl CriticNorm {
+    /// The layers' settings, with `warmup_steps` for Batch Renormalization.
+    pub fn layer_config(self, warmup_steps: u64) -> RenormConfig {
+        match self {
+            Self::BatchNorm => RenormConfig::batch_norm(),
+            Self::BatchRenorm => RenormConfig {
+                warmup_steps: Some(warmup_steps),
+                ..RenormConfig::batch_renorm()
+            },
+        }
+    }
+}
+
 /// A normalisation layer over the last dimension of `[N, C]` inputs.
 #[derive(Debug)]
 pub struct BatchRenorm {

@@ -18,8 +18,10 @@
 use crate::nn::tanh_gaussian::{self, LOG_STD_MIN};
 use tch::{Kind, Tensor};
 
-/// Which distribution the actor head parameterises.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// Which distribution the actor head parameterises (`network.policy`: `tanh_gaussian` or
+/// `clipped_gaussian`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PolicyKind {
     /// TAP's tanh-squashed Gaussian.
     #[default]

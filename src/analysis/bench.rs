@@ -18,12 +18,12 @@ pub enum BenchCommand {
     /// Learner updates/s for a config, on batches of real episodes of its task.
     Learner(LearnerBenchArgs),
     /// How fast perception learns CircleSquare by supervision: informative vs random glimpses.
-    Perception(super::perception::PerceptionBenchArgs),
+    Perception(crate::perception::PerceptionBenchArgs),
     /// Weight broadcast latency: the config's network weights, publisher to decoding
     /// subscribers, through a router (`--connect`) or an in-process one.
-    Broadcast(super::bench_net::BroadcastBenchArgs),
+    Broadcast(crate::bench_net::BroadcastBenchArgs),
     /// Policy-version lag of a running training's actors behind its learner.
-    Lag(super::bench_net::LagBenchArgs),
+    Lag(crate::bench_net::LagBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -77,13 +77,13 @@ pub struct ReplayBenchArgs {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),
-        BenchCommand::Replay(args) => super::runtime()?.block_on(bench_replay(args)),
+        BenchCommand::Replay(args) => crate::runtime()?.block_on(bench_replay(args)),
         BenchCommand::Learner(args) => bench_learner(args),
-        BenchCommand::Perception(args) => super::perception::run(args),
+        BenchCommand::Perception(args) => crate::perception::run(args),
         BenchCommand::Broadcast(args) => {
-            super::runtime()?.block_on(super::bench_net::broadcast(args))
+            crate::runtime()?.block_on(crate::bench_net::broadcast(args))
         }
-        BenchCommand::Lag(args) => super::runtime()?.block_on(super::bench_net::lag(args)),
+        BenchCommand::Lag(args) => crate::runtime()?.block_on(crate::bench_net::lag(args)),
     }
 }
 
@@ -127,13 +127,18 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
             dt * 1e6 / steps
         );
     }
-    let (first, each) = memory;
-    println!(
-        "  heap memory: the first env {:.1} MB (with what all envs of the process share: \
-         datasets, Taxim tables), each further env {:.3} MB",
-        first as f64 / 1e6,
-        each as f64 / 1e6
-    );
+    match memory {
+        Some((first, each)) => println!(
+            "  heap memory: the first env {:.1} MB (with what all envs of the process share: \
+             datasets, Taxim tables), each further env {:.3} MB",
+            first as f64 / 1e6,
+            each as f64 / 1e6
+        ),
+        None => println!(
+            "  heap memory: counted in a benchmark build only (cargo build --release --features \
+             bench-alloc)"
+        ),
+    }
     let (bytes, steps) = stored_episode_bytes(&args.task)?;
     println!(
         "  one stored episode: {bytes} B as the replay keeps it in memory and on disk \
@@ -145,8 +150,9 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
 
 /// Live heap growth of the process for its first env of `task` and, on average, for each
 /// of `more` further ones, every env stepped through a few episodes so its buffers exist.
-/// Called before the throughput runs, so no freed env-sized memory can hide a cost.
-fn env_memory(task: &str, more: usize) -> Result<(usize, usize)> {
+/// Called before the throughput runs, so no freed env-sized memory can hide a cost. `None` in a
+/// build that does not count the heap.
+fn env_memory(task: &str, more: usize) -> Result<Option<(usize, usize)>> {
     let step_all = |venv: &mut VectorEnv| {
         let a = venv.spec().action_dim * venv.observations().len();
         let mut rng = Pcg64::new(1, 1);
@@ -156,22 +162,28 @@ fn env_memory(task: &str, more: usize) -> Result<(usize, usize)> {
             venv.step(&actions);
         }
     };
-    let start = crate::heap::live_bytes();
+    let live = || crate::heap::live_bytes().ok_or(NotCounted);
+    let Ok(start) = live() else {
+        return Ok(None);
+    };
     let mut first = VectorEnv::new(vec![registry::make(task, Split::Train)?], 1)?;
     step_all(&mut first);
-    let one = crate::heap::live_bytes();
+    let one = live().unwrap_or(start);
     let envs = (0..more)
         .map(|_| registry::make(task, Split::Train))
         .collect::<Result<Vec<_>, _>>()?;
     let mut rest = VectorEnv::new(envs, 2)?;
     step_all(&mut rest);
-    let all = crate::heap::live_bytes();
+    let all = live().unwrap_or(one);
     std::hint::black_box((&first, &rest));
-    Ok((
+    Ok(Some((
         one.saturating_sub(start),
         all.saturating_sub(one) / more.max(1),
-    ))
+    )))
 }
+
+/// The process does not count its heap.
+struct NotCounted;
 
 /// The encoded size of one whole episode of `task` with random actions: what the replay
 /// stores per episode (its table holds the wire frames).
@@ -340,11 +352,11 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
 
 fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
     use tap_actor::recorder::EpisodeRecorder;
-    let config = crate::config::TrainConfig::load(&args.config, &args.set)?;
+    let config = tap_run::config::TrainConfig::load(&args.config, &args.set)?;
     if let Some(t) = args.threads {
         tch::set_num_threads(t);
     }
-    let lc = super::run_parts::learner_config(&config)?;
+    let lc = tap_run::parts::learner_config(&config)?;
     // Real episodes of the task with random actions.
     let envs = (0..8)
         .map(|_| registry::make(&config.task.id, Split::Train))
@@ -383,8 +395,8 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         }
     }
     let batches: Vec<_> = episodes
-        .chunks(lc.batch_episodes as usize)
-        .filter(|c| c.len() == lc.batch_episodes as usize)
+        .chunks(lc.agent.batch_episodes as usize)
+        .filter(|c| c.len() == lc.agent.batch_episodes as usize)
         .map(|c| tap_learner::batch::EpisodeBatch::from_episodes(c, lc.device))
         .collect::<Result<_, _>>()?;
     let mut agent = tap_learner::agent::Agent::new(lc.spec.clone(), lc.agent.clone(), lc.device, 0);
@@ -400,7 +412,7 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         "{} ({:?}), batch {} episodes x {} steps, device {:?}, {} torch threads: {:.1} updates/s ({:.2} ms per update, policy every {} critic updates x {})",
         args.config.display(),
         lc.agent.algorithm,
-        lc.batch_episodes,
+        lc.agent.batch_episodes,
         spec.step_limit,
         lc.device,
         tch::get_num_threads(),

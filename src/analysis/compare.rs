@@ -7,7 +7,7 @@
 //! `--reference`, published curves (the official implementation's, `docs/reference/`) are read
 //! off at each run's env steps, so a run stopped early still compares at the budget it reached.
 
-use super::reference::ReferenceCurve;
+use crate::reference::ReferenceCurve;
 use anyhow::{Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -32,7 +32,7 @@ pub struct CompareArgs {
     smooth: usize,
     /// Published curves: tabulated at each run's env steps, and drawn dashed in the plot.
     #[command(flatten)]
-    reference: super::plot::ReferenceArgs,
+    reference: crate::plot::ReferenceArgs,
 }
 
 /// One run's row.
@@ -51,15 +51,15 @@ struct Row {
 }
 
 fn read_row(run: &Path, metric: &str) -> Result<Row> {
-    let config = crate::config::TrainConfig::load(&run.join("config.toml"), &[])?;
+    let config = tap_run::config::TrainConfig::load(&run.join("config.toml"), &[])?;
     let metrics_path = run.join("metrics.csv");
     let csv = std::fs::read_to_string(&metrics_path)
         .with_context(|| format!("reading {}", metrics_path.display()))?;
     // The last row carries the run's latest wall time, env steps and updates.
-    let (wall_s, env_steps, updates) = super::plot::rows(&csv)
+    let (wall_s, env_steps, updates) = crate::plot::rows(&csv)
         .last()
         .map_or((0.0, 0.0, 0.0), |r| (r.0, r.1, r.2));
-    let curve = super::plot::series(&csv, metric);
+    let curve = crate::plot::series(&csv, metric);
     let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(run.join("eval.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
@@ -79,9 +79,9 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
 
 /// The paper's name for what a run trains: TAP-CrossQ, TAP-SAC, TAP-RND (each `-LSTM` with the
 /// LSTM backbone), PPO-TAP, PPO-LSTM, HAM.
-fn system_name(config: &crate::config::TrainConfig) -> String {
+fn system_name(config: &tap_run::config::TrainConfig) -> String {
     use tap_learner::agent::Algorithm;
-    let lstm = config.network.backbone == crate::config::BackboneKind::Lstm;
+    let lstm = config.network.backbone == tap_run::config::BackboneKind::Lstm;
     let tap = |name: &str| format!("TAP-{name}{}", if lstm { "-LSTM" } else { "" });
     match config.agent.algorithm {
         Algorithm::CrossQ => tap("CrossQ"),
@@ -174,8 +174,8 @@ pub fn run(args: CompareArgs) -> Result<()> {
         if args.metric != "train/accuracy" {
             metrics.insert(0, "train/accuracy".into());
         }
-        let curves = super::plot::run_curves(&args.runs, &metrics, args.smooth)?;
-        super::plot::draw(&curves, &references, None, (900, 520), out)?;
+        let curves = crate::plot::run_curves(&args.runs, &metrics, args.smooth)?;
+        crate::plot::draw(&curves, &references, None, (900, 520), out)?;
     }
     Ok(())
 }
@@ -247,7 +247,7 @@ mod tests {
 
     #[test]
     fn references_are_read_off_at_each_runs_env_steps() {
-        let reference = super::super::reference::parse(
+        let reference = crate::reference::parse(
             "method,curve,env_steps,mean,std\ncrossq,train_final,0,0.5,0.1\ncrossq,train_final,1000,0.9,0.1\n",
         )
         .unwrap();
@@ -268,7 +268,8 @@ mod tests {
 
     #[test]
     fn systems_are_named_as_in_the_paper() {
-        let name = |text: &str| system_name(&crate::config::TrainConfig::parse(text, &[]).unwrap());
+        let name =
+            |text: &str| system_name(&tap_run::config::TrainConfig::parse(text, &[]).unwrap());
         let cases = [
             (include_str!("../../configs/circle_square_ham.toml"), "HAM"),
             (

@@ -6,7 +6,11 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use tap_actor::network_policy::ActionMode;
-use tap_learner::agent::{Algorithm, LrSchedule};
+use tap_learner::agent::{AgentConfig, Algorithm, LrSchedule};
+use tap_net::nn::glimpse::GlimpseConfig;
+pub use tap_net::nn::network::BackboneKind;
+use tap_net::nn::policy_head::PolicyKind;
+use tap_proto::RunDir;
 
 /// Everything a training run needs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -16,8 +20,8 @@ pub struct TrainConfig {
     pub run: RunSection,
     /// The task and the acting budget.
     pub task: TaskSection,
-    /// The learning algorithm.
-    pub agent: AgentSection,
+    /// The learning algorithm and the learner's schedule.
+    pub agent: AgentConfig,
     /// The network's sizes.
     #[serde(default)]
     pub network: NetworkSection,
@@ -70,78 +74,6 @@ pub struct TaskSection {
     pub learning_starts: u64,
 }
 
-/// `[agent]`
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AgentSection {
-    /// crossq, sac or rnd.
-    pub algorithm: Algorithm,
-    /// Discount.
-    pub gamma: f64,
-    /// Actor and predictor learning rate.
-    pub lr_actor: f64,
-    /// Critic learning rate.
-    pub lr_critic: f64,
-    /// Temperature learning rate.
-    pub lr_alpha: f64,
-    /// Learning-rate schedule: "constant" or { warmup_cosine = { warmup = 0.15 } }.
-    pub lr_schedule: LrSchedule,
-    /// Critic updates per round of actor updates.
-    pub policy_delay: u64,
-    /// Actor updates per round.
-    pub policy_updates: u64,
-    /// Target-network Polyak rate (sac).
-    pub tau: f64,
-    /// Critic normalisation: batch_norm or batch_renorm.
-    pub critic_norm: CriticNorm,
-    /// BatchRenorm warm-up steps.
-    #[serde(default = "default_renorm_warmup")]
-    pub renorm_warmup: u64,
-    /// Weight of the prediction loss in the actor loss.
-    #[serde(default = "one_f")]
-    pub prediction_loss_weight: f64,
-    /// Let the policy term's gradient reach the shared backbone through the sampled action
-    /// (the official code; false: stop-gradient features for the policy head too).
-    #[serde(default = "yes")]
-    pub policy_gradient_to_backbone: bool,
-    /// Divide cross-entropy by ln(K) (ap-gym 0.5.0; off reproduces the paper).
-    #[serde(default)]
-    pub normalize_cross_entropy: bool,
-    /// Episodes per batch.
-    #[serde(default = "eight")]
-    pub batch_episodes: u32,
-    /// Update-to-data ratio at the start of training (critic updates per env step).
-    pub utd_start: f64,
-    /// Update-to-data ratio after the ramp.
-    pub utd_end: f64,
-    /// Fraction of training over which the UTD ramps.
-    pub utd_ramp: f64,
-    /// Broadcast weights every this many updates.
-    #[serde(default = "default_weights_every")]
-    pub weights_every: u64,
-    /// Checkpoint every this many updates.
-    #[serde(default = "default_checkpoint_every")]
-    pub checkpoint_every: u64,
-    /// PPO's settings (`algorithm = "ppo"`; one update is one PPO iteration on a batch of
-    /// fresh episodes).
-    #[serde(default)]
-    pub ppo: tap_learner::agent::PpoConfig,
-    /// HAM's settings (`algorithm = "ham"`; one update is one step on a batch of fresh
-    /// episodes).
-    #[serde(default)]
-    pub ham: tap_learner::agent::HamConfig,
-}
-
-/// The critics' normalisation layer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CriticNorm {
-    /// Plain batch normalisation (CrossQ).
-    BatchNorm,
-    /// Batch Renormalization (SAC).
-    BatchRenorm,
-}
-
 /// `[network]`
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -174,45 +106,11 @@ pub struct NetworkSection {
     pub lstm_embedding: Vec<i64>,
     /// HAM's glimpse network between the observation and the backbone (`[network.glimpse]`).
     #[serde(default)]
-    pub glimpse: Option<GlimpseSection>,
+    pub glimpse: Option<GlimpseConfig>,
     /// The actor head's distribution: `tanh_gaussian` (TAP) or `clipped_gaussian` (HAM's
     /// location policy: a tanh-bounded mean, a sigmoid-bounded std, clipped actions).
     #[serde(default)]
-    pub policy: PolicyHead,
-}
-
-/// `[network.glimpse]`: what the sensor read and where, embedded apart (HAM).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GlimpseSection {
-    /// Units embedding the reading (every field but the location).
-    pub reading: i64,
-    /// Units embedding the location.
-    pub location: i64,
-    /// The observation fields that are the sensor's location.
-    pub location_fields: Vec<String>,
-}
-
-/// `network.policy`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PolicyHead {
-    /// TAP's tanh-squashed Gaussian.
-    #[default]
-    TanhGaussian,
-    /// HAM's Gaussian location policy.
-    ClippedGaussian,
-}
-
-/// `network.backbone`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum BackboneKind {
-    /// The causal transformer.
-    #[default]
-    Transformer,
-    /// An LSTM.
-    Lstm,
+    pub policy: PolicyKind,
 }
 
 fn default_lstm_width() -> i64 {
@@ -236,7 +134,7 @@ impl Default for NetworkSection {
             lstm_width: default_lstm_width(),
             lstm_embedding: default_lstm_embedding(),
             glimpse: None,
-            policy: PolicyHead::TanhGaussian,
+            policy: PolicyKind::TanhGaussian,
         }
     }
 }
@@ -294,26 +192,8 @@ fn one() -> usize {
 fn four() -> usize {
     4
 }
-fn eight() -> u32 {
-    8
-}
-fn yes() -> bool {
-    true
-}
 
-fn one_f() -> f64 {
-    1.0
-}
 fn default_learning_starts() -> u64 {
-    5000
-}
-fn default_renorm_warmup() -> u64 {
-    100_000
-}
-fn default_weights_every() -> u64 {
-    50
-}
-fn default_checkpoint_every() -> u64 {
     5000
 }
 
@@ -429,8 +309,8 @@ impl TrainConfig {
     }
 
     /// The run's folder.
-    pub fn run_dir(&self) -> PathBuf {
-        self.run.dir.join(&self.run.name)
+    pub fn run_dir(&self) -> RunDir {
+        RunDir::of(&self.run.dir, &self.run.name)
     }
 }
 
@@ -438,7 +318,7 @@ impl TrainConfig {
 mod tests {
     use super::*;
 
-    const CROSSQ: &str = include_str!("../configs/circle_square_crossq.toml");
+    const CROSSQ: &str = include_str!("../../configs/circle_square_crossq.toml");
 
     #[test]
     fn overrides_and_clear_errors() {

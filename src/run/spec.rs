@@ -1,17 +1,12 @@
 //! Turning a training configuration and a task's spec into the network's and the update's
 //! settings, in one place, so learner, actors and evaluation build the same network.
 
-use crate::config::{BackboneKind, CriticNorm, PolicyHead, TrainConfig};
+use crate::config::{BackboneKind, TrainConfig};
 use anyhow::{bail, Result};
 use tap_actor::env::{EnvSpec, FieldKind};
-use tap_learner::agent::AgentConfig;
 use tap_learner::agent::Algorithm;
-use tap_learner::optim::AdamWConfig;
-use tap_net::nn::glimpse::GlimpseConfig;
 use tap_net::nn::lstm::LstmConfig;
 use tap_net::nn::network::{NetworkSpec, ObsField};
-use tap_net::nn::norm::RenormConfig;
-use tap_net::nn::policy_head::PolicyKind;
 use tap_net::nn::transformer::TransformerConfig;
 use tap_net::nn::vit::VitConfig;
 
@@ -48,22 +43,12 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
                 embedding: n.lstm_embedding.clone(),
             }),
         },
-        glimpse: n.glimpse.as_ref().map(|g| GlimpseConfig {
-            reading: g.reading,
-            location: g.location,
-            location_fields: g.location_fields.clone(),
-        }),
-        policy: match n.policy {
-            PolicyHead::TanhGaussian => PolicyKind::TanhGaussian,
-            PolicyHead::ClippedGaussian => PolicyKind::ClippedGaussian,
-        },
-        critic_norm: match config.agent.critic_norm {
-            CriticNorm::BatchNorm => RenormConfig::batch_norm(),
-            CriticNorm::BatchRenorm => RenormConfig {
-                warmup_steps: Some(config.agent.renorm_warmup),
-                ..RenormConfig::batch_renorm()
-            },
-        },
+        glimpse: n.glimpse.clone(),
+        policy: n.policy,
+        critic_norm: config
+            .agent
+            .critic_norm
+            .layer_config(config.agent.renorm_warmup),
     }
 }
 
@@ -105,29 +90,6 @@ fn vit_config(env: &EnvSpec, dropout: f64) -> VitConfig {
     vit
 }
 
-/// The update's settings under `config`.
-pub fn agent_config(config: &TrainConfig) -> AgentConfig {
-    let a = &config.agent;
-    AgentConfig {
-        algorithm: a.algorithm,
-        gamma: a.gamma,
-        lr_actor: a.lr_actor,
-        lr_critic: a.lr_critic,
-        lr_alpha: a.lr_alpha,
-        lr_schedule: a.lr_schedule,
-        policy_delay: a.policy_delay,
-        policy_updates: a.policy_updates,
-        tau: a.tau,
-        prediction_loss_weight: a.prediction_loss_weight,
-        policy_gradient_to_backbone: a.policy_gradient_to_backbone,
-        normalize_cross_entropy: a.normalize_cross_entropy,
-        initial_log_alpha: 0.0,
-        adamw: AdamWConfig::default(),
-        ppo: a.ppo,
-        ham: a.ham,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -137,7 +99,7 @@ mod tests {
     /// network (the ViT for image tasks, the LSTM, HAM's glimpse network).
     #[test]
     fn every_shipped_config_builds_its_network() {
-        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs");
         let mut built = Vec::new();
         for entry in std::fs::read_dir(dir).unwrap() {
             let path = entry.unwrap().path();

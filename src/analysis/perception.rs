@@ -171,12 +171,12 @@ fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
 }
 
 pub fn run(args: PerceptionBenchArgs) -> Result<()> {
-    let config = crate::config::TrainConfig::load(
+    let config = tap_run::config::TrainConfig::load(
         std::path::Path::new("configs/circle_square_crossq.toml"),
         &args.set,
     )?;
     let env_spec = CircleSquare::new().spec().clone();
-    let spec = crate::spec::network_spec(&config, &env_spec);
+    let spec = tap_run::spec::network_spec(&config, &env_spec);
     let device = tch::Device::Cpu;
     let kinds = if args.random_only {
         vec![Glimpses::Random]
@@ -217,12 +217,8 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
         };
         println!("{name}: {} training episodes", train.len());
         if args.agent {
-            let mut agent = tap_learner::agent::Agent::new(
-                spec.clone(),
-                crate::spec::agent_config(&config),
-                device,
-                0,
-            );
+            let mut agent =
+                tap_learner::agent::Agent::new(spec.clone(), config.agent.clone(), device, 0);
             for update in 1..=args.updates {
                 let batch = random_batch(&train, &mut rng, device)?;
                 let m = agent.update(&batch, 0.5);
@@ -282,18 +278,17 @@ mod tests {
     /// not: measured, entropy estimate -9.6 -> -8.3 and prediction loss 3.05 by update 400.
     #[test]
     fn the_crossq_update_recovers_from_the_saturated_first_policy() {
-        let config = crate::config::TrainConfig::load(
+        let config = tap_run::config::TrainConfig::load(
             std::path::Path::new("configs/circle_square_crossq.toml"),
             &[],
         )
         .expect("the shipped config");
         let env_spec = CircleSquare::new().spec().clone();
-        let spec = crate::spec::network_spec(&config, &env_spec);
+        let spec = tap_run::spec::network_spec(&config, &env_spec);
         let mut rng = Pcg64::new(5, 3);
         let train = episodes(1000, Glimpses::Random, &mut rng);
         let device = tch::Device::Cpu;
-        let mut agent =
-            tap_learner::agent::Agent::new(spec, crate::spec::agent_config(&config), device, 0);
+        let mut agent = tap_learner::agent::Agent::new(spec, config.agent.clone(), device, 0);
         let log: Vec<_> = (0..800)
             .map(|_| {
                 let batch = random_batch(&train, &mut rng, device).expect("a batch");

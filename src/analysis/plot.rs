@@ -4,10 +4,10 @@
 //! One line per (run, metric), against env steps; optional moving-average smoothing; axes with
 //! numeric ticks and a legend (a 3x5 pixel font). Colours are fixed per line, in the order given
 //! (also printed to stdout, so a caption can name them). Published curves (`--reference`, see
-//! [`super::reference`]) are drawn dashed, with their mean +- one standard deviation as thin
+//! [`crate::reference`]) are drawn dashed, with their mean +- one standard deviation as thin
 //! lines of the same colour.
 
-use super::reference::ReferenceCurve;
+use crate::reference::ReferenceCurve;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -55,7 +55,7 @@ impl ReferenceArgs {
     pub fn load(&self) -> Result<Vec<ReferenceCurve>> {
         self.file
             .as_deref()
-            .map_or(Ok(Vec::new()), |f| super::reference::load(f, &self.series))
+            .map_or(Ok(Vec::new()), |f| crate::reference::load(f, &self.series))
     }
 }
 

@@ -2,7 +2,7 @@
 //! roles in one process, each with its own zenoh session) and the one-role subcommands.
 
 use crate::config::TrainConfig;
-use crate::spec::{agent_config, network_spec};
+use crate::spec::network_spec;
 use anyhow::{anyhow, Context, Result};
 use std::time::Duration;
 use tap_actor::acting::{self, ActorConfig};
@@ -30,9 +30,11 @@ pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
 /// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
 pub fn prepare_run_dir(config: &TrainConfig) -> Result<()> {
     let dir = config.run_dir();
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::create_dir_all(dir.root())
+        .with_context(|| format!("creating {}", dir.root().display()))?;
     let text = toml::to_string_pretty(config).context("writing the configuration")?;
-    std::fs::write(dir.join("config.toml"), text).context("writing config.toml")?;
+    let path = dir.config();
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -42,11 +44,11 @@ pub fn prepare_run_dir(config: &TrainConfig) -> Result<()> {
 pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     let env = env_spec(config)?;
     let a = &config.agent;
-    let per_episode = f64::from(env.step_limit) * f64::from(a.batch_episodes);
-    let final_ratio = a.utd_end.max(a.utd_start) * per_episode;
+    let (utd, steps) = (a.utd(), u64::from(env.step_limit));
+    let final_ratio = utd.peak() * (steps * u64::from(a.batch_episodes)) as f64;
     let envs = (config.task.actors * config.task.envs_per_actor) as f64;
     let rate_limiter = RateLimiterConfig {
-        samples_per_insert: Some(a.utd_start * per_episode),
+        samples_per_insert: Some(utd.samples_per_insert(0.0, steps, a.batch_episodes)),
         min_size_to_sample: config
             .task
             .learning_starts
@@ -70,7 +72,7 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     Ok(ReplayConfig {
         run: config.run.name.clone(),
         id: "replay".into(),
-        dir: config.run_dir().join("replay"),
+        dir: config.run_dir().replay(),
         capacity_transitions: config.replay.capacity,
         rate_limiter,
         checkpoint_every: Duration::from_secs(10),
@@ -81,63 +83,20 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
     })
 }
 
-/// How a process uses the machine, for its libtorch thread count.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum TorchThreads {
-    /// Shares the cores with other roles: `tap train` (every role in one process), actors and
-    /// evaluators (many small inference calls, often several processes per host).
-    Shared,
-    /// Has the host to itself: `tap learner`.
-    Alone,
-}
-
-/// Sets libtorch's intra-op threads for this process: `run.torch_threads` when given, else
-/// `OMP_NUM_THREADS` when set (libtorch reads it), else one thread for a [`TorchThreads::Shared`]
-/// process and libtorch's default for a learner alone.
-///
-/// Why one: libtorch's OpenMP threads wait for each other at every parallel operation, so a
-/// core taken by an actor stalls the whole team. Measured (ninth session, a 2-core machine,
-/// `tap train` of the CircleSquare CrossQ config at a fixed UTD of 3.5, four alternated
-/// 100-120 s pairs, `docs/benchmarks.md`): 69 ms per update with one thread against 100 ms with
-/// libtorch's default of two (92.7 ms with two and `OMP_WAIT_POLICY=PASSIVE`).
-pub fn set_torch_threads(configured: usize, process: TorchThreads) {
-    let omp_set = std::env::var_os("OMP_NUM_THREADS").is_some();
-    if let Some(n) = torch_threads(configured, process, omp_set) {
-        tch::set_num_threads(i32::try_from(n).unwrap_or(i32::MAX));
-    }
-    tracing::debug!(
-        threads = tch::get_num_threads(),
-        "libtorch intra-op threads"
-    );
-}
-
-/// The thread count [`set_torch_threads`] sets, `None` for libtorch's own choice.
-fn torch_threads(configured: usize, process: TorchThreads, omp_set: bool) -> Option<usize> {
-    match configured {
-        0 => (process == TorchThreads::Shared && !omp_set).then_some(1),
-        n => Some(n),
-    }
-}
-
 /// The learner of a run.
 pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
     let env = env_spec(config)?;
-    let a = &config.agent;
     Ok(LearnerConfig {
         run: config.run.name.clone(),
         dir: config.run_dir(),
         spec: network_spec(config, &env),
-        agent: agent_config(config),
+        agent: config.agent.clone(),
         device: tap_net::device::parse_device(&config.run.device)
             .map_err(|e| anyhow!("run.device: {e}"))?,
         seed: config.run.seed,
-        batch_episodes: a.batch_episodes,
         learning_starts: config.task.learning_starts,
         steps_per_episode: u64::from(env.step_limit),
         total_env_steps: config.task.total_env_steps,
-        utd: (a.utd_start, a.utd_end, a.utd_ramp),
-        weights_every: a.weights_every,
-        checkpoint_every: a.checkpoint_every,
     })
 }
 
@@ -355,8 +314,6 @@ impl Parts {
 
 #[cfg(test)]
 mod tests {
-    use super::{torch_threads, TorchThreads};
-
     /// Two episodes' first actions from the same observation, after real weights arrived.
     fn first_actions_twice(config_text: &str) -> (Vec<f32>, Vec<f32>) {
         let config = crate::config::TrainConfig::parse(config_text, &[]).unwrap();
@@ -387,18 +344,5 @@ mod tests {
         assert_ne!(a, b, "TAP-RND acts at random in evaluation");
         let (a, b) = first_actions_twice(include_str!("../../configs/circle_square_sac.toml"));
         assert_eq!(a, b, "SAC's deterministic evaluation policy");
-    }
-
-    #[test]
-    fn the_thread_count_follows_the_config_then_the_environment_then_the_role() {
-        // A configured count always wins.
-        assert_eq!(torch_threads(3, TorchThreads::Shared, true), Some(3));
-        assert_eq!(torch_threads(3, TorchThreads::Alone, false), Some(3));
-        // Unset: the user's OMP_NUM_THREADS stays in charge.
-        assert_eq!(torch_threads(0, TorchThreads::Shared, true), None);
-        assert_eq!(torch_threads(0, TorchThreads::Alone, true), None);
-        // Neither: one thread where roles share the cores, libtorch's default alone.
-        assert_eq!(torch_threads(0, TorchThreads::Shared, false), Some(1));
-        assert_eq!(torch_threads(0, TorchThreads::Alone, false), None);
     }
 }

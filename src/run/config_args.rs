@@ -13,6 +13,7 @@ pub struct ConfigArgs {
     /// The training configuration (TOML; see configs/).
     #[arg(long, env = "TAP_CONFIG")]
     pub config: PathBuf,
+    /// The `--set` overrides.
     #[command(flatten)]
     pub overrides: Overrides,
 }
@@ -23,6 +24,7 @@ pub struct OptionalConfigArgs {
     /// A training configuration (TOML; see configs/).
     #[arg(long, env = "TAP_CONFIG")]
     pub config: Option<PathBuf>,
+    /// The `--set` overrides.
     #[command(flatten)]
     pub overrides: Overrides,
 }

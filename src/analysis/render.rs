@@ -3,9 +3,6 @@
 //! prediction made there is right, its brightness by the confidence), and the tactile image of
 //! every step, as PNG files.
 
-use super::run_parts;
-use crate::config::TrainConfig;
-use crate::spec::{agent_config, network_spec};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -13,6 +10,9 @@ use tap_actor::env::{registry, EnvEvent, Observation, Split, Target, VectorEnv};
 use tap_actor::policy::{Policy, RandomPolicy};
 use tap_actor::sensor::touch::SURFACE_SIZE_M;
 use tap_net::nn::network::TapNetwork;
+use tap_run::config::TrainConfig;
+use tap_run::parts as run_parts;
+use tap_run::spec::network_spec;
 
 /// Arguments of `tap render`.
 #[derive(Args, Debug)]
@@ -51,13 +51,14 @@ struct Step {
 pub fn run(args: RenderArgs) -> Result<()> {
     let (task, mut policy): (String, Box<dyn Policy>) = match (&args.checkpoint, args.random) {
         (Some(run_dir), _) => {
-            let config = TrainConfig::load(&run_dir.join("config.toml"), &[])?;
+            let run_dir = tap_proto::RunDir::new(run_dir);
+            let config = TrainConfig::load(&run_dir.config(), &[])?;
             let env = run_parts::env_spec(&config)?;
             let spec = network_spec(&config, &env);
             let agent = tap_learner::process::load_network(
-                run_dir,
+                &run_dir,
                 &spec,
-                &agent_config(&config),
+                &config.agent,
                 tch::Device::Cpu,
             )?;
             let mut policy = run_parts::eval_policy(&config, 1)?;

@@ -2,7 +2,6 @@
 //! actors (`tap bench broadcast`) and how far the actors' policy lags behind the learner in a
 //! running training (`tap bench lag`).
 
-use crate::config::TrainConfig;
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -10,6 +9,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
 use tap_proto::{decode, encode, LearnerStatus, Weights, ZenohArgs, MAX_MESSAGE_BYTES};
+use tap_run::config::TrainConfig;
 use zenoh::qos::{CongestionControl, Priority};
 
 #[derive(Args, Debug)]
@@ -39,7 +39,7 @@ pub struct LagBenchArgs {
     zenoh: ZenohArgs,
     /// The running training's configuration (for its run name).
     #[command(flatten)]
-    config: super::config_args::ConfigArgs,
+    config: tap_run::config_args::ConfigArgs,
     /// Seconds to watch.
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
@@ -70,8 +70,8 @@ async fn router_or_local(zenoh: &ZenohArgs) -> Result<(ZenohArgs, Option<zenoh::
 
 pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
     let config = TrainConfig::load(&args.config, &args.set)?;
-    let env = super::run_parts::env_spec(&config)?;
-    let spec = crate::spec::network_spec(&config, &env);
+    let env = tap_run::parts::env_spec(&config)?;
+    let spec = tap_run::spec::network_spec(&config, &env);
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     let _net = tap_net::nn::network::TapNetwork::new(&vs, spec.clone());
     let template = tap_net::nn::network::TapNetwork::export_weights(&vs, &spec, 1);

@@ -1,0 +1,25 @@
+//! Looking at tap runs, apart from the product's runtime path: learning curves as PNG
+//! ([`plot`]), runs side by side and against the official curves ([`compare`],
+//! [`reference`]), evaluation episodes drawn ([`render`]), PNG files ([`png`]), and the
+//! benchmarks that the project's numbers come from ([`bench`], [`bench_net`], [`perception`]).
+//!
+//! Each command module has its `clap` arguments and a `run` that the `tap` binary dispatches to.
+
+pub mod bench;
+pub mod bench_net;
+pub mod compare;
+pub mod heap;
+pub mod perception;
+pub mod plot;
+pub mod png;
+pub mod reference;
+pub mod render;
+
+/// A multi-thread tokio runtime (zenoh needs one) for the benchmarks that talk over zenoh.
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    use anyhow::Context;
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
+}
