@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The issue's learning-curve benchmark: TAP-CrossQ, TAP-SAC and TAP-RND on CircleSquare, one seed
+# The CircleSquare learning curves: TAP-CrossQ, TAP-SAC and TAP-RND on CircleSquare, one seed
 # each, for the configs' full 250k env steps, then one table and one plot of them against the
 # official implementation's published curves (docs/reference/circle-square-official.csv). On a
 # 2-core CPU this takes about a day one after another (CrossQ's ~690k updates are most of it);

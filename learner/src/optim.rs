@@ -48,7 +48,7 @@ pub struct AdamW {
     v: Tensor,
     steps: u64,
     /// Two work buffers of the slice's size, so a step allocates nothing: fresh megabyte-sized
-    /// temporaries each step cost more in page faults than the arithmetic (`docs/benchmarks.md`).
+    /// temporaries each step cost more in page faults than the arithmetic (`docs/design-decisions.md`).
     scratch: [Tensor; 2],
     /// Whether steps run as the host loop: all four slices are contiguous CPU f32 and pairwise
     /// disjoint. Fixed at construction (the tensors are never replaced, only written).
@@ -105,7 +105,7 @@ impl AdamW {
 
     /// The step as one pass over memory in Rust, for host tensors (returns false, doing
     /// nothing, otherwise). Twelve libtorch kernels each read and write the whole slice; on the
-    /// CPU this loop reads it once and was 3 ms of a 30 ms update (`docs/benchmarks.md`). The
+    /// CPU this loop reads it once and was 3 ms of a 30 ms update (`docs/design-decisions.md`). The
     /// arithmetic is [`AdamW::apply_with_tensor_ops`]'s, in f32, in the same order (tested).
     fn apply_on_host(&mut self, s: &StepScalars) -> bool {
         if !self.on_host {

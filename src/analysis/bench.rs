@@ -223,7 +223,8 @@ fn thread_cpu_seconds() -> Option<f64> {
 }
 
 async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
-    let dir = tempfile_dir()?;
+    let temp = tempfile::tempdir().context("creating the replay's temporary folder")?;
+    let dir = temp.path().to_path_buf();
     let endpoint = format!("tcp/127.0.0.1:{}", args.port);
     let run = "bench";
     let keys = RunKeys::new(run).map_err(|e| anyhow!(e))?;
@@ -346,7 +347,6 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
     }
     let _ = stop_tx.send(());
     server.await??;
-    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
 
@@ -422,10 +422,4 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         lc.agent.policy_updates,
     );
     Ok(())
-}
-
-fn tempfile_dir() -> Result<std::path::PathBuf> {
-    let dir = std::env::temp_dir().join(format!("tap-bench-replay-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    Ok(dir)
 }

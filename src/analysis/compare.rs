@@ -204,7 +204,8 @@ mod tests {
 
     #[test]
     fn a_row_from_a_run_folder() {
-        let dir = std::env::temp_dir().join(format!("tap-compare-{}", std::process::id()));
+        let temp = tempfile::tempdir().unwrap();
+        let dir = temp.path().join("run");
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(
             dir.join("config.toml"),

@@ -279,7 +279,8 @@ mod tests {
     #[test]
     fn the_crossq_update_recovers_from_the_saturated_first_policy() {
         let config = tap_run::config::TrainConfig::load(
-            std::path::Path::new("configs/circle_square_crossq.toml"),
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../configs/circle_square_crossq.toml"),
             &[],
         )
         .expect("the shipped config");

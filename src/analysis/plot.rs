@@ -2,10 +2,11 @@
 //! the event files for everything else).
 //!
 //! One line per (run, metric), against env steps; optional moving-average smoothing; axes with
-//! numeric ticks and a legend (a 3x5 pixel font). Colours are fixed per line, in the order given
-//! (also printed to stdout, so a caption can name them). Published curves (`--reference`, see
-//! [`crate::reference`]) are drawn dashed, with their mean +- one standard deviation as thin
-//! lines of the same colour.
+//! numeric ticks and a legend, drawn with `plotters` (DejaVu Sans, anti-aliased). Colours are
+//! fixed per line, in the order given (also printed to stdout, so a caption can name them).
+//! Published curves (`--reference`, see [`crate::reference`]) are drawn dashed over a shaded
+//! band of their mean +- one standard deviation. The legend goes to the corner of the plot
+//! where it covers the fewest points.
 
 use crate::reference::ReferenceCurve;
 use anyhow::{bail, Context, Result};
@@ -68,6 +69,7 @@ pub struct Curve {
     pub points: Vec<(f64, f64)>,
 }
 
+/// The lines' colours, in order (matplotlib's tab10).
 const COLOURS: [[u8; 3]; 8] = [
     [31, 119, 180],
     [255, 127, 14],
@@ -78,136 +80,6 @@ const COLOURS: [[u8; 3]; 8] = [
     [227, 119, 194],
     [127, 127, 127],
 ];
-
-/// 3x5 glyphs of `0-9 A-Z k . - / _ ( ) : + =` (and a blank), one row per `u8` (low 3 bits,
-/// left = 4).
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
-        'A' => [2, 5, 7, 5, 5],
-        'B' => [6, 5, 6, 5, 6],
-        'C' => [3, 4, 4, 4, 3],
-        'D' => [6, 5, 5, 5, 6],
-        'E' => [7, 4, 6, 4, 7],
-        'F' => [7, 4, 6, 4, 4],
-        'G' => [3, 4, 5, 5, 3],
-        'H' => [5, 5, 7, 5, 5],
-        'I' => [7, 2, 2, 2, 7],
-        'J' => [1, 1, 1, 5, 2],
-        'K' => [5, 5, 6, 5, 5],
-        'L' => [4, 4, 4, 4, 7],
-        'M' => [5, 7, 7, 5, 5],
-        'N' => [6, 5, 5, 5, 5],
-        'O' => [2, 5, 5, 5, 2],
-        'P' => [6, 5, 6, 4, 4],
-        'Q' => [2, 5, 5, 6, 3],
-        'R' => [6, 5, 6, 5, 5],
-        'S' => [3, 4, 2, 1, 6],
-        'T' => [7, 2, 2, 2, 2],
-        'U' => [5, 5, 5, 5, 7],
-        'V' => [5, 5, 5, 5, 2],
-        'W' => [5, 5, 7, 7, 5],
-        'X' => [5, 5, 2, 5, 5],
-        'Y' => [5, 5, 2, 2, 2],
-        'Z' => [7, 1, 2, 4, 7],
-        '/' => [1, 1, 2, 4, 4],
-        '_' => [0, 0, 0, 0, 7],
-        '(' => [1, 2, 2, 2, 1],
-        ')' => [4, 2, 2, 2, 4],
-        ':' => [0, 2, 0, 2, 0],
-        '+' => [0, 2, 7, 2, 0],
-        '=' => [0, 7, 0, 7, 0],
-        ' ' => [0; 5],
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        'k' => [4, 5, 6, 5, 5],
-        _ => return None,
-    })
-}
-
-/// How a line is drawn: two pixels wide, two wide in 6-pixel dashes, or one wide.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Stroke {
-    Solid,
-    Dashed,
-    Thin,
-}
-
-struct Canvas {
-    w: usize,
-    h: usize,
-    rgb: Vec<u8>,
-}
-
-impl Canvas {
-    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            let at = (y as usize * self.w + x as usize) * 3;
-            self.rgb[at..at + 3].copy_from_slice(&c);
-        }
-    }
-
-    fn line(&mut self, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
-        self.stroke(a, b, c, Stroke::Solid);
-    }
-
-    /// A line in `stroke`'s pattern; the dash phase `k / 6` restarts with each segment.
-    fn stroke(&mut self, a: (f64, f64), b: (f64, f64), c: [u8; 3], stroke: Stroke) {
-        let n = (a.0 - b.0).abs().max((a.1 - b.1).abs()).ceil().max(1.0) as i64;
-        for k in 0..=n {
-            if stroke == Stroke::Dashed && (k / 6) % 2 == 1 {
-                continue;
-            }
-            let t = k as f64 / n as f64;
-            let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
-            self.put(x.round() as i64, y.round() as i64, c);
-            if stroke != Stroke::Thin {
-                self.put(x.round() as i64, y.round() as i64 + 1, c);
-            }
-        }
-    }
-
-    fn rect(&mut self, x: (i64, i64), y: (i64, i64), c: [u8; 3]) {
-        for yy in y.0..y.1 {
-            for xx in x.0..x.1 {
-                self.put(xx, yy, c);
-            }
-        }
-    }
-
-    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64) {
-        let mut cx = x;
-        for ch in s.chars() {
-            if let Some(g) = glyph(ch) {
-                for (r, bits) in g.iter().enumerate() {
-                    for col in 0..3 {
-                        if bits & (4 >> col) != 0 {
-                            for dy in 0..scale {
-                                for dx in 0..scale {
-                                    self.put(
-                                        cx + col * scale + dx,
-                                        y + r as i64 * scale + dy,
-                                        [0; 3],
-                                    );
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-            cx += 4 * scale;
-        }
-    }
-}
 
 fn tick_label(v: f64) -> String {
     if v == 0.0 {
@@ -298,8 +170,8 @@ pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result
     Ok(curves)
 }
 
-/// Draws `curves` and, dashed, `references` into the PNG `out` (see the module doc); the x axis
-/// spans both.
+/// Draws `curves` and, dashed over their bands, `references` into the PNG `out` (see the
+/// module doc); the x axis spans both.
 pub fn draw(
     curves: &[Curve],
     references: &[ReferenceCurve],
@@ -307,9 +179,11 @@ pub fn draw(
     size: (usize, usize),
     out: &Path,
 ) -> Result<()> {
+    use plotters::prelude::*;
     if curves.is_empty() && references.is_empty() {
         bail!("nothing to plot");
     }
+    register_font()?;
     let run_points = curves.iter().flat_map(|c| c.points.iter().copied());
     let reference_points = references.iter().flat_map(|r| {
         r.points
@@ -332,94 +206,137 @@ pub fn draw(
     if y1 - y0 < 1e-9 {
         y1 = y0 + 1.0;
     }
+    if x1 - x0 < 1e-9 {
+        x1 = x0 + 1.0;
+    }
     let (w, h) = (size.0.max(200), size.1.max(150));
-    let mut canvas = Canvas {
-        w,
-        h,
-        rgb: vec![255; w * h * 3],
-    };
-    let (left, right, top, bottom) = (70.0, 20.0, 20.0, 40.0);
-    let px = |x: f64| left + (x - x0) / (x1 - x0).max(1e-9) * (w as f64 - left - right);
-    let py = |y: f64| h as f64 - bottom - (y - y0) / (y1 - y0) * (h as f64 - top - bottom);
-    let grey = [200, 200, 200];
-    for k in 0..=5 {
-        let fx = x0 + (x1 - x0) * k as f64 / 5.0;
-        let fy = y0 + (y1 - y0) * k as f64 / 5.0;
-        canvas.line((px(fx), top), (px(fx), h as f64 - bottom), grey);
-        canvas.line((left, py(fy)), (w as f64 - right, py(fy)), grey);
-        canvas.text(
-            px(fx) as i64 - 10,
-            h as i64 - bottom as i64 + 10,
-            &tick_label(fx),
-            2,
-        );
-        canvas.text(5, py(fy) as i64 - 5, &tick_label(fy), 2);
-    }
-    let mut legend = Vec::new();
-    // References first, so the runs are drawn over them.
-    for (i, reference) in references.iter().enumerate() {
-        let colour = COLOURS[(curves.len() + i) % COLOURS.len()];
-        let faint = colour.map(|c| ((c as u16 + 2 * 255) / 3) as u8);
-        for pair in reference.points.windows(2) {
-            let (a, b) = (pair[0], pair[1]);
-            for sign in [-1.0, 1.0] {
-                canvas.stroke(
-                    (px(a.0), py(a.1 + sign * a.2)),
-                    (px(b.0), py(b.1 + sign * b.2)),
-                    faint,
-                    Stroke::Thin,
-                );
-            }
-            canvas.stroke(
-                (px(a.0), py(a.1)),
-                (px(b.0), py(b.1)),
-                colour,
-                Stroke::Dashed,
-            );
-        }
-        let label = format!("reference {} (mean +- std)", reference.name);
-        println!(
-            "rgb{colour:?}, dashed: {label} ({} points)",
-            reference.points.len()
-        );
-        legend.push((colour, label));
-    }
-    for (i, curve) in curves.iter().enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
-        let points = &curve.points;
-        for pair in points.windows(2) {
-            canvas.line(
-                (px(pair[0].0), py(pair[0].1)),
-                (px(pair[1].0), py(pair[1].1)),
-                colour,
-            );
-        }
-        if points.len() == 1 {
-            canvas.line(
-                (px(points[0].0) - 2.0, py(points[0].1)),
-                (px(points[0].0) + 2.0, py(points[0].1)),
-                colour,
-            );
-        }
-        println!("rgb{colour:?}: {} ({} points)", curve.label, points.len());
-        legend.push((colour, curve.label.clone()));
-    }
-    let drawn: Vec<(f64, f64)> = curves
-        .iter()
-        .flat_map(|c| c.points.iter().map(|p| (px(p.0), py(p.1))))
-        .chain(
-            references
+    let mut rgb = vec![255u8; w * h * 3];
+    let plot_err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", out.display());
+    let mut legend_entries = Vec::new();
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w as u32, h as u32)).into_drawing_area();
+        let mut chart = ChartBuilder::on(&root)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| plot_err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("env steps")
+            .x_labels(6)
+            .y_labels(6)
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
+            .label_style(("sans-serif", 14))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| plot_err(&e))?;
+        // References first, so the runs are drawn over them.
+        for (i, reference) in references.iter().enumerate() {
+            let [r, g, b] = COLOURS[(curves.len() + i) % COLOURS.len()];
+            let colour = RGBColor(r, g, b);
+            let band: Vec<(f64, f64)> = reference
+                .points
                 .iter()
-                .flat_map(|r| r.points.iter().map(|p| (px(p.0), py(p.1)))),
-        )
-        .collect();
-    let area = (
-        (left as i64, w as i64 - right as i64),
-        (top as i64, h as i64 - bottom as i64),
-    );
-    let at = legend_corner(&drawn, legend_size(&legend), area);
-    draw_legend(&mut canvas, &legend, at);
-    std::fs::write(out, crate::png::encode(w, h, 3, &canvas.rgb))
+                .map(|p| (p.0, p.1 + p.2))
+                .chain(reference.points.iter().rev().map(|p| (p.0, p.1 - p.2)))
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    colour.mix(0.18).filled(),
+                )))
+                .map_err(|e| plot_err(&e))?;
+            let label = format!("reference {} (mean +- std)", reference.name);
+            chart
+                .draw_series(DashedLineSeries::new(
+                    reference.points.iter().map(|p| (p.0, p.1)),
+                    8,
+                    5,
+                    colour.stroke_width(2),
+                ))
+                .map_err(|e| plot_err(&e))?
+                .label(label.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            println!(
+                "rgb{:?}, dashed over a band: {label} ({} points)",
+                [r, g, b],
+                reference.points.len()
+            );
+            legend_entries.push(label);
+        }
+        for (i, curve) in curves.iter().enumerate() {
+            let [r, g, b] = COLOURS[i % COLOURS.len()];
+            let colour = RGBColor(r, g, b);
+            chart
+                .draw_series(LineSeries::new(
+                    curve.points.iter().copied(),
+                    colour.stroke_width(2),
+                ))
+                .map_err(|e| plot_err(&e))?
+                .label(curve.label.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            if curve.points.len() == 1 {
+                chart
+                    .draw_series(std::iter::once(Circle::new(
+                        curve.points[0],
+                        3,
+                        colour.filled(),
+                    )))
+                    .map_err(|e| plot_err(&e))?;
+            }
+            println!(
+                "rgb{:?}: {} ({} points)",
+                [r, g, b],
+                curve.label,
+                curve.points.len()
+            );
+            legend_entries.push(curve.label.clone());
+        }
+        // The plot area in pixels, for the legend's corner.
+        let (xs, ys) = chart.plotting_area().get_pixel_range();
+        let drawn: Vec<(f64, f64)> = curves
+            .iter()
+            .flat_map(|c| c.points.iter().copied())
+            .chain(
+                references
+                    .iter()
+                    .flat_map(|r| r.points.iter().map(|p| (p.0, p.1))),
+            )
+            .map(|(x, y)| {
+                let (px, py) = chart.backend_coord(&(x, y));
+                (f64::from(px), f64::from(py))
+            })
+            .collect();
+        let area = (
+            (i64::from(xs.start), i64::from(xs.end)),
+            (i64::from(ys.start), i64::from(ys.end)),
+        );
+        let size = legend_size(&legend_entries);
+        let corner = legend_corner(&drawn, size, area);
+        let position = match (corner.0 <= area.0 .0 + 8, corner.1 <= area.1 .0 + 8) {
+            (true, true) => SeriesLabelPosition::UpperLeft,
+            (false, true) => SeriesLabelPosition::UpperRight,
+            (true, false) => SeriesLabelPosition::LowerLeft,
+            (false, false) => SeriesLabelPosition::LowerRight,
+        };
+        chart
+            .configure_series_labels()
+            .position(position)
+            .margin(8)
+            .label_font(("sans-serif", 13))
+            .background_style(WHITE.mix(0.9))
+            .border_style(RGBColor(200, 200, 200))
+            .draw()
+            .map_err(|e| plot_err(&e))?;
+        root.present().map_err(|e| plot_err(&e))?;
+    }
+    std::fs::write(out, crate::png::encode(w, h, 3, &rgb))
         .with_context(|| format!("writing {}", out.display()))?;
     println!(
         "x: env steps {x0}..{x1}; y: {y0:.3}..{y1:.3}; wrote {}",
@@ -428,8 +345,25 @@ pub fn draw(
     Ok(())
 }
 
+/// Registers DejaVu Sans (from the `dejavu` crate) as plotters' `sans-serif`, once.
+fn register_font() -> Result<()> {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(
+            "sans-serif",
+            plotters::style::FontStyle::Normal,
+            dejavu::sans::regular(),
+        )
+        .is_ok()
+    });
+    if !ok {
+        bail!("the DejaVu Sans font did not load");
+    }
+    Ok(())
+}
+
 /// Height of one legend row, in pixels.
-const LEGEND_ROW: i64 = 14;
+const LEGEND_ROW: i64 = 18;
 
 /// The top left corner, 8 pixels inside one of the plot `area`'s corners (x range, y range),
 /// where a legend of `size` covers the fewest `drawn` points (the first such in the order top
@@ -456,28 +390,11 @@ fn legend_corner(
         .unwrap_or((left, top))
 }
 
-/// The legend's width and height in pixels, its white margin included.
-fn legend_size(entries: &[([u8; 3], String)]) -> (i64, i64) {
-    let chars = entries
-        .iter()
-        .map(|e| e.1.chars().count())
-        .max()
-        .unwrap_or(0) as i64;
-    (28 + chars * 8 + 8, LEGEND_ROW * entries.len() as i64 + 4)
-}
-
-/// The legend with its top left corner at `at`: a swatch and the label, upper-cased, per line,
-/// on white.
-fn draw_legend(canvas: &mut Canvas, entries: &[([u8; 3], String)], at: (i64, i64)) {
-    let (lw, lh) = legend_size(entries);
-    let (x, y) = at;
-    canvas.rect((x, x + lw), (y, y + lh), [255; 3]);
-    let (x, y) = (x + 4, y + 4);
-    for (k, (colour, label)) in entries.iter().enumerate() {
-        let yy = y + LEGEND_ROW * k as i64;
-        canvas.rect((x, x + 20), (yy + 4, yy + 6), *colour);
-        canvas.text(x + 28, yy, &label.to_uppercase(), 2);
-    }
+/// About the legend's width and height in pixels (13-pixel DejaVu Sans: about 7 pixels a
+/// character), its margin included.
+fn legend_size(labels: &[String]) -> (i64, i64) {
+    let chars = labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as i64;
+    (40 + chars * 7 + 10, LEGEND_ROW * labels.len() as i64 + 10)
 }
 
 #[cfg(test)]
@@ -492,14 +409,6 @@ mod tests {
         assert_eq!(legend_corner(&[(10.0, 10.0)], (20, 10), area), (72, 8));
         let top = [(10.0, 10.0), (80.0, 10.0)];
         assert_eq!(legend_corner(&top, (20, 10), area), (8, 82));
-    }
-
-    #[test]
-    fn legend_labels_have_glyphs() {
-        let label = "runs/cs-crossq-v12 eval/final_accuracy reference sac/train_avg (mean +- std)";
-        for c in label.to_uppercase().chars() {
-            assert!(glyph(c).is_some(), "no glyph for {c:?}");
-        }
     }
 
     #[test]

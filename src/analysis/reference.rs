@@ -139,8 +139,8 @@ mod tests {
 
     #[test]
     fn the_shipped_official_curves_load() {
-        let path =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/reference/circle-square-official.csv");
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../docs/reference/circle-square-official.csv");
         let curves = load(&path, &[]).unwrap();
         let names: Vec<&str> = curves.iter().map(|c| c.name.as_str()).collect();
         assert_eq!(

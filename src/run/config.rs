@@ -91,7 +91,7 @@ pub struct NetworkSection {
     /// A LayerNorm on the backbone's output. Off by default, as in the official implementation
     /// (its heads see the raw residual stream, ~10x unit scale after `Dense * sqrt(128)`): a
     /// faithful re-implementation learns CircleSquare with CrossQ from 26k env steps without it
-    /// and stays at chance through 50k with it (`docs/learning-curves.md`, sixth session).
+    /// and stays at chance through 50k with it (`docs/design-decisions.md`).
     #[serde(default)]
     pub final_layer_norm: bool,
     /// The sequence model: `transformer` (TAP) or `lstm` (TAP-*-LSTM; the fields above then

@@ -1,6 +1,6 @@
 //! Direct access to the values of a contiguous CPU `f32` tensor, for the few element-wise loops
 //! (dropout masks, the optimiser step) that are cheaper written once in Rust than as a chain of
-//! libtorch kernels, each a full pass over memory with its own dispatch (`docs/benchmarks.md`).
+//! libtorch kernels, each a full pass over memory with its own dispatch (`docs/design-decisions.md`).
 
 use tch::{Device, Kind, Tensor};
 

@@ -3,7 +3,7 @@
 //! `y = x * m / (1 - p)`, `m_i ~ Bernoulli(1 - p)` independently, in train mode; `y = x`
 //! otherwise: libtorch's (inverted) dropout. On the CPU libtorch draws the mask one element at a
 //! time from its Mersenne Twister (`bernoulli_`), which made dropout about 70% of a training
-//! forward pass of the transformer (`docs/benchmarks.md`); here the mask comes from SplitMix64,
+//! forward pass of the transformer (`docs/design-decisions.md`); here the mask comes from SplitMix64,
 //! two 32-bit draws per 64-bit word, seeded for each mask by one draw from libtorch's default
 //! generator, so `tch::manual_seed` still fixes every mask. On other devices libtorch's own
 //! dropout runs (its GPU generator is fast, and a host-made mask would cost a copy).

@@ -159,7 +159,7 @@ impl BatchRenorm {
     /// Train mode before (or without) the renormalisation corrections: plain batch
     /// normalisation, `y = gamma * (x - mu_B) / sqrt(var_B + eps) + beta`, as libtorch's fused
     /// kernel (one op forward, one backward, instead of about ten of each; on these small
-    /// tensors the op count is what costs, see `docs/benchmarks.md`). libtorch's own running
+    /// tensors the op count is what costs, see `docs/design-decisions.md`). libtorch's own running
     /// update would use the unbiased variance, so the statistics are updated here with the
     /// biased one the reference code keeps, recovered from the kernel's `1 / sqrt(var_B + eps)`.
     fn batch_norm(&mut self, x: &Tensor) -> Tensor {
