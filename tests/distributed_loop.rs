@@ -101,8 +101,9 @@ fn check_circle_square_episode(e: &Episode) {
     );
 }
 
-async fn sample(session: &zenoh::Session, n: u32) -> Vec<Episode> {
-    let keys = RunKeys::new(RUN).unwrap();
+/// `n` episodes sampled from the replay of run `run`.
+async fn sample(session: &zenoh::Session, run: &str, n: u32) -> Vec<Episode> {
+    let keys = RunKeys::new(run).unwrap();
     let request = SampleRequest {
         batch_size: n,
         max_wait_ms: 2000,
@@ -166,7 +167,7 @@ async fn replay_and_actors_survive_kills_and_restarts() {
 
     // Contents: sampled episodes are real CircleSquare rollouts.
     let session = test_session(&endpoint).await;
-    let batch = sample(&session, 12).await;
+    let batch = sample(&session, RUN, 12).await;
     assert_eq!(batch.len(), 12);
     for e in &batch {
         check_circle_square_episode(e);
@@ -251,7 +252,7 @@ async fn replay_and_actors_survive_kills_and_restarts() {
     }
     assert!(back.episodes_sampled >= 12, "sampling counters survive too");
     let session = test_session(&endpoint).await;
-    for e in sample(&session, 4).await {
+    for e in sample(&session, RUN, 4).await {
         check_circle_square_episode(&e);
     }
     drop(session);
@@ -323,21 +324,8 @@ async fn a_replay_killed_mid_run_restores_every_episode_from_its_log() {
         assert_eq!(back.actors[actor].episodes, *n, "{actor}");
     }
     let session = test_session(&endpoint).await;
-    let keys = RunKeys::new(RUN).unwrap();
-    let request = SampleRequest {
-        batch_size: 8,
-        max_wait_ms: 2000,
-        samples_per_insert: None,
-        min_policy_version: None,
-    };
-    match tap_proto::client::sample(&session, &keys, &request, Duration::from_secs(5))
-        .await
-        .expect("sampling")
-    {
-        SampleReply::Batch { episodes, .. } => {
-            episodes.iter().for_each(check_circle_square_episode)
-        }
-        SampleReply::NotReady { reason } => panic!("not ready: {reason}"),
+    for e in sample(&session, RUN, 8).await {
+        check_circle_square_episode(&e);
     }
     drop(session);
     assert!(replay.terminate().success());

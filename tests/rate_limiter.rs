@@ -11,15 +11,13 @@ use tap_proto::{SampleReply, SampleRequest};
 
 const RUN: &str = "it-limit";
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sampling_waits_and_actors_pause_on_the_gate() {
-    let dir = tempfile::tempdir().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    // 2 samples per insert, min size 4, error buffer 8: diff = 2 * inserts - samples in [0, 16].
+/// A replay of `run` at 2 samples per insert (min size 4, error buffer 8: diff = 2 * inserts -
+/// samples in [0, 16]) and one actor holding one episode, once the actor is held at 8 inserts.
+fn replay_held_at_eight_inserts(dir: &std::path::Path, endpoint: &str, run: &str) -> (Proc, Proc) {
     let replay = start_replay(
-        dir.path(),
-        &endpoint,
-        RUN,
+        dir,
+        endpoint,
+        run,
         &[
             "--samples-per-insert",
             "2",
@@ -29,20 +27,21 @@ async fn sampling_waits_and_actors_pause_on_the_gate() {
             "8",
         ],
     );
-    let keys = RunKeys::new(RUN).unwrap();
-    let actor = start_actor(
-        dir.path(),
-        &endpoint,
-        RUN,
-        "a1",
-        &["--envs", "1", "--backlog", "1"],
-    );
-
-    // With nobody sampling, grants stop at 8 inserts (diff 16) and the actor holds, exactly.
-    wait_stats(&endpoint, RUN, Duration::from_secs(30), "8 inserts", |s| {
+    let actor = start_actor(dir, endpoint, run, "a1", &["--envs", "1", "--backlog", "1"]);
+    wait_stats(endpoint, run, Duration::from_secs(30), "8 inserts", |s| {
         s.episodes_inserted >= 8
     });
     std::thread::sleep(Duration::from_millis(1500));
+    (replay, actor)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sampling_waits_and_actors_pause_on_the_gate() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    // With nobody sampling, grants stop at 8 inserts (diff 16) and the actor holds, exactly.
+    let (replay, actor) = replay_held_at_eight_inserts(dir.path(), &endpoint, RUN);
+    let keys = RunKeys::new(RUN).unwrap();
     let held = stats_once(&endpoint, RUN).unwrap();
     assert_eq!(held.episodes_inserted, 8, "no insert past the ratio");
     assert!(!held.rate_limiter.can_insert);
@@ -129,32 +128,8 @@ async fn a_sample_request_sets_the_ratio_for_the_inserts_that_follow() {
     const RUN: &str = "it-ratio";
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let replay = start_replay(
-        dir.path(),
-        &endpoint,
-        RUN,
-        &[
-            "--samples-per-insert",
-            "2",
-            "--min-size",
-            "4",
-            "--error-buffer",
-            "8",
-        ],
-    );
+    let (replay, actor) = replay_held_at_eight_inserts(dir.path(), &endpoint, RUN);
     let keys = RunKeys::new(RUN).unwrap();
-    let actor = start_actor(
-        dir.path(),
-        &endpoint,
-        RUN,
-        "a1",
-        &["--envs", "1", "--backlog", "1"],
-    );
-    // diff = 2 * inserts - samples in [0, 16]: held at 8 inserts.
-    wait_stats(&endpoint, RUN, Duration::from_secs(30), "8 inserts", |s| {
-        s.episodes_inserted >= 8
-    });
-    std::thread::sleep(Duration::from_millis(1500));
     assert_eq!(stats_once(&endpoint, RUN).unwrap().episodes_inserted, 8);
 
     let session = test_session(&endpoint).await;

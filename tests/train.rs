@@ -448,17 +448,6 @@ fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
             .and_then(|t| t.trim().parse().ok())
             .unwrap_or(0)
     };
-    let wait_for = |what: &str, proc: &Proc, done: &dyn Fn() -> bool| {
-        let started = std::time::Instant::now();
-        while !done() {
-            assert!(
-                started.elapsed() < Duration::from_secs(300),
-                "timed out waiting for {what}:\n{}",
-                proc.log_text()
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    };
 
     let first = Proc::spawn("first", dir.path(), &args);
     wait_for("five broadcasts", &first, &|| version() >= 5);
@@ -501,6 +490,19 @@ fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
     );
 }
 
+/// Waits up to 300 s for `done`, failing with `proc`'s log.
+fn wait_for(what: &str, proc: &Proc, done: &dyn Fn() -> bool) {
+    let started = std::time::Instant::now();
+    while !done() {
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "timed out waiting for {what}:\n{}",
+            proc.log_text()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// The updates of the last row of a `metrics.csv` (0 if it has none).
 fn last_updates(csv: &str) -> u64 {
     csv.lines()
@@ -536,17 +538,6 @@ fn a_run_stopped_by_sigint_checkpoints_and_a_restart_resumes_from_it() {
     let args = train_args(&config, "it-sigint", &runs, &sets);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let metrics = || std::fs::read_to_string(run.join("metrics.csv")).unwrap_or_default();
-    let wait_for = |what: &str, proc: &Proc, done: &dyn Fn() -> bool| {
-        let started = std::time::Instant::now();
-        while !done() {
-            assert!(
-                started.elapsed() < Duration::from_secs(300),
-                "timed out waiting for {what}:\n{}",
-                proc.log_text()
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    };
 
     let first = Proc::spawn("first", dir.path(), &args);
     wait_for("50 updates", &first, &|| last_updates(&metrics()) >= 50);

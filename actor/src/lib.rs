@@ -18,6 +18,8 @@
 //! tokio runtime. The two meet at bounded channels, so a slow network pauses stepping instead of
 //! losing episodes.
 
+#![deny(missing_docs)]
+
 pub mod acting;
 pub mod data;
 pub mod env;

@@ -6,6 +6,15 @@ use tap_actor::env::registry::make;
 use tap_actor::env::starstruck::{Scene, Shape, STEP_LIMIT};
 use tap_actor::env::{Observation, Split, Target};
 
+/// The star-shaped objects of `scene`, counted by shape.
+fn stars_in(scene: &Scene) -> usize {
+    scene
+        .objects
+        .iter()
+        .filter(|(shape, _)| *shape == Shape::Star)
+        .count()
+}
+
 #[test]
 fn episodes_count_stars_and_reproduce() {
     let mut env = make("starstruck", Split::Eval).expect("the task");
@@ -16,11 +25,7 @@ fn episodes_count_stars_and_reproduce() {
     env.reset(&mut rng, &mut obs);
     let episode = env.episode();
     let scene = Scene::generate(Split::Eval, episode["scene"].as_u64().unwrap());
-    let stars = scene
-        .objects
-        .iter()
-        .filter(|(shape, _)| *shape == Shape::Star)
-        .count();
+    let stars = stars_in(&scene);
     assert!((1..=3).contains(&stars), "{stars} stars");
     // The class of one star is 0.
     assert_eq!(episode["label"].as_u64().unwrap() as usize, stars - 1);
@@ -57,11 +62,7 @@ fn scenes_hold_one_to_three_stars_apart_among_up_to_five_distractors() {
     let mut per_label = [0usize; 3];
     for index in 0..300 {
         let scene = Scene::generate(Split::Train, index);
-        let stars = scene
-            .objects
-            .iter()
-            .filter(|(shape, _)| *shape == Shape::Star)
-            .count();
+        let stars = stars_in(&scene);
         assert!((1..=3).contains(&stars), "scene {index}: {stars} stars");
         assert!(scene.objects.len() - stars <= 5, "scene {index}");
         per_label[stars - 1] += 1;

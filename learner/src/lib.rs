@@ -3,6 +3,8 @@
 //! `tap-net` crate (`learner/net/`), which actors share for inference. `on_policy` holds the
 //! PPO and HAM objectives of the comparison systems.
 
+#![deny(missing_docs)]
+
 pub mod agent;
 pub mod batch;
 pub mod flat;

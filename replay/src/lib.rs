@@ -13,6 +13,8 @@
 //! the same frames. A sample reply splices stored frames together, so serving a batch costs a copy
 //! of its bytes and nothing else.
 
+#![deny(missing_docs)]
+
 pub mod rate_limiter;
 pub mod server;
 pub mod storage;

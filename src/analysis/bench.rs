@@ -9,6 +9,7 @@ use tap_actor::env::{registry, Split, VectorEnv};
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, SampleReply, SampleRequest, ZenohArgs};
 
+/// The benchmarks.
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Environment steps/s on one thread, random actions, auto-reset included.
@@ -26,6 +27,7 @@ pub enum BenchCommand {
     Lag(crate::bench_net::LagBenchArgs),
 }
 
+/// Arguments of `tap bench learner`.
 #[derive(Args, Debug)]
 pub struct LearnerBenchArgs {
     /// The training configuration.
@@ -42,6 +44,7 @@ pub struct LearnerBenchArgs {
     threads: Option<i32>,
 }
 
+/// Arguments of `tap bench env`.
 #[derive(Args, Debug)]
 pub struct EnvBenchArgs {
     /// Task id.
@@ -55,6 +58,7 @@ pub struct EnvBenchArgs {
     seconds: f64,
 }
 
+/// Arguments of `tap bench replay`.
 #[derive(Args, Debug)]
 pub struct ReplayBenchArgs {
     /// Episodes to insert.
@@ -74,6 +78,7 @@ pub struct ReplayBenchArgs {
     port: u16,
 }
 
+/// `tap bench`: runs one benchmark.
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),

@@ -12,6 +12,7 @@ use tap_proto::{decode, encode, LearnerStatus, Weights, ZenohArgs, MAX_MESSAGE_B
 use tap_run::config::TrainConfig;
 use zenoh::qos::{CongestionControl, Priority};
 
+/// Arguments of `tap bench broadcast`.
 #[derive(Args, Debug)]
 pub struct BroadcastBenchArgs {
     #[command(flatten)]
@@ -33,6 +34,7 @@ pub struct BroadcastBenchArgs {
     interval_ms: u64,
 }
 
+/// Arguments of `tap bench lag`.
 #[derive(Args, Debug)]
 pub struct LagBenchArgs {
     #[command(flatten)]
@@ -68,6 +70,7 @@ async fn router_or_local(zenoh: &ZenohArgs) -> Result<(ZenohArgs, Option<zenoh::
     Ok((ZenohArgs::connect_to(&endpoint), Some(router)))
 }
 
+/// `tap bench broadcast`: weight-broadcast latency, publisher to decoding subscribers.
 pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
     let config = TrainConfig::load(&args.config, &args.set)?;
     let env = tap_run::parts::env_spec(&config)?;
@@ -152,6 +155,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// `tap bench lag`: how many weights versions a running training's actors trail its learner.
 pub async fn lag(args: LagBenchArgs) -> Result<()> {
     let config = args.config.load()?;
     let keys = RunKeys::new(&config.run.name).map_err(|e| anyhow!(e))?;

@@ -102,6 +102,7 @@ fn wall(seconds: f64) -> String {
     format!("{}h{:02}", minutes / 60, minutes % 60)
 }
 
+/// `tap compare`: the runs side by side as a table (and CSV, and a PNG of a curve).
 pub fn run(args: CompareArgs) -> Result<()> {
     let rows = args
         .runs

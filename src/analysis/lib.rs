@@ -5,6 +5,8 @@
 //!
 //! Each command module has its `clap` arguments and a `run` that the `tap` binary dispatches to.
 
+#![deny(missing_docs)]
+
 pub mod bench;
 pub mod bench_net;
 pub mod compare;

@@ -24,6 +24,7 @@ use tap_net::nn::network::TapNetwork;
 use tap_proto::Episode;
 use tch::{nn, Kind};
 
+/// Arguments of `tap bench perception`.
 #[derive(Args, Debug)]
 pub struct PerceptionBenchArgs {
     /// Training episodes per condition.
@@ -170,6 +171,7 @@ fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
     })
 }
 
+/// `tap bench perception`: supervised learning curves of each glimpse condition.
 pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     let config = tap_run::config::TrainConfig::load(
         std::path::Path::new("configs/circle_square_crossq.toml"),

@@ -135,6 +135,7 @@ fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// `tap plot`: the runs' curves (and the references) as one PNG.
 pub fn run(args: PlotArgs) -> Result<()> {
     let curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
     let references = args.reference.load()?;

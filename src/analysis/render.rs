@@ -48,6 +48,7 @@ struct Step {
     confidence: f64,
 }
 
+/// `tap render`: draws one evaluation episode as PNG files.
 pub fn run(args: RenderArgs) -> Result<()> {
     let (task, mut policy): (String, Box<dyn Policy>) = match (&args.checkpoint, args.random) {
         (Some(run_dir), _) => {

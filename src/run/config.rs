@@ -122,14 +122,16 @@ fn default_lstm_embedding() -> Vec<i64> {
 }
 
 impl Default for NetworkSection {
+    /// The paper's transformer (tap-net's defaults) and the official LSTM.
     fn default() -> Self {
+        let t = tap_net::nn::transformer::TransformerConfig::default();
         Self {
-            width: 128,
-            layers: 3,
-            heads: 8,
-            mlp_width: 64,
-            dropout: 0.1,
-            final_layer_norm: false,
+            width: t.width,
+            layers: t.layers,
+            heads: t.heads,
+            mlp_width: t.mlp_width,
+            dropout: t.dropout,
+            final_layer_norm: t.final_layer_norm,
             backbone: BackboneKind::Transformer,
             lstm_width: default_lstm_width(),
             lstm_embedding: default_lstm_embedding(),
