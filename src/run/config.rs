@@ -2,7 +2,6 @@
 //! field by field with `--set section.key=value`. Unknown fields and bad values are one clear
 //! error that names the field.
 
-use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use tap_actor::network_policy::ActionMode;
@@ -11,6 +10,61 @@ use tap_net::nn::glimpse::GlimpseConfig;
 pub use tap_net::nn::network::BackboneKind;
 use tap_net::nn::policy_head::PolicyKind;
 use tap_proto::RunDir;
+
+/// Why a training configuration was refused; each names the file, the override or the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading the config {}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What the system said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Something in the file (or in an override of it) is wrong.
+    #[error("config {}", path.display())]
+    InFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        #[source]
+        source: Box<ConfigError>,
+    },
+    /// The text is not TOML, or does not fit the sections (an unknown or misspelt field, a
+    /// value of the wrong type); the message names the field.
+    #[error("{0}")]
+    Toml(String),
+    /// A `--set` override cannot be applied.
+    #[error("--set {assignment}: {message}")]
+    Override {
+        /// The override as given.
+        assignment: String,
+        /// Why.
+        message: String,
+    },
+    /// `--set` overrides were given without a configuration to apply them to.
+    #[error("--set (or TAP_SET) needs --config (or TAP_CONFIG)")]
+    OverridesWithoutConfig,
+    /// A value is out of its range.
+    #[error("{field}: {message}")]
+    Field {
+        /// The field, `section.key`.
+        field: String,
+        /// Why.
+        message: String,
+    },
+}
+
+impl ConfigError {
+    fn field(field: &str, message: impl Into<String>) -> Self {
+        Self::Field {
+            field: field.to_owned(),
+            message: message.into(),
+        }
+    }
+}
 
 /// Everything a training run needs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -200,10 +254,14 @@ fn default_learning_starts() -> u64 {
 }
 
 /// Parses `key.path=value` and writes it into `doc`; `value` is TOML (a bare word is a string).
-fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<()> {
+fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<(), ConfigError> {
+    let refuse = |message: String| ConfigError::Override {
+        assignment: assignment.to_owned(),
+        message,
+    };
     let (path, raw) = assignment
         .split_once('=')
-        .ok_or_else(|| anyhow!("--set {assignment}: expected section.key=value"))?;
+        .ok_or_else(|| refuse("expected section.key=value".into()))?;
     let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
         .map(|mut t| t.remove("v").unwrap_or(toml::Value::String(raw.into())))
         .unwrap_or_else(|_| toml::Value::String(raw.to_owned()));
@@ -212,7 +270,7 @@ fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<()> {
     for (i, key) in keys.iter().enumerate() {
         let table = node
             .as_table_mut()
-            .ok_or_else(|| anyhow!("--set {path}: `{}` is not a section", keys[..i].join(".")))?;
+            .ok_or_else(|| refuse(format!("`{}` is not a section", keys[..i].join("."))))?;
         if i + 1 == keys.len() {
             table.insert((*key).to_owned(), value);
             return Ok(());
@@ -221,33 +279,39 @@ fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<()> {
             .entry((*key).to_owned())
             .or_insert_with(|| toml::Value::Table(Default::default()));
     }
-    bail!("--set {assignment}: empty key")
+    Err(refuse("empty key".into()))
 }
 
 impl TrainConfig {
     /// Reads `path`, applies `overrides`, checks the values.
-    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading the config {}", path.display()))?;
-        Self::parse(&text, overrides).with_context(|| format!("config {}", path.display()))
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, overrides).map_err(|e| ConfigError::InFile {
+            path: path.to_owned(),
+            source: Box::new(e),
+        })
     }
 
     /// Parses TOML text, applies `overrides`, checks the values.
-    pub fn parse(text: &str, overrides: &[String]) -> Result<Self> {
-        let mut doc: toml::Value = toml::from_str(text).map_err(|e| anyhow!("{e}"))?;
+    pub fn parse(text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        let mut doc: toml::Value =
+            toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
         // Blank entries come from an empty or `;`-terminated `TAP_SET`.
         for o in overrides.iter().filter(|o| !o.trim().is_empty()) {
             apply_override(&mut doc, o.trim())?;
         }
         let config: TrainConfig = doc
             .try_into()
-            .map_err(|e: toml::de::Error| anyhow!("{e}"))?;
+            .map_err(|e: toml::de::Error| ConfigError::Toml(e.to_string()))?;
         config.validate()?;
         Ok(config)
     }
 
     /// Range checks; the error names the field.
-    pub fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let a = &self.agent;
         let glimpse_ok = self
             .network
@@ -290,23 +354,33 @@ impl TrainConfig {
             ("network.glimpse", glimpse_ok),
         ];
         if let Some((field, _)) = checks.iter().find(|(_, ok)| !ok) {
-            bail!("{field}: value out of range");
+            return Err(ConfigError::field(field, "value out of range"));
         }
         match a.lr_schedule {
             LrSchedule::WarmupCosine { warmup } if !(0.0..1.0).contains(&warmup) => {
-                bail!("agent.lr_schedule.warmup_cosine.warmup: must be in [0, 1)");
+                return Err(ConfigError::field(
+                    "agent.lr_schedule.warmup_cosine.warmup",
+                    "must be in [0, 1)",
+                ));
             }
             LrSchedule::Exponential { final_value }
                 if final_value.is_nan() || final_value <= 0.0 =>
             {
-                bail!("agent.lr_schedule.exponential.final_value: must be positive");
+                return Err(ConfigError::field(
+                    "agent.lr_schedule.exponential.final_value",
+                    "must be positive",
+                ));
             }
             _ => {}
         }
         if a.algorithm == Algorithm::Ham && !(0.0..1.0).contains(&a.ham.momentum) {
-            bail!("agent.ham.momentum: must be in [0, 1)");
+            return Err(ConfigError::field(
+                "agent.ham.momentum",
+                "must be in [0, 1)",
+            ));
         }
-        tap_proto::keys::RunKeys::new(&self.run.name).map_err(|e| anyhow!("run.name: {e}"))?;
+        tap_proto::keys::RunKeys::new(&self.run.name)
+            .map_err(|e| ConfigError::field("run.name", e))?;
         Ok(())
     }
 

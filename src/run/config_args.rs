@@ -2,8 +2,7 @@
 //! their environment variables (`TAP_CONFIG`, `TAP_SET`; docker-compose.yml passes both), in
 //! one place.
 
-use crate::config::TrainConfig;
-use anyhow::Result;
+use crate::config::{ConfigError, TrainConfig};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -45,18 +44,18 @@ pub struct Overrides {
 
 impl ConfigArgs {
     /// The configuration with its overrides applied and checked.
-    pub fn load(&self) -> Result<TrainConfig> {
+    pub fn load(&self) -> Result<TrainConfig, ConfigError> {
         TrainConfig::load(&self.config, &self.overrides.set)
     }
 }
 
 impl OptionalConfigArgs {
     /// The configuration, if one was named; overrides without one are an error, not ignored.
-    pub fn load(&self) -> Result<Option<TrainConfig>> {
+    pub fn load(&self) -> Result<Option<TrainConfig>, ConfigError> {
         match &self.config {
             Some(path) => Ok(Some(TrainConfig::load(path, &self.overrides.set)?)),
             None if self.overrides.set.iter().any(|s| !s.trim().is_empty()) => {
-                anyhow::bail!("--set (or TAP_SET) needs --config (or TAP_CONFIG)")
+                Err(ConfigError::OverridesWithoutConfig)
             }
             None => Ok(None),
         }
