@@ -18,10 +18,15 @@
 //! The final prediction is the one the actor made in the environment when the batch carries the
 //! actors' predictions (always, from `tap actor`), else the current classifier's.
 
-use super::{accuracy, masked_mean, prediction_loss, Agent, Metrics};
+use super::{
+    accuracy, masked_mean, prediction_loss, raw_actions, AgentConfig, Metrics, Model, Update,
+};
 use crate::batch::{BatchTargets, EpisodeBatch};
+use crate::flat::FlatParams;
 use crate::on_policy::{reinforce_with_baseline, reward_to_go};
-use tch::{Kind, Tensor};
+use crate::optim::Sgd;
+use std::collections::HashMap;
+use tch::{nn, Kind, Tensor};
 
 /// HAM's hyperparameters; the defaults are the official `config/algorithm/ham.yaml` and
 /// `config/optimizer/ham.yaml`.
@@ -70,41 +75,64 @@ pub fn final_correct_rewards(
     (base_rewards + bonus * valid, correct)
 }
 
-impl Agent {
+/// HAM's state: the baseline on the shared LSTM and one SGD optimiser over every parameter.
+pub(super) struct Ham {
+    value_head: nn::Linear,
+    opt: Sgd,
+}
+
+impl Ham {
+    /// The optimiser over all of `flat`, which holds `value_head` among the critic group.
+    pub(super) fn new(value_head: nn::Linear, flat: &FlatParams, config: &AgentConfig) -> Self {
+        let (values, grads) = flat.span(0, 2);
+        Self {
+            value_head,
+            opt: Sgd::new(values, grads, config.ham.momentum, config.ham.nesterov),
+        }
+    }
+}
+
+impl Update for Ham {
     /// One HAM step on a batch of fresh episodes.
-    pub(super) fn ham_iteration(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
-        let cfg = self.config.ham;
+    fn update(
+        &mut self,
+        model: Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+        _updates: u64,
+    ) -> Metrics {
+        let config = model.config;
+        let cfg = config.ham;
         let t = batch.steps();
         let valid = &batch.valid;
         let BatchTargets::Class(labels) = &batch.targets else {
             panic!("HAM rewards right classifications; the configuration refuses other tasks");
         };
-        let u = self.raw_actions(batch);
-        let h = self.net.features(&batch.fields, true).narrow(1, 0, t);
-        let pred = self.net.predict(&h);
+        let u = raw_actions(model.net, batch);
+        let h = model.net.features(&batch.fields, true).narrow(1, 0, t);
+        let pred = model.net.predict(&h);
         let acted = match &batch.actor_predictions {
             Some(p) => p.shallow_clone(),
             None => pred.detach(),
         };
         let (rewards, correct) = final_correct_rewards(&batch.base_rewards, &acted, labels, valid);
-        let returns = reward_to_go(&rewards, valid, self.config.gamma);
-        let (mean, log_std) = self.net.policy(&h);
-        let log_prob = self.net.policy_kind().log_prob(&mean, &log_std, &u);
-        let value_head = self.value_head.as_ref().expect("a HAM agent");
-        let baseline = h.detach().apply(value_head).squeeze_dim(-1);
+        let returns = reward_to_go(&rewards, valid, config.gamma);
+        let (mean, log_std) = model.net.policy(&h);
+        let log_prob = model.net.policy_kind().log_prob(&mean, &log_std, &u);
+        let baseline = h.detach().apply(&self.value_head).squeeze_dim(-1);
         let (policy_loss, baseline_loss) =
             reinforce_with_baseline(&log_prob, &returns, &baseline, valid);
         let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy),
+            &prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy),
             valid,
         );
-        let loss = self.config.prediction_loss_weight * &pred_loss
+        let loss = config.prediction_loss_weight * &pred_loss
             + cfg.beta * &policy_loss
             + cfg.value_coef * &baseline_loss;
-        self.flat.zero_grad();
+        model.flat.zero_grad();
         loss.backward();
-        let lr = self.lr(self.config.lr_actor, progress);
-        self.ham_opt.as_mut().expect("a HAM agent").step(lr);
+        let lr = config.lr(config.lr_actor, progress);
+        self.opt.step(lr);
         let mut m = Metrics::new();
         m.insert("losses/actor", policy_loss.double_value(&[]));
         m.insert("losses/value", baseline_loss.double_value(&[]));
@@ -123,6 +151,14 @@ impl Agent {
             m.insert("train/accuracy", accuracy);
         }
         m
+    }
+
+    fn state(&self, out: &mut Vec<(String, Tensor)>) {
+        out.extend(self.opt.state("opt.ham"));
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.opt.load_state("opt.ham", saved)
     }
 }
 

@@ -1,10 +1,16 @@
 //! PPO-TAP (and PPO-LSTM): one iteration of the clipped objective on a batch of fresh whole
 //! episodes, the prediction loss trained jointly (the paper's Appendix A.1 comparison system).
 
-use super::{accuracy, masked_mean, prediction_loss, recompute_rewards, Agent, Metrics};
+use super::{
+    accuracy, masked_mean, prediction_loss, raw_actions, recompute_rewards, AgentConfig, Metrics,
+    Model, Update,
+};
 use crate::batch::EpisodeBatch;
+use crate::flat::FlatParams;
+use crate::optim::AdamW;
+use std::collections::HashMap;
 use tap_net::nn::tanh_gaussian::base_entropy;
-use tch::{Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 /// PPO's hyperparameters; the defaults are the official code's `config/algorithm/ppo.yaml`
 /// (clip 0.2, lambda 0.95, policy 1, value 0.5, entropy 0.01, clipped value loss, gradient norm
@@ -50,7 +56,22 @@ impl Default for PpoConfig {
     }
 }
 
-impl Agent {
+/// PPO's state: the value head on the shared backbone and one optimiser over every parameter.
+pub(super) struct Ppo {
+    value_head: nn::Linear,
+    opt: AdamW,
+}
+
+impl Ppo {
+    /// The optimiser over all of `flat`, which holds `value_head` among the critic group.
+    pub(super) fn new(value_head: nn::Linear, flat: &FlatParams, config: &AgentConfig) -> Self {
+        let (values, grads) = flat.span(0, 2);
+        Self {
+            value_head,
+            opt: AdamW::new(values, grads, config.adamw),
+        }
+    }
+
     /// One PPO-TAP iteration on a batch of fresh whole episodes (acted with the current
     /// parameters; the replay's fifo mode guarantees it). With `h` the backbone features,
     /// `r_t = base_reward_t - sg(l_t)` as in TAP, advantages by GAE on the value head
@@ -61,22 +82,23 @@ impl Agent {
     /// ```
     /// where `pi_old` and `V_old` are this batch's values under the parameters before the first
     /// step (evaluation mode, as the actors act), on the actors' pre-squash samples.
-    pub(super) fn ppo_iteration(&mut self, batch: &EpisodeBatch, progress: f64) -> Metrics {
-        let cfg = self.config.ppo;
+    fn iteration(&mut self, model: &mut Model<'_>, batch: &EpisodeBatch, progress: f64) -> Metrics {
+        let config = model.config;
+        let cfg = config.ppo;
         let t = batch.steps();
         let valid = &batch.valid;
-        let u = self.raw_actions(batch);
-        let value_head = self.value_head.as_ref().expect("a PPO agent");
+        let u = raw_actions(model.net, batch);
+        let value_head = &self.value_head;
         let (old_log_prob, old_values, advantages, returns) = tch::no_grad(|| {
-            let h = self.net.features(&batch.fields, false);
+            let h = model.net.features(&batch.fields, false);
             let h_now = h.narrow(1, 0, t);
-            let (mean, log_std) = self.net.policy(&h_now);
-            let old_log_prob = self.net.policy_kind().log_prob(&mean, &log_std, &u);
+            let (mean, log_std) = model.net.policy(&h_now);
+            let old_log_prob = model.net.policy_kind().log_prob(&mean, &log_std, &u);
             let v = h.apply(value_head).squeeze_dim(-1);
             let pred_loss = prediction_loss(
-                &self.net.predict(&h_now),
+                &model.net.predict(&h_now),
                 &batch.targets,
-                self.config.normalize_cross_entropy,
+                config.normalize_cross_entropy,
             );
             let rewards = recompute_rewards(&batch.base_rewards, &pred_loss);
             // The value after the last step: 0 if the episode terminated, else V(o_T).
@@ -92,13 +114,13 @@ impl Agent {
                 &v.narrow(1, 0, t),
                 valid,
                 &bootstrap,
-                self.config.gamma,
+                config.gamma,
                 cfg.gae_lambda,
             );
             let adv = crate::on_policy::normalize_advantages(&adv, valid);
             (old_log_prob, v.narrow(1, 0, t), adv, ret)
         });
-        let lr = self.lr(self.config.lr_actor, progress);
+        let lr = config.lr(config.lr_actor, progress);
         let b = batch.len();
         let per = match cfg.minibatch_episodes {
             0 => b,
@@ -113,7 +135,8 @@ impl Agent {
                 start += per;
                 let pick = |x: &Tensor| x.index_select(0, &index.to_device(x.device()));
                 let mb = batch.select(&index);
-                m = self.ppo_step(
+                m = self.step(
+                    model,
                     &mb,
                     (&pick(&u), &pick(&old_log_prob), &pick(&old_values)),
                     (&pick(&advantages), &pick(&returns)),
@@ -126,22 +149,24 @@ impl Agent {
         m
     }
 
-    /// One gradient step of [`Agent::ppo_iteration`] on a minibatch of its episodes, with their
+    /// One gradient step of [`Ppo::iteration`] on a minibatch of its episodes, with their
     /// pre-squash actions, old log-probabilities and values, advantages and returns.
-    fn ppo_step(
+    fn step(
         &mut self,
+        model: &mut Model<'_>,
         batch: &EpisodeBatch,
         (u, old_log_prob, old_values): (&Tensor, &Tensor, &Tensor),
         (advantages, returns): (&Tensor, &Tensor),
         lr: f64,
     ) -> Metrics {
-        let cfg = self.config.ppo;
+        let config = model.config;
+        let cfg = config.ppo;
         let t = batch.steps();
         let valid = &batch.valid;
-        let h = self.net.features(&batch.fields, true);
+        let h = model.net.features(&batch.fields, true);
         let h_now = h.narrow(1, 0, t);
-        let (mean, log_std) = self.net.policy(&h_now);
-        let log_prob = self.net.policy_kind().log_prob(&mean, &log_std, u);
+        let (mean, log_std) = model.net.policy(&h_now);
+        let log_prob = model.net.policy_kind().log_prob(&mean, &log_std, u);
         let policy_loss = crate::on_policy::clipped_surrogate_loss(
             &log_prob,
             old_log_prob,
@@ -149,8 +174,7 @@ impl Agent {
             cfg.clip,
             valid,
         );
-        let value_head = self.value_head.as_ref().expect("a PPO agent");
-        let v = h_now.apply(value_head).squeeze_dim(-1);
+        let v = h_now.apply(&self.value_head).squeeze_dim(-1);
         let value_loss = if cfg.clip_value_loss {
             crate::on_policy::clipped_value_loss(&v, old_values, returns, cfg.clip, valid)
         } else {
@@ -160,19 +184,18 @@ impl Agent {
         // actions would push density away from them without bound.
         let gaussian_entropy = masked_mean(&base_entropy(&log_std), valid);
         let entropy = -masked_mean(&log_prob, valid).detach();
-        let pred = self.net.predict(&h_now);
+        let pred = model.net.predict(&h_now);
         let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, self.config.normalize_cross_entropy),
+            &prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy),
             valid,
         );
         let loss = cfg.policy_coef * &policy_loss + cfg.value_coef * &value_loss
             - cfg.entropy_coef * &gaussian_entropy
-            + self.config.prediction_loss_weight * &pred_loss;
-        self.flat.zero_grad();
+            + config.prediction_loss_weight * &pred_loss;
+        model.flat.zero_grad();
         loss.backward();
-        let grad_norm = self.flat.clip_grad_norm(cfg.max_grad_norm);
-        let opt = self.ppo_opt.as_mut().expect("a PPO agent");
-        opt.step(lr);
+        let grad_norm = model.flat.clip_grad_norm(cfg.max_grad_norm);
+        self.opt.step(lr);
         let _guard = tch::no_grad_guard();
         let log_ratio = (&log_prob - old_log_prob).clamp(-20.0, 20.0);
         let approx_kl = masked_mean(&((log_ratio.exp() - 1.0) - &log_ratio), valid);
@@ -195,5 +218,25 @@ impl Agent {
             m.insert("train/accuracy", accuracy);
         }
         m
+    }
+}
+
+impl Update for Ppo {
+    fn update(
+        &mut self,
+        mut model: Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+        _updates: u64,
+    ) -> Metrics {
+        self.iteration(&mut model, batch, progress)
+    }
+
+    fn state(&self, out: &mut Vec<(String, Tensor)>) {
+        out.extend(self.opt.state("opt.ppo"));
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.opt.load_state("opt.ppo", saved)
     }
 }

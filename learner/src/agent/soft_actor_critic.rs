@@ -1,0 +1,366 @@
+//! The soft actor-critic core that TAP-CrossQ and TAP-SAC share: the temperature, the critic
+//! and actor optimisers, and the two losses of the module doc of `agent`, written once.
+//! `crossq` runs the critic step without a target network, `sac` with one.
+
+use super::{
+    accuracy, masked_mean, prediction_loss, recompute_rewards, AgentConfig, Metrics, Model,
+};
+use crate::batch::EpisodeBatch;
+use crate::flat::FlatParams;
+use crate::optim::{AdamW, AdamWConfig};
+use std::collections::HashMap;
+use tap_net::nn::network::{NetworkSpec, TapNetwork};
+use tch::{nn, Tensor};
+
+/// SAC's target network: its own parameters in the same flat layout, so Polyak averaging is one
+/// op over the trainable values, plus the running statistics.
+pub(super) struct Target {
+    pub(super) vs: nn::VarStore,
+    net: TapNetwork,
+    flat: FlatParams,
+}
+
+impl Target {
+    /// A copy of the online network `vs` of `spec`, kept out of autograd.
+    pub(super) fn new(vs: &nn::VarStore, spec: &NetworkSpec) -> Self {
+        let mut tvs = nn::VarStore::new(vs.device());
+        let mut tnet = TapNetwork::new(&tvs, spec.clone());
+        // The official target pass runs in train mode and discards its statistics; the
+        // target's running statistics follow the online ones by Polyak averaging.
+        tnet.critic.freeze_statistics();
+        let tflat = FlatParams::new(&tvs, &super::GROUPS, false).expect("the same layout");
+        tvs.copy(vs)
+            .expect("a target network of the same architecture");
+        tvs.freeze();
+        Self {
+            vs: tvs,
+            net: tnet,
+            flat: tflat,
+        }
+    }
+}
+
+/// The temperature, the three optimisers and the actor-update count.
+pub(super) struct SoftActorCritic {
+    log_alpha: Tensor,
+    actor_opt: AdamW,
+    critic_opt: AdamW,
+    alpha_opt: AdamW,
+    /// The critics' trainable parameters, taken out of autograd for the actor loss's critic
+    /// pass (see [`SoftActorCritic::actor_step`]).
+    critic_params: Vec<Tensor>,
+    target_entropy: f64,
+    pub(super) actor_updates: u64,
+}
+
+impl SoftActorCritic {
+    /// The optimisers over the flat layout of `vs`, the temperature at its initial value.
+    pub(super) fn new(
+        vs: &nn::VarStore,
+        flat: &FlatParams,
+        spec: &NetworkSpec,
+        config: &AgentConfig,
+    ) -> Self {
+        let log_alpha = Tensor::from_slice(&[config.initial_log_alpha as f32])
+            .to_device(vs.device())
+            .set_requires_grad(true);
+        (log_alpha.shallow_clone() * 0.0).backward(); // defines its gradient tensor
+        let (critic_values, critic_grads) = flat.span(0, 1);
+        let critic_opt = AdamW::new(critic_values, critic_grads, config.adamw);
+        let (actor_values, actor_grads) = flat.span(1, 2);
+        let actor_opt = AdamW::new(actor_values, actor_grads, config.adamw);
+        let alpha_opt = AdamW::new(
+            log_alpha.shallow_clone(),
+            log_alpha.grad(),
+            AdamWConfig {
+                weight_decay: 0.0,
+                ..config.adamw
+            },
+        );
+        let critic_params = vs
+            .variables()
+            .into_iter()
+            .filter(|(name, t)| name.starts_with("critic.") && t.requires_grad())
+            .map(|(_, t)| t)
+            .collect();
+        Self {
+            log_alpha,
+            actor_opt,
+            critic_opt,
+            alpha_opt,
+            critic_params,
+            target_entropy: -(spec.action_dim as f64),
+            actor_updates: 0,
+        }
+    }
+
+    /// The temperature.
+    pub(super) fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
+    }
+
+    /// Every `policy_delay` updates, `policy_updates` actor steps.
+    pub(super) fn actor_steps(
+        &mut self,
+        model: &mut Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+        updates: u64,
+        metrics: &mut Metrics,
+    ) {
+        let config = model.config;
+        if updates.is_multiple_of(config.policy_delay.max(1)) {
+            for _ in 0..config.policy_updates.max(1) {
+                metrics.extend(self.actor_step(model, batch, progress));
+                self.actor_updates += 1;
+            }
+        }
+    }
+
+    fn zero_all_grads(&mut self, flat: &FlatParams) {
+        flat.zero_grad();
+        self.zero_alpha_grad();
+    }
+
+    fn zero_alpha_grad(&mut self) {
+        let _ = self.log_alpha.grad().zero_();
+    }
+
+    /// One critic step: CrossQ's joint pass without a target network (`target` None), SAC's
+    /// with one (then Polyak-averaged after the step).
+    pub(super) fn critic_step(
+        &mut self,
+        model: &mut Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+        target: Option<&mut Target>,
+    ) -> Metrics {
+        let config = model.config;
+        let t = batch.steps();
+        let (b, a) = (batch.len(), batch.actions.size()[2]);
+        let n = b * t;
+        let h = model.net.features(&batch.fields, true);
+        let d = h.size()[2];
+        let h_now = h.narrow(1, 0, t);
+        let pred_loss = prediction_loss(
+            &model.net.predict(&h_now),
+            &batch.targets,
+            config.normalize_cross_entropy,
+        );
+        let rewards = recompute_rewards(&batch.base_rewards, &pred_loss).view([n]);
+        let alpha = self.log_alpha.exp().detach();
+        // Next actions for every observation o_0..o_T, as the official code samples them over
+        // the whole sequence (the critic pass below needs one for each row).
+        let (next_action, next_log_pi) = tch::no_grad(|| {
+            let (mean, log_std) = model.net.policy(&h);
+            let (_, a, log_pi) = model.net.policy_kind().sample_raw(&mean, &log_std);
+            (a, log_pi)
+        });
+        // Critic passes over every observation come back `[2, B * (T + 1)]`; `by_step` keeps
+        // steps `from..from + T` of each episode as `[2, B * T]`.
+        let rows = b * (t + 1);
+        let by_step =
+            |q: Tensor, from: i64| q.view([2, b, t + 1]).narrow(2, from, t).reshape([2, n]);
+        let h_rows = h.reshape([rows, d]);
+        let next_rows = next_action.reshape([rows, a]);
+        let mut target = target;
+        let (q_now, q_next) = match &mut target {
+            None => {
+                // CrossQ (the official `combined_q_evaluation`): one train-mode pass over
+                // (o_t, a_t) and (o_t, a'_t) for every observation t = 0..T of the episode,
+                // so the batch statistics see each state twice, as the official code's do; o_T's
+                // stored action is the policy's sample there (the episode records none).
+                let stored = Tensor::cat(&[&batch.actions, &next_action.narrow(1, t, 1)], 1);
+                let (q_all, q_all_next) = joint_q(
+                    &mut model.net.critic,
+                    (&h_rows, &stored.reshape([rows, a])),
+                    (&h_rows, &next_rows),
+                );
+                (by_step(q_all, 0), by_step(q_all_next, 1))
+            }
+            Some(Target {
+                net: target_net, ..
+            }) => {
+                // SAC (the official code with `compute_targets_in_train_mode`): the target
+                // network in train mode (dropout, batch statistics it does not keep) over every
+                // observation o_0..o_T with the online policy's next actions; the online critic
+                // over o_0..o_{T-1} with the stored ones.
+                let q_next = tch::no_grad(|| {
+                    let h_target = target_net.features(&batch.fields, true).reshape([rows, d]);
+                    by_step(target_net.critic.forward(&h_target, &next_rows, true), 1)
+                });
+                let q_now = model.net.critic.forward(
+                    &h_now.reshape([n, d]),
+                    &batch.actions.reshape([n, a]),
+                    true,
+                );
+                (q_now, q_next)
+            }
+        };
+        let next_log_pi = next_log_pi.narrow(1, 1, t).reshape([n]);
+        let not_done = (-&batch.terminated + 1.0).view([n]);
+        let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi;
+        let td_target = (&rewards + not_done * config.gamma * soft_next).detach();
+        let valid = batch.valid.view([n]);
+        let critic_loss = masked_mean(&(q_now.get(0) - &td_target).square(), &valid)
+            + masked_mean(&(q_now.get(1) - &td_target).square(), &valid);
+        self.zero_all_grads(model.flat);
+        critic_loss.backward();
+        let lr = config.lr(config.lr_critic, progress);
+        self.critic_opt.step(lr);
+        if let Some(target) = target {
+            polyak(target, model.flat, model.vs, config.tau);
+        }
+        let mut m = Metrics::new();
+        m.insert("losses/critic", critic_loss.double_value(&[]));
+        m.insert(
+            "losses/prediction",
+            masked_mean(&pred_loss, &batch.valid).double_value(&[]),
+        );
+        m.insert(
+            "values/q",
+            masked_mean(&q_now.get(0).detach(), &valid).double_value(&[]),
+        );
+        m.insert(
+            "values/reward",
+            masked_mean(&rewards, &valid).double_value(&[]),
+        );
+        m.insert("charts/lr_critic", lr);
+        m
+    }
+
+    /// One actor step and one temperature step.
+    pub(super) fn actor_step(
+        &mut self,
+        model: &mut Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+    ) -> Metrics {
+        let config = model.config;
+        let t = batch.steps();
+        let (b, a) = (batch.len(), batch.actions.size()[2]);
+        let d = model.net.feature_width();
+        let h = model.net.features(&batch.fields, true);
+        let h_now = h.narrow(1, 0, t);
+        // The official actor loss runs over every observation o_0..o_T and masks o_T out of
+        // the mean; o_T still enters the critic's hidden batch statistics.
+        let rows = b * (t + 1);
+        // The critic sees stop-gradient features (`docs/reference/official-implementation.md`, "Agent": "the critic features are stop-gradient
+        // in the actor loss"). The policy head sees live ones, as in the official code, where
+        // -Q's gradient reaches the backbone through the sampled action; with
+        // `policy_gradient_to_backbone` off it sees stop-gradient features too and only the
+        // critic and prediction losses shape the backbone (`tap bench perception --agent`:
+        // on scripted episodes that learns perception more steadily).
+        let critic_features = h.detach();
+        let policy_features = if config.policy_gradient_to_backbone {
+            h.shallow_clone()
+        } else {
+            h.detach()
+        };
+        let (mean, log_std) = model.net.policy(&policy_features);
+        let (_, action, log_pi) = model.net.policy_kind().sample_raw(&mean, &log_std);
+        // The actor loss needs dQ/da, never dQ/d(critic): with the critics' parameters out of
+        // autograd for this pass, backward skips their weight gradients (a third of the pass's
+        // backward arithmetic), which the actor optimiser would not use anyway.
+        set_requires_grad(&self.critic_params, false);
+        let q = model.net.critic.forward(
+            &critic_features.reshape([rows, d]),
+            &action.reshape([rows, a]),
+            false,
+        );
+        set_requires_grad(&self.critic_params, true);
+        let min_q = q.min_dim(0, false).0.view([b, t + 1]).narrow(1, 0, t);
+        let log_pi = log_pi.narrow(1, 0, t);
+        let alpha = self.log_alpha.exp().detach();
+        let pred = model.net.predict(&h_now);
+        let pred_loss = prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy);
+        let policy_loss = masked_mean(&(&alpha * &log_pi - min_q), &batch.valid);
+        let pred_term = masked_mean(&pred_loss, &batch.valid);
+        let actor_loss = &policy_loss + &pred_term * config.prediction_loss_weight;
+        self.zero_all_grads(model.flat);
+        actor_loss.backward();
+        let lr = config.lr(config.lr_actor, progress);
+        self.actor_opt.step(lr);
+        // The official code's temperature loss: alpha * (H - target), H the batch's mean
+        // entropy estimate -log pi (gradient alpha * (H - target) on log alpha).
+        let entropy = -masked_mean(&log_pi.detach(), &batch.valid);
+        let alpha_loss = self.log_alpha.exp() * (&entropy - self.target_entropy);
+        self.zero_alpha_grad();
+        alpha_loss.backward();
+        self.alpha_opt.step(config.lr(config.lr_alpha, progress));
+        let mut m = Metrics::new();
+        m.insert("losses/actor", policy_loss.double_value(&[]));
+        m.insert("losses/alpha", alpha_loss.double_value(&[]));
+        m.insert("charts/alpha", self.alpha());
+        m.insert("charts/entropy", entropy.double_value(&[]));
+        m.insert("charts/lr_actor", lr);
+        if let Some(accuracy) = accuracy(&pred, &batch.targets, &batch.valid) {
+            m.insert("train/accuracy", accuracy);
+        }
+        m
+    }
+
+    /// The temperature and the optimisers' states.
+    pub(super) fn state(&self, out: &mut Vec<(String, Tensor)>) {
+        out.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
+        out.extend(self.actor_opt.state("opt.actor"));
+        out.extend(self.critic_opt.state("opt.critic"));
+        out.extend(self.alpha_opt.state("opt.alpha"));
+    }
+
+    /// Restores what [`SoftActorCritic::state`] saved.
+    pub(super) fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        let saved_alpha = saved
+            .get("log_alpha")
+            .ok_or("checkpoint lacks `log_alpha`")?;
+        tch::no_grad(|| {
+            self.log_alpha
+                .copy_(&saved_alpha.to_device(self.log_alpha.device()))
+        });
+        self.actor_opt.load_state("opt.actor", saved)?;
+        self.critic_opt.load_state("opt.critic", saved)?;
+        self.alpha_opt.load_state("opt.alpha", saved)
+    }
+}
+
+fn set_requires_grad(params: &[Tensor], on: bool) {
+    for p in params {
+        let _ = p.set_requires_grad(on);
+    }
+}
+
+/// CrossQ's critic pass: one train-mode forward over the concatenation of the current pairs
+/// `(s, a)` and the next pairs `(s', a')`, so batch normalisation normalises both with the same
+/// statistics; returns `(Q(s, a), sg(Q(s', a')))`, each `[2, N]`.
+pub fn joint_q(
+    critic: &mut tap_net::nn::critic::TwinCritic,
+    now: (&Tensor, &Tensor),
+    next: (&Tensor, &Tensor),
+) -> (Tensor, Tensor) {
+    let n = now.0.size()[0];
+    let states = Tensor::cat(&[now.0, next.0], 0);
+    let actions = Tensor::cat(&[now.1, next.1], 0);
+    let q = critic.forward(&states, &actions, true);
+    (q.narrow(1, 0, n), q.narrow(1, n, n).detach())
+}
+
+/// `target <- tau * online + (1 - tau) * target`, every variable: the trainable ones in one op
+/// over the flat layouts, then the running statistics one by one.
+fn polyak(target: &Target, online_flat: &FlatParams, online: &nn::VarStore, tau: f64) {
+    let online = online.variables();
+    tch::no_grad(|| {
+        let _ = target
+            .flat
+            .values()
+            .shallow_clone()
+            .lerp_(online_flat.values(), tau);
+        for (name, mut t) in target.vs.variables() {
+            if target.flat.contains(&name) {
+                continue;
+            }
+            if let Some(o) = online.get(&name) {
+                let _ = t.lerp_(o, tau);
+            }
+        }
+    });
+}
