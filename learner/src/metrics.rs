@@ -120,7 +120,7 @@ impl EventWriter {
 
 /// The CSV and TensorBoard writers of one run.
 pub struct MetricsLog {
-    csv: BufWriter<File>,
+    csv: csv::Writer<File>,
     events: EventWriter,
     started: Instant,
     /// The wall time the run had logged before this process started (0 for a new run).
@@ -143,9 +143,11 @@ impl MetricsLog {
             .open(&path)?;
         let wall_before = continue_csv(&mut file)?;
         file.seek(io::SeekFrom::End(0))?;
-        let mut csv = BufWriter::new(file);
+        let mut csv = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
         if wall_before.is_none() {
-            writeln!(csv, "wall_s,env_steps,updates,name,value")?;
+            csv.write_record(["wall_s", "env_steps", "updates", "name", "value"])?;
         }
         Ok(Self {
             csv,
@@ -163,11 +165,14 @@ impl MetricsLog {
         name: &str,
         value: f64,
     ) -> io::Result<()> {
-        writeln!(
-            self.csv,
-            "{:.3},{env_steps},{updates},{name},{value}",
-            self.wall_before + self.started.elapsed().as_secs_f64()
-        )?;
+        let wall_s = self.wall_before + self.started.elapsed().as_secs_f64();
+        self.csv.write_record([
+            format!("{wall_s:.3}"),
+            env_steps.to_string(),
+            updates.to_string(),
+            name.to_owned(),
+            value.to_string(),
+        ])?;
         self.events.scalar(name, env_steps, value)
     }
 

@@ -58,7 +58,7 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
     // The last row carries the run's latest wall time, env steps and updates.
     let (wall_s, env_steps, updates) = crate::plot::rows(&csv)
         .last()
-        .map_or((0.0, 0.0, 0.0), |r| (r.0, r.1, r.2));
+        .map_or((0.0, 0.0, 0.0), |r| (r.wall_s, r.env_steps, r.updates));
     let curve = crate::plot::series(&csv, metric);
     let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(run.join("eval.json"))
         .ok()

@@ -93,29 +93,36 @@ fn tick_label(v: f64) -> String {
     }
 }
 
-/// The rows of a metrics.csv: `(wall_s, env_steps, updates, name, value)`, malformed rows
-/// skipped.
-pub fn rows(csv: &str) -> impl Iterator<Item = (f64, f64, f64, &str, f64)> {
-    csv.lines().skip(1).filter_map(|l| {
-        let cols: Vec<&str> = l.split(',').collect();
-        if cols.len() != 5 {
-            return None;
-        }
-        Some((
-            cols[0].parse().ok()?,
-            cols[1].parse().ok()?,
-            cols[2].parse().ok()?,
-            cols[3],
-            cols[4].parse().ok()?,
-        ))
-    })
+/// One row of a metrics.csv.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
+pub struct MetricRow {
+    /// Seconds of training.
+    pub wall_s: f64,
+    /// Env steps by then.
+    pub env_steps: f64,
+    /// Updates by then.
+    pub updates: f64,
+    /// The metric.
+    pub name: String,
+    /// Its value.
+    pub value: f64,
+}
+
+/// The rows of a metrics.csv (`wall_s,env_steps,updates,name,value`), read with the `csv`
+/// crate; a row that does not parse (one cut short by a crash) is skipped.
+pub fn rows(csv: &str) -> Vec<MetricRow> {
+    csv::Reader::from_reader(csv.as_bytes())
+        .deserialize()
+        .filter_map(Result::ok)
+        .collect()
 }
 
 /// `(x, y)` points of `metric` in `csv` (a metrics.csv), by env steps.
 pub fn series(csv: &str, metric: &str) -> Vec<(f64, f64)> {
     rows(csv)
-        .filter(|r| r.3 == metric)
-        .map(|(_, steps, _, _, value)| (steps, value))
+        .into_iter()
+        .filter(|r| r.name == metric)
+        .map(|r| (r.env_steps, r.value))
         .collect()
 }
 
