@@ -342,8 +342,19 @@ impl Agent {
             .then(|| on_policy_value_head(&vs, &net));
         let flat = FlatParams::new(&vs, &GROUPS, true).expect("every parameter in a group");
         let algorithm: Box<dyn Update> = match (config.algorithm, value_head) {
-            (Algorithm::CrossQ, _) => Box::new(crossq::CrossQ::new(&vs, &flat, &spec, &config)),
-            (Algorithm::Sac, _) => Box::new(sac::Sac::new(&vs, &flat, &spec, &config)),
+            (Algorithm::CrossQ, _) => Box::new(crossq::CrossQ::new(
+                crossq::NoTarget,
+                &vs,
+                &flat,
+                &spec,
+                &config,
+            )),
+            // The target network is made before anything else draws from libtorch's generator
+            // after the online network, so a seed gives the same networks as it always did.
+            (Algorithm::Sac, _) => {
+                let target = soft_actor_critic::Target::new(&vs, &spec);
+                Box::new(sac::Sac::new(target, &vs, &flat, &spec, &config))
+            }
             (Algorithm::Rnd, _) => Box::new(rnd::Rnd::new(&flat, &config)),
             (Algorithm::Ppo, Some(head)) => Box::new(ppo::Ppo::new(head, &flat, &config)),
             (Algorithm::Ham, Some(head)) => Box::new(ham::Ham::new(head, &flat, &config)),
@@ -438,6 +449,16 @@ fn load_var_store(
         }
         Ok(())
     })
+}
+
+/// How many actor steps update `updates` takes: `policy_updates` every `policy_delay` updates
+/// (CrossQ, SAC, and TAP-RND's prediction steps), none in between.
+fn actor_schedule(config: &AgentConfig, updates: u64) -> u64 {
+    if updates.is_multiple_of(config.policy_delay.max(1)) {
+        config.policy_updates.max(1)
+    } else {
+        0
+    }
 }
 
 /// The on-policy systems' value head on the backbone (PPO's critic, HAM's baseline).

@@ -7,7 +7,9 @@
 //! through the actor optimiser, on the actor updates' schedule. There is no critic, no policy
 //! term and no temperature.
 
-use super::{accuracy, masked_mean, prediction_loss, AgentConfig, Metrics, Model, Update};
+use super::{
+    accuracy, actor_schedule, masked_mean, prediction_loss, AgentConfig, Metrics, Model, Update,
+};
 use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
 use crate::optim::AdamW;
@@ -69,12 +71,9 @@ impl Update for Rnd {
         updates: u64,
     ) -> Metrics {
         let mut metrics = Metrics::new();
-        let config = model.config;
-        if updates.is_multiple_of(config.policy_delay.max(1)) {
-            for _ in 0..config.policy_updates.max(1) {
-                metrics.extend(self.prediction_step(&mut model, batch, progress));
-                self.actor_updates += 1;
-            }
+        for _ in 0..actor_schedule(model.config, updates) {
+            metrics.extend(self.prediction_step(&mut model, batch, progress));
+            self.actor_updates += 1;
         }
         metrics
     }

@@ -3,7 +3,8 @@
 //! `crossq` runs the critic step without a target network, `sac` with one.
 
 use super::{
-    accuracy, masked_mean, prediction_loss, recompute_rewards, AgentConfig, Metrics, Model,
+    accuracy, actor_schedule, masked_mean, prediction_loss, recompute_rewards, AgentConfig,
+    Metrics, Model, Update,
 };
 use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
@@ -15,12 +16,17 @@ use tch::{nn, Tensor};
 /// SAC's target network: its own parameters in the same flat layout, so Polyak averaging is one
 /// op over the trainable values, plus the running statistics.
 pub(super) struct Target {
-    pub(super) vs: nn::VarStore,
+    vs: nn::VarStore,
     net: TapNetwork,
     flat: FlatParams,
 }
 
 impl Target {
+    /// Its parameters.
+    pub(super) fn vs(&self) -> &nn::VarStore {
+        &self.vs
+    }
+
     /// A copy of the online network `vs` of `spec`, kept out of autograd.
     pub(super) fn new(vs: &nn::VarStore, spec: &NetworkSpec) -> Self {
         let mut tvs = nn::VarStore::new(vs.device());
@@ -40,6 +46,80 @@ impl Target {
     }
 }
 
+/// What the critic step bootstraps from: nothing apart from the online critic (CrossQ) or a
+/// target network (SAC).
+pub(super) trait Bootstrap: Send {
+    /// The target network, if there is one.
+    fn target(&mut self) -> Option<&mut Target>;
+    /// Its tensors for a checkpoint.
+    fn state(&self, out: &mut Vec<(String, Tensor)>);
+    /// Restores them.
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
+}
+
+/// A soft actor-critic algorithm: one critic step per update bootstrapping from `B`, and on the
+/// actor schedule actor and temperature steps.
+pub(super) struct SoftActorCriticUpdate<B: Bootstrap> {
+    bootstrap: B,
+    sac: SoftActorCritic,
+}
+
+impl<B: Bootstrap> SoftActorCriticUpdate<B> {
+    /// `bootstrap` with the optimisers over the online network `vs`.
+    pub(super) fn new(
+        bootstrap: B,
+        vs: &nn::VarStore,
+        flat: &FlatParams,
+        spec: &NetworkSpec,
+        config: &AgentConfig,
+    ) -> Self {
+        Self {
+            bootstrap,
+            sac: SoftActorCritic::new(vs, flat, spec, config),
+        }
+    }
+}
+
+impl<B: Bootstrap> Update for SoftActorCriticUpdate<B> {
+    fn update(
+        &mut self,
+        mut model: Model<'_>,
+        batch: &EpisodeBatch,
+        progress: f64,
+        updates: u64,
+    ) -> Metrics {
+        let target = self.bootstrap.target();
+        let mut metrics = self.sac.critic_step(&mut model, batch, progress, target);
+        for _ in 0..actor_schedule(model.config, updates) {
+            metrics.extend(self.sac.actor_step(&mut model, batch, progress));
+            self.sac.actor_updates += 1;
+        }
+        metrics
+    }
+
+    fn actor_updates(&self) -> u64 {
+        self.sac.actor_updates
+    }
+
+    fn set_actor_updates(&mut self, count: u64) {
+        self.sac.actor_updates = count;
+    }
+
+    fn alpha(&self) -> Option<f64> {
+        Some(self.sac.alpha())
+    }
+
+    fn state(&self, out: &mut Vec<(String, Tensor)>) {
+        self.bootstrap.state(out);
+        self.sac.state(out);
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.bootstrap.load_state(saved)?;
+        self.sac.load_state(saved)
+    }
+}
+
 /// The temperature, the three optimisers and the actor-update count.
 pub(super) struct SoftActorCritic {
     log_alpha: Tensor,
@@ -50,17 +130,12 @@ pub(super) struct SoftActorCritic {
     /// pass (see [`SoftActorCritic::actor_step`]).
     critic_params: Vec<Tensor>,
     target_entropy: f64,
-    pub(super) actor_updates: u64,
+    actor_updates: u64,
 }
 
 impl SoftActorCritic {
     /// The optimisers over the flat layout of `vs`, the temperature at its initial value.
-    pub(super) fn new(
-        vs: &nn::VarStore,
-        flat: &FlatParams,
-        spec: &NetworkSpec,
-        config: &AgentConfig,
-    ) -> Self {
+    fn new(vs: &nn::VarStore, flat: &FlatParams, spec: &NetworkSpec, config: &AgentConfig) -> Self {
         let log_alpha = Tensor::from_slice(&[config.initial_log_alpha as f32])
             .to_device(vs.device())
             .set_requires_grad(true);
@@ -95,26 +170,8 @@ impl SoftActorCritic {
     }
 
     /// The temperature.
-    pub(super) fn alpha(&self) -> f64 {
+    fn alpha(&self) -> f64 {
         self.log_alpha.exp().double_value(&[0])
-    }
-
-    /// Every `policy_delay` updates, `policy_updates` actor steps.
-    pub(super) fn actor_steps(
-        &mut self,
-        model: &mut Model<'_>,
-        batch: &EpisodeBatch,
-        progress: f64,
-        updates: u64,
-        metrics: &mut Metrics,
-    ) {
-        let config = model.config;
-        if updates.is_multiple_of(config.policy_delay.max(1)) {
-            for _ in 0..config.policy_updates.max(1) {
-                metrics.extend(self.actor_step(model, batch, progress));
-                self.actor_updates += 1;
-            }
-        }
     }
 
     fn zero_all_grads(&mut self, flat: &FlatParams) {
@@ -128,7 +185,7 @@ impl SoftActorCritic {
 
     /// One critic step: CrossQ's joint pass without a target network (`target` None), SAC's
     /// with one (then Polyak-averaged after the step).
-    pub(super) fn critic_step(
+    fn critic_step(
         &mut self,
         model: &mut Model<'_>,
         batch: &EpisodeBatch,
@@ -230,7 +287,7 @@ impl SoftActorCritic {
     }
 
     /// One actor step and one temperature step.
-    pub(super) fn actor_step(
+    fn actor_step(
         &mut self,
         model: &mut Model<'_>,
         batch: &EpisodeBatch,
@@ -301,7 +358,7 @@ impl SoftActorCritic {
     }
 
     /// The temperature and the optimisers' states.
-    pub(super) fn state(&self, out: &mut Vec<(String, Tensor)>) {
+    fn state(&self, out: &mut Vec<(String, Tensor)>) {
         out.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
         out.extend(self.actor_opt.state("opt.actor"));
         out.extend(self.critic_opt.state("opt.critic"));
@@ -309,7 +366,7 @@ impl SoftActorCritic {
     }
 
     /// Restores what [`SoftActorCritic::state`] saved.
-    pub(super) fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
         let saved_alpha = saved
             .get("log_alpha")
             .ok_or("checkpoint lacks `log_alpha`")?;
