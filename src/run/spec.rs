@@ -1,8 +1,7 @@
 //! Turning a training configuration and a task's spec into the network's and the update's
 //! settings, in one place, so learner, actors and evaluation build the same network.
 
-use crate::config::{BackboneKind, TrainConfig};
-use anyhow::{bail, Result};
+use crate::config::{BackboneKind, ConfigError, TrainConfig};
 use tap_actor::env::{EnvSpec, FieldKind};
 use tap_learner::agent::Algorithm;
 use tap_net::nn::lstm::LstmConfig;
@@ -54,20 +53,26 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
 
 /// What only the task can show is wrong with `config`: glimpse location fields it lacks, HAM
 /// on a task it cannot reward (HAM rewards right classifications).
-pub fn check_against_task(config: &TrainConfig, env: &EnvSpec) -> Result<()> {
+pub fn check_against_task(config: &TrainConfig, env: &EnvSpec) -> Result<(), ConfigError> {
     if config.agent.algorithm == Algorithm::Ham
         && !matches!(
             env.prediction,
             tap_actor::env::PredictionSpec::Classification { .. }
         )
     {
-        bail!(
-            "agent.algorithm: ham rewards right classifications, and `{}` is a regression task",
-            config.task.id
-        );
+        return Err(ConfigError::Field {
+            field: "agent.algorithm".into(),
+            message: format!(
+                "ham rewards right classifications, and `{}` is a regression task",
+                config.task.id
+            ),
+        });
     }
     if let Err(e) = network_spec(config, env).validate() {
-        bail!("network.glimpse.location_fields: {e}");
+        return Err(ConfigError::Field {
+            field: "network.glimpse.location_fields".into(),
+            message: e.to_string(),
+        });
     }
     Ok(())
 }
