@@ -3,7 +3,8 @@
 //! `circle-square-easy`, CircleSquare with every episode starting on the object's corner, where
 //! the first glimpse already tells the class (learning beyond chance on the real task takes tens
 //! of thousands of env steps, too long for a test). Measured: eval 0.86 / 0.89 average / final
-//! accuracy after 6,000 env steps; chance before the policy term stopped reaching the backbone.
+//! accuracy after 6,000 env steps, with the policy term kept off the backbone (with it on, one
+//! try in three stayed at chance; `docs/design-decisions.md`).
 
 mod common;
 
@@ -83,8 +84,8 @@ impl TrainRun {
 
 /// On-policy pacing (`tap_actor::acting`): actors against an on-policy learner send only
 /// episodes of the policy it will train on next, so nearly all of the budget's env steps reach an
-/// update. (Before pacing, actors went on acting with each old policy while the learner
-/// trained, and about a third of the budget was trained on.) `progress` is the run's
+/// update (without pacing, actors would go on acting with each old policy while the learner
+/// trains, and about a third of the budget would be trained on). `progress` is the run's
 /// `checkpoint/progress.json`: one weights version before the first update, one per update and
 /// one after the last; a CircleSquare episode is 16 steps.
 fn assert_budget_trained_on(progress: &serde_json::Value, batch_episodes: u64, log: &str) {
