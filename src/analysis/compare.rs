@@ -51,8 +51,9 @@ struct Row {
 }
 
 fn read_row(run: &Path, metric: &str) -> Result<Row> {
-    let config = tap_run::config::TrainConfig::load(&run.join("config.toml"), &[])?;
-    let metrics_path = run.join("metrics.csv");
+    let folder = tap_proto::RunDir::new(run);
+    let config = tap_run::config::TrainConfig::load(&folder.config(), &[])?;
+    let metrics_path = folder.metrics_csv();
     let csv = std::fs::read_to_string(&metrics_path)
         .with_context(|| format!("reading {}", metrics_path.display()))?;
     // The last row carries the run's latest wall time, env steps and updates.
@@ -60,7 +61,7 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         .last()
         .map_or((0.0, 0.0, 0.0), |r| (r.wall_s, r.env_steps, r.updates));
     let curve = crate::plot::series(&csv, metric);
-    let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(run.join("eval.json"))
+    let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(folder.eval_json())
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
     Ok(Row {

@@ -160,7 +160,7 @@ pub fn run(args: PlotArgs) -> Result<()> {
 pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result<Vec<Curve>> {
     let mut curves = Vec::new();
     for run in runs {
-        let path = run.join("metrics.csv");
+        let path = tap_proto::RunDir::new(run).metrics_csv();
         let csv = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
         for metric in metrics {

@@ -85,10 +85,9 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
     }
     let ratio = args.samples_per_insert;
     Ok(ReplayConfig {
-        dir: args
-            .dir
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("runs").join(&args.run).join("replay")),
+        dir: args.dir.clone().unwrap_or_else(|| {
+            tap_proto::RunDir::of(std::path::Path::new("runs"), &args.run).replay()
+        }),
         run: args.run.clone(),
         id: args.id.clone(),
         capacity_transitions: args.capacity,
