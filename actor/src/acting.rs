@@ -21,9 +21,9 @@
 //! environment when new weights arrive (their unfinished episodes could only end stale).
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
+use crate::error::{zenoh_error, ActorError, Result};
 use crate::policy::Policy;
 use crate::recorder::EpisodeRecorder;
-use anyhow::{anyhow, Context, Result};
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -189,15 +189,15 @@ pub async fn run(
     policy: Box<dyn Policy>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<ActorReport> {
-    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
-    tap_proto::keys::check_process_id(&config.actor_id).map_err(|e| anyhow!(e))?;
+    let keys = RunKeys::new(&config.run).map_err(ActorError::RunName)?;
+    tap_proto::keys::check_process_id(&config.actor_id).map_err(ActorError::ActorId)?;
     let envs = (0..config.num_envs.max(1))
         .map(|_| registry::make(&config.task, Split::Train))
         .collect::<Result<Vec<_>, _>>()?;
     let vec_env = VectorEnv::new(envs, config.seed)?;
 
     let shared = Arc::new(Shared::default());
-    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let zerr = zenoh_error;
 
     let replay_watch = {
         let shared = shared.clone();
@@ -277,7 +277,7 @@ pub async fn run(
         std::thread::Builder::new()
             .name("tap-actor-envs".into())
             .spawn(move || step_loop(vec_env, policy, &config, &shared, tx))
-            .context("starting the stepping thread")?
+            .map_err(ActorError::Thread)?
     };
 
     tracing::info!(

@@ -3,9 +3,9 @@
 //! paper's Fig. 5; MSE for regression tasks).
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
+use crate::error::{ActorError, Result};
 use crate::policy::Policy;
 use crate::recorder::EpisodeRecorder;
-use anyhow::{bail, Result};
 use tap_proto::{Episode, EvalReport, Targets};
 
 /// Plays `episodes` evaluation episodes of `task` with `policy` (which must act for `envs`
@@ -18,7 +18,7 @@ pub fn evaluate(
     seed: u64,
 ) -> Result<(EvalReport, Vec<Episode>)> {
     if policy.prediction_dim() == 0 {
-        bail!("the policy makes no predictions to evaluate");
+        return Err(ActorError::NoPredictions);
     }
     let all = (0..envs.max(1))
         .map(|_| registry::make(task, Split::Eval))

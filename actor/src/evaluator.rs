@@ -2,9 +2,9 @@
 //! weights version, plays evaluation episodes with the deterministic policy, publishing each
 //! [`EvalReport`] as JSON on `tap/<run>/eval`. Its episodes never reach the replay.
 
+use crate::error::{zenoh_error, ActorError, Result};
 use crate::evaluation::evaluate;
 use crate::policy::Policy;
-use anyhow::{anyhow, Result};
 use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -35,8 +35,8 @@ pub async fn run(
     mut policy: Box<dyn Policy>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<Vec<EvalReport>> {
-    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
-    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let keys = RunKeys::new(&config.run).map_err(ActorError::RunName)?;
+    let zerr = zenoh_error;
     let _token = session
         .liveliness()
         .declare_token(keys.alive(Role::Observer, "evaluator"))
@@ -90,7 +90,7 @@ pub async fn run(
             (policy, result)
         })
         .await
-        .map_err(|e| anyhow!("evaluation task: {e}"))?;
+        .map_err(|e| ActorError::Task(e.to_string()))?;
         policy = returned;
         let (report, _) = result?;
         last = Some(Instant::now());

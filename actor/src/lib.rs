@@ -23,6 +23,7 @@
 pub mod acting;
 pub mod data;
 pub mod env;
+pub mod error;
 pub mod evaluation;
 pub mod evaluator;
 pub mod network_policy;

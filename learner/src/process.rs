@@ -12,7 +12,6 @@
 use crate::agent::{Agent, AgentConfig};
 use crate::batch::EpisodeBatch;
 use crate::metrics::MetricsLog;
-use anyhow::{anyhow, Context, Result};
 use std::collections::BTreeMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
@@ -26,6 +25,66 @@ use tch::{Device, Tensor};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
+
+/// Why the learner stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// The run's name cannot stand in a zenoh key.
+    #[error("run name: {0}")]
+    RunName(String),
+    /// zenoh refused a declaration or a put.
+    #[error("{what}: {message}")]
+    Zenoh {
+        /// What the learner was doing.
+        what: &'static str,
+        /// What zenoh said.
+        message: String,
+    },
+    /// A file of the run folder could not be read or written.
+    #[error("{action} {}: {message}", path.display())]
+    File {
+        /// Reading, writing, creating, loading.
+        action: &'static str,
+        /// The file or folder.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The run folder holds no checkpoint to load.
+    #[error("no checkpoint under {}", .0.display())]
+    NoCheckpoint(PathBuf),
+    /// The metrics files could not be written.
+    #[error("writing the metrics: {0}")]
+    Metrics(std::io::Error),
+}
+
+impl From<std::io::Error> for LearnerError {
+    /// The learner's only I/O that `?` passes on unnamed: writing its metrics.
+    fn from(e: std::io::Error) -> Self {
+        Self::Metrics(e)
+    }
+}
+
+/// A learner result.
+pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
+
+/// `action` on `path` failed with `e`.
+fn file_error(action: &'static str, path: &Path) -> impl FnOnce(String) -> LearnerError {
+    let path = path.to_owned();
+    move |message| LearnerError::File {
+        action,
+        path,
+        message,
+    }
+}
+
+/// zenoh failed while the learner was doing `what`.
+fn zenoh_error(what: &'static str) -> impl Fn(zenoh::Error) -> LearnerError {
+    move |e| LearnerError::Zenoh {
+        what,
+        message: e.to_string(),
+    }
+}
 
 /// How the learner runs.
 #[derive(Clone, Debug)]
@@ -83,9 +142,9 @@ fn read_published_version(dir: &RunDir) -> Result<u64> {
         Ok(text) => text
             .trim()
             .parse()
-            .with_context(|| format!("reading {}: not a version", path.display())),
+            .map_err(|_| file_error("reading", &path)("not a version".into())),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
-        Err(e) => Err(anyhow!("reading {}: {e}", path.display())),
+        Err(e) => Err(file_error("reading", &path)(e.to_string())),
     }
 }
 
@@ -93,7 +152,7 @@ fn read_published_version(dir: &RunDir) -> Result<u64> {
 /// one. (No fsync per broadcast: it guards against the process dying, not the machine.)
 fn write_published_version(dir: &RunDir, version: u64) -> Result<()> {
     let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).with_context(|| format!("creating {}", folder.display()))?;
+    std::fs::create_dir_all(&folder).map_err(|e| file_error("creating", &folder)(e.to_string()))?;
     replace_file(
         &dir.published_version(),
         format!("{version}\n").as_bytes(),
@@ -114,20 +173,24 @@ fn replace_file(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
             false => Ok(()),
         })
         .and_then(|()| std::fs::rename(&tmp, path))
-        .with_context(|| format!("writing {}", path.display()))
+        .map_err(|e| file_error("writing", path)(e.to_string()))
 }
 
 /// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
 /// and the counters last, so a crash leaves the previous checkpoint or the new one.
 fn save_checkpoint(dir: &RunDir, agent: &Agent, progress: &Progress) -> Result<()> {
     let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).with_context(|| format!("creating {}", folder.display()))?;
+    std::fs::create_dir_all(&folder).map_err(|e| file_error("creating", &folder)(e.to_string()))?;
     let tmp = dir.checkpoint_tensors_partial();
     let state: Vec<(String, Tensor)> = agent.state();
-    Tensor::save_multi(&state, &tmp).map_err(|e| anyhow!("saving {}: {e}", tmp.display()))?;
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all())?;
-    std::fs::rename(&tmp, dir.checkpoint_tensors())?;
-    replace_file(&dir.progress(), &serde_json::to_vec_pretty(progress)?, true)
+    Tensor::save_multi(&state, &tmp).map_err(|e| file_error("saving", &tmp)(e.to_string()))?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .and_then(|()| std::fs::rename(&tmp, dir.checkpoint_tensors()))
+        .map_err(|e| file_error("saving", &tmp)(e.to_string()))?;
+    let counters = serde_json::to_vec_pretty(progress)
+        .map_err(|e| file_error("writing", &dir.progress())(e.to_string()))?;
+    replace_file(&dir.progress(), &counters, true)
 }
 
 /// Loads the run's checkpoint into `agent`, if there is one.
@@ -137,12 +200,14 @@ fn load_checkpoint(dir: &RunDir, agent: &mut Agent) -> Result<Option<Progress>> 
         return Ok(None);
     }
     let state = Tensor::load_multi_with_device(&tensors, agent.vs.device())
-        .map_err(|e| anyhow!("reading {}: {e}", tensors.display()))?;
+        .map_err(|e| file_error("reading", &tensors)(e.to_string()))?;
     agent
         .load_state(state)
-        .map_err(|e| anyhow!("{}: {e}", tensors.display()))?;
-    let progress: Progress = serde_json::from_slice(&std::fs::read(&counters)?)
-        .with_context(|| format!("reading {}", counters.display()))?;
+        .map_err(file_error("loading", &tensors))?;
+    let progress: Progress = std::fs::read(&counters)
+        .map_err(|e| e.to_string())
+        .and_then(|bytes| serde_json::from_slice(&bytes).map_err(|e| e.to_string()))
+        .map_err(file_error("reading", &counters))?;
     Ok(Some(progress))
 }
 
@@ -156,10 +221,7 @@ pub fn load_network(
     let mut agent = Agent::new(spec.clone(), config.clone(), device, 0);
     match load_checkpoint(dir, &mut agent)? {
         Some(_) => Ok(agent),
-        None => Err(anyhow!(
-            "no checkpoint under {}",
-            dir.checkpoint().display()
-        )),
+        None => Err(LearnerError::NoCheckpoint(dir.checkpoint())),
     }
 }
 
@@ -190,8 +252,8 @@ pub async fn run(
     session: zenoh::Session,
     shutdown: impl Future<Output = ()>,
 ) -> Result<LearnerReport> {
-    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
-    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let keys = RunKeys::new(&config.run).map_err(LearnerError::RunName)?;
+    let zerr = zenoh_error;
     let mut agent = Agent::new(
         config.spec.clone(),
         config.agent.clone(),
@@ -218,7 +280,7 @@ pub async fn run(
         );
         progress.weights_version = published;
     }
-    let mut log = MetricsLog::open(&config.dir).context("opening the metrics files")?;
+    let mut log = MetricsLog::open(&config.dir)?;
     let _token = session
         .liveliness()
         .declare_token(keys.alive(Role::Learner, "learner"))
@@ -371,7 +433,10 @@ pub async fn run(
                 metrics,
                 finished: false,
             };
-            let _ = status_pub.put(serde_json::to_vec(&status)?).await;
+            // Best effort, like the put: a status that does not serialise is not sent.
+            if let Ok(bytes) = serde_json::to_vec(&status) {
+                let _ = status_pub.put(bytes).await;
+            }
         }
     }
     save_checkpoint(&config.dir, &agent, &progress)?;
@@ -388,7 +453,9 @@ pub async fn run(
         metrics: averages.take(),
         finished,
     };
-    let _ = status_pub.put(serde_json::to_vec(&status)?).await;
+    if let Ok(bytes) = serde_json::to_vec(&status) {
+        let _ = status_pub.put(bytes).await;
+    }
     log.flush()?;
     Ok(LearnerReport {
         updates: agent.updates(),
@@ -442,7 +509,7 @@ impl<'a> Broadcast<'a> {
         self.publisher
             .put(bytes)
             .await
-            .map_err(|e| anyhow!("publishing weights: {e}"))
+            .map_err(zenoh_error("publishing weights"))
     }
 }
 

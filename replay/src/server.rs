@@ -12,9 +12,8 @@
 //! - watches `tap/<run>/alive/actor/*` and holds `tap/<run>/alive/replay/<id>`.
 
 use crate::rate_limiter::{RateLimiter, RateLimiterConfig};
-use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState};
+use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState, StorageError};
 use crate::table::{StoredEpisode, Table};
-use anyhow::{anyhow, Context, Result};
 use rand_pcg::Pcg64;
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -37,6 +36,48 @@ const RESERVATION_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// Episodes received but not yet stored, before back-pressure reaches the actors.
 const EPISODE_QUEUE: usize = 256;
+
+/// Why the replay server stopped, or refused to start.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// A setting is out of range; the message names it.
+    #[error("{0}")]
+    Config(String),
+    /// The episode log or the state could not be read or written.
+    #[error("opening the replay storage in {}: {error}", dir.display())]
+    Storage {
+        /// The storage folder.
+        dir: std::path::PathBuf,
+        /// What went wrong.
+        error: StorageError,
+    },
+    /// The open episode log could not be appended to, compacted or checkpointed.
+    #[error("the episode log: {0}")]
+    Log(StorageError),
+    /// zenoh refused a declaration.
+    #[error("{what}: {message}")]
+    Zenoh {
+        /// What the replay was doing.
+        what: String,
+        /// What zenoh said.
+        message: String,
+    },
+    /// A stored episode does not decode.
+    #[error("a stored episode: {0}")]
+    Decode(String),
+    /// The final checkpoint's task failed.
+    #[error("the checkpoint task: {0}")]
+    Task(String),
+}
+
+impl From<StorageError> for ReplayError {
+    fn from(e: StorageError) -> Self {
+        Self::Log(e)
+    }
+}
+
+/// A replay result.
+pub type Result<T, E = ReplayError> = std::result::Result<T, E>;
 
 /// How a replay server runs.
 #[derive(Clone, Debug)]
@@ -102,14 +143,17 @@ impl std::str::FromStr for Sampling {
 impl ReplayConfig {
     /// Checks the configuration; errors name the field.
     pub fn validate(&self) -> Result<()> {
-        RunKeys::new(&self.run).map_err(|e| anyhow!("run: {e}"))?;
-        tap_proto::keys::check_process_id(&self.id).map_err(|e| anyhow!("id: {e}"))?;
+        RunKeys::new(&self.run).map_err(|e| ReplayError::Config(format!("run: {e}")))?;
+        tap_proto::keys::check_process_id(&self.id)
+            .map_err(|e| ReplayError::Config(format!("id: {e}")))?;
         if self.capacity_transitions == 0 {
-            return Err(anyhow!("capacity_transitions must be at least 1"));
+            return Err(ReplayError::Config(
+                "capacity_transitions must be at least 1".into(),
+            ));
         }
         self.rate_limiter
             .validate()
-            .map_err(|e| anyhow!("rate_limiter: {e}"))?;
+            .map_err(|e| ReplayError::Config(format!("rate_limiter: {e}")))?;
         Ok(())
     }
 }
@@ -154,8 +198,11 @@ struct Core {
 
 impl Core {
     fn restore(config: &ReplayConfig) -> Result<Self> {
-        let (log, restored) = EpisodeLog::open(&config.dir)
-            .with_context(|| format!("opening the replay storage in {}", config.dir.display()))?;
+        let (log, restored) =
+            EpisodeLog::open(&config.dir).map_err(|error| ReplayError::Storage {
+                dir: config.dir.clone(),
+                error,
+            })?;
         let mut table = Table::new(config.capacity_transitions);
         let mut actors: BTreeMap<String, ActorStats> = restored
             .header
@@ -656,7 +703,10 @@ where
             });
         })
         .await
-        .map_err(|e| anyhow!("declaring the queryable on {key}: {e}"))
+        .map_err(|e| ReplayError::Zenoh {
+            what: format!("declaring the queryable on {key}"),
+            message: e.to_string(),
+        })
 }
 
 /// Runs the replay server until `shutdown` resolves, then writes a final checkpoint.
@@ -666,7 +716,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<()> {
     config.validate()?;
-    let keys = RunKeys::new(&config.run).map_err(|e| anyhow!(e))?;
+    let keys = RunKeys::new(&config.run).map_err(ReplayError::Config)?;
     let core = Core::restore(&config)?;
     let shared = Arc::new(Shared {
         core: Mutex::new(core),
@@ -676,7 +726,12 @@ pub async fn run(
         latest_stats: Mutex::new(Vec::new()),
         room: Notify::new(),
     });
-    let zerr = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let zerr = |what: &'static str| {
+        move |e: zenoh::Error| ReplayError::Zenoh {
+            what: what.to_owned(),
+            message: e.to_string(),
+        }
+    };
     let runtime = tokio::runtime::Handle::current();
 
     // Episodes queue in a bounded FIFO; when the disk falls behind, zenoh blocks the link the
@@ -808,7 +863,7 @@ pub async fn run(
     let final_shared = shared.clone();
     tokio::task::spawn_blocking(move || final_shared.core().checkpoint())
         .await
-        .map_err(|e| anyhow!("checkpoint task: {e}"))??;
+        .map_err(|e| ReplayError::Task(e.to_string()))??;
     let stats = shared.snapshot();
     tracing::info!(
         episodes = stats.episodes_stored,
@@ -821,13 +876,18 @@ pub async fn run(
 /// Restores storage in `dir` without serving (for `tap replay --inspect` and tests): the
 /// episodes in the table, oldest first.
 pub fn read_stored(dir: &std::path::Path, capacity_transitions: u64) -> Result<Vec<Episode>> {
-    let (_log, restored) = EpisodeLog::open(dir)?;
+    let (_log, restored) = EpisodeLog::open(dir).map_err(|error| ReplayError::Storage {
+        dir: dir.to_owned(),
+        error,
+    })?;
     let mut table = Table::new(capacity_transitions);
     for episode in restored.episodes {
         table.insert(episode);
     }
     table
         .iter()
-        .map(|e| decode::<Episode>(&e.frame, usize::MAX).map_err(|r| anyhow!("{r}")))
+        .map(|e| {
+            decode::<Episode>(&e.frame, usize::MAX).map_err(|r| ReplayError::Decode(r.to_string()))
+        })
         .collect()
 }

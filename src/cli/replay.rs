@@ -122,5 +122,5 @@ pub async fn run(args: ReplayArgs) -> Result<()> {
     let session = super::open_session(&zenoh, mode, "replay").await?;
     let result = server::run(config, session.clone(), super::shutdown_signal()).await;
     let _ = session.close().await;
-    result
+    Ok(result?)
 }

@@ -3,9 +3,8 @@
 //! `eval.csv`.
 
 use crate::config::TrainConfig;
-use crate::parts::{env_spec, eval_policy, evaluator_config};
+use crate::parts::{env_spec, eval_policy, evaluator_config, Result, RunError};
 use crate::spec::network_spec;
-use anyhow::{Context, Result};
 use tap_net::nn::network::TapNetwork;
 use tap_proto::{EvalReport, RunDir};
 
@@ -37,9 +36,7 @@ pub fn evaluate_checkpoint(
     let weights = TapNetwork::export_weights(&agent.vs, &spec, version);
     let envs = 16.min(episodes.max(1));
     let mut policy = eval_policy(config, envs)?;
-    policy
-        .apply_weights(&weights)
-        .map_err(|e| anyhow::anyhow!(e))?;
+    policy.apply_weights(&weights).map_err(RunError::Weights)?;
     let seed = evaluator_config(config).seed;
     let (report, _) =
         tap_actor::evaluation::evaluate(policy.as_mut(), &config.task.id, envs, episodes, seed)?;
@@ -63,8 +60,15 @@ struct StepRow {
 /// Writes `eval.json` and `eval.csv` into the run folder.
 pub fn write_report(run: &RunDir, report: &EvalReport) -> Result<()> {
     let path = run.eval_csv();
-    let mut csv =
-        csv::Writer::from_path(&path).with_context(|| format!("writing {}", path.display()))?;
+    let failed = |path: &std::path::Path| {
+        let path = path.to_owned();
+        move |e: String| RunError::File {
+            action: "writing",
+            path,
+            message: e,
+        }
+    };
+    let mut csv = csv::Writer::from_path(&path).map_err(|e| failed(&path)(e.to_string()))?;
     let steps = report
         .per_step_accuracy
         .len()
@@ -78,12 +82,13 @@ pub fn write_report(run: &RunDir, report: &EvalReport) -> Result<()> {
             position_error_m: report.per_step_position_error_m.get(t).copied(),
             angle_error_rad: report.per_step_angle_error_rad.get(t).copied(),
         })
-        .with_context(|| format!("writing {}", path.display()))?;
+        .map_err(|e| failed(&path)(e.to_string()))?;
     }
-    csv.flush()
-        .with_context(|| format!("writing {}", path.display()))?;
+    csv.flush().map_err(|e| failed(&path)(e.to_string()))?;
     let path = run.eval_json();
-    std::fs::write(&path, serde_json::to_vec_pretty(report)?)
-        .with_context(|| format!("writing {}", path.display()))?;
+    serde_json::to_vec_pretty(report)
+        .map_err(|e| e.to_string())
+        .and_then(|json| std::fs::write(&path, json).map_err(|e| e.to_string()))
+        .map_err(failed(&path))?;
     Ok(())
 }

@@ -1,22 +1,66 @@
 //! Building each role of a training run from its configuration, shared by `tap train` (all
 //! roles in one process, each with its own zenoh session) and the one-role subcommands.
 
-use crate::config::TrainConfig;
+use crate::config::{ConfigError, TrainConfig};
 use crate::spec::network_spec;
-use anyhow::{anyhow, Context, Result};
+use std::path::PathBuf;
 use std::time::Duration;
 use tap_actor::acting::{self, ActorConfig};
+use tap_actor::env::EnvError;
 use tap_actor::env::{registry, EnvSpec, Split};
+use tap_actor::error::ActorError;
 use tap_actor::evaluator::{self, EvaluatorConfig};
 use tap_actor::network_policy::{ActionMode, NetworkPolicy};
 use tap_actor::policy::{Policy, RandomPolicy};
 use tap_learner::agent::Algorithm;
-use tap_learner::process::{LearnerConfig, LearnerReport};
+use tap_learner::process::{LearnerConfig, LearnerError, LearnerReport};
 use tap_proto::ZenohArgs;
 use tap_replay::rate_limiter::RateLimiterConfig;
-use tap_replay::server::ReplayConfig;
+use tap_replay::server::{ReplayConfig, ReplayError};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
+
+/// Why a run's roles could not be configured or started.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The configuration is wrong.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The task could not be made.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// `run.device` names no device.
+    #[error("run.device: {0}")]
+    Device(String),
+    /// A file of the run folder could not be written.
+    #[error("{action} {}: {message}", path.display())]
+    File {
+        /// Creating or writing.
+        action: &'static str,
+        /// The file or folder.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// A zenoh session could not be opened.
+    #[error("opening a zenoh session: {0}")]
+    Session(String),
+    /// The learner failed.
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// An actor, the evaluator or an evaluation failed.
+    #[error(transparent)]
+    Actor(#[from] ActorError),
+    /// The replay failed.
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    /// Weights could not be applied to a policy.
+    #[error("applying weights: {0}")]
+    Weights(String),
+}
+
+/// A result of configuring or running a training.
+pub type Result<T, E = RunError> = std::result::Result<T, E>;
 
 /// The task's spec.
 pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
@@ -30,11 +74,20 @@ pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
 /// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
 pub fn prepare_run_dir(config: &TrainConfig) -> Result<()> {
     let dir = config.run_dir();
+    let failed = |action, path: &std::path::Path| {
+        let path = path.to_owned();
+        move |e: String| RunError::File {
+            action,
+            path,
+            message: e,
+        }
+    };
     std::fs::create_dir_all(dir.root())
-        .with_context(|| format!("creating {}", dir.root().display()))?;
-    let text = toml::to_string_pretty(config).context("writing the configuration")?;
+        .map_err(|e| failed("creating", dir.root())(e.to_string()))?;
     let path = dir.config();
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let text =
+        toml::to_string_pretty(config).map_err(|e| failed("writing", &path)(e.to_string()))?;
+    std::fs::write(&path, text).map_err(|e| failed("writing", &path)(e.to_string()))?;
     Ok(())
 }
 
@@ -92,7 +145,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         spec: network_spec(config, &env),
         agent: config.agent.clone(),
         device: tap_net::device::parse_device(&config.run.device)
-            .map_err(|e| anyhow!("run.device: {e}"))?,
+            .map_err(|e| RunError::Device(e.to_string()))?,
         seed: config.run.seed,
         learning_starts: config.task.learning_starts,
         steps_per_episode: u64::from(env.step_limit),
@@ -202,13 +255,13 @@ pub async fn stopped(mut rx: watch::Receiver<bool>) {
 /// Every role of a run, running as tasks.
 pub struct Parts {
     /// The learner (its end ends the run); taken by the caller to wait on it.
-    pub learner: Option<JoinHandle<Result<LearnerReport>>>,
+    pub learner: Option<JoinHandle<Result<LearnerReport, LearnerError>>>,
     /// Stops the learner early (it checkpoints first).
     pub stop_learner: watch::Sender<bool>,
     stop_rest: watch::Sender<bool>,
-    actors: Vec<JoinHandle<Result<acting::ActorReport>>>,
-    evaluator: JoinHandle<Result<Vec<tap_proto::EvalReport>>>,
-    replay: JoinHandle<Result<()>>,
+    actors: Vec<JoinHandle<Result<acting::ActorReport, ActorError>>>,
+    evaluator: JoinHandle<Result<Vec<tap_proto::EvalReport>, ActorError>>,
+    replay: JoinHandle<Result<(), ReplayError>>,
     sessions: Vec<zenoh::Session>,
 }
 
@@ -224,7 +277,11 @@ impl Parts {
         let (stop_learner, learner_rx) = watch::channel(false);
         let open = |args: &ZenohArgs, mode: &'static str| {
             let args = args.clone();
-            async move { args.open(mode).await.context("opening a zenoh session") }
+            async move {
+                args.open(mode)
+                    .await
+                    .map_err(|e| RunError::Session(e.to_string()))
+            }
         };
         let replay_session = open(rendezvous, tap_proto::net::RENDEZVOUS_MODE).await?;
         let replay = tokio::spawn(tap_replay::server::run(
