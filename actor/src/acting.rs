@@ -197,7 +197,6 @@ pub async fn run(
     let vec_env = VectorEnv::new(envs, config.seed)?;
 
     let shared = Arc::new(Shared::default());
-    let zerr = zenoh_error;
 
     let replay_watch = {
         let shared = shared.clone();
@@ -221,7 +220,7 @@ pub async fn run(
                     .store(!live.is_empty(), Ordering::SeqCst);
             })
             .await
-            .map_err(zerr("watching the replay's liveliness"))?
+            .map_err(zenoh_error("watching the replay's liveliness"))?
     };
 
     let weights_topic = keys.weights();
@@ -252,7 +251,7 @@ pub async fn run(
                 }
             })
             .await
-            .map_err(zerr("subscribing to weights"))?
+            .map_err(zenoh_error("subscribing to weights"))?
     };
 
     // Announced once the weights subscriber exists: the learner answers a new token with its
@@ -261,14 +260,14 @@ pub async fn run(
         .liveliness()
         .declare_token(keys.alive(Role::Actor, &config.actor_id))
         .await
-        .map_err(zerr("declaring the liveliness token"))?;
+        .map_err(zenoh_error("declaring the liveliness token"))?;
 
     let publisher = session
         .declare_publisher(keys.episodes(&config.actor_id))
         .congestion_control(CongestionControl::Block)
         .priority(Priority::Data)
         .await
-        .map_err(zerr("declaring the episode publisher"))?;
+        .map_err(zenoh_error("declaring the episode publisher"))?;
 
     let (tx, mut rx) = mpsc::channel::<Episode>(config.backlog.max(1));
     let stepping = {
@@ -393,7 +392,7 @@ pub async fn run(
         publisher
             .put(encode(&episode))
             .await
-            .map_err(zerr("publishing an episode"))?;
+            .map_err(zenoh_error("publishing an episode"))?;
         published += 1;
         if config.max_episodes.is_some_and(|m| published >= m) {
             break;

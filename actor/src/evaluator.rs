@@ -36,12 +36,11 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<Vec<EvalReport>> {
     let keys = RunKeys::new(&config.run).map_err(ActorError::RunName)?;
-    let zerr = zenoh_error;
     let _token = session
         .liveliness()
         .declare_token(keys.alive(Role::Observer, "evaluator"))
         .await
-        .map_err(zerr("declaring the liveliness token"))?;
+        .map_err(zenoh_error("declaring the liveliness token"))?;
     let latest: Arc<Mutex<Option<Weights>>> = Arc::default();
     let _weights = {
         let latest = latest.clone();
@@ -57,12 +56,12 @@ pub async fn run(
                 }
             })
             .await
-            .map_err(zerr("subscribing to weights"))?
+            .map_err(zenoh_error("subscribing to weights"))?
     };
     let publisher = session
         .declare_publisher(keys.eval())
         .await
-        .map_err(zerr("declaring the eval publisher"))?;
+        .map_err(zenoh_error("declaring the eval publisher"))?;
     let mut reports = Vec::new();
     let mut last: Option<Instant> = None;
     tokio::pin!(shutdown);
@@ -103,7 +102,7 @@ pub async fn run(
         publisher
             .put(serde_json::to_vec(&report)?)
             .await
-            .map_err(zerr("publishing an evaluation"))?;
+            .map_err(zenoh_error("publishing an evaluation"))?;
         reports.push(report);
     }
     Ok(reports)

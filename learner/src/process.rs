@@ -68,13 +68,14 @@ impl From<std::io::Error> for LearnerError {
 /// A learner result.
 pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
 
-/// `action` on `path` failed with `e`.
-fn file_error(action: &'static str, path: &Path) -> impl FnOnce(String) -> LearnerError {
-    let path = path.to_owned();
-    move |message| LearnerError::File {
-        action,
-        path,
-        message,
+impl LearnerError {
+    /// `action` on `path` failed with `e`.
+    fn file(action: &'static str, path: &Path, e: impl std::fmt::Display) -> Self {
+        Self::File {
+            action,
+            path: path.to_owned(),
+            message: e.to_string(),
+        }
     }
 }
 
@@ -142,9 +143,9 @@ fn read_published_version(dir: &RunDir) -> Result<u64> {
         Ok(text) => text
             .trim()
             .parse()
-            .map_err(|_| file_error("reading", &path)("not a version".into())),
+            .map_err(|_| LearnerError::file("reading", &path, "not a version")),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
-        Err(e) => Err(file_error("reading", &path)(e.to_string())),
+        Err(e) => Err(LearnerError::file("reading", &path, e)),
     }
 }
 
@@ -152,7 +153,7 @@ fn read_published_version(dir: &RunDir) -> Result<u64> {
 /// one. (No fsync per broadcast: it guards against the process dying, not the machine.)
 fn write_published_version(dir: &RunDir, version: u64) -> Result<()> {
     let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).map_err(|e| file_error("creating", &folder)(e.to_string()))?;
+    std::fs::create_dir_all(&folder).map_err(|e| LearnerError::file("creating", &folder, e))?;
     replace_file(
         &dir.published_version(),
         format!("{version}\n").as_bytes(),
@@ -173,23 +174,23 @@ fn replace_file(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
             false => Ok(()),
         })
         .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| file_error("writing", path)(e.to_string()))
+        .map_err(|e| LearnerError::file("writing", path, e))
 }
 
 /// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
 /// and the counters last, so a crash leaves the previous checkpoint or the new one.
 fn save_checkpoint(dir: &RunDir, agent: &Agent, progress: &Progress) -> Result<()> {
     let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).map_err(|e| file_error("creating", &folder)(e.to_string()))?;
+    std::fs::create_dir_all(&folder).map_err(|e| LearnerError::file("creating", &folder, e))?;
     let tmp = dir.checkpoint_tensors_partial();
     let state: Vec<(String, Tensor)> = agent.state();
-    Tensor::save_multi(&state, &tmp).map_err(|e| file_error("saving", &tmp)(e.to_string()))?;
+    Tensor::save_multi(&state, &tmp).map_err(|e| LearnerError::file("saving", &tmp, e))?;
     std::fs::File::open(&tmp)
         .and_then(|f| f.sync_all())
         .and_then(|()| std::fs::rename(&tmp, dir.checkpoint_tensors()))
-        .map_err(|e| file_error("saving", &tmp)(e.to_string()))?;
+        .map_err(|e| LearnerError::file("saving", &tmp, e))?;
     let counters = serde_json::to_vec_pretty(progress)
-        .map_err(|e| file_error("writing", &dir.progress())(e.to_string()))?;
+        .map_err(|e| LearnerError::file("writing", &dir.progress(), e))?;
     replace_file(&dir.progress(), &counters, true)
 }
 
@@ -200,14 +201,14 @@ fn load_checkpoint(dir: &RunDir, agent: &mut Agent) -> Result<Option<Progress>> 
         return Ok(None);
     }
     let state = Tensor::load_multi_with_device(&tensors, agent.vs.device())
-        .map_err(|e| file_error("reading", &tensors)(e.to_string()))?;
+        .map_err(|e| LearnerError::file("reading", &tensors, e))?;
     agent
         .load_state(state)
-        .map_err(file_error("loading", &tensors))?;
+        .map_err(|e| LearnerError::file("loading", &tensors, e))?;
     let progress: Progress = std::fs::read(&counters)
         .map_err(|e| e.to_string())
         .and_then(|bytes| serde_json::from_slice(&bytes).map_err(|e| e.to_string()))
-        .map_err(file_error("reading", &counters))?;
+        .map_err(|e| LearnerError::file("reading", &counters, e))?;
     Ok(Some(progress))
 }
 
@@ -253,7 +254,6 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<LearnerReport> {
     let keys = RunKeys::new(&config.run).map_err(LearnerError::RunName)?;
-    let zerr = zenoh_error;
     let mut agent = Agent::new(
         config.spec.clone(),
         config.agent.clone(),
@@ -285,20 +285,20 @@ pub async fn run(
         .liveliness()
         .declare_token(keys.alive(Role::Learner, "learner"))
         .await
-        .map_err(zerr("declaring the liveliness token"))?;
+        .map_err(zenoh_error("declaring the liveliness token"))?;
     let weights_pub = session
         .declare_publisher(keys.weights())
         .congestion_control(CongestionControl::Block)
         .await
-        .map_err(zerr("declaring the weights publisher"))?;
+        .map_err(zenoh_error("declaring the weights publisher"))?;
     let status_pub = session
         .declare_publisher(keys.learner_status())
         .await
-        .map_err(zerr("declaring the status publisher"))?;
+        .map_err(zenoh_error("declaring the status publisher"))?;
     let evals = session
         .declare_subscriber(keys.eval())
         .await
-        .map_err(zerr("subscribing to evaluations"))?;
+        .map_err(zenoh_error("subscribing to evaluations"))?;
     // An actor that joins holds no weights: it gets the last broadcast again, at once, rather
     // than acting at random until the next one (up to `weights_every` updates away; for an
     // on-policy learner waiting on its episodes, never). The same version: the other actors
@@ -315,7 +315,7 @@ pub async fn run(
                 }
             })
             .await
-            .map_err(zerr("watching the actors' liveliness"))?
+            .map_err(zenoh_error("watching the actors' liveliness"))?
     };
     let mut last_broadcast = Broadcast::new(weights_pub);
     let mut last_eval = None;

@@ -20,8 +20,5 @@ pub mod render;
 /// A multi-thread tokio runtime (zenoh needs one) for the benchmarks that talk over zenoh.
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     use anyhow::Context;
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the tokio runtime")
+    tap_run::process::runtime().context("starting the tokio runtime")
 }

@@ -102,10 +102,7 @@ pub fn run(cli: Cli) -> Result<()> {
 
 /// The process's one multi-thread runtime (zenoh needs a multi-thread runtime).
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("starting the tokio runtime")
+    tap_run::process::runtime().context("starting the tokio runtime")
 }
 
 /// Resolves on SIGINT or SIGTERM.

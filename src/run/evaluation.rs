@@ -60,15 +60,7 @@ struct StepRow {
 /// Writes `eval.json` and `eval.csv` into the run folder.
 pub fn write_report(run: &RunDir, report: &EvalReport) -> Result<()> {
     let path = run.eval_csv();
-    let failed = |path: &std::path::Path| {
-        let path = path.to_owned();
-        move |e: String| RunError::File {
-            action: "writing",
-            path,
-            message: e,
-        }
-    };
-    let mut csv = csv::Writer::from_path(&path).map_err(|e| failed(&path)(e.to_string()))?;
+    let mut csv = csv::Writer::from_path(&path).map_err(|e| RunError::file("writing", &path, e))?;
     let steps = report
         .per_step_accuracy
         .len()
@@ -82,13 +74,14 @@ pub fn write_report(run: &RunDir, report: &EvalReport) -> Result<()> {
             position_error_m: report.per_step_position_error_m.get(t).copied(),
             angle_error_rad: report.per_step_angle_error_rad.get(t).copied(),
         })
-        .map_err(|e| failed(&path)(e.to_string()))?;
+        .map_err(|e| RunError::file("writing", &path, e))?;
     }
-    csv.flush().map_err(|e| failed(&path)(e.to_string()))?;
+    csv.flush()
+        .map_err(|e| RunError::file("writing", &path, e))?;
     let path = run.eval_json();
     serde_json::to_vec_pretty(report)
         .map_err(|e| e.to_string())
         .and_then(|json| std::fs::write(&path, json).map_err(|e| e.to_string()))
-        .map_err(failed(&path))?;
+        .map_err(|e| RunError::file("writing", &path, e))?;
     Ok(())
 }

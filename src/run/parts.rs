@@ -59,6 +59,21 @@ pub enum RunError {
     Weights(String),
 }
 
+impl RunError {
+    /// `action` on `path` failed with `e`.
+    pub(crate) fn file(
+        action: &'static str,
+        path: &std::path::Path,
+        e: impl std::fmt::Display,
+    ) -> Self {
+        Self::File {
+            action,
+            path: path.to_owned(),
+            message: e.to_string(),
+        }
+    }
+}
+
 /// A result of configuring or running a training.
 pub type Result<T, E = RunError> = std::result::Result<T, E>;
 
@@ -74,20 +89,10 @@ pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
 /// Creates the run folder and writes the resolved configuration into it (what `tap eval` reads).
 pub fn prepare_run_dir(config: &TrainConfig) -> Result<()> {
     let dir = config.run_dir();
-    let failed = |action, path: &std::path::Path| {
-        let path = path.to_owned();
-        move |e: String| RunError::File {
-            action,
-            path,
-            message: e,
-        }
-    };
-    std::fs::create_dir_all(dir.root())
-        .map_err(|e| failed("creating", dir.root())(e.to_string()))?;
+    std::fs::create_dir_all(dir.root()).map_err(|e| RunError::file("creating", dir.root(), e))?;
     let path = dir.config();
-    let text =
-        toml::to_string_pretty(config).map_err(|e| failed("writing", &path)(e.to_string()))?;
-    std::fs::write(&path, text).map_err(|e| failed("writing", &path)(e.to_string()))?;
+    let text = toml::to_string_pretty(config).map_err(|e| RunError::file("writing", &path, e))?;
+    std::fs::write(&path, text).map_err(|e| RunError::file("writing", &path, e))?;
     Ok(())
 }
 

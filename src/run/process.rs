@@ -1,5 +1,5 @@
-//! Process-wide settings for libtorch's sake: its intra-op thread count and glibc malloc's
-//! handling of freed memory. Every `tap` process calls [`keep_freed_memory`] first, and each
+//! Process-wide settings: the tokio runtime, and for libtorch's sake its intra-op thread count
+//! and glibc malloc's handling of freed memory. Every `tap` process calls [`keep_freed_memory`] first, and each
 //! role [`set_torch_threads`] for how it uses the machine.
 
 /// How a process uses the machine, for its libtorch thread count.
@@ -77,6 +77,13 @@ pub fn keep_freed_memory() {
             );
         }
     }
+}
+
+/// The process's one multi-thread tokio runtime (zenoh needs a multi-thread runtime).
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
 }
 
 #[cfg(test)]
