@@ -1,6 +1,6 @@
 //! `tap bench`: throughput measurements quoted in the project's notes (never timed tests).
 
-use anyhow::{anyhow, Context, Result};
+use crate::error::{AnalysisError, Result};
 use clap::{Args, Subcommand};
 use rand::Rng;
 use rand_pcg::Pcg64;
@@ -212,7 +212,9 @@ fn stored_episode_bytes(task: &str) -> Result<(usize, u32)> {
             return Ok((encode(&episode).len(), episode.steps));
         }
     }
-    Err(anyhow!("no episode of `{task}` ended in 10,000 steps"))
+    Err(AnalysisError::Measurement(format!(
+        "no episode of `{task}` ended in 10,000 steps"
+    )))
 }
 
 /// CPU time (user + system) of the calling thread (Linux `/proc/thread-self/stat`, in clock
@@ -228,11 +230,12 @@ fn thread_cpu_seconds() -> Option<f64> {
 }
 
 async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
-    let temp = tempfile::tempdir().context("creating the replay's temporary folder")?;
+    let temp = tempfile::tempdir()
+        .map_err(|e| AnalysisError::file("creating", &std::env::temp_dir(), e))?;
     let dir = temp.path().to_path_buf();
     let endpoint = format!("tcp/127.0.0.1:{}", args.port);
     let run = "bench";
-    let keys = RunKeys::new(run).map_err(|e| anyhow!(e))?;
+    let keys = RunKeys::new(run).map_err(AnalysisError::RunName)?;
     let server_session = ZenohArgs::listen_on(&endpoint)
         .open(tap_proto::net::RENDEZVOUS_MODE)
         .await?;
@@ -269,7 +272,9 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         Ok(SampleReply::NotReady { .. })
     ) {
         if started.elapsed() > Duration::from_secs(20) {
-            return Err(anyhow!("the in-process replay did not come up"));
+            return Err(AnalysisError::Measurement(
+                "the in-process replay did not answer within 20 s".into(),
+            ));
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -281,14 +286,14 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         .declare_publisher(keys.episodes("bench-actor"))
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .await
-        .map_err(|e| anyhow!("{e}"))?;
+        .map_err(AnalysisError::zenoh("declaring the episode publisher"))?;
     let expected = args.episodes * u64::from(args.steps);
     let started = Instant::now();
     for i in 0..args.episodes {
         publisher
             .put(frames[(i % 256) as usize].clone())
             .await
-            .map_err(|e| anyhow!("{e}"))?;
+            .map_err(AnalysisError::zenoh("publishing an episode"))?;
     }
     let sent = started.elapsed().as_secs_f64();
     loop {
@@ -331,12 +336,16 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
                 })
                 .collect();
             for call in calls {
-                match call.await?.context("sampling")? {
+                match call.await?? {
                     SampleReply::Batch { episodes, .. } => {
                         assert_eq!(episodes.len(), args.batch as usize);
                         batches += 1;
                     }
-                    SampleReply::NotReady { reason } => return Err(anyhow!(reason)),
+                    SampleReply::NotReady { reason } => {
+                        return Err(AnalysisError::Measurement(format!(
+                            "the replay refused a sample: {reason}"
+                        )))
+                    }
                 }
             }
         }

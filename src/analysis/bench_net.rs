@@ -2,7 +2,7 @@
 //! actors (`tap bench broadcast`) and how far the actors' policy lags behind the learner in a
 //! running training (`tap bench lag`).
 
-use anyhow::{anyhow, Context, Result};
+use crate::error::{AnalysisError, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -60,8 +60,9 @@ async fn router_or_local(zenoh: &ZenohArgs) -> Result<(ZenohArgs, Option<zenoh::
     if !zenoh.connect.is_empty() || zenoh.config_file.is_some() {
         return Ok((zenoh.clone(), None));
     }
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map_err(|e| AnalysisError::Measurement(format!("finding a free loopback port: {e}")))?
         .port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let router = ZenohArgs::listen_on(&endpoint)
@@ -80,7 +81,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
     let template = tap_net::nn::network::TapNetwork::export_weights(&vs, &spec, 1);
     let bytes = encode(&template).len();
     let (zenoh, _router) = router_or_local(&args.zenoh).await?;
-    let keys = RunKeys::new("bench-broadcast").map_err(|e| anyhow!(e))?;
+    let keys = RunKeys::new("bench-broadcast").map_err(AnalysisError::RunName)?;
     let publisher_session = zenoh.open(tap_proto::net::MEMBER_MODE).await?;
     // Arrival times by (subscriber, version), taken after decoding (what an actor pays).
     let arrivals: Arc<Mutex<Vec<(usize, u64, Instant)>>> = Arc::default();
@@ -98,7 +99,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
                 }
             })
             .await
-            .map_err(|e| anyhow!("subscribing: {e}"))?;
+            .map_err(AnalysisError::zenoh("subscribing to the weights"))?;
         subscribers.push((session, sub));
     }
     let publisher = publisher_session
@@ -106,7 +107,7 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
         .congestion_control(CongestionControl::Block)
         .priority(Priority::Data)
         .await
-        .map_err(|e| anyhow!("declaring the publisher: {e}"))?;
+        .map_err(AnalysisError::zenoh("declaring the weights publisher"))?;
     // Let the subscriptions reach the router.
     tokio::time::sleep(Duration::from_millis(1000)).await;
     println!(
@@ -124,11 +125,14 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
         publisher
             .put(payload)
             .await
-            .map_err(|e| anyhow!("publishing: {e}"))?;
+            .map_err(AnalysisError::zenoh("publishing weights"))?;
         tokio::time::sleep(Duration::from_millis(args.interval_ms)).await;
     }
     tokio::time::sleep(Duration::from_millis(1000)).await;
-    let arrivals = arrivals.lock().map_err(|_| anyhow!("poisoned"))?.clone();
+    let arrivals = arrivals
+        .lock()
+        .map_err(|_| AnalysisError::Measurement("a subscriber panicked".into()))?
+        .clone();
     let mut latencies: Vec<f64> = arrivals
         .iter()
         .filter_map(|(_, v, at)| {
@@ -158,16 +162,13 @@ pub async fn broadcast(args: BroadcastBenchArgs) -> Result<()> {
 /// `tap bench lag`: how many weights versions a running training's actors trail its learner.
 pub async fn lag(args: LagBenchArgs) -> Result<()> {
     let config = args.config.load()?;
-    let keys = RunKeys::new(&config.run.name).map_err(|e| anyhow!(e))?;
+    let keys = RunKeys::new(&config.run.name).map_err(AnalysisError::RunName)?;
     let zenoh = args.zenoh.or_local_default();
-    let session = zenoh
-        .open(tap_proto::net::MEMBER_MODE)
-        .await
-        .context("opening the zenoh session")?;
+    let session = zenoh.open(tap_proto::net::MEMBER_MODE).await?;
     let status = session
         .declare_subscriber(keys.learner_status())
         .await
-        .map_err(|e| anyhow!("{e}"))?;
+        .map_err(AnalysisError::zenoh("subscribing to the learner's status"))?;
     let started = Instant::now();
     let mut lags: Vec<f64> = Vec::new();
     let mut seconds_behind: Vec<f64> = Vec::new();
@@ -204,10 +205,10 @@ pub async fn lag(args: LagBenchArgs) -> Result<()> {
     }
     let _ = session.close().await;
     if lags.is_empty() {
-        anyhow::bail!(
+        return Err(AnalysisError::Measurement(format!(
             "no learner status with acting actors within {} s",
             args.seconds
-        );
+        )));
     }
     lags.sort_by(|a, b| a.total_cmp(b));
     seconds_behind.sort_by(|a, b| a.total_cmp(b));

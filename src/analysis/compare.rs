@@ -7,8 +7,8 @@
 //! `--reference`, published curves (the official implementation's, `docs/reference/`) are read
 //! off at each run's env steps, so a run stopped early still compares at the budget it reached.
 
+use crate::error::{AnalysisError, Result};
 use crate::reference::ReferenceCurve;
-use anyhow::{Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
 
@@ -55,7 +55,7 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
     let config = tap_run::config::TrainConfig::load(&folder.config(), &[])?;
     let metrics_path = folder.metrics_csv();
     let csv = std::fs::read_to_string(&metrics_path)
-        .with_context(|| format!("reading {}", metrics_path.display()))?;
+        .map_err(|e| AnalysisError::file("reading", &metrics_path, e))?;
     // The last row carries the run's latest wall time, env steps and updates.
     let (wall_s, env_steps, updates) = crate::plot::rows(&csv)
         .last()
@@ -168,7 +168,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
                 opt(r.last)
             ));
         }
-        std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(path, out).map_err(|e| AnalysisError::file("writing", path, e))?;
         println!("wrote {}", path.display());
     }
     if let Some(out) = &args.out {

@@ -2,6 +2,7 @@
 //! ([`plot`]), runs side by side and against the official curves ([`compare`],
 //! [`reference`]), evaluation episodes drawn ([`render`]), PNG files ([`png`]), and the
 //! benchmarks that the project's numbers come from ([`bench`], [`bench_net`], [`perception`]).
+//! Their errors are [`error::AnalysisError`].
 //!
 //! Each command module has its `clap` arguments and a `run` that the `tap` binary dispatches to.
 
@@ -10,6 +11,7 @@
 pub mod bench;
 pub mod bench_net;
 pub mod compare;
+pub mod error;
 pub mod heap;
 pub mod perception;
 pub mod plot;
@@ -18,7 +20,6 @@ pub mod reference;
 pub mod render;
 
 /// A multi-thread tokio runtime (zenoh needs one) for the benchmarks that talk over zenoh.
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    use anyhow::Context;
-    tap_run::process::runtime().context("starting the tokio runtime")
+fn runtime() -> error::Result<tokio::runtime::Runtime> {
+    tap_run::process::runtime().map_err(error::AnalysisError::Runtime)
 }

@@ -9,7 +9,7 @@
 //! A diagnostic for the learning pipeline: if the informative episodes are not learned quickly,
 //! the fault is in perception or its data path; if they are, a slow RL run is about exploration.
 
-use anyhow::Result;
+use crate::error::{AnalysisError, Result};
 use clap::Args;
 use rand::Rng;
 use rand_pcg::Pcg64;
@@ -208,7 +208,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             &[&["critic", "actor"], &["encoder", "backbone", "predictor"]],
             true,
         )
-        .map_err(anyhow::Error::msg)?;
+        .map_err(AnalysisError::Measurement)?;
         let (values, grads) = flat.span(1, 1);
         let mut opt = AdamW::new(values, grads, AdamWConfig::default());
         let name = match kind {

@@ -8,8 +8,8 @@
 //! band of their mean +- one standard deviation. The legend goes to the corner of the plot
 //! where it covers the fewest points.
 
+use crate::error::{AnalysisError, Result};
 use crate::reference::ReferenceCurve;
-use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
 
@@ -161,8 +161,8 @@ pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result
     let mut curves = Vec::new();
     for run in runs {
         let path = tap_proto::RunDir::new(run).metrics_csv();
-        let csv = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
+        let csv =
+            std::fs::read_to_string(&path).map_err(|e| AnalysisError::file("reading", &path, e))?;
         for metric in metrics {
             let points = smooth(&series(&csv, metric), window);
             if points.is_empty() {
@@ -189,9 +189,11 @@ pub fn draw(
 ) -> Result<()> {
     use plotters::prelude::*;
     if curves.is_empty() && references.is_empty() {
-        bail!("nothing to plot");
+        return Err(AnalysisError::Usage(
+            "nothing to plot: no run has the metrics asked for, and no reference is given".into(),
+        ));
     }
-    register_font()?;
+    register_font(out)?;
     let run_points = curves.iter().flat_map(|c| c.points.iter().copied());
     let reference_points = references.iter().flat_map(|r| {
         r.points
@@ -219,7 +221,10 @@ pub fn draw(
     }
     let (w, h) = (size.0.max(200), size.1.max(150));
     let mut rgb = vec![255u8; w * h * 3];
-    let plot_err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", out.display());
+    let plot_err = |e: &dyn std::fmt::Display| AnalysisError::Draw {
+        path: out.to_owned(),
+        message: e.to_string(),
+    };
     let mut legend_entries = Vec::new();
     {
         let root = BitMapBackend::with_buffer(&mut rgb, (w as u32, h as u32)).into_drawing_area();
@@ -345,7 +350,7 @@ pub fn draw(
         root.present().map_err(|e| plot_err(&e))?;
     }
     std::fs::write(out, crate::png::encode(w, h, 3, &rgb))
-        .with_context(|| format!("writing {}", out.display()))?;
+        .map_err(|e| AnalysisError::file("writing", out, e))?;
     println!(
         "x: env steps {x0}..{x1}; y: {y0:.3}..{y1:.3}; wrote {}",
         out.display()
@@ -353,8 +358,9 @@ pub fn draw(
     Ok(())
 }
 
-/// Registers DejaVu Sans (from the `dejavu` crate) as plotters' `sans-serif`, once.
-fn register_font() -> Result<()> {
+/// Registers DejaVu Sans (from the `dejavu` crate) as plotters' `sans-serif`, once, before
+/// drawing `out`.
+fn register_font(out: &Path) -> Result<()> {
     static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| {
         plotters::style::register_font(
@@ -365,7 +371,10 @@ fn register_font() -> Result<()> {
         .is_ok()
     });
     if !ok {
-        bail!("the DejaVu Sans font did not load");
+        return Err(AnalysisError::Draw {
+            path: out.to_owned(),
+            message: "the DejaVu Sans font did not load".into(),
+        });
     }
     Ok(())
 }

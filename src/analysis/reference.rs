@@ -6,8 +6,53 @@
 //! steps. `docs/reference/circle-square-official.csv` holds the official implementation's
 //! CircleSquare curves (mean and standard deviation over its seeds) in this form.
 
-use anyhow::{bail, Context, Result};
+use crate::error::{AnalysisError, Result};
 use std::path::Path;
+
+/// What is wrong with a reference-curve file.
+#[derive(Debug, PartialEq, thiserror::Error)]
+pub enum ReferenceError {
+    /// The first line is not the header.
+    #[error("the first line must be the header `method,curve,env_steps,mean,std`")]
+    Header,
+    /// A row has the wrong number of columns.
+    #[error("line {line}: expected 5 columns, found {found}")]
+    Columns {
+        /// The 1-based line.
+        line: usize,
+        /// How many it has.
+        found: usize,
+    },
+    /// A number is not a finite number.
+    #[error("line {line}: {column} `{value}` is not a finite number")]
+    NotANumber {
+        /// The 1-based line.
+        line: usize,
+        /// `env_steps`, `mean` or `std`.
+        column: &'static str,
+        /// The text found.
+        value: String,
+    },
+    /// A series' env steps do not increase.
+    #[error("line {line}: `{series}`'s env steps must increase")]
+    NotIncreasing {
+        /// The 1-based line.
+        line: usize,
+        /// The series, `method/curve`.
+        series: String,
+    },
+    /// The file has a header and nothing else.
+    #[error("no points")]
+    Empty,
+    /// A series asked for is not in the file.
+    #[error("no reference series `{name}` (it has: {})", known.join(", "))]
+    NoSeries {
+        /// The series asked for.
+        name: String,
+        /// Those the file has.
+        known: Vec<String>,
+    },
+}
 
 /// One published curve: `(env_steps, mean, std)` points, by env steps.
 #[derive(Clone, Debug, PartialEq)]
@@ -37,8 +82,12 @@ impl ReferenceCurve {
 /// non-empty, just the series named there (each must exist).
 pub fn load(path: &Path, only: &[String]) -> Result<Vec<ReferenceCurve>> {
     let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading the reference curves {}", path.display()))?;
-    let curves = parse(&text).with_context(|| format!("in {}", path.display()))?;
+        .map_err(|e| AnalysisError::file("reading the reference curves", path, e))?;
+    let in_file = |source| AnalysisError::Reference {
+        path: path.to_owned(),
+        source,
+    };
+    let curves = parse(&text).map_err(in_file)?;
     if only.is_empty() {
         return Ok(curves);
     }
@@ -48,24 +97,22 @@ pub fn load(path: &Path, only: &[String]) -> Result<Vec<ReferenceCurve>> {
                 .iter()
                 .find(|c| &c.name == name)
                 .cloned()
-                .with_context(|| {
-                    let known: Vec<&str> = curves.iter().map(|c| c.name.as_str()).collect();
-                    format!(
-                        "no reference series `{name}` in {} (it has: {})",
-                        path.display(),
-                        known.join(", ")
-                    )
+                .ok_or_else(|| {
+                    in_file(ReferenceError::NoSeries {
+                        name: name.clone(),
+                        known: curves.iter().map(|c| c.name.clone()).collect(),
+                    })
                 })
         })
         .collect()
 }
 
 /// Parses reference CSV text (see the module doc).
-pub fn parse(text: &str) -> Result<Vec<ReferenceCurve>> {
+pub fn parse(text: &str) -> Result<Vec<ReferenceCurve>, ReferenceError> {
     let mut lines = text.lines().enumerate();
     match lines.next() {
         Some((_, header)) if header.trim() == "method,curve,env_steps,mean,std" => {}
-        _ => bail!("the first line must be the header `method,curve,env_steps,mean,std`"),
+        _ => return Err(ReferenceError::Header),
     }
     let mut curves: Vec<ReferenceCurve> = Vec::new();
     for (i, line) in lines {
@@ -74,13 +121,20 @@ pub fn parse(text: &str) -> Result<Vec<ReferenceCurve>> {
         }
         let cols: Vec<&str> = line.split(',').map(str::trim).collect();
         let [method, curve, x, mean, std] = cols[..] else {
-            bail!("line {}: expected 5 columns, found {}", i + 1, cols.len());
+            return Err(ReferenceError::Columns {
+                line: i + 1,
+                found: cols.len(),
+            });
         };
-        let number = |s: &str, what: &str| -> Result<f64> {
+        let number = |s: &str, column: &'static str| {
             s.parse::<f64>()
                 .ok()
                 .filter(|v| v.is_finite())
-                .with_context(|| format!("line {}: {what} `{s}` is not a finite number", i + 1))
+                .ok_or_else(|| ReferenceError::NotANumber {
+                    line: i + 1,
+                    column,
+                    value: s.to_owned(),
+                })
         };
         let point = (
             number(x, "env_steps")?,
@@ -91,7 +145,10 @@ pub fn parse(text: &str) -> Result<Vec<ReferenceCurve>> {
         match curves.iter_mut().find(|c| c.name == name) {
             Some(c) => {
                 if c.points.last().is_some_and(|p| p.0 >= point.0) {
-                    bail!("line {}: `{name}`'s env steps must increase", i + 1);
+                    return Err(ReferenceError::NotIncreasing {
+                        line: i + 1,
+                        series: name,
+                    });
                 }
                 c.points.push(point);
             }
@@ -102,7 +159,7 @@ pub fn parse(text: &str) -> Result<Vec<ReferenceCurve>> {
         }
     }
     if curves.is_empty() {
-        bail!("no points");
+        return Err(ReferenceError::Empty);
     }
     Ok(curves)
 }
@@ -127,7 +184,7 @@ mod tests {
         assert_eq!(curves[0].at(101.0), None);
         assert_eq!(curves[0].at(-1.0), None);
 
-        let err = |t: &str| format!("{:#}", parse(t).unwrap_err());
+        let err = |t: &str| parse(t).unwrap_err().to_string();
         assert!(err("x,y\n").contains("header"));
         assert!(err("method,curve,env_steps,mean,std\na,b,1,2\n").contains("line 2"));
         assert!(err("method,curve,env_steps,mean,std\na,b,1,nan,0\n").contains("mean `nan`"));
@@ -166,6 +223,15 @@ mod tests {
         let only = load(&path, &["sac/train_final".into()]).unwrap();
         assert_eq!(only.len(), 1);
         let missing = load(&path, &["sac/final".into()]).unwrap_err();
-        assert!(format!("{missing:#}").contains("it has: crossq/train_final"));
+        let AnalysisError::Reference {
+            path: named,
+            source,
+        } = &missing
+        else {
+            panic!("{missing:?}");
+        };
+        assert_eq!(named, &path);
+        assert!(matches!(source, ReferenceError::NoSeries { name, .. } if name == "sac/final"));
+        assert!(source.to_string().contains("it has: crossq/train_final"));
     }
 }

@@ -3,7 +3,7 @@
 //! prediction made there is right, its brightness by the confidence), and the tactile image of
 //! every step, as PNG files.
 
-use anyhow::{anyhow, bail, Context, Result};
+use crate::error::{AnalysisError, Result};
 use clap::Args;
 use std::path::PathBuf;
 use tap_actor::env::{registry, EnvEvent, Observation, Split, Target, VectorEnv};
@@ -65,13 +65,13 @@ pub fn run(args: RenderArgs) -> Result<()> {
             let mut policy = run_parts::eval_policy(&config, 1)?;
             policy
                 .apply_weights(&TapNetwork::export_weights(&agent.vs, &spec, 1))
-                .map_err(|e| anyhow!(e))?;
+                .map_err(tap_run::parts::RunError::Weights)?;
             let task = args.task.clone().unwrap_or(config.task.id.clone());
             if task != config.task.id {
-                bail!(
+                return Err(AnalysisError::Usage(format!(
                     "--task {task} differs from the run's task {}",
                     config.task.id
-                );
+                )));
             }
             (task, policy)
         }
@@ -79,10 +79,14 @@ pub fn run(args: RenderArgs) -> Result<()> {
             let task = args
                 .task
                 .clone()
-                .context("--task is needed with --random")?;
+                .ok_or_else(|| AnalysisError::Usage("--task is needed with --random".into()))?;
             (task, Box::new(RandomPolicy::with_seed(args.seed)))
         }
-        (None, false) => bail!("give --checkpoint RUN or --random"),
+        (None, false) => {
+            return Err(AnalysisError::Usage(
+                "give --checkpoint RUN or --random".into(),
+            ))
+        }
     };
     let env = registry::make(&task, Split::Eval)?;
     let mut venv = VectorEnv::new(vec![env], args.seed)?;
@@ -100,13 +104,9 @@ pub fn run(args: RenderArgs) -> Result<()> {
     };
     let first = &venv.observations()[0];
     let sensor_xy = |v: &VectorEnv| v.sensor_xy(0);
-    let mut pending = (
-        sensor_xy(&venv).context("this task has no plate to draw")?,
-        image_of(first),
-    );
-    let (plate, cell) = venv
-        .plate_view(0, args.size)
-        .context("this task has no plate to draw")?;
+    let no_plate = || AnalysisError::Usage(format!("the task `{task}` has no plate to draw"));
+    let mut pending = (sensor_xy(&venv).ok_or_else(no_plate)?, image_of(first));
+    let (plate, cell) = venv.plate_view(0, args.size).ok_or_else(no_plate)?;
     loop {
         policy.act(venv.observations(), &mut actions, &mut predictions[..p]);
         let events = venv.step(&actions).to_vec();
@@ -132,7 +132,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
             confidence,
         });
         pending = (
-            sensor_xy(&venv).context("sensor position")?,
+            sensor_xy(&venv).ok_or_else(no_plate)?,
             image_of(&venv.observations()[0]),
         );
         if result.terminated {
@@ -140,10 +140,13 @@ pub fn run(args: RenderArgs) -> Result<()> {
         }
     }
     std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    let plate_png = draw_plate(&plate, cell, &steps, args.size);
-    std::fs::write(args.out.join("plate.png"), plate_png)?;
-    std::fs::write(args.out.join("tactile.png"), draw_tactile(&steps))?;
+        .map_err(|e| AnalysisError::file("creating", &args.out, e))?;
+    let write = |name: &str, bytes: Vec<u8>| {
+        let path = args.out.join(name);
+        std::fs::write(&path, bytes).map_err(|e| AnalysisError::file("writing", &path, e))
+    };
+    write("plate.png", draw_plate(&plate, cell, &steps, args.size))?;
+    write("tactile.png", draw_tactile(&steps))?;
     let summary = serde_json::json!({
         "task": task,
         "episode": venv.episode(0),
@@ -151,10 +154,8 @@ pub fn run(args: RenderArgs) -> Result<()> {
             "x": s.xy[0], "y": s.xy[1], "correct": s.correct, "confidence": s.confidence,
         })).collect::<Vec<_>>(),
     });
-    std::fs::write(
-        args.out.join("episode.json"),
-        serde_json::to_vec_pretty(&summary)?,
-    )?;
+    // A `Value`'s alternate Display is its pretty JSON.
+    write("episode.json", format!("{summary:#}").into_bytes())?;
     println!(
         "drew {} steps of {task} to {}/plate.png, tactile.png, episode.json",
         steps.len(),
