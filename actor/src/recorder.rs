@@ -147,7 +147,7 @@ impl EpisodeRecorder {
                 num_classes: num_classes as u32,
                 labels: std::mem::take(&mut self.labels),
             },
-            PredictionSpec::Regression { dim } => Targets::Regression {
+            PredictionSpec::Regression { dim, .. } => Targets::Regression {
                 dim: dim as u32,
                 values: std::mem::take(&mut self.target_values),
             },

@@ -138,9 +138,16 @@ pub struct AgentConfig {
     /// is stop-gradient); off, only the critic and prediction losses train the backbone.
     #[serde(default = "yes")]
     pub policy_gradient_to_backbone: bool,
-    /// Divide the cross-entropy by ln(K) (ap-gym 0.5.0's image tasks; off for the paper's numbers).
-    #[serde(default)]
-    pub normalize_cross_entropy: bool,
+    /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind
+    /// guess's expected loss ([`AgentConfig::blind_guess_loss`]), as APPLE does with the
+    /// package versions it pins (`docs/reference/official-implementation.md`, "Loss
+    /// scaling"). Off: the raw cross-entropy and mean squared error.
+    #[serde(default = "yes")]
+    pub normalize_loss: bool,
+    /// The task's blind-guess loss (`ln K`, `mean(target_std^2)`). It comes from the task, not
+    /// from the TOML: the run's wiring sets it from the environment's prediction spec.
+    #[serde(skip, default = "one")]
+    pub blind_guess_loss: f64,
     /// Episodes per batch.
     #[serde(default = "eight")]
     pub batch_episodes: u32,
@@ -179,6 +186,15 @@ impl AgentConfig {
             start: self.utd_start,
             end: self.utd_end,
             ramp: self.utd_ramp,
+        }
+    }
+
+    /// What [`prediction_loss`] divides by: the blind-guess loss when `normalize_loss`, else 1.
+    pub fn loss_divisor(&self) -> f64 {
+        if self.normalize_loss {
+            self.blind_guess_loss
+        } else {
+            1.0
         }
     }
 }
@@ -288,22 +304,23 @@ impl AgentConfig {
     }
 }
 
-/// Per-transition prediction loss `[B, T]` of predictions `[B, T, P]`.
-pub fn prediction_loss(pred: &Tensor, targets: &BatchTargets, normalize: bool) -> Tensor {
-    match targets {
-        BatchTargets::Class(labels) => {
-            let k = pred.size()[2];
-            let log_p = pred.log_softmax(-1, Kind::Float);
-            let nll = -log_p
-                .gather(-1, &labels.unsqueeze(-1), false)
-                .squeeze_dim(-1);
-            if normalize {
-                nll / (k as f64).ln()
-            } else {
-                nll
-            }
-        }
+/// Per-transition prediction loss `[B, T]` of predictions `[B, T, P]`, divided by `divisor`
+/// ([`AgentConfig::loss_divisor`]):
+///
+/// `l_t = -log softmax(pred_t)[y] / divisor` (classification),
+/// `l_t = mean_j (pred_tj - y_tj)^2 / divisor` (regression).
+pub fn prediction_loss(pred: &Tensor, targets: &BatchTargets, divisor: f64) -> Tensor {
+    let loss = match targets {
+        BatchTargets::Class(labels) => -pred
+            .log_softmax(-1, Kind::Float)
+            .gather(-1, &labels.unsqueeze(-1), false)
+            .squeeze_dim(-1),
         BatchTargets::Values(values) => (pred - values).square().mean_dim(-1, false, Kind::Float),
+    };
+    if divisor == 1.0 {
+        loss
+    } else {
+        loss / divisor
     }
 }
 

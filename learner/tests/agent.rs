@@ -75,7 +75,8 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         renorm_warmup: 100_000,
         prediction_loss_weight: 1.0,
         policy_gradient_to_backbone: true,
-        normalize_cross_entropy: false,
+        normalize_loss: false,
+        blind_guess_loss: 1.0,
         batch_episodes: 8,
         utd_start: 1.0,
         utd_end: 1.0,
@@ -157,9 +158,9 @@ fn rewards_are_base_minus_the_current_prediction_loss() {
     // Logits (0, ln 3) for label 1: p = 3/4, cross-entropy ln(4/3).
     let logits = Tensor::from_slice(&[0.0f32, 3f32.ln()]).view([1, 1, 2]);
     let targets = BatchTargets::Class(Tensor::from_slice(&[1i64]).view([1, 1]));
-    let loss = prediction_loss(&logits, &targets, false);
+    let loss = prediction_loss(&logits, &targets, 1.0);
     assert!((loss.double_value(&[0, 0]) - (4.0f64 / 3.0).ln()).abs() < 1e-6);
-    let normalized = prediction_loss(&logits, &targets, true);
+    let normalized = prediction_loss(&logits, &targets, 2f64.ln());
     assert!((normalized.double_value(&[0, 0]) - (4.0f64 / 3.0).ln() / 2f64.ln()).abs() < 1e-6);
     let base = Tensor::from_slice(&[-0.002f32]).view([1, 1]);
     let r = recompute_rewards(&base, &loss.set_requires_grad(true));
@@ -168,7 +169,7 @@ fn rewards_are_base_minus_the_current_prediction_loss() {
     // Regression: mean squared error over the values.
     let pred = Tensor::from_slice(&[1.0f32, 2.0]).view([1, 1, 2]);
     let values = BatchTargets::Values(Tensor::from_slice(&[0.0f32, 0.0]).view([1, 1, 2]));
-    assert!((prediction_loss(&pred, &values, false).double_value(&[0, 0]) - 2.5).abs() < 1e-6);
+    assert!((prediction_loss(&pred, &values, 1.0).double_value(&[0, 0]) - 2.5).abs() < 1e-6);
 }
 
 #[test]

@@ -179,6 +179,10 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
     )?;
     let env_spec = CircleSquare::new().spec().clone();
     let spec = tap_run::spec::network_spec(&config, &env_spec);
+    let agent_config = tap_learner::agent::AgentConfig {
+        blind_guess_loss: env_spec.prediction.blind_guess_loss(),
+        ..config.agent.clone()
+    };
     let device = tch::Device::Cpu;
     let kinds = if args.random_only {
         vec![Glimpses::Random]
@@ -220,7 +224,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
         println!("{name}: {} training episodes", train.len());
         if args.agent {
             let mut agent =
-                tap_learner::agent::Agent::new(spec.clone(), config.agent.clone(), device, 0);
+                tap_learner::agent::Agent::new(spec.clone(), agent_config.clone(), device, 0);
             for update in 1..=args.updates {
                 let batch = random_batch(&train, &mut rng, device)?;
                 let m = agent.update(&batch, 0.5);
@@ -288,10 +292,14 @@ mod tests {
         .expect("the shipped config");
         let env_spec = CircleSquare::new().spec().clone();
         let spec = tap_run::spec::network_spec(&config, &env_spec);
+        let agent_config = tap_learner::agent::AgentConfig {
+            blind_guess_loss: env_spec.prediction.blind_guess_loss(),
+            ..config.agent.clone()
+        };
         let mut rng = Pcg64::new(5, 3);
         let train = episodes(1000, Glimpses::Random, &mut rng);
         let device = tch::Device::Cpu;
-        let mut agent = tap_learner::agent::Agent::new(spec, config.agent.clone(), device, 0);
+        let mut agent = tap_learner::agent::Agent::new(spec, agent_config.clone(), device, 0);
         let log: Vec<_> = (0..800)
             .map(|_| {
                 let batch = random_batch(&train, &mut rng, device).expect("a batch");

@@ -12,7 +12,7 @@ use tap_actor::error::ActorError;
 use tap_actor::evaluator::{self, EvaluatorConfig};
 use tap_actor::network_policy::{ActionMode, NetworkPolicy};
 use tap_actor::policy::{Policy, RandomPolicy};
-use tap_learner::agent::Algorithm;
+use tap_learner::agent::{AgentConfig, Algorithm};
 use tap_learner::process::{LearnerConfig, LearnerError, LearnerReport};
 use tap_proto::ZenohArgs;
 use tap_replay::rate_limiter::RateLimiterConfig;
@@ -148,7 +148,10 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         run: config.run.name.clone(),
         dir: config.run_dir(),
         spec: network_spec(config, &env),
-        agent: config.agent.clone(),
+        agent: AgentConfig {
+            blind_guess_loss: env.prediction.blind_guess_loss(),
+            ..config.agent.clone()
+        },
         device: tap_net::device::parse_device(&config.run.device)
             .map_err(|e| RunError::Device(e.to_string()))?,
         seed: config.run.seed,
@@ -398,6 +401,96 @@ mod tests {
             actions
         };
         (act(), act())
+    }
+
+    /// ap-gym's `LossFn.normalized` (lower bound 0): `loss * scale + offset` with
+    /// `scale = 1 / (blind - lower)`, `offset = -lower * scale`.
+    fn reference_normalized(loss: f64, blind: f64) -> f64 {
+        let lower = 0.0;
+        let scale = 1.0 / (blind - lower);
+        loss * scale - lower * scale
+    }
+
+    /// The blind-guess loss of each task as the pinned packages compute it: `ln K` for
+    /// `CrossEntropyLossFn(K)`; for Toolbox, `mean(target_std^2)` with `target_std = 2 b /
+    /// sqrt(12)`, `b = 1 + 1e-3 * sqrt(64) * norm.ppf(0.9999) / 0.15`.
+    fn reference_blind_guess(task: &str) -> f64 {
+        match task {
+            "circle-square" => 2f64.ln(),
+            "tactile-mnist" | "tactile-mnist-depth" => 10f64.ln(),
+            "starstruck" | "starstruck-depth" => 3f64.ln(),
+            "toolbox" | "toolbox-depth" => {
+                let b = 1.0 + 1e-3 * 64f64.sqrt() * 3.719_016_485_455_68 / 0.15;
+                (2.0 * b / 12f64.sqrt()).powi(2)
+            }
+            other => panic!("no reference loss for {other}"),
+        }
+    }
+
+    #[test]
+    fn every_shipped_config_scales_its_loss_as_the_reference_does() {
+        use tap_learner::agent::prediction_loss;
+        use tap_learner::batch::BatchTargets;
+        use tch::{Kind, Tensor};
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut tasks = std::collections::BTreeSet::new();
+        for entry in std::fs::read_dir(&configs).unwrap() {
+            let path = entry.unwrap().path();
+            let config = crate::config::TrainConfig::load(&path, &[]).unwrap();
+            let lc = super::learner_config(&config).unwrap();
+            let blind = reference_blind_guess(&config.task.id);
+            assert!(lc.agent.normalize_loss, "{}", path.display());
+            assert!(
+                (lc.agent.loss_divisor() - blind).abs() < 1e-9,
+                "{}: {} vs {blind}",
+                path.display(),
+                lc.agent.loss_divisor()
+            );
+            tasks.insert(config.task.id.clone());
+            let raw =
+                crate::config::TrainConfig::load(&path, &["agent.normalize_loss=false".into()])
+                    .unwrap();
+            assert_eq!(
+                super::learner_config(&raw).unwrap().agent.loss_divisor(),
+                1.0
+            );
+        }
+        assert_eq!(tasks.len(), 4, "{tasks:?}");
+
+        // The losses themselves, against the reference's formula computed here in f64.
+        tch::manual_seed(3);
+        for (task, k) in [
+            ("circle-square", 2),
+            ("starstruck", 3),
+            ("tactile-mnist", 10),
+        ] {
+            let logits = Tensor::randn([2, 3, k], (Kind::Float, tch::Device::Cpu)) * 2.0;
+            let labels = Tensor::randint(k, [2, 3], (Kind::Int64, tch::Device::Cpu));
+            let blind = reference_blind_guess(task);
+            let ours =
+                prediction_loss(&logits, &BatchTargets::Class(labels.shallow_clone()), blind);
+            for (b, t) in (0..2).flat_map(|b| (0..3).map(move |t| (b, t))) {
+                let z: Vec<f64> = (0..k).map(|j| logits.double_value(&[b, t, j])).collect();
+                let y = labels.int64_value(&[b, t]) as usize;
+                let log_sum = z.iter().map(|v| v.exp()).sum::<f64>().ln();
+                let expected = reference_normalized(log_sum - z[y], blind);
+                let got = ours.double_value(&[b, t]);
+                assert!((got - expected).abs() < 1e-5, "{task}: {got} vs {expected}");
+            }
+        }
+        let pred = Tensor::randn([2, 3, 4], (Kind::Float, tch::Device::Cpu));
+        let target = Tensor::randn([2, 3, 4], (Kind::Float, tch::Device::Cpu));
+        let blind = reference_blind_guess("toolbox");
+        assert!((blind - 0.4787).abs() < 1e-3, "MSE x {:.3}", 1.0 / blind);
+        let ours = prediction_loss(&pred, &BatchTargets::Values(target.shallow_clone()), blind);
+        for (b, t) in (0..2).flat_map(|b| (0..3).map(move |t| (b, t))) {
+            let mse = (0..4)
+                .map(|j| (pred.double_value(&[b, t, j]) - target.double_value(&[b, t, j])).powi(2))
+                .sum::<f64>()
+                / 4.0;
+            let got = ours.double_value(&[b, t]);
+            assert!((got - reference_normalized(mse, blind)).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -51,7 +51,7 @@ impl FieldSpec {
 }
 
 /// What the agent must predict, and which loss scores it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum PredictionSpec {
     /// Logits over `num_classes` classes; cross-entropy.
     Classification {
@@ -62,6 +62,9 @@ pub enum PredictionSpec {
     Regression {
         /// Number of values.
         dim: usize,
+        /// The standard deviation a blind guess faces in every value (the spread of the
+        /// targets over the task's start states), which scales the normalised loss.
+        target_std: f64,
     },
 }
 
@@ -70,7 +73,18 @@ impl PredictionSpec {
     pub fn dim(&self) -> usize {
         match *self {
             PredictionSpec::Classification { num_classes } => num_classes,
-            PredictionSpec::Regression { dim } => dim,
+            PredictionSpec::Regression { dim, .. } => dim,
+        }
+    }
+
+    /// The expected loss of a blind guess, which the normalised loss divides by
+    /// (`docs/reference/official-implementation.md`, "Loss scaling"; ap-gym's
+    /// `LossFn.normalized`, lower bound 0): `ln K` for the cross-entropy over K classes,
+    /// `mean(target_std^2)` for the mean squared error.
+    pub fn blind_guess_loss(&self) -> f64 {
+        match *self {
+            PredictionSpec::Classification { num_classes } => (num_classes as f64).ln(),
+            PredictionSpec::Regression { target_std, .. } => target_std * target_std,
         }
     }
 }

@@ -48,6 +48,21 @@ const RING_HEAD: (f64, f64, f64) = (-0.099, 0.021, 0.011); // centre x, radius, 
 const HANDLE_HEIGHT: f32 = 0.004;
 const HEAD_HEIGHT: f32 = 0.006;
 
+/// The spread a blind guess faces in each target value, as tactile-mnist 0.12.0's pose
+/// estimation task sets its `MSELossFn(target_std)`
+/// (`docs/reference/official-implementation.md`, "Loss scaling"): the targets are taken as
+/// uniform over `[-b, b]` (standard deviation `2b / sqrt(12)`), where `b = 1 +` the translation
+/// the pose noise reaches, relative to the half plate, in 99.99 % of episodes:
+/// `POSE_NOISE.0 * sqrt(STEP_LIMIT) * Phi^-1(0.9999) / (CELL_M / 2)` = 0.198, so
+/// `target_std` = 0.692 and the normalised loss is the MSE x 2.09.
+pub fn target_std() -> f64 {
+    /// `Phi^-1(0.9999)`, the standard normal's 99.99 % quantile (scipy's `norm.ppf(0.9999)`).
+    const Z_9999: f64 = 3.719_016_485_455_709;
+    let drift = super::tactile::POSE_NOISE.0 * f64::from(STEP_LIMIT).sqrt() * Z_9999;
+    let b = 1.0 + drift / (CELL_M / 2.0);
+    2.0 * b / 12f64.sqrt()
+}
+
 /// The wrench's height at `(x, y)` in its own frame (m).
 pub fn wrench_height(x: f64, y: f64) -> f32 {
     let (jx, jr) = JAW_HEAD;
@@ -147,7 +162,10 @@ impl Toolbox {
                 task: task.into(),
                 observation: observation_fields(kind.channels()),
                 action_dim: 3,
-                prediction: PredictionSpec::Regression { dim: 4 },
+                prediction: PredictionSpec::Regression {
+                    dim: 4,
+                    target_std: target_std(),
+                },
                 step_limit: STEP_LIMIT,
             },
             split,

@@ -123,7 +123,7 @@ impl Update for Ham {
         let (policy_loss, baseline_loss) =
             reinforce_with_baseline(&log_prob, &returns, &baseline, valid);
         let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy),
+            &prediction_loss(&pred, &batch.targets, config.loss_divisor()),
             valid,
         );
         let loss = config.prediction_loss_weight * &pred_loss

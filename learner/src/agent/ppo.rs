@@ -98,7 +98,7 @@ impl Ppo {
             let pred_loss = prediction_loss(
                 &model.net.predict(&h_now),
                 &batch.targets,
-                config.normalize_cross_entropy,
+                config.loss_divisor(),
             );
             let rewards = recompute_rewards(&batch.base_rewards, &pred_loss);
             // The value after the last step: 0 if the episode terminated, else V(o_T).
@@ -186,7 +186,7 @@ impl Ppo {
         let entropy = -masked_mean(&log_prob, valid).detach();
         let pred = model.net.predict(&h_now);
         let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy),
+            &prediction_loss(&pred, &batch.targets, config.loss_divisor()),
             valid,
         );
         let loss = cfg.policy_coef * &policy_loss + cfg.value_coef * &value_loss

@@ -202,7 +202,7 @@ impl SoftActorCritic {
         let pred_loss = prediction_loss(
             &model.net.predict(&h_now),
             &batch.targets,
-            config.normalize_cross_entropy,
+            config.loss_divisor(),
         );
         let rewards = recompute_rewards(&batch.base_rewards, &pred_loss).view([n]);
         let alpha = self.log_alpha.exp().detach();
@@ -330,7 +330,7 @@ impl SoftActorCritic {
         let log_pi = log_pi.narrow(1, 0, t);
         let alpha = self.log_alpha.exp().detach();
         let pred = model.net.predict(&h_now);
-        let pred_loss = prediction_loss(&pred, &batch.targets, config.normalize_cross_entropy);
+        let pred_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
         let policy_loss = masked_mean(&(&alpha * &log_pi - min_q), &batch.valid);
         let pred_term = masked_mean(&pred_loss, &batch.valid);
         let actor_loss = &policy_loss + &pred_term * config.prediction_loss_weight;
