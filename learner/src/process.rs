@@ -527,6 +527,18 @@ pub fn write_eval(
         log.write(env_steps, updates, "eval/final_accuracy", v)?;
     }
     log.write(env_steps, updates, "eval/avg_loss", r.avg_loss)?;
+    // Pose tasks: the errors the official Toolbox curves report (`eval_{final,avg}_{lin,ang}`).
+    let pose_errors = [
+        ("position_error_m", &r.per_step_position_error_m),
+        ("angle_error_rad", &r.per_step_angle_error_rad),
+    ];
+    for (name, per_step) in pose_errors {
+        if let Some(last) = per_step.last() {
+            let avg = per_step.iter().sum::<f64>() / per_step.len() as f64;
+            log.write(env_steps, updates, &format!("eval/avg_{name}"), avg)?;
+            log.write(env_steps, updates, &format!("eval/final_{name}"), *last)?;
+        }
+    }
     log.write(
         env_steps,
         updates,
@@ -534,4 +546,46 @@ pub fn write_eval(
         r.policy_version as f64,
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pose_evaluation_writes_its_errors_and_a_classification_its_accuracies() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = tap_proto::RunDir::new(dir.path());
+        let mut log = MetricsLog::open(&run).unwrap();
+        let pose = EvalReport {
+            per_step_position_error_m: vec![0.05, 0.03, 0.01],
+            per_step_angle_error_rad: vec![1.5, 0.5, 0.25],
+            ..EvalReport::default()
+        };
+        write_eval(&mut log, 640, 7, &pose).unwrap();
+        let digits = EvalReport {
+            avg_accuracy: Some(0.75),
+            final_accuracy: Some(0.875),
+            ..EvalReport::default()
+        };
+        write_eval(&mut log, 1280, 9, &digits).unwrap();
+        log.flush().unwrap();
+        let csv = std::fs::read_to_string(run.metrics_csv()).unwrap();
+        let value = |name: &str| -> Vec<(u64, f64)> {
+            csv.lines()
+                .filter_map(|l| {
+                    let c: Vec<&str> = l.split(',').collect();
+                    (c[3] == name).then(|| (c[1].parse().unwrap(), c[4].parse().unwrap()))
+                })
+                .collect()
+        };
+        assert_eq!(value("eval/final_position_error_m"), [(640, 0.01)]);
+        assert_eq!(value("eval/final_angle_error_rad"), [(640, 0.25)]);
+        let avg = value("eval/avg_position_error_m");
+        assert_eq!(avg.len(), 1);
+        assert!((avg[0].1 - 0.03).abs() < 1e-12);
+        assert!((value("eval/avg_angle_error_rad")[0].1 - 0.75).abs() < 1e-12);
+        assert_eq!(value("eval/final_accuracy"), [(1280, 0.875)]);
+        assert!(value("eval/final_accuracy").iter().all(|p| p.0 != 640));
+    }
 }

@@ -246,7 +246,7 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             let h = net
                 .features(&batch.fields, true)
                 .narrow(1, 0, batch.steps());
-            let loss = prediction_loss(&net.predict(&h), &batch.targets, false).mean(Kind::Float);
+            let loss = prediction_loss(&net.predict(&h), &batch.targets, 1.0).mean(Kind::Float);
             flat.zero_grad();
             loss.backward();
             opt.step(args.lr);

@@ -234,4 +234,35 @@ mod tests {
         assert!(matches!(source, ReferenceError::NoSeries { name, .. } if name == "sac/final"));
         assert!(source.to_string().contains("it has: crossq/train_final"));
     }
+
+    #[test]
+    fn the_shipped_official_tactile_curves_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/reference");
+        let at = |curves: &[ReferenceCurve], name: &str, x: f64| {
+            let c = curves.iter().find(|c| c.name == name).unwrap();
+            c.at(x).unwrap().0
+        };
+        let digits = load(&dir.join("tactile-mnist-official.csv"), &[]).unwrap();
+        assert_eq!(digits.len(), 6);
+        // The official TactileMNIST CrossQ final-step accuracy: 0.58 at 0.5M, 0.69 at 1M,
+        // 0.88 at 5M env steps; random actions stay below.
+        assert!((at(&digits, "crossq/eval_final", 500_000.0) - 0.58).abs() < 0.03);
+        assert!((at(&digits, "crossq/eval_final", 1_000_000.0) - 0.69).abs() < 0.03);
+        assert!((at(&digits, "crossq/eval_final", 4_988_036.0) - 0.88).abs() < 0.01);
+        assert!(at(&digits, "rand_act/eval_final", 4_988_036.0) < 0.75);
+        let wrench = load(&dir.join("toolbox-official.csv"), &[]).unwrap();
+        assert_eq!(wrench.len(), 18);
+        // Toolbox CrossQ: 1.94 cm and 0.236 rad after the last touch at 10M env steps.
+        assert!((at(&wrench, "crossq/eval_final_lin", 1e7) - 0.0194).abs() < 1e-3);
+        assert!((at(&wrench, "crossq/eval_final_ang", 1e7) - 0.236).abs() < 0.01);
+        // The per-touch file is not a curve over env steps, and says so in its header.
+        let per_touch = dir.join("tactile-mnist-official-per-touch.csv");
+        let text = std::fs::read_to_string(&per_touch).unwrap();
+        assert_eq!(parse(&text), Err(ReferenceError::Header));
+        let touches = text
+            .lines()
+            .filter(|l| l.starts_with("crossq,eval_acc_vec,"))
+            .count();
+        assert_eq!(touches, 16);
+    }
 }
