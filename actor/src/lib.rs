@@ -9,6 +9,7 @@
 //! - [`sensor`]: the GelSight Mini: touch model (height fields under the footprint) and Taxim's
 //!   optical model with the real calibration.
 //! - [`data`]: the datasets behind the tactile tasks (MNIST) and where they live.
+//! - [`objects`]: the tactile tasks' objects from mesh files, baked into height fields.
 //! - [`recorder`]: turns a stream of steps into whole [`tap_proto::Episode`]s.
 //! - [`acting`]: the actor process: steps N environments, publishes each finished episode once,
 //!   follows the replay's rate-limiter gate, applies weights broadcast by the learner.
@@ -27,6 +28,7 @@ pub mod error;
 pub mod evaluation;
 pub mod evaluator;
 pub mod network_policy;
+pub mod objects;
 pub mod policy;
 pub mod recorder;
 pub mod sensor;

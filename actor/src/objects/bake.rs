@@ -1,0 +1,105 @@
+//! Baking a mesh into the height field the touch model reads: its top envelope
+//! `max z(x, y)` on a regular grid, by rasterizing the triangles (a z-buffer that keeps the
+//! highest surface), once per object.
+//!
+//! The sensor never rotates in the tactile tasks, so it only ever meets a mesh's top envelope
+//! (`docs/reference/official-implementation.md`, "Objects of the tactile tasks"): the baked
+//! field is exact up to its grid. Each triangle visits only the grid samples inside its own xy
+//! bounding box; a ray per sample (parry3d's `cast_local_ray` on the whole mesh, with its BVH)
+//! gives the same field and is the tests' reference.
+
+use crate::sensor::touch::HeightField;
+use parry3d::shape::TriMesh;
+
+/// The top envelope of `mesh` (lifted so that its lowest point is at z = 0), sampled every
+/// `spacing` metres on a grid centred on the mesh's own xy origin, so that the field's pose
+/// is the mesh's. The grid reaches one sample past the mesh on every side; samples outside
+/// the mesh's shadow are 0 (the plate).
+pub fn top_envelope(mesh: &TriMesh, spacing: f64) -> HeightField {
+    let aabb = mesh.local_aabb();
+    let z0 = aabb.mins.z;
+    let hx = f64::from(aabb.mins.x.abs().max(aabb.maxs.x.abs()));
+    let hy = f64::from(aabb.mins.y.abs().max(aabb.maxs.y.abs()));
+    let half = |h: f64| (h / spacing).ceil() as usize + 1;
+    let (nx, ny) = (2 * half(hx) + 1, 2 * half(hy) + 1);
+    let (cx, cy) = ((nx as f64 - 1.0) * 0.5, (ny as f64 - 1.0) * 0.5);
+    let mut heights = vec![0f32; nx * ny];
+    let vertices = mesh.vertices();
+    for tri in mesh.indices() {
+        let [a, b, c] = tri.map(|i| {
+            let v = vertices[i as usize];
+            [
+                f64::from(v.x) / spacing + cx,
+                f64::from(v.y) / spacing + cy,
+                f64::from(v.z - z0),
+            ]
+        });
+        rasterize(&mut heights, nx, ny, a, b, c);
+    }
+    HeightField {
+        nx,
+        ny,
+        spacing,
+        heights,
+    }
+}
+
+/// Raises `heights` to the triangle `a, b, c` (grid units in x and y, metres in z) at every
+/// sample it covers, edges included.
+fn rasterize(heights: &mut [f32], nx: usize, ny: usize, a: [f64; 3], b: [f64; 3], c: [f64; 3]) {
+    let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+    // A face seen edge-on from above (a wall) adds nothing its neighbours do not.
+    if area.abs() < 1e-12 {
+        return;
+    }
+    let lo = |i: usize| a[i].min(b[i]).min(c[i]).ceil().max(0.0) as usize;
+    let hi = |i: usize, n: usize| (a[i].max(b[i]).max(c[i]).floor()).min(n as f64 - 1.0);
+    let (x1, y1) = (hi(0, nx), hi(1, ny));
+    if x1 < 0.0 || y1 < 0.0 {
+        return;
+    }
+    // Barycentric weights within a relative tolerance, so samples on a shared edge are covered
+    // by both faces and none falls between them.
+    let eps = -1e-9;
+    for j in lo(1)..=y1 as usize {
+        let y = j as f64;
+        for i in lo(0)..=x1 as usize {
+            let x = i as f64;
+            let wa = ((b[0] - x) * (c[1] - y) - (b[1] - y) * (c[0] - x)) / area;
+            let wb = ((c[0] - x) * (a[1] - y) - (c[1] - y) * (a[0] - x)) / area;
+            let wc = 1.0 - wa - wb;
+            if wa < eps || wb < eps || wc < eps {
+                continue;
+            }
+            let z = (wa * a[2] + wb * b[2] + wc * c[2]) as f32;
+            let h = &mut heights[j * nx + i];
+            if z > *h {
+                *h = z;
+            }
+        }
+    }
+}
+
+/// The same envelope by casting one ray straight down per sample: slow, and the reference the
+/// rasterizer is tested against.
+pub fn top_envelope_by_rays(mesh: &TriMesh, spacing: f64) -> HeightField {
+    use parry3d::math::Vector;
+    use parry3d::query::{Ray, RayCast};
+    let mut field = top_envelope(mesh, spacing);
+    let aabb = mesh.local_aabb();
+    let top = aabb.maxs.z + 1.0;
+    let (cx, cy) = ((field.nx as f64 - 1.0) * 0.5, (field.ny as f64 - 1.0) * 0.5);
+    for j in 0..field.ny {
+        for i in 0..field.nx {
+            let (x, y) = ((i as f64 - cx) * spacing, (j as f64 - cy) * spacing);
+            let ray = Ray::new(
+                Vector::new(x as f32, y as f32, top),
+                Vector::new(0.0, 0.0, -1.0),
+            );
+            field.heights[j * field.nx + i] = mesh
+                .cast_local_ray(&ray, f32::MAX, true)
+                .map_or(0.0, |t| (top - t - aabb.mins.z).max(0.0));
+        }
+    }
+    field
+}
