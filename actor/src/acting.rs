@@ -46,6 +46,8 @@ pub struct ActorConfig {
     pub actor_id: String,
     /// Task id.
     pub task: String,
+    /// Where the task's objects come from.
+    pub objects: crate::objects::ObjectsConfig,
     /// Environments stepped together.
     pub num_envs: usize,
     /// Seed of the environments' and the random policy's streams.
@@ -192,7 +194,7 @@ pub async fn run(
     let keys = RunKeys::new(&config.run).map_err(ActorError::RunName)?;
     tap_proto::keys::check_process_id(&config.actor_id).map_err(ActorError::ActorId)?;
     let envs = (0..config.num_envs.max(1))
-        .map(|_| registry::make(&config.task, Split::Train))
+        .map(|_| registry::make_with(&config.task, Split::Train, &config.objects))
         .collect::<Result<Vec<_>, _>>()?;
     let vec_env = VectorEnv::new(envs, config.seed)?;
 

@@ -8,11 +8,12 @@ use crate::policy::Policy;
 use crate::recorder::EpisodeRecorder;
 use tap_proto::{Episode, EvalReport, Targets};
 
-/// Plays `episodes` evaluation episodes of `task` with `policy` (which must act for `envs`
+/// Plays `episodes` evaluation episodes of `task` (its objects from `objects`) with `policy` (which must act for `envs`
 /// environments) and scores them.
 pub fn evaluate(
     policy: &mut dyn Policy,
     task: &str,
+    objects: &crate::objects::ObjectsConfig,
     envs: usize,
     episodes: usize,
     seed: u64,
@@ -21,7 +22,7 @@ pub fn evaluate(
         return Err(ActorError::NoPredictions);
     }
     let all = (0..envs.max(1))
-        .map(|_| registry::make(task, Split::Eval))
+        .map(|_| registry::make_with(task, Split::Eval, objects))
         .collect::<Result<Vec<_>, _>>()?;
     let mut venv = VectorEnv::new(all, seed)?;
     let spec = venv.spec().clone();

@@ -18,6 +18,8 @@ pub struct EvaluatorConfig {
     pub run: String,
     /// Task id.
     pub task: String,
+    /// Where the task's objects come from.
+    pub objects: crate::objects::ObjectsConfig,
     /// Environments stepped together (the policy must act for this many).
     pub envs: usize,
     /// Episodes per evaluation.
@@ -85,7 +87,14 @@ pub async fn run(
         }
         let cfg = config.clone();
         let (returned, result) = tokio::task::spawn_blocking(move || {
-            let result = evaluate(policy.as_mut(), &cfg.task, cfg.envs, cfg.episodes, cfg.seed);
+            let result = evaluate(
+                policy.as_mut(),
+                &cfg.task,
+                &cfg.objects,
+                cfg.envs,
+                cfg.episodes,
+                cfg.seed,
+            );
             (policy, result)
         })
         .await

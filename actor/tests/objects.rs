@@ -424,3 +424,77 @@ fn bad_objects_are_refused_naming_the_file_and_the_row() {
         Err(ObjectError::Row { row: 2, .. })
     ));
 }
+
+#[test]
+fn tactile_mnist_draws_mesh_digits_by_split_and_feels_them() {
+    use rand_pcg::Pcg64;
+    use tap_actor::env::tactile::SensorKind;
+    use tap_actor::env::tactile_mnist::TactileMnist;
+    use tap_actor::env::{Environment, Observation, Split};
+    let dir = temp();
+    let mut rows = String::new();
+    // Label k: a bar 8 (k + 1) mm long; labels 0-4 train, 5-9 test, and a holdout digit.
+    for k in 0..10 {
+        let name = format!("bar{k}.obj");
+        let half = 0.004 * (k as f64 + 1.0);
+        write_obj(
+            &dir.path().join(&name),
+            &cuboid([-half, -0.003, 0.0], [half, 0.003, 0.004]),
+        );
+        let split = if k < 5 { "train" } else { "test" };
+        writeln!(rows, "{name},{k},{split}").unwrap();
+    }
+    writeln!(rows, "bar9.obj,9,holdout").unwrap();
+    std::fs::write(
+        dir.path().join("manifest.csv"),
+        format!("file,label,split\n{rows}"),
+    )
+    .unwrap();
+    let objects = objects::ObjectsConfig::from_source(dir.path());
+    let kind = SensorKind::Depth;
+    let mut train = TactileMnist::with_objects(Split::Train, kind, &objects).unwrap();
+    let mut eval = TactileMnist::with_objects(Split::Eval, kind, &objects).unwrap();
+    let mut rng = Pcg64::new(1, 2);
+    let mut obs = Observation::zeros(train.spec());
+    let (mut seen_train, mut seen_eval) = (Vec::new(), Vec::new());
+    let mut felt = false;
+    for _ in 0..40 {
+        train.reset(&mut rng, &mut obs);
+        let episode = train.episode();
+        let object = episode["object"].as_str().unwrap().to_owned();
+        assert!(
+            object.ends_with(&format!("bar{}.obj", train.label())),
+            "{episode}"
+        );
+        seen_train.push(train.label());
+        // The sensor rests on the bar (4 mm) or on the plate.
+        felt |= train.sensor_position()[2] > 0.003;
+        eval.reset(&mut rng, &mut obs);
+        seen_eval.push(eval.label());
+        // Replaying an episode from its JSON gives the same digit and pose.
+        let mut again = TactileMnist::with_objects(Split::Train, kind, &objects).unwrap();
+        again.reset_to(&episode, &mut obs).unwrap();
+        assert_eq!(again.label(), seen_train[seen_train.len() - 1]);
+        assert_eq!(again.pose(), train.pose());
+    }
+    assert!(seen_train.iter().all(|&l| l < 5), "{seen_train:?}");
+    assert!(seen_eval.iter().all(|&l| l >= 5), "{seen_eval:?}");
+    assert!(seen_train.iter().any(|&l| l != seen_train[0]));
+    assert!(felt, "no touch landed on a bar");
+    // The holdout split when asked.
+    let holdout = objects::ObjectsConfig {
+        eval_split: "holdout".into(),
+        ..objects.clone()
+    };
+    let mut h = TactileMnist::with_objects(Split::Eval, kind, &holdout).unwrap();
+    h.reset(&mut rng, &mut obs);
+    assert_eq!(h.label(), 9);
+    let wrong = objects::ObjectsConfig {
+        eval_split: "validation".into(),
+        ..objects
+    };
+    let err = TactileMnist::with_objects(Split::Eval, kind, &wrong)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("eval_split"), "{err}");
+}

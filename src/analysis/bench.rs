@@ -6,6 +6,7 @@ use rand::Rng;
 use rand_pcg::Pcg64;
 use std::time::{Duration, Instant};
 use tap_actor::env::{registry, Split, VectorEnv};
+use tap_actor::objects::ObjectsConfig;
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, SampleReply, SampleRequest, ZenohArgs};
 
@@ -56,6 +57,8 @@ pub struct EnvBenchArgs {
     /// Seconds per measurement.
     #[arg(long, default_value_t = 2.0)]
     seconds: f64,
+    #[command(flatten)]
+    objects: tap_run::config_args::ObjectsArg,
 }
 
 /// Arguments of `tap bench replay`.
@@ -98,10 +101,14 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
          per CPU-second of this thread as well, so other load on the machine does not count",
         args.task
     );
-    let memory = env_memory(&args.task, 8)?;
+    let objects = args.objects.resolve(None);
+    if let Some(source) = &objects.source {
+        bench_bake(source)?;
+    }
+    let memory = env_memory(&args.task, &objects, 8)?;
     for &n in &args.envs {
         let envs = (0..n.max(1))
-            .map(|_| registry::make(&args.task, Split::Train))
+            .map(|_| registry::make_with(&args.task, Split::Train, &objects))
             .collect::<Result<Vec<_>, _>>()?;
         let mut venv = VectorEnv::new(envs, 1)?;
         let a = venv.spec().action_dim;
@@ -144,7 +151,7 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
              bench-alloc)"
         ),
     }
-    let (bytes, steps) = stored_episode_bytes(&args.task)?;
+    let (bytes, steps) = stored_episode_bytes(&args.task, &objects)?;
     println!(
         "  one stored episode: {bytes} B as the replay keeps it in memory and on disk \
          (the wire frame of {steps} transitions: {:.0} B per stored step)",
@@ -157,7 +164,7 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
 /// of `more` further ones, every env stepped through a few episodes so its buffers exist.
 /// Called before the throughput runs, so no freed env-sized memory can hide a cost. `None` in a
 /// build that does not count the heap.
-fn env_memory(task: &str, more: usize) -> Result<Option<(usize, usize)>> {
+fn env_memory(task: &str, objects: &ObjectsConfig, more: usize) -> Result<Option<(usize, usize)>> {
     let step_all = |venv: &mut VectorEnv| {
         let a = venv.spec().action_dim * venv.observations().len();
         let mut rng = Pcg64::new(1, 1);
@@ -171,11 +178,11 @@ fn env_memory(task: &str, more: usize) -> Result<Option<(usize, usize)>> {
     let Ok(start) = live() else {
         return Ok(None);
     };
-    let mut first = VectorEnv::new(vec![registry::make(task, Split::Train)?], 1)?;
+    let mut first = VectorEnv::new(vec![registry::make_with(task, Split::Train, objects)?], 1)?;
     step_all(&mut first);
     let one = live().unwrap_or(start);
     let envs = (0..more)
-        .map(|_| registry::make(task, Split::Train))
+        .map(|_| registry::make_with(task, Split::Train, objects))
         .collect::<Result<Vec<_>, _>>()?;
     let mut rest = VectorEnv::new(envs, 2)?;
     step_all(&mut rest);
@@ -187,13 +194,59 @@ fn env_memory(task: &str, more: usize) -> Result<Option<(usize, usize)>> {
     )))
 }
 
+/// Bake time and size of every object of `source` (its `train` split and the unsplit
+/// objects), by the rasterizer, and by a ray per sample on the first object for comparison.
+fn bench_bake(source: &std::path::Path) -> Result<()> {
+    use tap_actor::objects::{self, bake};
+    let spacing = tap_actor::env::tactile_mnist::MESH_SPACING_M;
+    let limits = objects::Limits {
+        classes: u32::MAX,
+        cell: f64::INFINITY,
+        margin: 0.0,
+        spacing,
+    };
+    let started = Instant::now();
+    let set = objects::load(source, "train", limits)
+        .map_err(|e| AnalysisError::Measurement(e.to_string()))?;
+    let load_s = started.elapsed().as_secs_f64();
+    let (mut bake_s, mut bytes, mut triangles) = (0.0, 0usize, 0usize);
+    for object in &set {
+        let started = Instant::now();
+        let field = bake::top_envelope(object.mesh(), spacing);
+        bake_s += started.elapsed().as_secs_f64();
+        bytes += objects::field_bytes(&field);
+        triangles += object.mesh().indices().len();
+        std::hint::black_box(field);
+    }
+    let n = set.len() as f64;
+    println!(
+        "  objects: {} from {} read in {load_s:.2} s, {:.0} triangles each; baked at {:.2} mm: \
+         {:.2} ms and {:.0} kB per object (the cache holds the baked fields)",
+        set.len(),
+        source.display(),
+        triangles as f64 / n,
+        spacing * 1e3,
+        bake_s * 1e3 / n,
+        bytes as f64 / n / 1e3
+    );
+    if let Some(first) = set.first() {
+        let started = Instant::now();
+        std::hint::black_box(bake::top_envelope_by_rays(first.mesh(), spacing));
+        println!(
+            "  the first object by one parry3d ray per sample instead: {:.2} ms",
+            started.elapsed().as_secs_f64() * 1e3
+        );
+    }
+    Ok(())
+}
+
 /// The process does not count its heap.
 struct NotCounted;
 
 /// The encoded size of one whole episode of `task` with random actions: what the replay
 /// stores per episode (its table holds the wire frames).
-fn stored_episode_bytes(task: &str) -> Result<(usize, u32)> {
-    let env = registry::make(task, Split::Train)?;
+fn stored_episode_bytes(task: &str, objects: &ObjectsConfig) -> Result<(usize, u32)> {
+    let env = registry::make_with(task, Split::Train, objects)?;
     let mut venv = VectorEnv::new(vec![env], 5)?;
     let spec = venv.spec().clone();
     let prediction_dim = spec.prediction.dim();

@@ -35,6 +35,8 @@ pub struct RenderArgs {
     /// Side of the plate drawing in pixels.
     #[arg(long, default_value_t = 600)]
     size: usize,
+    #[command(flatten)]
+    objects: tap_run::config_args::ObjectsArg,
 }
 
 /// One step of the drawn episode.
@@ -50,45 +52,48 @@ struct Step {
 
 /// `tap render`: draws one evaluation episode as PNG files.
 pub fn run(args: RenderArgs) -> Result<()> {
-    let (task, mut policy): (String, Box<dyn Policy>) = match (&args.checkpoint, args.random) {
-        (Some(run_dir), _) => {
-            let run_dir = tap_proto::RunDir::new(run_dir);
-            let config = TrainConfig::load(&run_dir.config(), &[])?;
-            let env = run_parts::env_spec(&config)?;
-            let spec = network_spec(&config, &env);
-            let agent = tap_learner::process::load_network(
-                &run_dir,
-                &spec,
-                &config.agent,
-                tch::Device::Cpu,
-            )?;
-            let mut policy = run_parts::eval_policy(&config, 1)?;
-            policy
-                .apply_weights(&TapNetwork::export_weights(&agent.vs, &spec, 1))
-                .map_err(tap_run::parts::RunError::Weights)?;
-            let task = args.task.clone().unwrap_or(config.task.id.clone());
-            if task != config.task.id {
-                return Err(AnalysisError::Usage(format!(
-                    "--task {task} differs from the run's task {}",
-                    config.task.id
-                )));
+    let (task, objects, mut policy): (String, _, Box<dyn Policy>) =
+        match (&args.checkpoint, args.random) {
+            (Some(run_dir), _) => {
+                let run_dir = tap_proto::RunDir::new(run_dir);
+                let config = TrainConfig::load(&run_dir.config(), &[])?;
+                let env = run_parts::env_spec(&config)?;
+                let spec = network_spec(&config, &env);
+                let agent = tap_learner::process::load_network(
+                    &run_dir,
+                    &spec,
+                    &config.agent,
+                    tch::Device::Cpu,
+                )?;
+                let mut policy = run_parts::eval_policy(&config, 1)?;
+                policy
+                    .apply_weights(&TapNetwork::export_weights(&agent.vs, &spec, 1))
+                    .map_err(tap_run::parts::RunError::Weights)?;
+                let task = args.task.clone().unwrap_or(config.task.id.clone());
+                if task != config.task.id {
+                    return Err(AnalysisError::Usage(format!(
+                        "--task {task} differs from the run's task {}",
+                        config.task.id
+                    )));
+                }
+                let objects = args.objects.resolve(Some(&config.task.objects));
+                (task, objects, policy)
             }
-            (task, policy)
-        }
-        (None, true) => {
-            let task = args
-                .task
-                .clone()
-                .ok_or_else(|| AnalysisError::Usage("--task is needed with --random".into()))?;
-            (task, Box::new(RandomPolicy::with_seed(args.seed)))
-        }
-        (None, false) => {
-            return Err(AnalysisError::Usage(
-                "give --checkpoint RUN or --random".into(),
-            ))
-        }
-    };
-    let env = registry::make(&task, Split::Eval)?;
+            (None, true) => {
+                let task = args
+                    .task
+                    .clone()
+                    .ok_or_else(|| AnalysisError::Usage("--task is needed with --random".into()))?;
+                let objects = args.objects.resolve(None);
+                (task, objects, Box::new(RandomPolicy::with_seed(args.seed)))
+            }
+            (None, false) => {
+                return Err(AnalysisError::Usage(
+                    "give --checkpoint RUN or --random".into(),
+                ))
+            }
+        };
+    let env = registry::make_with(&task, Split::Eval, &objects)?;
     let mut venv = VectorEnv::new(vec![env], args.seed)?;
     let spec = venv.spec().clone();
     let p = policy.prediction_dim();

@@ -45,6 +45,8 @@ pub struct ActorArgs {
     /// arrive); its run name and task replace --run and --task.
     #[command(flatten)]
     config: tap_run::config_args::OptionalConfigArgs,
+    #[command(flatten)]
+    objects: tap_run::config_args::ObjectsArg,
 }
 
 pub async fn run(args: ActorArgs) -> Result<()> {
@@ -62,11 +64,17 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         .envs
         .or(train.as_ref().map(|t| t.task.envs_per_actor))
         .unwrap_or(4);
-    let spec = registry::make(&task, Split::Train)?.spec().clone();
+    let objects = args
+        .objects
+        .resolve(train.as_ref().map(|t| &t.task.objects));
+    let spec = registry::make_with(&task, Split::Train, &objects)?
+        .spec()
+        .clone();
     let config = ActorConfig {
         run,
         actor_id: args.id.unwrap_or_else(acting::default_actor_id),
         task,
+        objects,
         num_envs: envs,
         seed: args.seed,
         max_episodes: args.max_episodes,

@@ -35,6 +35,8 @@ pub struct RolloutArgs {
     /// Draw from the evaluation split.
     #[arg(long)]
     eval: bool,
+    #[command(flatten)]
+    objects: tap_run::config_args::ObjectsArg,
 }
 
 pub fn run(cmd: EnvCommand) -> Result<()> {
@@ -83,7 +85,7 @@ fn obs_json(spec: &EnvSpec, obs: &Observation) -> Value {
 
 fn rollout(args: RolloutArgs) -> Result<()> {
     let split = if args.eval { Split::Eval } else { Split::Train };
-    let mut env = registry::make(&args.task, split)?;
+    let mut env = registry::make_with(&args.task, split, &args.objects.resolve(None))?;
     let spec = env.spec().clone();
     let mut rng = Pcg64::new(u128::from(args.seed), 0xe5);
     let mut obs = Observation::zeros(&spec);

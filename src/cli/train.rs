@@ -24,6 +24,8 @@ pub struct TrainArgs {
     config: PathBuf,
     #[command(flatten)]
     overrides: tap_run::config_args::Overrides,
+    #[command(flatten)]
+    objects: tap_run::config_args::ObjectsArg,
     /// Loopback port of the embedded replay/router (0: any free port).
     #[arg(long, default_value_t = 0)]
     port: u16,
@@ -33,7 +35,8 @@ pub struct TrainArgs {
 }
 
 pub async fn run(args: TrainArgs) -> Result<()> {
-    let config = TrainConfig::load(&args.config, &args.overrides.set)?;
+    let mut config = TrainConfig::load(&args.config, &args.overrides.set)?;
+    config.task.objects = args.objects.resolve(Some(&config.task.objects));
     tap_run::process::set_torch_threads(
         config.run.torch_threads,
         tap_run::process::TorchThreads::Shared,

@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use tap_actor::network_policy::ActionMode;
+use tap_actor::objects::ObjectsConfig;
 use tap_learner::agent::{AgentConfig, Algorithm, LrSchedule};
 use tap_net::nn::glimpse::GlimpseConfig;
 pub use tap_net::nn::network::BackboneKind;
@@ -126,6 +127,10 @@ pub struct TaskSection {
     /// Random-action steps before learning starts (and before weights are broadcast).
     #[serde(default = "default_learning_starts")]
     pub learning_starts: u64,
+    /// Where the task's objects come from (`[task.objects]`; `--objects PATH` sets `source`):
+    /// TactileMNIST's digits and Toolbox's wrench as meshes, else the procedural ones.
+    #[serde(default = "ObjectsConfig::procedural")]
+    pub objects: ObjectsConfig,
 }
 
 /// `[network]`

@@ -5,6 +5,7 @@
 use crate::config::{ConfigError, TrainConfig};
 use clap::Args;
 use std::path::PathBuf;
+use tap_actor::objects::ObjectsConfig;
 
 /// A training configuration the command needs.
 #[derive(Args, Debug, Clone)]
@@ -59,5 +60,26 @@ impl OptionalConfigArgs {
             }
             None => Ok(None),
         }
+    }
+}
+
+/// `--objects PATH`: the task's objects from meshes, as `task.objects.source` (the flag wins).
+#[derive(Args, Debug, Clone, Default)]
+pub struct ObjectsArg {
+    /// The task's objects as meshes: a manifest CSV (`file,label,split`), a folder holding
+    /// `manifest.csv`, or one mesh file (OBJ, STL, PLY); sets `task.objects.source`.
+    #[arg(long, value_name = "PATH")]
+    pub objects: Option<PathBuf>,
+}
+
+impl ObjectsArg {
+    /// `base` (a configuration's `task.objects`, or the procedural default) with the flag's
+    /// source, made absolute so that the run folder's config names it from anywhere.
+    pub fn resolve(&self, base: Option<&ObjectsConfig>) -> ObjectsConfig {
+        let mut objects = base.cloned().unwrap_or_else(ObjectsConfig::procedural);
+        if let Some(path) = &self.objects {
+            objects.source = Some(std::path::absolute(path).unwrap_or_else(|_| path.clone()));
+        }
+        objects
     }
 }

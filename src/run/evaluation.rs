@@ -38,8 +38,14 @@ pub fn evaluate_checkpoint(
     let mut policy = eval_policy(config, envs)?;
     policy.apply_weights(&weights).map_err(RunError::Weights)?;
     let seed = evaluator_config(config).seed;
-    let (report, _) =
-        tap_actor::evaluation::evaluate(policy.as_mut(), &config.task.id, envs, episodes, seed)?;
+    let (report, _) = tap_actor::evaluation::evaluate(
+        policy.as_mut(),
+        &config.task.id,
+        &config.task.objects,
+        envs,
+        episodes,
+        seed,
+    )?;
     Ok(CheckpointEvaluation {
         report,
         updates: agent.updates(),

@@ -79,7 +79,8 @@ pub type Result<T, E = RunError> = std::result::Result<T, E>;
 
 /// The task's spec.
 pub fn env_spec(config: &TrainConfig) -> Result<EnvSpec> {
-    let spec = registry::make(&config.task.id, Split::Train)?
+    // Loads (and checks) the task's objects too, so a bad object stops the run before it starts.
+    let spec = registry::make_with(&config.task.id, Split::Train, &config.task.objects)?
         .spec()
         .clone();
     crate::spec::check_against_task(config, &spec)?;
@@ -248,6 +249,7 @@ pub fn evaluator_config(config: &TrainConfig) -> EvaluatorConfig {
     EvaluatorConfig {
         run: config.run.name.clone(),
         task: config.task.id.clone(),
+        objects: config.task.objects.clone(),
         envs: 16,
         episodes: config.eval.episodes as usize,
         every: Duration::from_secs_f64(config.eval.every_s.max(0.0)),
@@ -307,6 +309,7 @@ impl Parts {
                 run: config.run.name.clone(),
                 actor_id: format!("actor-{i}"),
                 task: config.task.id.clone(),
+                objects: config.task.objects.clone(),
                 num_envs: envs,
                 seed,
                 max_episodes: None,

@@ -6,6 +6,7 @@ use super::tactile::SensorKind;
 use super::tactile_mnist::TactileMnist;
 use super::toolbox::Toolbox;
 use super::{EnvError, Environment, Split};
+use crate::objects::ObjectsConfig;
 
 /// Every task id `make` accepts (the reference's gym ids are accepted too).
 pub const TASKS: &[&str] = &[
@@ -22,8 +23,41 @@ pub const TASKS: &[&str] = &[
     "toolbox-noshadow",
 ];
 
-/// A new environment of `task` drawing from `split`.
+/// A new environment of `task` drawing from `split`, with the task's procedural objects.
 pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> {
+    make_with(task, split, &ObjectsConfig::procedural())
+}
+
+/// A new environment of `task` drawing from `split`, its objects from `objects`
+/// (TactileMNIST's digits, Toolbox's wrench; the procedural ones when it names no source).
+pub fn make_with(
+    task: &str,
+    split: Split,
+    objects: &ObjectsConfig,
+) -> Result<Box<dyn Environment>, EnvError> {
+    if objects.source.is_some() {
+        let taxim = |shadow| SensorKind::Taxim { shadow };
+        let kind = match task {
+            "tactile-mnist" | "TactileMNIST-v0" | "toolbox" | "Toolbox-v0" => Some(taxim(true)),
+            "tactile-mnist-noshadow" | "toolbox-noshadow" => Some(taxim(false)),
+            "tactile-mnist-depth"
+            | "TactileMNISTDepth-v0"
+            | "toolbox-depth"
+            | "Toolbox-Depth-v0" => Some(SensorKind::Depth),
+            _ => None,
+        };
+        let Some(kind) = kind else {
+            return Err(EnvError(format!(
+                "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits and \
+                 Toolbox's wrench do; Starstruck's scenes are procedural only)"
+            )));
+        };
+        return if task.to_ascii_lowercase().starts_with("toolbox") {
+            Ok(Box::new(Toolbox::with_objects(split, kind, objects)?))
+        } else {
+            Ok(Box::new(TactileMnist::with_objects(split, kind, objects)?))
+        };
+    }
     match (task, split) {
         // Synthetic: both splits draw from the same 1568 data points, as in ap-gym.
         ("circle-square" | "CircleSquare-v0", Split::Train | Split::Eval) => {

@@ -25,6 +25,7 @@ use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
 };
 use crate::data::mnist::{Mnist, SIDE};
+use crate::objects::{self, Limits, ObjectSet, ObjectsConfig};
 use crate::sensor::image::{gaussian_blur, resize, Image, ResizeKernel};
 use crate::sensor::touch::{HeightField, Pose2};
 use rand::{Rng, SeedableRng};
@@ -121,13 +122,47 @@ pub fn digit_height_field(pixels: &[u8]) -> HeightField {
     }
 }
 
+/// Where the digits come from: MNIST images made solid (the default), or the meshes of
+/// `task.objects` (the reference's mnist3d digits, or a user's).
+enum Digits {
+    Mnist(Arc<Mnist>),
+    Meshes(Arc<ObjectSet>),
+}
+
+impl Digits {
+    fn len(&self) -> usize {
+        match self {
+            Digits::Mnist(m) => m.len(),
+            Digits::Meshes(m) => m.len(),
+        }
+    }
+
+    fn label(&self, i: usize) -> u32 {
+        match self {
+            Digits::Mnist(m) => u32::from(m.labels[i]),
+            Digits::Meshes(m) => m.objects[i].label,
+        }
+    }
+
+    fn field(&self, i: usize) -> Arc<HeightField> {
+        match self {
+            Digits::Mnist(m) => Arc::new(digit_height_field(m.image(i))),
+            Digits::Meshes(m) => m.field(i),
+        }
+    }
+}
+
+/// Grid spacing of baked digit meshes (m): as fine as the procedural digits' 0.298 mm and the
+/// sensor's 0.295 mm pixel.
+pub const MESH_SPACING_M: f64 = 0.000_3;
+
 /// The TactileMNIST environment.
 pub struct TactileMnist {
     spec: EnvSpec,
     split: Split,
-    digits: Arc<Mnist>,
+    digits: Digits,
     state: SensorState,
-    field: HeightField,
+    field: Arc<HeightField>,
     digit: usize,
     pose: Pose2,
     noise: Pcg64,
@@ -137,7 +172,37 @@ pub struct TactileMnist {
 impl TactileMnist {
     /// An environment drawing digits of `split`, sensed by `kind`.
     pub fn new(split: Split, kind: SensorKind) -> Result<Self, EnvError> {
-        let digits = shared_digits(split)?;
+        Self::with_objects(split, kind, &ObjectsConfig::procedural())
+    }
+
+    /// An environment drawing digits of `split` from `objects` (MNIST when it names no source;
+    /// else training on the `train` meshes and evaluating on `objects.eval_split`).
+    pub fn with_objects(
+        split: Split,
+        kind: SensorKind,
+        objects: &ObjectsConfig,
+    ) -> Result<Self, EnvError> {
+        let digits = match &objects.source {
+            None => Digits::Mnist(shared_digits(split)?),
+            Some(_) => {
+                let name = match split {
+                    Split::Train => "train",
+                    Split::Eval => {
+                        objects::eval_split(objects).map_err(|e| EnvError(e.to_string()))?
+                    }
+                };
+                let limits = Limits {
+                    classes: 10,
+                    cell: CELL_M,
+                    margin: 0.01,
+                    spacing: MESH_SPACING_M,
+                };
+                Digits::Meshes(
+                    objects::shared_set(objects, name, limits)
+                        .map_err(|e| EnvError(e.to_string()))?,
+                )
+            }
+        };
         let state = SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?;
         let task = match kind {
             SensorKind::Depth => "tactile-mnist-depth",
@@ -154,12 +219,12 @@ impl TactileMnist {
             split,
             digits,
             state,
-            field: HeightField {
+            field: Arc::new(HeightField {
                 nx: 1,
                 ny: 1,
                 spacing: 1.0,
                 heights: vec![0.0],
-            },
+            }),
             digit: 0,
             pose: Pose2::new(0.0, 0.0, 0.0),
             noise: Pcg64::seed_from_u64(0),
@@ -189,13 +254,13 @@ impl TactileMnist {
 
     /// The label of the current digit.
     pub fn label(&self) -> u32 {
-        u32::from(self.digits.labels[self.digit])
+        self.digits.label(self.digit)
     }
 
     fn start_episode(
         &mut self,
         digit: usize,
-        field: HeightField,
+        field: Arc<HeightField>,
         pose: Pose2,
         sensor_xy: [f64; 2],
         noise_seed: u64,
@@ -213,6 +278,9 @@ impl TactileMnist {
             "sensor_x": sensor_xy[0], "sensor_y": sensor_xy[1],
             "noise_seed": noise_seed,
         });
+        if let Digits::Meshes(set) = &self.digits {
+            self.start["object"] = json!(set.objects[digit].name);
+        }
     }
 
     /// Touches at the sensor's (x, y), writes the observation, then moves the digit by noise.
@@ -229,7 +297,7 @@ impl Environment for TactileMnist {
 
     fn reset(&mut self, rng: &mut Pcg64, obs: &mut Observation) {
         let digit = rng.gen_range(0..self.digits.len());
-        let field = digit_height_field(self.digits.image(digit));
+        let field = self.digits.field(digit);
         let yaw = rng.gen_range(-MAX_YAW..MAX_YAW);
         let pose = random_placement(rng, &field, yaw, [CELL_M, CELL_M], 0.01);
         let start = random_start(rng, &self.state.limits);
@@ -257,7 +325,7 @@ impl Environment for TactileMnist {
             .ok_or_else(|| EnvError("TactileMNIST episode lacks `noise_seed`".into()))?;
         check_split("TactileMNIST", self.split, episode)?;
         let pose = Pose2::new(num("x")?, num("y")?, num("yaw")?);
-        let field = digit_height_field(self.digits.image(digit));
+        let field = self.digits.field(digit);
         let sensor_xy = [num("sensor_x")?, num("sensor_y")?];
         self.start_episode(digit, field, pose, sensor_xy, seed);
         self.observe(obs);

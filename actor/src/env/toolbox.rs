@@ -153,6 +153,33 @@ pub struct Toolbox {
 impl Toolbox {
     /// An environment drawing start states of `split`, sensed by `kind`.
     pub fn new(split: Split, kind: SensorKind) -> Result<Self, EnvError> {
+        Self::with_objects(split, kind, &crate::objects::ObjectsConfig::procedural())
+    }
+
+    /// An environment whose wrench is the first object of `objects` (the reference's
+    /// `tactile-mnist-wrench` mesh, or a user's), the built-in one when it names no source.
+    /// The mesh's origin is the pose's: the target is the pose of that point.
+    pub fn with_objects(
+        split: Split,
+        kind: SensorKind,
+        objects: &crate::objects::ObjectsConfig,
+    ) -> Result<Self, EnvError> {
+        let field = match &objects.source {
+            None => wrench_field(),
+            Some(_) => {
+                let limits = crate::objects::Limits {
+                    classes: 1,
+                    cell: CELL_M,
+                    margin: 0.01,
+                    spacing: SPACING_M,
+                };
+                // One wrench for training and evaluation alike (the reference evaluates on the
+                // training env from other start states).
+                let set = crate::objects::shared_set(objects, "train", limits)
+                    .map_err(|e| EnvError(e.to_string()))?;
+                set.field(0)
+            }
+        };
         let task = match kind {
             SensorKind::Depth => "toolbox-depth",
             SensorKind::Taxim { .. } => "toolbox",
@@ -170,7 +197,7 @@ impl Toolbox {
             },
             split,
             state: SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?,
-            field: wrench_field(),
+            field,
             pose: Pose2::new(0.0, 0.0, 0.0),
             noise: Pcg64::seed_from_u64(0),
             start: Value::Null,

@@ -120,6 +120,13 @@ pub struct Object {
     mesh: TriMesh,
 }
 
+impl Object {
+    /// The mesh, as read (before the bake lifts it to z = 0).
+    pub fn mesh(&self) -> &TriMesh {
+        &self.mesh
+    }
+}
+
 /// What a task requires of every object, checked when the set loads.
 #[derive(Clone, Copy, Debug)]
 pub struct Limits {
@@ -379,7 +386,7 @@ fn check_fits(mesh: &TriMesh, limits: Limits) -> Result<(), String> {
         f64::from(aabb.maxs.y - aabb.mins.y),
     ];
     let room = limits.cell - 2.0 * limits.margin;
-    if size[0] > room || size[1] > room {
+    if size[0] > room + 1e-9 || size[1] > room + 1e-9 {
         return Err(format!(
             "the object is {:.1} x {:.1} mm, larger than the {:.0} mm plate allows ({:.0} mm \
              with its {:.0} mm margins)",
