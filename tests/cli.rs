@@ -333,3 +333,96 @@ fn decode_png(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
     pixels.truncate(info.buffer_size());
     (info.width, info.height, pixels)
 }
+
+/// A unit cube scaled to `w x d x h` metres, corner at the origin, as OBJ text (quads).
+fn box_obj(w: f64, d: f64, h: f64) -> String {
+    let mut s = String::new();
+    for k in 0..8 {
+        let c = |bit: usize, v: f64| if k & bit == 0 { 0.0 } else { v };
+        s += &format!(
+            "v {} {} {}\n",
+            c(1, w) - w / 2.0,
+            c(2, d) - d / 2.0,
+            c(4, h)
+        );
+    }
+    s + "f 1 3 4 2\nf 5 6 8 7\nf 1 2 6 5\nf 3 7 8 4\nf 1 5 7 3\nf 2 4 8 6\n"
+}
+
+#[test]
+fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("slab.obj"), box_obj(0.04, 0.02, 0.004)).unwrap();
+    std::fs::write(dir.path().join("huge.obj"), box_obj(0.5, 0.02, 0.004)).unwrap();
+    std::fs::write(
+        dir.path().join("manifest.csv"),
+        "file,label,split\nslab.obj,4,train\nslab.obj,6,test\n",
+    )
+    .unwrap();
+    let rollout = |task: &str, objects: &std::path::Path, eval: bool| {
+        let mut cmd = tap();
+        cmd.args(["env", "rollout", "--task", task, "--objects"])
+            .arg(objects);
+        if eval {
+            cmd.arg("--eval");
+        }
+        cmd.output().unwrap()
+    };
+    let out = rollout("tactile-mnist-depth", dir.path(), false);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let first: Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
+    assert_eq!(first["episode"]["label"], 4, "{first}");
+    assert!(first["episode"]["object"]
+        .as_str()
+        .unwrap()
+        .ends_with("slab.obj"));
+    let out = rollout("tactile-mnist-depth", dir.path(), true);
+    let first: Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
+    assert_eq!(first["episode"]["label"], 6, "the test split evaluates");
+    // One mesh file is Toolbox's wrench.
+    let out = rollout("toolbox-depth", &dir.path().join("slab.obj"), false);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    // A bad object: one error naming the file and the row, and the run never starts.
+    std::fs::write(
+        dir.path().join("manifest.csv"),
+        "file,label,split\nslab.obj,4,train\nhuge.obj,2,test\n",
+    )
+    .unwrap();
+    let out = tap()
+        .current_dir(dir.path())
+        .args(["train", "--no-progress", "--config"])
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs/tactile_mnist_crossq.toml"
+        ))
+        .args(["--set", "run.dir=\"runs\"", "--objects"])
+        .arg(dir.path())
+        .env_remove("TAP_CONFIG")
+        .env_remove("TAP_SET")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("manifest.csv, row 2") && err.contains("huge.obj") && err.contains("larger"),
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("runs").exists(),
+        "nothing of the run was written"
+    );
+    // Objects on a task that takes none.
+    let out = rollout("starstruck", dir.path(), false);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("takes no mesh objects"));
+}

@@ -228,6 +228,63 @@ fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
 }
 
+/// An OBJ bar `len` x 6 x 4 mm along x (corner quads, tobj triangulates them).
+fn bar_obj(len: f64) -> String {
+    let (x, y, z) = (len / 2.0, 0.003, 0.004);
+    format!(
+        "v {n} -{y} 0\nv {x} -{y} 0\nv {n} {y} 0\nv {x} {y} 0\n\
+         v {n} -{y} {z}\nv {x} -{y} {z}\nv {n} {y} {z}\nv {x} {y} {z}\n\
+         f 1 3 4 2\nf 5 6 8 7\nf 1 2 6 5\nf 3 7 8 4\nf 1 5 7 3\nf 2 4 8 6\n",
+        n = -x
+    )
+}
+
+#[test]
+fn a_tactile_mnist_run_on_mesh_digits_trains_and_evaluates_on_their_test_split() {
+    let meshes = tempfile::tempdir().unwrap();
+    let mut manifest = String::from("file,label,split\n");
+    for k in 0..10 {
+        let name = format!("bar{k}.obj");
+        std::fs::write(meshes.path().join(&name), bar_obj(0.008 * (k as f64 + 1.0))).unwrap();
+        manifest += &format!("{name},{k},train\n{name},{k},test\n");
+    }
+    std::fs::write(meshes.path().join("manifest.csv"), manifest).unwrap();
+    let source = format!("task.objects.source=\"{}\"", meshes.path().display());
+    let t = TrainRun::new(
+        "tactile_mnist_crossq",
+        "it-tactile-meshes",
+        &[
+            &SMALL_TRANSFORMER[..],
+            &[
+                &source,
+                "task.total_env_steps=320",
+                "task.learning_starts=160",
+                "agent.utd_start=0.05",
+                "agent.utd_end=0.05",
+                "replay.capacity=100000",
+                "eval.episodes=4",
+                "eval.every_s=5.0",
+            ],
+        ]
+        .concat(),
+        Duration::from_secs(900),
+    );
+    let csv = t.csv();
+    assert!(
+        !metric(&csv, "losses/prediction").is_empty(),
+        "the learner updated on mesh-digit batches:\n{}",
+        t.log
+    );
+    // The run folder records where its objects came from, for `tap eval` and `tap render`.
+    let config = std::fs::read_to_string(t.run.join("config.toml")).unwrap();
+    assert!(
+        config.contains(&meshes.path().display().to_string()),
+        "{config}"
+    );
+    let eval = t.json("eval.json");
+    assert_eq!(eval["episodes"], 4);
+}
+
 #[test]
 fn a_ppo_run_trains_on_policy_through_the_loop() {
     let t = TrainRun::new(
