@@ -498,3 +498,182 @@ fn tactile_mnist_draws_mesh_digits_by_split_and_feels_them() {
         .unwrap();
     assert!(err.to_string().contains("eval_split"), "{err}");
 }
+
+/// The schema `datasets` (pyarrow) writes for the reference's mesh datasets: every field
+/// optional, lists in the three-level LIST layout.
+const DATASET_SCHEMA: &str = "
+message schema {
+  optional binary id (STRING);
+  optional int64 label;
+  optional group mesh {
+    optional group vertices (LIST) {
+      repeated group list {
+        optional group element (LIST) { repeated group list { optional float element; } }
+      }
+    }
+    optional group faces (LIST) {
+      repeated group list {
+        optional group element (LIST) { repeated group list { optional int64 element; } }
+      }
+    }
+  }
+}";
+
+/// Definition and repetition levels of the leaves of a list of lists per row (the schema's
+/// six optional or repeated levels above a leaf; an empty outer list stops at level 2).
+fn nested_levels<T: Copy>(rows: &[Vec<Vec<T>>]) -> (Vec<T>, Vec<i16>, Vec<i16>) {
+    let (mut values, mut def, mut rep) = (Vec::new(), Vec::new(), Vec::new());
+    for row in rows {
+        if row.is_empty() {
+            def.push(2);
+            rep.push(0);
+        }
+        for (i, inner) in row.iter().enumerate() {
+            for (j, v) in inner.iter().enumerate() {
+                values.push(*v);
+                def.push(6);
+                rep.push(if i == 0 && j == 0 {
+                    0
+                } else if j == 0 {
+                    1
+                } else {
+                    2
+                });
+            }
+        }
+    }
+    (values, def, rep)
+}
+
+/// Writes `rows` of `(id, label, mesh)` as a parquet file in the dataset's schema.
+fn write_dataset(path: &Path, rows: &[(&str, i64, Mesh)]) {
+    use parquet::data_type::{ByteArray, ByteArrayType, FloatType, Int64Type};
+    use parquet::file::properties::WriterProperties;
+    use parquet::file::writer::SerializedFileWriter;
+    use std::sync::Arc;
+    let schema = Arc::new(parquet::schema::parser::parse_message_type(DATASET_SCHEMA).unwrap());
+    let props = Arc::new(
+        WriterProperties::builder()
+            .set_compression(parquet::basic::Compression::SNAPPY)
+            .build(),
+    );
+    let file = std::fs::File::create(path).unwrap();
+    let mut writer = SerializedFileWriter::new(file, schema, props).unwrap();
+    let mut group = writer.next_row_group().unwrap();
+    let ones = vec![1i16; rows.len()];
+    let ids: Vec<ByteArray> = rows.iter().map(|r| ByteArray::from(r.0)).collect();
+    let labels: Vec<i64> = rows.iter().map(|r| r.1).collect();
+    let vertices: Vec<Vec<Vec<f32>>> = rows
+        .iter()
+        .map(|r| {
+            r.2 .0
+                .iter()
+                .map(|v| v.iter().map(|&c| c as f32).collect())
+                .collect()
+        })
+        .collect();
+    let faces: Vec<Vec<Vec<i64>>> = rows
+        .iter()
+        .map(|r| {
+            r.2 .1
+                .iter()
+                .map(|f| f.iter().map(|&k| k as i64).collect())
+                .collect()
+        })
+        .collect();
+    let mut column = group.next_column().unwrap().unwrap();
+    column
+        .typed::<ByteArrayType>()
+        .write_batch(&ids, Some(&ones), None)
+        .unwrap();
+    column.close().unwrap();
+    let mut column = group.next_column().unwrap().unwrap();
+    column
+        .typed::<Int64Type>()
+        .write_batch(&labels, Some(&ones), None)
+        .unwrap();
+    column.close().unwrap();
+    let (v, d, r) = nested_levels(&vertices);
+    let mut column = group.next_column().unwrap().unwrap();
+    column
+        .typed::<FloatType>()
+        .write_batch(&v, Some(&d), Some(&r))
+        .unwrap();
+    column.close().unwrap();
+    let (v, d, r) = nested_levels(&faces);
+    let mut column = group.next_column().unwrap().unwrap();
+    column
+        .typed::<Int64Type>()
+        .write_batch(&v, Some(&d), Some(&r))
+        .unwrap();
+    column.close().unwrap();
+    group.close().unwrap();
+    writer.close().unwrap();
+}
+
+#[test]
+fn a_dataset_in_the_reference_schema_loads_by_split() {
+    let dir = temp();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let bar = |len: f64| cuboid([-len / 2.0, -0.003, 0.0], [len / 2.0, 0.003, 0.005]);
+    write_dataset(
+        &data.join("train-00000-of-00001.parquet"),
+        &[("a", 3, bar(0.02)), ("b", 8, bar(0.05))],
+    );
+    write_dataset(
+        &data.join("test-00000-of-00001.parquet"),
+        &[("c", 1, bar(0.03))],
+    );
+    let train = objects::load(dir.path(), "train", limits()).unwrap();
+    assert_eq!(train.iter().map(|o| o.label).collect::<Vec<_>>(), [3, 8]);
+    assert!(
+        train[1]
+            .name
+            .contains("train-00000-of-00001.parquet#2 (id b)"),
+        "{}",
+        train[1].name
+    );
+    // The mesh as written: a 50 mm bar baked to 5 mm over its length.
+    let field = bake::top_envelope(train[1].mesh(), SPACING);
+    assert!((field.sample(0.024, 0.0) - 0.005).abs() < 1e-6);
+    assert_eq!(field.sample(0.026, 0.0), 0.0);
+    let test = objects::load(dir.path(), "test", limits()).unwrap();
+    assert_eq!(test.iter().map(|o| o.label).collect::<Vec<_>>(), [1]);
+    assert!(matches!(
+        objects::load(dir.path(), "holdout", limits()),
+        Err(ObjectError::EmptySplit { .. })
+    ));
+
+    // Bad rows: each an error naming the file and the row.
+    let bad = |rows: &[(&str, i64, Mesh)]| {
+        write_dataset(&data.join("train-00000-of-00001.parquet"), rows);
+        objects::load(dir.path(), "train", limits())
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    let m = bad(&[("a", 3, bar(0.02)), ("b", 11, bar(0.02))]);
+    assert!(
+        m.contains("train-00000-of-00001.parquet, row 2") && m.contains("label 11"),
+        "{m}"
+    );
+    let m = bad(&[("a", 3, (bar(0.02).0, vec![]))]);
+    assert!(m.contains("row 1") && m.contains("no triangles"), "{m}");
+    let (mut v, t) = bar(0.02);
+    v[2][0] = f64::INFINITY;
+    let m = bad(&[("a", 3, (v, t))]);
+    assert!(m.contains("row 1") && m.contains("not finite"), "{m}");
+    let m = bad(&[("a", 3, bar(0.2))]);
+    assert!(m.contains("row 1") && m.contains("larger than"), "{m}");
+    std::fs::write(
+        data.join("train-00000-of-00001.parquet"),
+        b"PAR1 not really",
+    )
+    .unwrap();
+    let m = objects::load(dir.path(), "train", limits())
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(m.contains("train-00000-of-00001.parquet"), "{m}");
+}

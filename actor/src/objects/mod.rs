@@ -10,10 +10,13 @@
 //! A manifest is CSV with the header `file,label,split`: a mesh file (relative to the
 //! manifest's folder), its label, and the split it belongs to (`train`, `test`, `holdout`; empty:
 //! every split). `task.objects.source` names a manifest, a folder holding `manifest.csv`, or one
-//! mesh file (one object, label 0, in every split: Toolbox's wrench). Every row is checked when
-//! the set loads; one bad row is one error naming the file and the row, and nothing is used.
+//! mesh file (one object, label 0, in every split: Toolbox's wrench), or a folder of a Hugging
+//! Face dataset's parquet files ([`dataset`]: the reference's `tactile-mnist-mnist3d` and
+//! `tactile-mnist-wrench`). Every row is checked when the set loads; one bad row is one error
+//! naming the file and the row, and nothing is used.
 
 pub mod bake;
+pub mod dataset;
 pub mod mesh_file;
 
 use crate::sensor::touch::HeightField;
@@ -309,7 +312,14 @@ pub fn load(source: &Path, split: &str, limits: Limits) -> Result<Vec<Object>, O
             .as_deref(),
         Some("obj" | "stl" | "ply")
     );
-    let objects = if is_mesh {
+    let parquet = if source.is_dir() {
+        dataset::parquet_files(source)
+    } else {
+        Vec::new()
+    };
+    let objects = if !parquet.is_empty() {
+        load_dataset(&parquet, split, limits)?
+    } else if is_mesh {
         let mesh = mesh_file::read(&manifest)?;
         let name = manifest.display().to_string();
         check_fits(&mesh, limits).map_err(|message| ObjectError::Mesh {
@@ -329,6 +339,38 @@ pub fn load(source: &Path, split: &str, limits: Limits) -> Result<Vec<Object>, O
             path: source.to_owned(),
             split: split.to_owned(),
         });
+    }
+    Ok(objects)
+}
+
+/// The objects of `split` from a dataset's parquet files (see [`dataset`]).
+fn load_dataset(
+    files: &[PathBuf],
+    split: &str,
+    limits: Limits,
+) -> Result<Vec<Object>, ObjectError> {
+    let mut objects = Vec::new();
+    for file in files.iter().filter(|f| dataset::holds_split(f, split)) {
+        for (i, row) in dataset::read(file)?.into_iter().enumerate() {
+            let row_error = |message: String| ObjectError::Row {
+                path: file.clone(),
+                row: i + 1,
+                message,
+            };
+            if row.label < 0 || row.label >= i64::from(limits.classes) {
+                return Err(row_error(format!(
+                    "label {} is outside 0..{}",
+                    row.label,
+                    limits.classes.saturating_sub(1)
+                )));
+            }
+            check_fits(&row.mesh, limits).map_err(row_error)?;
+            objects.push(Object {
+                name: row.name,
+                label: row.label as u32,
+                mesh: row.mesh,
+            });
+        }
     }
     Ok(objects)
 }
