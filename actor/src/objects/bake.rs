@@ -6,7 +6,10 @@
 //! (`docs/reference/official-implementation.md`, "Objects of the tactile tasks"): the baked
 //! field is exact up to its grid. Each triangle visits only the grid samples inside its own xy
 //! bounding box; a ray per sample (parry3d's `cast_local_ray` on the whole mesh, with its BVH)
-//! gives the same field and is the tests' reference.
+//! gives the same field and is the tests' reference. Measured with `tap bench env --objects`
+//! (release build, 2-core EPYC) on 500 meshes of MNIST digits as height-field surfaces, 6,266
+//! triangles each, at 0.3 mm: 0.36 ms per object by the rasterizer, 6.3 ms by a ray per
+//! sample; the meshes, their bounding boxes and the reference rays stay parry3d's.
 
 use crate::sensor::touch::HeightField;
 use parry3d::shape::TriMesh;
