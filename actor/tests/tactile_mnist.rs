@@ -32,7 +32,12 @@ fn the_splits_are_the_60k_and_10k_digits_and_share_none() {
 fn a_digit_becomes_an_upright_solid_of_the_documented_size() {
     let test = digits(false);
     let field = digit_height_field(test.image(0));
-    assert_eq!(field.max_height(), DIGIT_HEIGHT_M);
+    // The stroke's ridge, within a grid sample of the skeleton.
+    let top = field.max_height();
+    assert!(
+        top <= DIGIT_HEIGHT_M && top > 0.99 * DIGIT_HEIGHT_M,
+        "{top}"
+    );
     let [hx, hy] = field.half_extent();
     assert!(
         hx > 0.01 && hy > 0.02 && hx < 0.05 && hy < 0.05,
@@ -166,4 +171,54 @@ fn on_the_digit_the_sensor_sits_higher_and_sees_contact() {
         on > 3 && off > 3,
         "{on} touches on strokes, {off} on the plate"
     );
+}
+
+#[test]
+fn a_procedural_stroke_has_the_configured_width_height_and_rounded_profile() {
+    use tap_actor::env::tactile_mnist::{digit_solid, DigitShape};
+    // A horizontal bar, 20 pixels long and 3 thick: its skeleton is a line along it.
+    let mut pixels = [0u8; 784];
+    for r in 12..15 {
+        for c in 4..24 {
+            pixels[r * 28 + c] = 255;
+        }
+    }
+    let shape = DigitShape {
+        glyph: 0.08,
+        stroke_width: 0.008,
+        stroke_height: 0.004,
+    };
+    let field = digit_solid(&pixels, &shape);
+    let [hx, hy] = field.half_extent();
+    // The glyph's larger side spans `glyph`, plus the stroke's radius at each end.
+    assert!((2.0 * hx - (0.08 + 0.008)).abs() < 0.002, "{hx}");
+    assert!(hy < 0.012, "{hy}");
+    // Across the stroke, half way along: h(d) = H sqrt(1 - (2d / w)^2), within the grid.
+    let ridge = (-40..=40)
+        .map(|k| f64::from(field.sample(0.0, k as f64 * 1e-4)))
+        .fold(0.0, f64::max);
+    let centre = (-40..=40)
+        .map(|k| k as f64 * 1e-4)
+        .max_by(|a, b| field.sample(0.0, *a).total_cmp(&field.sample(0.0, *b)))
+        .unwrap();
+    assert!((ridge - 0.004).abs() < 1e-4, "{ridge}");
+    for d in [0.0, 0.001, 0.002, 0.003, 0.0035] {
+        let want = 0.004 * (1.0 - (2.0 * d / 0.008f64).powi(2)).sqrt();
+        let got = f64::from(field.sample(0.0, centre + d));
+        assert!((got - want).abs() < 2.5e-4, "d {d}: {got} vs {want}");
+    }
+    assert_eq!(
+        field.sample(0.0, centre + 0.0045),
+        0.0,
+        "narrower than the stroke's width"
+    );
+    // Bad sizes are refused, naming the field.
+    let mut objects = tap_actor::objects::ObjectsConfig::procedural();
+    objects.digit_stroke_width_mm = 0.0;
+    let err = DigitShape::of(&objects).unwrap_err().to_string();
+    assert!(err.contains("task.objects.digit_stroke_width_mm"), "{err}");
+    objects.digit_stroke_width_mm = 6.0;
+    objects.digit_glyph_mm = 120.0;
+    let err = DigitShape::of(&objects).unwrap_err().to_string();
+    assert!(err.contains("task.objects.digit_glyph_mm"), "{err}");
 }

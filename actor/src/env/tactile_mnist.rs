@@ -1,19 +1,25 @@
-//! TactileMNIST (`docs/reference/official-implementation.md`; tactile-mnist 0.12.0 `TactileMNIST-v0`): a 3-D digit on a 12 cm
-//! plate, felt with a GelSight Mini for 16 steps; predict its class (10, cross-entropy).
-//! Training episodes use the 60k MNIST training digits, evaluation episodes the 10k test digits.
+//! TactileMNIST (`docs/reference/official-implementation.md`; tactile-mnist 0.12.0
+//! `TactileMNIST-v0`): a 3-D digit on a 12 cm plate, felt with a GelSight Mini for 16 steps;
+//! predict its class (10, cross-entropy). By default, training episodes use the 60k MNIST
+//! training digits and evaluation episodes the 10k test digits, each made into a pen-stroke
+//! solid; with `task.objects` ([`crate::objects`]) the digits are meshes, the reference's mnist3d
+//! ones or a user's.
 //!
-//! The digit solid (the reference ships ready-made meshes; these are built the same way from
-//! the digit image, so the choices are ours and documented here):
+//! The procedural digit (the reference's are meshes of pen-like strokes with rounded tops,
+//! narrower than the sensor, made from a high-resolution digit set):
 //! ```text
-//! image 28 x 28 in [0, 1] -> Gaussian smoothing (sigma 0.5 px) -> bicubic upsampling x12
-//! (336 x 336) -> threshold 0.5 -> extruded DIGIT_HEIGHT_M = 5 mm, the 28-px frame spanning
-//! DIGIT_FRAME_M = 10 cm (0.30 mm per sample, finer than the 0.295 mm sensor pixel)
+//! image 28 x 28 in [0, 1] -> Gaussian smoothing (sigma 0.5 px) -> bicubic upsampling x4
+//! (112 x 112) -> threshold 0.5 -> Zhang-Suen thinning to the skeleton -> a stroke of width
+//! w = 6 mm and ridge height h = 5 mm with a half-ellipse profile h sqrt(1 - (2d / w)^2) laid
+//! along the skeleton, the glyph (not its 28-px frame) scaled so that its larger side is 9 cm,
+//! on a 0.3 mm grid (finer than the 0.295 mm sensor pixel)
 //! ```
-//! Why these numbers: 10 cm is the largest digit the issue allows and leaves the 1 cm placement
-//! margin on the 12 cm plate for the strokes (which fill about 20 of the 28 pixels, ~7 cm), so
-//! a stroke (2-3 MNIST pixels) is 7-11 mm wide, under the 18.9 x 14.2 mm footprint: one touch
-//! shows an edge or a stroke, not the digit. 5 mm is more than the 2.125 mm the gel is pressed
-//! in, so on a stroke the plate is never felt and the sensor's z says "on the digit".
+//! Measured from the reference: strokes narrower than the 18.9 mm footprint with rounded tops
+//! (its renders), digits up to 10 cm (the paper). Assumed, for want of the meshes: the 6 mm
+//! width, the 5 mm height (more than the 2.125 mm the gel is pressed in, so on a stroke's ridge
+//! the plate is not felt) and the 9 cm glyph (the paper's "up to 10 cm", with room for the
+//! strokes and the yaw inside the plate's 1 cm margins). All three are config fields
+//! (`task.objects.digit_glyph_mm`, `digit_stroke_width_mm`, `digit_stroke_height_mm`).
 //! Placement: yaw uniform in +-pi/8, position uniform with the rotated bounding box 1 cm inside
 //! the plate; pose noise after every touch (see `tactile`).
 
@@ -37,12 +43,16 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 /// Plate side (m).
 pub const CELL_M: f64 = 0.12;
-/// Side of the square the 28 x 28 image spans (m).
-pub const DIGIT_FRAME_M: f64 = 0.10;
-/// Extrusion height (m).
+/// The glyph's larger side by default (m).
+pub const DIGIT_GLYPH_M: f64 = 0.09;
+/// The stroke's width by default (m).
+pub const DIGIT_STROKE_WIDTH_M: f64 = 0.006;
+/// The stroke's height at its ridge by default (m).
 pub const DIGIT_HEIGHT_M: f32 = 0.005;
-/// Upsampling factor of the digit image.
-pub const UPSAMPLE: usize = 12;
+/// Grid spacing of the digit solids (m), finer than the sensor's 0.295 mm pixel.
+pub const DIGIT_SPACING_M: f64 = 0.000_3;
+/// Upsampling factor of the digit image before thinning.
+pub const UPSAMPLE: usize = 4;
 /// Steps per episode.
 pub const STEP_LIMIT: u32 = 16;
 /// Largest initial yaw (rad).
@@ -66,8 +76,68 @@ fn shared_digits(split: Split) -> Result<Arc<Mnist>, EnvError> {
     Ok(digits)
 }
 
-/// The solid of a 28 x 28 digit (see the module doc), cropped to its footprint plus one sample.
+/// The shape of a procedural digit (`[task.objects]`'s `digit_*` fields): a pen stroke of
+/// `stroke_width` with a rounded (half-ellipse) profile `stroke_height` tall, drawn along the
+/// skeleton of the MNIST glyph scaled so that its larger side is `glyph` (all in metres).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DigitShape {
+    /// The glyph's larger side (m).
+    pub glyph: f64,
+    /// The stroke's width (m).
+    pub stroke_width: f64,
+    /// The stroke's height at its ridge (m).
+    pub stroke_height: f64,
+}
+
+impl Default for DigitShape {
+    fn default() -> Self {
+        Self {
+            glyph: DIGIT_GLYPH_M,
+            stroke_width: DIGIT_STROKE_WIDTH_M,
+            stroke_height: f64::from(DIGIT_HEIGHT_M),
+        }
+    }
+}
+
+impl DigitShape {
+    /// The shape `objects` asks for, checked: every size positive, and the glyph with its
+    /// strokes inside the plate less its 1 cm margins.
+    pub fn of(objects: &ObjectsConfig) -> Result<Self, EnvError> {
+        let sizes = [
+            ("digit_glyph_mm", objects.digit_glyph_mm),
+            ("digit_stroke_width_mm", objects.digit_stroke_width_mm),
+            ("digit_stroke_height_mm", objects.digit_stroke_height_mm),
+        ];
+        if let Some((name, v)) = sizes.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(EnvError(format!(
+                "task.objects.{name}: {v} is not a positive size"
+            )));
+        }
+        let room = (CELL_M - 0.02) * 1e3;
+        if objects.digit_glyph_mm + objects.digit_stroke_width_mm > room {
+            return Err(EnvError(format!(
+                "task.objects.digit_glyph_mm: {} mm of glyph and {} mm of stroke exceed the \
+                 {room:.0} mm the plate leaves inside its margins",
+                objects.digit_glyph_mm, objects.digit_stroke_width_mm
+            )));
+        }
+        Ok(Self {
+            glyph: objects.digit_glyph_mm * 1e-3,
+            stroke_width: objects.digit_stroke_width_mm * 1e-3,
+            stroke_height: objects.digit_stroke_height_mm * 1e-3,
+        })
+    }
+}
+
+/// The solid of a 28 x 28 digit with the default [`DigitShape`] (see the module doc).
 pub fn digit_height_field(pixels: &[u8]) -> HeightField {
+    digit_solid(pixels, &DigitShape::default())
+}
+
+/// The solid of a 28 x 28 digit of `shape`: the glyph (smoothed, upsampled x4, thresholded)
+/// thinned to its skeleton, and a rounded stroke laid along it, on a grid centred on the
+/// glyph's bounding box.
+pub fn digit_solid(pixels: &[u8], shape: &DigitShape) -> HeightField {
     let img = Image::new(
         SIDE,
         SIDE,
@@ -77,41 +147,57 @@ pub fn digit_height_field(pixels: &[u8]) -> HeightField {
     let smooth = gaussian_blur(&img, (0.5, 0.5));
     let n = SIDE * UPSAMPLE;
     let big = resize(&smooth, n, n, ResizeKernel::Cubic);
-    let inside: Vec<bool> = big.data.iter().map(|&v| v > 0.5).collect();
-    let (mut r0, mut r1, mut c0, mut c1) = (n, 0, n, 0);
-    for r in 0..n {
-        for c in 0..n {
-            if inside[r * n + c] {
-                r0 = r0.min(r);
-                r1 = r1.max(r);
-                c0 = c0.min(c);
-                c1 = c1.max(c);
-            }
-        }
-    }
-    let spacing = DIGIT_FRAME_M / n as f64;
-    if r0 > r1 {
+    let mut inside: Vec<bool> = big.data.iter().map(|&v| v > 0.5).collect();
+    let Some((c0, c1, r0, r1)) = bounding_box(&inside, n) else {
         // A blank image: a single zero sample (the plate alone).
         return HeightField {
             nx: 1,
             ny: 1,
-            spacing,
+            spacing: DIGIT_SPACING_M,
             heights: vec![0.0],
         };
-    }
-    let (r0, r1) = (r0.saturating_sub(1), (r1 + 1).min(n - 1));
-    let (c0, c1) = (c0.saturating_sub(1), (c1 + 1).min(n - 1));
-    let (nx, ny) = (c1 - c0 + 1, r1 - r0 + 1);
-    // Image rows run down (-y); the field's rows run up (+y), so the digit reads upright.
-    let mut heights = Vec::with_capacity(nx * ny);
-    for j in 0..ny {
-        let r = r1 - j;
+    };
+    thin(&mut inside, n, (c0, c1, r0, r1));
+    // Glyph pixels to metres, centred on the bounding box; image rows run down (-y).
+    let pixel = shape.glyph / ((c1 - c0).max(r1 - r0) + 1) as f64;
+    let (mx, my) = ((c0 + c1) as f64 / 2.0, (r0 + r1) as f64 / 2.0);
+    let radius = shape.stroke_width / 2.0;
+    let half = [
+        ((c1 - c0 + 1) as f64 * pixel) / 2.0 + radius,
+        ((r1 - r0 + 1) as f64 * pixel) / 2.0 + radius,
+    ];
+    let spacing = DIGIT_SPACING_M;
+    let count = |h: f64| 2 * ((h / spacing).ceil() as usize + 1) + 1;
+    let (nx, ny) = (count(half[0]), count(half[1]));
+    let (cx, cy) = ((nx as f64 - 1.0) / 2.0, (ny as f64 - 1.0) / 2.0);
+    let mut heights = vec![0f32; nx * ny];
+    // The stroke's cross-section as a disk of grid offsets, laid at the grid sample nearest
+    // each skeleton pixel (within half a sample, 0.15 mm, of where it lies).
+    let reach = (radius / spacing).ceil() as i64;
+    let disk: Vec<(i64, i64, f32)> = (-reach..=reach)
+        .flat_map(|dj| (-reach..=reach).map(move |di| (di, dj)))
+        .filter_map(|(di, dj)| {
+            let d2 = ((di * di + dj * dj) as f64 * spacing * spacing) / (radius * radius);
+            (d2 < 1.0).then(|| (di, dj, (shape.stroke_height * (1.0 - d2).sqrt()) as f32))
+        })
+        .collect();
+    for r in r0..=r1 {
         for c in c0..=c1 {
-            heights.push(if inside[r * n + c] {
-                DIGIT_HEIGHT_M
-            } else {
-                0.0
-            });
+            if !inside[r * n + c] {
+                continue;
+            }
+            let (x, y) = ((c as f64 - mx) * pixel, (my - r as f64) * pixel);
+            let (gi, gj) = (
+                (x / spacing + cx).round() as i64,
+                (y / spacing + cy).round() as i64,
+            );
+            for &(di, dj, h) in &disk {
+                let (i, j) = (gi + di, gj + dj);
+                if i >= 0 && j >= 0 && (i as usize) < nx && (j as usize) < ny {
+                    let cell = &mut heights[j as usize * nx + i as usize];
+                    *cell = cell.max(h);
+                }
+            }
         }
     }
     HeightField {
@@ -122,31 +208,100 @@ pub fn digit_height_field(pixels: &[u8]) -> HeightField {
     }
 }
 
+/// Columns and rows `(c0, c1, r0, r1)` spanned by the set pixels of an `n x n` mask.
+fn bounding_box(mask: &[bool], n: usize) -> Option<(usize, usize, usize, usize)> {
+    let (mut c0, mut c1, mut r0, mut r1) = (n, 0, n, 0);
+    for r in 0..n {
+        for c in 0..n {
+            if mask[r * n + c] {
+                (c0, c1, r0, r1) = (c0.min(c), c1.max(c), r0.min(r), r1.max(r));
+            }
+        }
+    }
+    (c0 <= c1).then_some((c0, c1, r0, r1))
+}
+
+/// Zhang-Suen thinning of an `n x n` mask, set only within `bounds` (`c0, c1, r0, r1`), to its
+/// one-pixel skeleton, in place.
+fn thin(mask: &mut [bool], n: usize, bounds: (usize, usize, usize, usize)) {
+    let (c0, c1, r0, r1) = bounds;
+    let at = |m: &[bool], r: i64, c: i64| -> u8 {
+        u8::from(
+            r >= 0
+                && c >= 0
+                && (r as usize) < n
+                && (c as usize) < n
+                && m[r as usize * n + c as usize],
+        )
+    };
+    loop {
+        let mut changed = false;
+        for pass in 0..2 {
+            let mut remove = Vec::new();
+            for r in r0 as i64..=r1 as i64 {
+                for c in c0 as i64..=c1 as i64 {
+                    if at(mask, r, c) == 0 {
+                        continue;
+                    }
+                    // Neighbours P2..P9, clockwise from north.
+                    let p = [
+                        at(mask, r - 1, c),
+                        at(mask, r - 1, c + 1),
+                        at(mask, r, c + 1),
+                        at(mask, r + 1, c + 1),
+                        at(mask, r + 1, c),
+                        at(mask, r + 1, c - 1),
+                        at(mask, r, c - 1),
+                        at(mask, r - 1, c - 1),
+                    ];
+                    let b: u8 = p.iter().sum();
+                    let a = (0..8).filter(|&k| p[k] == 0 && p[(k + 1) % 8] == 1).count();
+                    let (first, second) = if pass == 0 {
+                        (p[0] * p[2] * p[4], p[2] * p[4] * p[6])
+                    } else {
+                        (p[0] * p[2] * p[6], p[0] * p[4] * p[6])
+                    };
+                    if (2..=6).contains(&b) && a == 1 && first == 0 && second == 0 {
+                        remove.push(r as usize * n + c as usize);
+                    }
+                }
+            }
+            changed |= !remove.is_empty();
+            for k in remove {
+                mask[k] = false;
+            }
+        }
+        if !changed {
+            return;
+        }
+    }
+}
+
 /// Where the digits come from: MNIST images made solid (the default), or the meshes of
 /// `task.objects` (the reference's mnist3d digits, or a user's).
 enum Digits {
-    Mnist(Arc<Mnist>),
+    Mnist(Arc<Mnist>, DigitShape),
     Meshes(Arc<ObjectSet>),
 }
 
 impl Digits {
     fn len(&self) -> usize {
         match self {
-            Digits::Mnist(m) => m.len(),
+            Digits::Mnist(m, _) => m.len(),
             Digits::Meshes(m) => m.len(),
         }
     }
 
     fn label(&self, i: usize) -> u32 {
         match self {
-            Digits::Mnist(m) => u32::from(m.labels[i]),
+            Digits::Mnist(m, _) => u32::from(m.labels[i]),
             Digits::Meshes(m) => m.objects[i].label,
         }
     }
 
     fn field(&self, i: usize) -> Arc<HeightField> {
         match self {
-            Digits::Mnist(m) => Arc::new(digit_height_field(m.image(i))),
+            Digits::Mnist(m, shape) => Arc::new(digit_solid(m.image(i), shape)),
             Digits::Meshes(m) => m.field(i),
         }
     }
@@ -183,7 +338,7 @@ impl TactileMnist {
         objects: &ObjectsConfig,
     ) -> Result<Self, EnvError> {
         let digits = match &objects.source {
-            None => Digits::Mnist(shared_digits(split)?),
+            None => Digits::Mnist(shared_digits(split)?, DigitShape::of(objects)?),
             Some(_) => {
                 let name = match split {
                     Split::Train => "train",

@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 
 /// Where a task's objects come from (`[task.objects]`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObjectsConfig {
     /// A manifest, a folder with `manifest.csv`, or one mesh file; none: the task's procedural
@@ -41,6 +41,27 @@ pub struct ObjectsConfig {
     /// `holdout`.
     #[serde(default = "default_eval_split")]
     pub eval_split: String,
+    /// Procedural TactileMNIST digits: the glyph's larger side (mm).
+    #[serde(default = "default_glyph_mm")]
+    pub digit_glyph_mm: f64,
+    /// Procedural TactileMNIST digits: the stroke's width (mm).
+    #[serde(default = "default_stroke_width_mm")]
+    pub digit_stroke_width_mm: f64,
+    /// Procedural TactileMNIST digits: the stroke's height at its ridge (mm).
+    #[serde(default = "default_stroke_height_mm")]
+    pub digit_stroke_height_mm: f64,
+}
+
+fn default_glyph_mm() -> f64 {
+    crate::env::tactile_mnist::DIGIT_GLYPH_M * 1e3
+}
+
+fn default_stroke_width_mm() -> f64 {
+    crate::env::tactile_mnist::DIGIT_STROKE_WIDTH_M * 1e3
+}
+
+fn default_stroke_height_mm() -> f64 {
+    f64::from(crate::env::tactile_mnist::DIGIT_HEIGHT_M) * 1e3
 }
 
 fn default_cache_mb() -> u64 {
@@ -51,6 +72,12 @@ fn default_eval_split() -> String {
     "test".into()
 }
 
+impl Default for ObjectsConfig {
+    fn default() -> Self {
+        Self::procedural()
+    }
+}
+
 impl ObjectsConfig {
     /// The procedural objects (no source), default cache and splits.
     pub fn procedural() -> Self {
@@ -58,6 +85,9 @@ impl ObjectsConfig {
             source: None,
             cache_mb: default_cache_mb(),
             eval_split: default_eval_split(),
+            digit_glyph_mm: default_glyph_mm(),
+            digit_stroke_width_mm: default_stroke_width_mm(),
+            digit_stroke_height_mm: default_stroke_height_mm(),
         }
     }
 
