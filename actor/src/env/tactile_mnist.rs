@@ -10,13 +10,14 @@
 //! ```text
 //! image 28 x 28 in [0, 1] -> Gaussian smoothing (sigma 0.5 px) -> bicubic upsampling x4
 //! (112 x 112) -> threshold 0.5 -> Zhang-Suen thinning to the skeleton -> a stroke of width
-//! w = 6 mm and ridge height h = 5 mm with a half-ellipse profile h sqrt(1 - (2d / w)^2) laid
+//! w = 10 mm and ridge height h = 5 mm with a half-ellipse profile h sqrt(1 - (2d / w)^2) laid
 //! along the skeleton, the glyph (not its 28-px frame) scaled so that its larger side is 9 cm,
 //! on a 0.3 mm grid (finer than the 0.295 mm sensor pixel)
 //! ```
-//! Measured from the reference: strokes narrower than the 18.9 mm footprint with rounded tops
-//! (its renders), digits up to 10 cm (the paper). Assumed, for want of the meshes: the 6 mm
-//! width, the 5 mm height (more than the 2.125 mm the gel is pressed in, so on a stroke's ridge
+//! Measured from the reference: strokes narrower than the 18.9 mm footprint with rounded tops,
+//! about 0.11 of the glyph's larger side wide (its render `docs/img/tactile_mnist_0.png`: a "3"
+//! 160 pixels tall with strokes of 17-19), digits up to 10 cm (the paper). Assumed, for want of
+//! the meshes: the 5 mm height (more than the 2.125 mm the gel is pressed in, so on a stroke's ridge
 //! the plate is not felt) and the 9 cm glyph (the paper's "up to 10 cm", with room for the
 //! strokes and the yaw inside the plate's 1 cm margins). All three are config fields
 //! (`task.objects.digit_glyph_mm`, `digit_stroke_width_mm`, `digit_stroke_height_mm`).
@@ -46,7 +47,7 @@ pub const CELL_M: f64 = 0.12;
 /// The glyph's larger side by default (m).
 pub const DIGIT_GLYPH_M: f64 = 0.09;
 /// The stroke's width by default (m).
-pub const DIGIT_STROKE_WIDTH_M: f64 = 0.006;
+pub const DIGIT_STROKE_WIDTH_M: f64 = 0.010;
 /// The stroke's height at its ridge by default (m).
 pub const DIGIT_HEIGHT_M: f32 = 0.005;
 /// Grid spacing of the digit solids (m), finer than the sensor's 0.295 mm pixel.
@@ -114,7 +115,7 @@ impl DigitShape {
             )));
         }
         let room = (CELL_M - 0.02) * 1e3;
-        if objects.digit_glyph_mm + objects.digit_stroke_width_mm > room {
+        if objects.digit_glyph_mm + objects.digit_stroke_width_mm > room + 1e-6 {
             return Err(EnvError(format!(
                 "task.objects.digit_glyph_mm: {} mm of glyph and {} mm of stroke exceed the \
                  {room:.0} mm the plate leaves inside its margins",
