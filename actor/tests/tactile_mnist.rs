@@ -39,10 +39,9 @@ fn a_digit_becomes_an_upright_solid_of_the_documented_size() {
         "{top}"
     );
     let [hx, hy] = field.half_extent();
-    assert!(
-        hx > 0.01 && hy > 0.02 && hx < 0.05 && hy < 0.05,
-        "{hx} {hy}"
-    );
+    // The glyph's larger side (its height, for a 7) is 9 cm, plus half a stroke at each end.
+    assert!(hx > 0.01 && hx < hy, "{hx} {hy}");
+    assert!((2.0 * hy - (0.09 + 0.010)).abs() < 0.002, "{hy}");
     // A 7: the top bar is wide, the bottom is a narrow stem.
     let row_width = |y: f64| {
         (0..200)
