@@ -3,16 +3,18 @@
 //! with the origin at the centre of the handle; loss = mean squared error. Evaluation reports
 //! the position error (m) and the angle error (rad) of the decoded pose.
 //!
-//! The wrench (the reference ships a mesh; this one is built from a 2-D outline, extruded):
+//! The wrench (the reference ships a mesh, read with `task.objects`; the built-in one is a 19 mm
+//! combination wrench, DIN 3113 form A, the size 24 cm long, from a 2-D outline, extruded):
 //! ```text
 //! 24 cm overall along x, handle centre at the origin
-//! handle: 16 cm x 1.6 cm bar, 4 mm thick
-//! +x end: open jaw  — a 2.5 cm-radius head, 6 mm thick, with a 1.3 cm slot cut 2.2 cm deep
-//!                     along +x at 15 degrees (a real combination wrench's angled jaw)
-//! -x end: ring      — a 2.1 cm-radius head, 6 mm thick, with a 1.1 cm-radius hole
+//! handle: 19 cm x 1.8 cm bar, 6 mm thick
+//! +x end: open jaw  — a 2.2 cm-radius head (44 mm wide), 9 mm thick, with the 19 mm opening
+//!                     cut 2.2 cm deep along +x at 15 degrees
+//! -x end: ring      — a 1.5 cm-radius head (30 mm across), 11 mm thick, with a 10.5 mm-radius hole
 //! ```
-//! so the two ends feel different (an open slot vs a closed ring) and the heads stand 2 mm
-//! above the handle. Placement: yaw uniform in +-pi, position uniform with the rotated bounding
+//! The head widths and thicknesses are that size's typical catalogue values (assumed; the
+//! 24 cm length is the reference's). The two ends feel different (an open slot vs a closed
+//! ring) and the heads stand 3 and 5 mm above the handle. Placement: yaw uniform in +-pi, position uniform with the rotated bounding
 //! box 1 cm inside the plate; pose noise after every touch (see `tactile`). Evaluation episodes
 //! come from their own random stream (there is no dataset to hold out: the split is a
 //! disjoint, fixed set of start states).
@@ -40,13 +42,16 @@ pub const SPACING_M: f64 = 0.000_3;
 /// Evaluation start states.
 pub const EVAL_EPISODES: u64 = 10_000;
 
-/// Wrench outline constants (m).
-const HANDLE: (f64, f64) = (0.16, 0.016);
-const JAW_HEAD: (f64, f64) = (0.095, 0.025); // centre x, radius
-const JAW_SLOT: (f64, f64, f64) = (0.013, 0.022, 15.0 * PI / 180.0); // width, depth, angle
-const RING_HEAD: (f64, f64, f64) = (-0.099, 0.021, 0.011); // centre x, radius, hole radius
-const HANDLE_HEIGHT: f32 = 0.004;
-const HEAD_HEIGHT: f32 = 0.006;
+/// Wrench outline constants (m): a 19 mm combination wrench (DIN 3113 form A), the size whose
+/// catalogue length is the reference's 24 cm, with that size's typical head widths and
+/// thicknesses (assumed: the reference's mesh is not available here).
+const HANDLE: (f64, f64) = (0.19, 0.018); // length, width
+const JAW_HEAD: (f64, f64) = (0.096, 0.022); // centre x, radius (a 44 mm wide open end)
+const JAW_SLOT: (f64, f64, f64) = (0.019, 0.022, 15.0 * PI / 180.0); // opening, depth, angle
+const RING_HEAD: (f64, f64, f64) = (-0.107, 0.015, 0.0105); // centre x, radius, hole radius
+const HANDLE_HEIGHT: f32 = 0.006;
+const JAW_HEIGHT: f32 = 0.009;
+const RING_HEIGHT: f32 = 0.011;
 
 /// The spread a blind guess faces in each target value, as tactile-mnist 0.12.0's pose
 /// estimation task sets its `MSELossFn(target_std)`
@@ -77,11 +82,11 @@ pub fn wrench_height(x: f64, y: f64) -> f32 {
             -(x - jx) * sa.sin() + y * sa.cos(),
         );
         let in_slot = v.abs() <= sw / 2.0 && u >= jr - sd;
-        return if in_slot { 0.0 } else { HEAD_HEIGHT };
+        return if in_slot { 0.0 } else { JAW_HEIGHT };
     }
     let d_ring = (x - rx).hypot(y);
     if d_ring <= rr {
-        return if d_ring <= rh { 0.0 } else { HEAD_HEIGHT };
+        return if d_ring <= rh { 0.0 } else { RING_HEIGHT };
     }
     if x.abs() <= HANDLE.0 / 2.0 && y.abs() <= HANDLE.1 / 2.0 {
         return HANDLE_HEIGHT;
@@ -304,7 +309,7 @@ mod tests {
         assert_eq!(wrench_height(0.0, 0.0), HANDLE_HEIGHT);
         assert_eq!(wrench_height(0.0, 0.010), 0.0, "beside the handle");
         assert_eq!(wrench_height(RING_HEAD.0, 0.0), 0.0, "the ring's hole");
-        assert_eq!(wrench_height(RING_HEAD.0, 0.016), HEAD_HEIGHT, "the ring");
+        assert_eq!(wrench_height(RING_HEAD.0, 0.012), RING_HEIGHT, "the ring");
         // The jaw's slot opens outwards: empty near the tip, solid at the head's back.
         let (jx, jr) = JAW_HEAD;
         let tip = (
@@ -312,7 +317,7 @@ mod tests {
             (jr - 0.003) * JAW_SLOT.2.sin(),
         );
         assert_eq!(wrench_height(tip.0, tip.1), 0.0);
-        assert_eq!(wrench_height(jx - 0.015, 0.0), HEAD_HEIGHT);
+        assert_eq!(wrench_height(jx - 0.015, 0.0), JAW_HEIGHT);
         let f = wrench_field();
         let [hx, _] = f.half_extent();
         assert!((0.12..0.125).contains(&hx), "24 cm long: {hx}");
