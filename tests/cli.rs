@@ -385,6 +385,38 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
     let first: Value =
         serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
     assert_eq!(first["episode"]["label"], 6, "the test split evaluates");
+    // `tap render` draws the procedural object beside the mesh.
+    let out = tap()
+        .args([
+            "render",
+            "--task",
+            "tactile-mnist-depth",
+            "--random",
+            "--size",
+            "100",
+        ])
+        .arg("--objects")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(dir.path().join("render"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (w, h, pixels) = decode_png(&dir.path().join("render/objects.png"));
+    assert_eq!((w, h), (200, 100));
+    let brightest = |half: std::ops::Range<usize>| {
+        (0..100)
+            .flat_map(|r| half.clone().map(move |c| r * 200 + c))
+            .map(|i| pixels[3 * i])
+            .max()
+            .unwrap()
+    };
+    // Both halves show an object standing above the plate's gray.
+    assert!(brightest(0..100) > 200 && brightest(100..200) > 200);
     // One mesh file is Toolbox's wrench.
     let out = rollout("toolbox-depth", &dir.path().join("slab.obj"), false);
     assert!(

@@ -151,6 +151,21 @@ pub fn run(args: RenderArgs) -> Result<()> {
         std::fs::write(&path, bytes).map_err(|e| AnalysisError::file("writing", &path, e))
     };
     write("plate.png", draw_plate(&plate, cell, &steps, args.size))?;
+    if objects.source.is_some() {
+        // The task's procedural object of the same episode seed on the left, the mesh on the
+        // right, each on its plate seen from above (brighter is taller).
+        let procedural = tap_actor::objects::ObjectsConfig {
+            source: None,
+            ..objects.clone()
+        };
+        let mut beside = VectorEnv::new(
+            vec![registry::make_with(&task, Split::Eval, &procedural)?],
+            args.seed,
+        )?;
+        beside.reset();
+        let left = beside.plate_view(0, args.size).ok_or_else(no_plate)?.0;
+        write("objects.png", side_by_side(&left, &plate, args.size))?;
+    }
     write("tactile.png", draw_tactile(&steps))?;
     let summary = serde_json::json!({
         "task": task,
@@ -162,11 +177,40 @@ pub fn run(args: RenderArgs) -> Result<()> {
     // A `Value`'s alternate Display is its pretty JSON.
     write("episode.json", format!("{summary:#}").into_bytes())?;
     println!(
-        "drew {} steps of {task} to {}/plate.png, tactile.png, episode.json",
+        "drew {} steps of {task} to {}/plate.png, tactile.png, episode.json (and objects.png, \
+         the procedural object beside the mesh, with --objects)",
         steps.len(),
         args.out.display()
     );
     Ok(())
+}
+
+/// Two `side x side` plate views as one PNG (gray, as RGB like the other drawings), left then
+/// right.
+fn side_by_side(
+    left: &tap_actor::sensor::image::Image,
+    right: &tap_actor::sensor::image::Image,
+    side: usize,
+) -> Vec<u8> {
+    let gray = |plate: &tap_actor::sensor::image::Image| -> Vec<u8> {
+        let top = plate.data.iter().cloned().fold(1e-6, f32::max);
+        plate
+            .data
+            .iter()
+            .map(|h| (60.0 + 170.0 * h / top) as u8)
+            .collect()
+    };
+    let (l, r) = (gray(left), gray(right));
+    let mut pixels = Vec::with_capacity(2 * side * side * 3);
+    for row in 0..side {
+        for &v in l[row * side..(row + 1) * side]
+            .iter()
+            .chain(&r[row * side..(row + 1) * side])
+        {
+            pixels.extend_from_slice(&[v, v, v]);
+        }
+    }
+    crate::png::encode(2 * side, side, 3, &pixels)
 }
 
 /// The colour of a step: green when right, red when wrong (brighter = more confident), blue for
