@@ -307,7 +307,9 @@ mod tests {
             })
             .collect();
         let start = window(&log, "charts/entropy", (1, 50));
-        let first_loss = window(&log, "losses/prediction", (1, 50));
+        // The logged loss is over a blind guess's (CE / ln 2): back to nats.
+        let nats = agent_config.loss_divisor();
+        let first_loss = window(&log, "losses/prediction", (1, 50)) * nats;
         let chance = std::f64::consts::LN_2;
         assert!(
             start < -4.0 && first_loss > chance + 1.5,
@@ -318,7 +320,7 @@ mod tests {
         // 751-800 (random glimpses seldom show the shape, so this early the loss stays near
         // chance: the recovery is from confident errors to calibrated guesses).
         let entropy = window(&log, "charts/entropy", (751, 800));
-        let prediction = window(&log, "losses/prediction", (751, 800));
+        let prediction = window(&log, "losses/prediction", (751, 800)) * nats;
         assert!(
             entropy > -3.0 && prediction < chance + 0.25,
             "the update recovers: entropy estimate {start:.2} -> {entropy:.2} (> -3), prediction \
