@@ -228,27 +228,27 @@ fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
 }
 
-/// An OBJ bar `len` x 6 x 4 mm along x (corner quads, tobj triangulates them).
-fn bar_obj(len: f64) -> String {
-    let (x, y, z) = (len / 2.0, 0.003, 0.004);
-    format!(
-        "v {n} -{y} 0\nv {x} -{y} 0\nv {n} {y} 0\nv {x} {y} 0\n\
-         v {n} -{y} {z}\nv {x} -{y} {z}\nv {n} {y} {z}\nv {x} {y} {z}\n\
-         f 1 3 4 2\nf 5 6 8 7\nf 1 2 6 5\nf 3 7 8 4\nf 1 5 7 3\nf 2 4 8 6\n",
-        n = -x
-    )
-}
-
 #[test]
-fn a_tactile_mnist_run_on_mesh_digits_trains_and_evaluates_on_their_test_split() {
+fn a_tactile_mnist_run_on_a_mesh_dataset_trains_and_evaluates_on_its_test_split() {
+    // A dataset in the reference's parquet schema, as `datasets` keeps mnist3d: label k is a bar
+    // 8 (k + 1) mm long, 6 mm wide and 4 mm tall, in both splits.
     let meshes = tempfile::tempdir().unwrap();
-    let mut manifest = String::from("file,label,split\n");
-    for k in 0..10 {
-        let name = format!("bar{k}.obj");
-        std::fs::write(meshes.path().join(&name), bar_obj(0.008 * (k as f64 + 1.0))).unwrap();
-        manifest += &format!("{name},{k},train\n{name},{k},test\n");
-    }
-    std::fs::write(meshes.path().join("manifest.csv"), manifest).unwrap();
+    let data = meshes.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let rows: Vec<dataset::Row> = (0..10)
+        .map(|k| {
+            let half = 0.004 * (k as f64 + 1.0);
+            let (vertices, faces) = dataset::cuboid([-half, -0.003, 0.0], [half, 0.003, 0.004]);
+            dataset::Row {
+                id: format!("bar{k}"),
+                label: k,
+                vertices,
+                faces,
+            }
+        })
+        .collect();
+    dataset::write(&data.join("train-00000-of-00001.parquet"), &rows);
+    dataset::write(&data.join("test-00000-of-00001.parquet"), &rows);
     let source = format!("task.objects.source=\"{}\"", meshes.path().display());
     let t = TrainRun::new(
         "tactile_mnist_crossq",
@@ -257,8 +257,8 @@ fn a_tactile_mnist_run_on_mesh_digits_trains_and_evaluates_on_their_test_split()
             &SMALL_TRANSFORMER[..],
             &[
                 &source,
-                "task.total_env_steps=320",
-                "task.learning_starts=160",
+                "task.total_env_steps=640",
+                "task.learning_starts=320",
                 "agent.utd_start=0.05",
                 "agent.utd_end=0.05",
                 "replay.capacity=100000",
@@ -272,7 +272,7 @@ fn a_tactile_mnist_run_on_mesh_digits_trains_and_evaluates_on_their_test_split()
     let csv = t.csv();
     assert!(
         !metric(&csv, "losses/prediction").is_empty(),
-        "the learner updated on mesh-digit batches:\n{}",
+        "the learner updated on batches of the dataset's digits:\n{}",
         t.log
     );
     // The run folder records where its objects came from, for `tap eval` and `tap render`.

@@ -1,6 +1,8 @@
 //! Helpers for integration tests that start real `tap` processes on loopback.
 #![allow(dead_code)]
 
+pub mod dataset;
+
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
