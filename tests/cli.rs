@@ -369,11 +369,7 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
         cmd.output().unwrap()
     };
     let out = rollout("tactile-mnist-depth", dir.path(), false);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let first: Value =
         serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
     assert_eq!(first["episode"]["label"], 4, "{first}");
@@ -401,11 +397,7 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
         .arg(dir.path().join("render"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let (w, h, pixels) = decode_png(&dir.path().join("render/objects.png"));
     assert_eq!((w, h), (200, 100));
     let brightest = |half: std::ops::Range<usize>| {
@@ -419,11 +411,7 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
     assert!(brightest(0..100) > 200 && brightest(100..200) > 200);
     // One mesh file is Toolbox's wrench.
     let out = rollout("toolbox-depth", &dir.path().join("slab.obj"), false);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
 
     // A bad object: one error naming the file and the row, and the run never starts.
     std::fs::write(
@@ -444,8 +432,7 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
         .env_remove("TAP_SET")
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = failure(&out);
     assert!(
         err.contains("manifest.csv, row 2") && err.contains("huge.obj") && err.contains("larger"),
         "{err}"

@@ -14,6 +14,21 @@ pub fn tap() -> Command {
     Command::new(env!("CARGO_BIN_EXE_tap"))
 }
 
+/// Fails the test with the command's stderr unless it exited successfully.
+pub fn assert_success(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The stderr of a command that must have failed.
+pub fn failure(out: &std::process::Output) -> String {
+    assert!(!out.status.success(), "the command should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 /// A loopback port nobody listens on right now.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
