@@ -127,9 +127,13 @@ pub struct TaskSection {
     /// Random-action steps before learning starts (and before weights are broadcast).
     #[serde(default = "default_learning_starts")]
     pub learning_starts: u64,
-    /// Where the task's objects come from (`[task.objects]`; `--objects PATH` sets `source`):
+    /// Where the task's objects come from (`objects = "PATH"`, or a `[task.objects]` table;
+    /// `--objects PATH` sets `source`):
     /// TactileMNIST's digits and Toolbox's wrench as meshes, else the procedural ones.
-    #[serde(default = "ObjectsConfig::procedural")]
+    #[serde(
+        default = "ObjectsConfig::procedural",
+        deserialize_with = "tap_actor::objects::deserialize_objects"
+    )]
     pub objects: ObjectsConfig,
 }
 
@@ -423,6 +427,35 @@ mod tests {
         assert!(format!("{err:#}").contains("dqn"), "{err:#}");
         let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
+    }
+
+    #[test]
+    fn task_objects_are_a_path_or_a_table_with_named_fields() {
+        let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(c.task.objects, ObjectsConfig::procedural());
+        let c = TrainConfig::parse(CROSSQ, &["task.objects=\"/data/mnist3d\"".into()]).unwrap();
+        assert_eq!(c.task.objects.source, Some(PathBuf::from("/data/mnist3d")));
+        assert_eq!(
+            c.task.objects.cache_mb,
+            ObjectsConfig::procedural().cache_mb
+        );
+        let c = TrainConfig::parse(
+            CROSSQ,
+            &[
+                "task.objects.source=\"/data/mnist3d\"".into(),
+                "task.objects.eval_split=\"holdout\"".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.task.objects.source, Some(PathBuf::from("/data/mnist3d")));
+        assert_eq!(c.task.objects.eval_split, "holdout");
+        // A table round-trips through the run folder's config.toml.
+        let back = TrainConfig::parse(&toml::to_string_pretty(&c).unwrap(), &[]).unwrap();
+        assert_eq!(back.task.objects, c.task.objects);
+        let err = TrainConfig::parse(CROSSQ, &["task.objects.sourse=\"/x\"".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("sourse"), "{err:#}");
+        let err = TrainConfig::parse(CROSSQ, &["task.objects=3".into()]).unwrap_err();
+        assert!(format!("{err:#}").contains("a path or a table"), "{err:#}");
     }
 
     #[test]

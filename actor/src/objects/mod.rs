@@ -100,6 +100,30 @@ impl ObjectsConfig {
     }
 }
 
+/// Reads `task.objects` as either a path (`objects = "DIR"`, the source alone) or a table
+/// (`[task.objects]`), so that a misspelt field of the table is still named in the error.
+pub fn deserialize_objects<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<ObjectsConfig, D::Error> {
+    struct PathOrTable;
+    impl<'de> serde::de::Visitor<'de> for PathOrTable {
+        type Value = ObjectsConfig;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a path or a table of `source`, `cache_mb`, `eval_split` and `digit_*`")
+        }
+        fn visit_str<E: serde::de::Error>(self, path: &str) -> Result<ObjectsConfig, E> {
+            Ok(ObjectsConfig::from_source(path))
+        }
+        fn visit_map<M: serde::de::MapAccess<'de>>(
+            self,
+            map: M,
+        ) -> Result<ObjectsConfig, M::Error> {
+            ObjectsConfig::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+        }
+    }
+    deserializer.deserialize_any(PathOrTable)
+}
+
 /// Why a set of objects could not be loaded; each names the file, and the row where there is
 /// one.
 #[derive(Debug, thiserror::Error)]
