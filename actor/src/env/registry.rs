@@ -35,70 +35,47 @@ pub fn make_with(
     split: Split,
     objects: &ObjectsConfig,
 ) -> Result<Box<dyn Environment>, EnvError> {
-    if objects.source.is_some() {
-        let taxim = |shadow| SensorKind::Taxim { shadow };
-        let kind = match task {
-            "tactile-mnist" | "TactileMNIST-v0" | "toolbox" | "Toolbox-v0" => Some(taxim(true)),
-            "tactile-mnist-noshadow" | "toolbox-noshadow" => Some(taxim(false)),
-            "tactile-mnist-depth"
-            | "TactileMNISTDepth-v0"
-            | "toolbox-depth"
-            | "Toolbox-Depth-v0" => Some(SensorKind::Depth),
-            _ => None,
-        };
-        let Some(kind) = kind else {
-            return Err(EnvError(format!(
-                "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits and \
-                 Toolbox's wrench do; Starstruck's scenes are procedural only)"
-            )));
-        };
-        return if task.to_ascii_lowercase().starts_with("toolbox") {
-            Ok(Box::new(Toolbox::with_objects(split, kind, objects)?))
-        } else {
-            Ok(Box::new(TactileMnist::with_objects(split, kind, objects)?))
-        };
-    }
-    match (task, split) {
+    let taxim = SensorKind::Taxim { shadow: true };
+    // Taxim without its shadow pass is the reference's `shadow=False`.
+    let no_shadow = SensorKind::Taxim { shadow: false };
+    // The tasks whose objects are always procedural refuse a mesh source.
+    let procedural = || match objects.source {
+        None => Ok(()),
+        Some(_) => Err(EnvError(format!(
+            "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits and Toolbox's \
+             wrench do; Starstruck's scenes are procedural only)"
+        ))),
+    };
+    let tactile_mnist = |kind| -> Result<Box<dyn Environment>, EnvError> {
+        Ok(Box::new(TactileMnist::with_objects(split, kind, objects)?))
+    };
+    let toolbox = |kind| -> Result<Box<dyn Environment>, EnvError> {
+        Ok(Box::new(Toolbox::with_objects(split, kind, objects)?))
+    };
+    let starstruck = |kind| -> Result<Box<dyn Environment>, EnvError> {
+        procedural()?;
+        Ok(Box::new(Starstruck::new(split, kind)?))
+    };
+    match task {
         // Synthetic: both splits draw from the same 1568 data points, as in ap-gym.
-        ("circle-square" | "CircleSquare-v0", Split::Train | Split::Eval) => {
+        "circle-square" | "CircleSquare-v0" => {
+            procedural()?;
             Ok(Box::new(CircleSquare::new()))
         }
-        ("tactile-mnist" | "TactileMNIST-v0", split) => Ok(Box::new(TactileMnist::new(
-            split,
-            SensorKind::Taxim { shadow: true },
-        )?)),
-        ("tactile-mnist-depth" | "TactileMNISTDepth-v0", split) => {
-            Ok(Box::new(TactileMnist::new(split, SensorKind::Depth)?))
+        "circle-square-easy" => {
+            procedural()?;
+            Ok(Box::new(CircleSquare::easy()))
         }
-        ("starstruck" | "Starstruck-v0", split) => Ok(Box::new(Starstruck::new(
-            split,
-            SensorKind::Taxim { shadow: true },
-        )?)),
-        ("starstruck-depth" | "Starstruck-Depth-v0", split) => {
-            Ok(Box::new(Starstruck::new(split, SensorKind::Depth)?))
-        }
-        ("toolbox" | "Toolbox-v0", split) => Ok(Box::new(Toolbox::new(
-            split,
-            SensorKind::Taxim { shadow: true },
-        )?)),
-        ("toolbox-depth" | "Toolbox-Depth-v0", split) => {
-            Ok(Box::new(Toolbox::new(split, SensorKind::Depth)?))
-        }
-        // Taxim without its shadow pass (the reference's `shadow=False`).
-        ("tactile-mnist-noshadow", split) => Ok(Box::new(TactileMnist::new(
-            split,
-            SensorKind::Taxim { shadow: false },
-        )?)),
-        ("starstruck-noshadow", split) => Ok(Box::new(Starstruck::new(
-            split,
-            SensorKind::Taxim { shadow: false },
-        )?)),
-        ("toolbox-noshadow", split) => Ok(Box::new(Toolbox::new(
-            split,
-            SensorKind::Taxim { shadow: false },
-        )?)),
-        ("circle-square-easy", Split::Train | Split::Eval) => Ok(Box::new(CircleSquare::easy())),
-        (other, _) => Err(EnvError(format!(
+        "tactile-mnist" | "TactileMNIST-v0" => tactile_mnist(taxim),
+        "tactile-mnist-depth" | "TactileMNISTDepth-v0" => tactile_mnist(SensorKind::Depth),
+        "tactile-mnist-noshadow" => tactile_mnist(no_shadow),
+        "starstruck" | "Starstruck-v0" => starstruck(taxim),
+        "starstruck-depth" | "Starstruck-Depth-v0" => starstruck(SensorKind::Depth),
+        "starstruck-noshadow" => starstruck(no_shadow),
+        "toolbox" | "Toolbox-v0" => toolbox(taxim),
+        "toolbox-depth" | "Toolbox-Depth-v0" => toolbox(SensorKind::Depth),
+        "toolbox-noshadow" => toolbox(no_shadow),
+        other => Err(EnvError(format!(
             "unknown task `{other}`; known tasks: {}",
             TASKS.join(", ")
         ))),
