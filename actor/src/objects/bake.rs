@@ -14,37 +14,60 @@
 use crate::sensor::touch::HeightField;
 use parry3d::shape::TriMesh;
 
+/// The grid a mesh bakes onto: `nx x ny` samples `spacing` apart, centred on the mesh's own xy
+/// origin (so the field's pose is the mesh's), one sample past the mesh on every side; `cx, cy`
+/// is the origin's sample.
+struct Grid {
+    nx: usize,
+    ny: usize,
+    cx: f64,
+    cy: f64,
+}
+
+impl Grid {
+    fn of(mesh: &TriMesh, spacing: f64) -> Self {
+        let aabb = mesh.local_aabb();
+        let hx = f64::from(aabb.mins.x.abs().max(aabb.maxs.x.abs()));
+        let hy = f64::from(aabb.mins.y.abs().max(aabb.maxs.y.abs()));
+        let count = |h: f64| 2 * ((h / spacing).ceil() as usize + 1) + 1;
+        let (nx, ny) = (count(hx), count(hy));
+        Self {
+            nx,
+            ny,
+            cx: (nx as f64 - 1.0) * 0.5,
+            cy: (ny as f64 - 1.0) * 0.5,
+        }
+    }
+
+    fn field(&self, spacing: f64, heights: Vec<f32>) -> HeightField {
+        HeightField {
+            nx: self.nx,
+            ny: self.ny,
+            spacing,
+            heights,
+        }
+    }
+}
+
 /// The top envelope of `mesh` (lifted so that its lowest point is at z = 0), sampled every
-/// `spacing` metres on a grid centred on the mesh's own xy origin, so that the field's pose
-/// is the mesh's. The grid reaches one sample past the mesh on every side; samples outside
-/// the mesh's shadow are 0 (the plate).
+/// `spacing` metres on the mesh's [`Grid`]; samples outside the mesh's shadow are 0 (the plate).
 pub fn top_envelope(mesh: &TriMesh, spacing: f64) -> HeightField {
-    let aabb = mesh.local_aabb();
-    let z0 = aabb.mins.z;
-    let hx = f64::from(aabb.mins.x.abs().max(aabb.maxs.x.abs()));
-    let hy = f64::from(aabb.mins.y.abs().max(aabb.maxs.y.abs()));
-    let half = |h: f64| (h / spacing).ceil() as usize + 1;
-    let (nx, ny) = (2 * half(hx) + 1, 2 * half(hy) + 1);
-    let (cx, cy) = ((nx as f64 - 1.0) * 0.5, (ny as f64 - 1.0) * 0.5);
-    let mut heights = vec![0f32; nx * ny];
+    let grid = Grid::of(mesh, spacing);
+    let z0 = mesh.local_aabb().mins.z;
+    let mut heights = vec![0f32; grid.nx * grid.ny];
     let vertices = mesh.vertices();
     for tri in mesh.indices() {
         let [a, b, c] = tri.map(|i| {
             let v = vertices[i as usize];
             [
-                f64::from(v.x) / spacing + cx,
-                f64::from(v.y) / spacing + cy,
+                f64::from(v.x) / spacing + grid.cx,
+                f64::from(v.y) / spacing + grid.cy,
                 f64::from(v.z - z0),
             ]
         });
-        rasterize(&mut heights, nx, ny, a, b, c);
+        rasterize(&mut heights, grid.nx, grid.ny, a, b, c);
     }
-    HeightField {
-        nx,
-        ny,
-        spacing,
-        heights,
-    }
+    grid.field(spacing, heights)
 }
 
 /// Raises `heights` to the triangle `a, b, c` (grid units in x and y, metres in z) at every
@@ -88,21 +111,25 @@ fn rasterize(heights: &mut [f32], nx: usize, ny: usize, a: [f64; 3], b: [f64; 3]
 pub fn top_envelope_by_rays(mesh: &TriMesh, spacing: f64) -> HeightField {
     use parry3d::math::Vector;
     use parry3d::query::{Ray, RayCast};
-    let mut field = top_envelope(mesh, spacing);
+    let grid = Grid::of(mesh, spacing);
     let aabb = mesh.local_aabb();
     let top = aabb.maxs.z + 1.0;
-    let (cx, cy) = ((field.nx as f64 - 1.0) * 0.5, (field.ny as f64 - 1.0) * 0.5);
-    for j in 0..field.ny {
-        for i in 0..field.nx {
-            let (x, y) = ((i as f64 - cx) * spacing, (j as f64 - cy) * spacing);
+    let mut heights = Vec::with_capacity(grid.nx * grid.ny);
+    for j in 0..grid.ny {
+        for i in 0..grid.nx {
+            let (x, y) = (
+                (i as f64 - grid.cx) * spacing,
+                (j as f64 - grid.cy) * spacing,
+            );
             let ray = Ray::new(
                 Vector::new(x as f32, y as f32, top),
                 Vector::new(0.0, 0.0, -1.0),
             );
-            field.heights[j * field.nx + i] = mesh
-                .cast_local_ray(&ray, f32::MAX, true)
-                .map_or(0.0, |t| (top - t - aabb.mins.z).max(0.0));
+            heights.push(
+                mesh.cast_local_ray(&ray, f32::MAX, true)
+                    .map_or(0.0, |t| (top - t - aabb.mins.z).max(0.0)),
+            );
         }
     }
-    field
+    grid.field(spacing, heights)
 }
