@@ -72,12 +72,6 @@ fn default_eval_split() -> String {
     "test".into()
 }
 
-impl Default for ObjectsConfig {
-    fn default() -> Self {
-        Self::procedural()
-    }
-}
-
 impl ObjectsConfig {
     /// The procedural objects (no source), default cache and splits.
     pub fn procedural() -> Self {
@@ -411,17 +405,11 @@ fn load_dataset(
                 row: i + 1,
                 message,
             };
-            if row.label < 0 || row.label >= i64::from(limits.classes) {
-                return Err(row_error(format!(
-                    "label {} is outside 0..{}",
-                    row.label,
-                    limits.classes.saturating_sub(1)
-                )));
-            }
+            let label = check_label(row.label, limits).map_err(row_error)?;
             check_fits(&row.mesh, limits).map_err(row_error)?;
             objects.push(Object {
                 name: row.name,
-                label: row.label as u32,
+                label,
                 mesh: row.mesh,
             });
         }
@@ -452,13 +440,7 @@ fn load_manifest(path: &Path, split: &str, limits: Limits) -> Result<Vec<Object>
                 "split `{row_split}` is not train, test, holdout or empty"
             )));
         }
-        if row.label < 0 || row.label >= i64::from(limits.classes) {
-            return Err(row_error(format!(
-                "label {} is outside 0..{}",
-                row.label,
-                limits.classes.saturating_sub(1)
-            )));
-        }
+        let label = check_label(row.label, limits).map_err(row_error)?;
         let file = folder.join(&row.file);
         // Every row is read and checked, whatever its split, so a bad row fails every run.
         let mesh = mesh_file::read(&file).map_err(|e| row_error(e.to_string()))?;
@@ -466,12 +448,23 @@ fn load_manifest(path: &Path, split: &str, limits: Limits) -> Result<Vec<Object>
         if row_split.is_empty() || row_split == split {
             objects.push(Object {
                 name: file.display().to_string(),
-                label: row.label as u32,
+                label,
                 mesh,
             });
         }
     }
     Ok(objects)
+}
+
+/// `label` as a class of the task, if it is one.
+fn check_label(label: i64, limits: Limits) -> Result<u32, String> {
+    match u32::try_from(label) {
+        Ok(l) if l < limits.classes => Ok(l),
+        _ => Err(format!(
+            "label {label} is outside 0..{}",
+            limits.classes.saturating_sub(1)
+        )),
+    }
 }
 
 /// Whether `mesh`, unturned, fits on the plate with the margin on every side.
