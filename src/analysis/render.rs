@@ -185,6 +185,16 @@ pub fn run(args: RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// A plate view's heights as gray levels, brighter is taller (the plate 60, the tallest 230).
+fn plate_gray(plate: &tap_actor::sensor::image::Image) -> Vec<u8> {
+    let top = plate.data.iter().cloned().fold(1e-6, f32::max);
+    plate
+        .data
+        .iter()
+        .map(|h| (60.0 + 170.0 * h / top) as u8)
+        .collect()
+}
+
 /// Two `side x side` plate views as one PNG (gray, as RGB like the other drawings), left then
 /// right.
 fn side_by_side(
@@ -192,15 +202,7 @@ fn side_by_side(
     right: &tap_actor::sensor::image::Image,
     side: usize,
 ) -> Vec<u8> {
-    let gray = |plate: &tap_actor::sensor::image::Image| -> Vec<u8> {
-        let top = plate.data.iter().cloned().fold(1e-6, f32::max);
-        plate
-            .data
-            .iter()
-            .map(|h| (60.0 + 170.0 * h / top) as u8)
-            .collect()
-    };
-    let (l, r) = (gray(left), gray(right));
+    let (l, r) = (plate_gray(left), plate_gray(right));
     let mut pixels = Vec::with_capacity(2 * side * side * 3);
     for row in 0..side {
         for &v in l[row * side..(row + 1) * side]
@@ -230,10 +232,8 @@ fn draw_plate(
     steps: &[Step],
     side: usize,
 ) -> Vec<u8> {
-    let top = plate.data.iter().cloned().fold(1e-6, f32::max);
     let mut rgb = vec![0u8; side * side * 3];
-    for (px, h) in rgb.chunks_exact_mut(3).zip(&plate.data) {
-        let v = (60.0 + 170.0 * h / top) as u8;
+    for (px, v) in rgb.chunks_exact_mut(3).zip(plate_gray(plate)) {
         px.copy_from_slice(&[v, v, v]);
     }
     let to_px = |x: f64, y: f64| {
