@@ -7,13 +7,22 @@ use parry3d::math::Vector;
 use parry3d::shape::TriMesh;
 use std::path::Path;
 
-/// The mesh in `path`, by its extension (`.obj`, `.stl`, `.ply`, any case).
-pub fn read(path: &Path) -> Result<TriMesh, ObjectError> {
-    let ext = path
-        .extension()
+/// `path`'s extension, lower case.
+fn extension(path: &Path) -> String {
+    path.extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase)
-        .unwrap_or_default();
+        .unwrap_or_default()
+}
+
+/// Whether `path` names a mesh file [`read`] reads.
+pub fn is_mesh_file(path: &Path) -> bool {
+    matches!(extension(path).as_str(), "obj" | "stl" | "ply")
+}
+
+/// The mesh in `path`, by its extension (`.obj`, `.stl`, `.ply`, any case).
+pub fn read(path: &Path) -> Result<TriMesh, ObjectError> {
+    let ext = extension(path);
     let bad = |message: String| ObjectError::Mesh {
         origin: path.display().to_string(),
         message,

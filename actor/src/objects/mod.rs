@@ -347,29 +347,16 @@ struct Row {
 
 /// Reads every object of `split` from `source` (see the module doc), checking each.
 pub fn load(source: &Path, split: &str, limits: Limits) -> Result<Vec<Object>, ObjectError> {
-    let manifest = if source.is_dir() {
-        source.join("manifest.csv")
-    } else {
-        source.to_owned()
-    };
-    let is_mesh = matches!(
-        manifest
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase)
-            .as_deref(),
-        Some("obj" | "stl" | "ply")
-    );
-    let parquet = if source.is_dir() {
-        dataset::parquet_files(source)
-    } else {
-        Vec::new()
-    };
-    let objects = if !parquet.is_empty() {
-        load_dataset(&parquet, split, limits)?
-    } else if is_mesh {
-        let mesh = mesh_file::read(&manifest)?;
-        let name = manifest.display().to_string();
+    let objects = if source.is_dir() {
+        let parquet = dataset::parquet_files(source);
+        if parquet.is_empty() {
+            load_manifest(&source.join("manifest.csv"), split, limits)?
+        } else {
+            load_dataset(&parquet, split, limits)?
+        }
+    } else if mesh_file::is_mesh_file(source) {
+        let mesh = mesh_file::read(source)?;
+        let name = source.display().to_string();
         check_fits(&mesh, limits).map_err(|message| ObjectError::Mesh {
             origin: name.clone(),
             message,
@@ -380,7 +367,7 @@ pub fn load(source: &Path, split: &str, limits: Limits) -> Result<Vec<Object>, O
             mesh,
         }]
     } else {
-        load_manifest(&manifest, split, limits)?
+        load_manifest(source, split, limits)?
     };
     if objects.is_empty() {
         return Err(ObjectError::EmptySplit {
