@@ -198,7 +198,7 @@ fn env_memory(task: &str, objects: &ObjectsConfig, more: usize) -> Result<Option
 /// objects), by the rasterizer, and by a ray per sample on the first object for comparison.
 fn bench_bake(source: &std::path::Path) -> Result<()> {
     use tap_actor::objects::{self, bake};
-    let spacing = tap_actor::env::tactile_mnist::MESH_SPACING_M;
+    let spacing = tap_actor::env::tactile_mnist::DIGIT_SPACING_M;
     let limits = objects::Limits {
         classes: u32::MAX,
         cell: f64::INFINITY,

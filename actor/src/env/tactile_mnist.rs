@@ -50,7 +50,8 @@ pub const DIGIT_GLYPH_M: f64 = 0.09;
 pub const DIGIT_STROKE_WIDTH_M: f64 = 0.010;
 /// The stroke's height at its ridge by default (m).
 pub const DIGIT_HEIGHT_M: f32 = 0.005;
-/// Grid spacing of the digit solids (m), finer than the sensor's 0.295 mm pixel.
+/// Grid spacing of the digit solids, procedural or baked from meshes (m), about the sensor's
+/// 0.295 mm pixel.
 pub const DIGIT_SPACING_M: f64 = 0.000_3;
 /// Upsampling factor of the digit image before thinning.
 pub const UPSAMPLE: usize = 4;
@@ -308,10 +309,6 @@ impl Digits {
     }
 }
 
-/// Grid spacing of baked digit meshes (m): as fine as the procedural digits' 0.298 mm and the
-/// sensor's 0.295 mm pixel.
-pub const MESH_SPACING_M: f64 = 0.000_3;
-
 /// The TactileMNIST environment.
 pub struct TactileMnist {
     spec: EnvSpec,
@@ -351,7 +348,7 @@ impl TactileMnist {
                     classes: 10,
                     cell: CELL_M,
                     margin: 0.01,
-                    spacing: MESH_SPACING_M,
+                    spacing: DIGIT_SPACING_M,
                 };
                 Digits::Meshes(
                     objects::shared_set(objects, name, limits)
