@@ -418,49 +418,13 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
 }
 
 fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
-    use tap_actor::recorder::EpisodeRecorder;
     let config = tap_run::config::TrainConfig::load(&args.config, &args.set)?;
     if let Some(t) = args.threads {
         tch::set_num_threads(t);
     }
     let lc = tap_run::parts::learner_config(&config)?;
     // Real episodes of the task with random actions.
-    let envs = (0..8)
-        .map(|_| registry::make(&config.task.id, Split::Train))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut venv = VectorEnv::new(envs, 3)?;
-    let spec = venv.spec().clone();
-    let mut recorders: Vec<_> = (0..8)
-        .map(|_| EpisodeRecorder::new(&spec, "bench", 0))
-        .collect();
-    let mut rng = Pcg64::new(4, 4);
-    let mut episodes = Vec::new();
-    let mut events = venv.reset().to_vec();
-    let mut actions = vec![0f32; 8 * spec.action_dim];
-    while episodes.len() < 64 {
-        for (i, e) in events.iter().enumerate() {
-            if *e == tap_actor::env::EnvEvent::Reset {
-                recorders[i].record(e, &[], &[], 0, &venv.observations()[i], 0);
-            }
-        }
-        for x in actions.iter_mut() {
-            *x = rng.gen_range(-1.0..=1.0);
-        }
-        events = venv.step(&actions).to_vec();
-        let a = spec.action_dim;
-        for (i, e) in events.iter().enumerate() {
-            if let Some(ep) = recorders[i].record(
-                e,
-                &actions[i * a..(i + 1) * a],
-                &[],
-                0,
-                &venv.observations()[i],
-                0,
-            ) {
-                episodes.push(ep);
-            }
-        }
-    }
+    let (spec, episodes) = crate::random_episodes::collect(&config.task.id, Split::Train, 64, 3)?;
     let batches: Vec<_> = episodes
         .chunks(lc.agent.batch_episodes as usize)
         .filter(|c| c.len() == lc.agent.batch_episodes as usize)

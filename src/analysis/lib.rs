@@ -1,7 +1,8 @@
 //! Looking at tap runs, apart from the product's runtime path: learning curves as PNG
 //! ([`plot`]), runs side by side and against the official curves ([`compare`],
 //! [`reference`]), evaluation episodes drawn ([`render`]), PNG files ([`png`]), and the
-//! benchmarks that the project's numbers come from ([`bench`], [`bench_net`], [`perception`]).
+//! benchmarks that the project's numbers come from ([`bench`], [`bench_net`], [`perception`],
+//! on [`random_episodes`]).
 //! Their errors are [`error::AnalysisError`].
 //!
 //! Each command module has its `clap` arguments and a `run` that the `tap` binary dispatches to.
@@ -16,6 +17,7 @@ pub mod heap;
 pub mod perception;
 pub mod plot;
 pub mod png;
+pub mod random_episodes;
 pub mod reference;
 pub mod render;
 

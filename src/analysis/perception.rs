@@ -1,20 +1,25 @@
 //! `tap bench perception`: how fast the network's perception (encoder, backbone, predictor)
-//! learns CircleSquare by plain supervision, from glimpses that reveal the shape (a scripted
-//! policy that knows where the object is and moves onto one of its corners, where a square is
-//! filled and a circle is not) versus uniformly random glimpses.
+//! learns a task by plain supervision.
 //!
-//! A third condition visits the corner and then leaves, so the final prediction must come from
-//! the transformer's memory of earlier glimpses.
+//! On CircleSquare it compares glimpses that reveal the shape (a scripted policy that knows
+//! where the object is and moves onto one of its corners, where a square is filled and a circle
+//! is not) with uniformly random glimpses; a third condition visits the corner and then leaves,
+//! so the final prediction must come from the transformer's memory of earlier glimpses.
+//!
+//! On the tactile tasks (`--config` of one) it learns from uniformly random touches of the
+//! training split and scores touches of the evaluation split; `--blank-images` zeroes the
+//! tactile images, so what is left is what the sensor's positions alone tell.
 //!
 //! A diagnostic for the learning pipeline: if the informative episodes are not learned quickly,
 //! the fault is in perception or its data path; if they are, a slow RL run is about exploration.
 
 use crate::error::{AnalysisError, Result};
+use crate::random_episodes;
 use clap::Args;
 use rand::Rng;
 use rand_pcg::Pcg64;
 use tap_actor::env::circle_square::{CircleSquare, CircleSquareEpisode, DATASET_SIZE};
-use tap_actor::env::{EnvEvent, Environment, Observation, Target};
+use tap_actor::env::{EnvEvent, Environment, Observation, Split, Target};
 use tap_actor::recorder::EpisodeRecorder;
 use tap_learner::agent::prediction_loss;
 use tap_learner::batch::{BatchTargets, EpisodeBatch};
@@ -27,6 +32,12 @@ use tch::{nn, Kind};
 /// Arguments of `tap bench perception`.
 #[derive(Args, Debug)]
 pub struct PerceptionBenchArgs {
+    /// The configuration whose task, network and agent are used.
+    #[arg(long, default_value = "configs/circle_square_crossq.toml")]
+    config: std::path::PathBuf,
+    /// Tactile tasks: zero the tactile images (the ViT's input), keeping the positions.
+    #[arg(long)]
+    blank_images: bool,
     /// Training episodes per condition.
     #[arg(long, default_value_t = 4000)]
     episodes: usize,
@@ -52,7 +63,7 @@ pub struct PerceptionBenchArgs {
     /// Diagnostic input scaling: glimpse values x become (x - 0.9) * GAIN (supervised mode).
     #[arg(long)]
     glimpse_gain: Option<f64>,
-    /// Override a field of the CircleSquare CrossQ configuration (the network's sizes, dropout).
+    /// Override a field of the configuration (the network's sizes, dropout, learning rates).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
 }
@@ -171,19 +182,15 @@ fn accuracy(net: &TapNetwork, batch: &EpisodeBatch) -> (f64, f64) {
     })
 }
 
-/// `tap bench perception`: supervised learning curves of each glimpse condition.
-pub fn run(args: PerceptionBenchArgs) -> Result<()> {
-    let config = tap_run::config::TrainConfig::load(
-        std::path::Path::new("configs/circle_square_crossq.toml"),
-        &args.set,
-    )?;
-    let env_spec = CircleSquare::new().spec().clone();
-    let spec = tap_run::spec::network_spec(&config, &env_spec);
-    let agent_config = tap_learner::agent::AgentConfig {
-        blind_guess_loss: env_spec.prediction.blind_guess_loss(),
-        ..config.agent.clone()
-    };
-    let device = tch::Device::Cpu;
+/// One condition's data: its name, the training episodes and the held-out ones.
+struct Condition {
+    name: String,
+    train: Vec<Episode>,
+    held_out: Vec<Episode>,
+}
+
+/// The CircleSquare conditions the arguments ask for.
+fn circle_square_conditions(args: &PerceptionBenchArgs) -> Vec<Condition> {
     let kinds = if args.random_only {
         vec![Glimpses::Random]
     } else if args.sweep_only {
@@ -196,37 +203,107 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             Glimpses::Sweep,
         ]
     };
-    for kind in kinds {
-        let mut rng = Pcg64::new(11, 3);
-        let train = episodes(args.episodes, kind, &mut rng);
-        let held_out = episodes(512, kind, &mut rng);
-        let mut test = EpisodeBatch::from_episodes(&held_out, device)?;
-        if let Some(gain) = args.glimpse_gain {
-            test.fields[0] = (&test.fields[0] - 0.9) * gain;
+    kinds
+        .into_iter()
+        .map(|kind| {
+            let mut rng = Pcg64::new(11, 3);
+            let train = episodes(args.episodes, kind, &mut rng);
+            let held_out = episodes(512, kind, &mut rng);
+            let name = match kind {
+                Glimpses::Corner => "scripted: onto the object's corner",
+                Glimpses::CornerThenAway => {
+                    "scripted: start on the corner for 8 steps, then far away"
+                }
+                Glimpses::Random => "random actions",
+                Glimpses::Sweep => "straight sweeps: one random direction per episode, full steps",
+            };
+            Condition {
+                name: name.to_string(),
+                train,
+                held_out,
+            }
+        })
+        .collect()
+}
+
+/// Zeroes every image field of `batch` (the fields the ViT reads).
+fn blank_images(batch: &mut EpisodeBatch, spec: &tap_net::nn::network::NetworkSpec) {
+    for (field, x) in spec.fields.iter().zip(batch.fields.iter_mut()) {
+        if field.len() >= tap_net::nn::network::FLATTEN_BELOW {
+            *x = x.zeros_like();
         }
-        tch::manual_seed(0);
-        let vs = nn::VarStore::new(device);
-        let net = TapNetwork::new(&vs, spec.clone());
-        let flat = FlatParams::new(
-            &vs,
-            &[&["critic", "actor"], &["encoder", "backbone", "predictor"]],
-            true,
+    }
+}
+
+/// `tap bench perception`: supervised learning curves of each condition.
+pub fn run(args: PerceptionBenchArgs) -> Result<()> {
+    let config = tap_run::config::TrainConfig::load(&args.config, &args.set)?;
+    let task = config.task.id.clone();
+    let (env_spec, conditions) = if task == "circle-square" {
+        if args.blank_images {
+            return Err(AnalysisError::Usage(
+                "--blank-images: CircleSquare has no tactile images".into(),
+            ));
+        }
+        (
+            CircleSquare::new().spec().clone(),
+            circle_square_conditions(&args),
         )
-        .map_err(AnalysisError::Measurement)?;
-        let (values, grads) = flat.span(1, 1);
-        let mut opt = AdamW::new(values, grads, AdamWConfig::default());
-        let name = match kind {
-            Glimpses::Corner => "scripted: onto the object's corner",
-            Glimpses::CornerThenAway => "scripted: start on the corner for 8 steps, then far away",
-            Glimpses::Random => "random actions",
-            Glimpses::Sweep => "straight sweeps: one random direction per episode, full steps",
+    } else {
+        tracing::info!(
+            task,
+            episodes = args.episodes,
+            "recording random-touch episodes"
+        );
+        let (spec, train) = random_episodes::collect(&task, Split::Train, args.episodes, 11)?;
+        let (_, held_out) = random_episodes::collect(&task, Split::Eval, 512, 12)?;
+        let name = if args.blank_images {
+            "random touches, images zeroed (positions only)"
+        } else {
+            "random touches"
         };
-        println!("{name}: {} training episodes", train.len());
+        let conditions = vec![Condition {
+            name: name.to_string(),
+            train,
+            held_out,
+        }];
+        (spec, conditions)
+    };
+    let spec = tap_run::spec::network_spec(&config, &env_spec);
+    let agent_config = tap_learner::agent::AgentConfig {
+        blind_guess_loss: env_spec.prediction.blind_guess_loss(),
+        ..config.agent.clone()
+    };
+    let device = tch::Device::Cpu;
+    let prepare = |batch: &mut EpisodeBatch| {
+        if let Some(gain) = args.glimpse_gain {
+            batch.fields[0] = (&batch.fields[0] - 0.9) * gain;
+        }
+        if args.blank_images {
+            blank_images(batch, &spec);
+        }
+    };
+    for Condition {
+        name,
+        train,
+        held_out,
+    } in conditions
+    {
+        let mut rng = Pcg64::new(11, 4);
+        let mut test = EpisodeBatch::from_episodes(&held_out, device)?;
+        prepare(&mut test);
+        tch::manual_seed(0);
+        println!(
+            "{task}, {name}: {} training episodes, {} held out",
+            train.len(),
+            held_out.len()
+        );
         if args.agent {
             let mut agent =
                 tap_learner::agent::Agent::new(spec.clone(), agent_config.clone(), device, 0);
             for update in 1..=args.updates {
-                let batch = random_batch(&train, &mut rng, device)?;
+                let mut batch = random_batch(&train, &mut rng, device)?;
+                prepare(&mut batch);
                 let m = agent.update(&batch, 0.5);
                 if update % args.every == 0 {
                     let (avg, last) = accuracy(&agent.net, &test);
@@ -238,15 +315,24 @@ pub fn run(args: PerceptionBenchArgs) -> Result<()> {
             }
             continue;
         }
+        let vs = nn::VarStore::new(device);
+        let net = TapNetwork::new(&vs, spec.clone());
+        let flat = FlatParams::new(
+            &vs,
+            &[&["critic", "actor"], &["encoder", "backbone", "predictor"]],
+            true,
+        )
+        .map_err(AnalysisError::Measurement)?;
+        let (values, grads) = flat.span(1, 1);
+        let mut opt = AdamW::new(values, grads, AdamWConfig::default());
+        let divisor = agent_config.loss_divisor();
         for update in 1..=args.updates {
             let mut batch = random_batch(&train, &mut rng, device)?;
-            if let Some(gain) = args.glimpse_gain {
-                batch.fields[0] = (&batch.fields[0] - 0.9) * gain;
-            }
+            prepare(&mut batch);
             let h = net
                 .features(&batch.fields, true)
                 .narrow(1, 0, batch.steps());
-            let loss = prediction_loss(&net.predict(&h), &batch.targets, 1.0).mean(Kind::Float);
+            let loss = prediction_loss(&net.predict(&h), &batch.targets, divisor).mean(Kind::Float);
             flat.zero_grad();
             loss.backward();
             opt.step(args.lr);
