@@ -439,6 +439,7 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         agent.update(&batches[i as usize % batches.len()], 0.5);
     }
     let dt = started.elapsed().as_secs_f64();
+    let per_update = dt / args.updates as f64;
     println!(
         "{} ({:?}), batch {} episodes x {} steps, device {:?}, {} torch threads: {:.1} updates/s ({:.2} ms per update, policy every {} critic updates x {})",
         args.config.display(),
@@ -447,10 +448,107 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         spec.step_limit,
         lc.device,
         tch::get_num_threads(),
-        args.updates as f64 / dt,
-        dt * 1e3 / args.updates as f64,
+        1.0 / per_update,
+        per_update * 1e3,
         lc.agent.policy_delay,
         lc.agent.policy_updates,
     );
+    report_flops(&lc, spec.step_limit as i64, per_update);
+    // A separate pass with libtorch's operator observer on (it slows what it observes).
+    let observed = 10u64;
+    let started = Instant::now();
+    let counts = crate::op_count::count(|| {
+        for i in 0..observed {
+            agent.update(&batches[i as usize % batches.len()], 0.5);
+        }
+    });
+    let observed_per_update = started.elapsed().as_secs_f64() / observed as f64;
+    match counts {
+        Some(c) => report_ops(&c, observed, observed_per_update),
+        None => println!("  operator counts: libtorch refused the observer"),
+    }
     Ok(())
+}
+
+/// Operators per update and where the time of the top-level ones goes; `per_update` is the
+/// observed pass's own time per update (the observer slows it).
+fn report_ops(c: &crate::op_count::OpCounts, updates: u64, per_update: f64) {
+    let n = updates as f64;
+    let top = c.top_seconds() / n;
+    println!(
+        "  libtorch operators per update: {:.0} dispatched, {:.0} of them top-level (autograd's backward nodes included)",
+        c.all_calls as f64 / n,
+        c.top_calls() as f64 / n,
+    );
+    println!(
+        "  with the observer on: {:.2} ms per update, {:.2} ms inside top-level operators, {:.2} ms outside any (the update's own Rust: AdamW's loop, masks, bookkeeping)",
+        per_update * 1e3,
+        top * 1e3,
+        (per_update - top) * 1e3
+    );
+    println!("  top-level operators by time (calls and ms per update, share of their time):");
+    let total = c.top_seconds().max(f64::MIN_POSITIVE);
+    for op in c.top.iter().take(16) {
+        let name = op
+            .name
+            .strip_prefix("autograd::engine::evaluate_function: ")
+            .map_or(op.name.clone(), |node| format!("backward {node}"));
+        println!(
+            "    {:<44} {:>6.1} {:>8.3} ms {:>5.1}%",
+            name,
+            op.calls as f64 / n,
+            op.seconds / n * 1e3,
+            100.0 * op.seconds / total
+        );
+    }
+}
+
+/// The update's matrix-product FLOPs by phase, the rate it achieves, the CPU's own rate at the
+/// same shapes and threads, and so its model-FLOP utilisation.
+fn report_flops(lc: &tap_learner::process::LearnerConfig, steps: i64, per_update: f64) {
+    let b = lc.agent.batch_episodes as i64;
+    let Some(flops) = tap_learner::flops::UpdateFlops::of(&lc.spec, &lc.agent, b, steps) else {
+        println!("  FLOPs: not counted for this algorithm or backbone (transformer CrossQ, SAC, RND only)");
+        return;
+    };
+    let Some(gemms) = tap_net::nn::flops::ForwardGemms::of(&lc.spec, b, steps + 1) else {
+        return;
+    };
+    let g = |x: f64| x / 1e9;
+    if let Some(c) = flops.critic {
+        println!(
+            "  critic step: {:.3} GFLOP forward + {:.3} backward",
+            g(c.forward),
+            g(c.backward)
+        );
+    }
+    println!(
+        "  actor step: {:.3} GFLOP forward + {:.3} backward, {:.2} per update",
+        g(flops.actor.forward),
+        g(flops.actor.backward),
+        flops.actor_steps_per_update
+    );
+    let total = flops.per_update();
+    let achieved = total / per_update;
+    let at_shapes = crate::matmul_rate::at_shapes(&gemms.all(), lc.device);
+    let peak = crate::matmul_rate::peak(1024, lc.device);
+    let in_products = total / at_shapes;
+    println!(
+        "  {:.3} GFLOP per update (matrix products only): {:.1} GFLOP/s achieved",
+        g(total),
+        g(achieved)
+    );
+    println!(
+        "  this device's matrix products at the update's shapes: {:.1} GFLOP/s (1024^3: {:.1}); model-FLOP utilisation {:.1}% of the former, {:.1}% of the latter",
+        g(at_shapes),
+        g(peak),
+        100.0 * achieved / at_shapes,
+        100.0 * achieved / peak
+    );
+    println!(
+        "  time in matrix products (at that rate) {:.2} ms of {:.2} ms per update; {:.2} ms outside them",
+        in_products * 1e3,
+        per_update * 1e3,
+        (per_update - in_products) * 1e3
+    );
 }

@@ -14,6 +14,8 @@ pub mod bench_net;
 pub mod compare;
 pub mod error;
 pub mod heap;
+pub mod matmul_rate;
+pub mod op_count;
 pub mod perception;
 pub mod plot;
 pub mod png;

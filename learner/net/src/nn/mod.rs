@@ -3,6 +3,7 @@
 
 pub mod critic;
 pub mod dropout;
+pub mod flops;
 pub mod glimpse;
 pub mod lstm;
 pub mod network;
