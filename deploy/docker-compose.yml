@@ -7,8 +7,10 @@
 # TAP_CONFIG names the training configuration inside the image (default: CircleSquare
 # TAP-CrossQ); TAP_SET overrides fields, several separated by ';' (`TAP_SET='run.name=a;
 # task.total_env_steps=50000'`). Run data (replay log and checkpoint, learner checkpoints,
-# metrics) lives in the named volume `runs`. The router's port is published on the host
-# (TAP_PORT, default 7447) so actors on other hosts can join: see deploy/README.md.
+# metrics) lives in the named volume `runs`. The router's port is published on the host's
+# loopback only (TAP_BIND, default 127.0.0.1; TAP_PORT, default 7447): this file has no
+# authentication, so anyone who reaches the port can feed episodes or weights into the run.
+# Actors on other hosts need TAP_BIND=0.0.0.0, which deploy/README.md says how to do safely.
 #
 # Topology: a bare zenoh router is the rendezvous, and every role is a client of it. A
 # separate router (rather than the replay listening, as `tap train` does) keeps the other
@@ -37,7 +39,7 @@ services:
     environment:
       RUST_LOG: ${RUST_LOG:-info,zenoh=warn}
     ports:
-      - "${TAP_BIND:-0.0.0.0}:${TAP_PORT:-7447}:7447"
+      - "${TAP_BIND:-127.0.0.1}:${TAP_PORT:-7447}:7447"
 
   replay:
     <<: *tap
