@@ -17,9 +17,11 @@ pub enum BenchCommand {
     Env(EnvBenchArgs),
     /// Replay insert and sample throughput over loopback zenoh (in-process server and client).
     Replay(ReplayBenchArgs),
-    /// Learner updates/s for a config, on batches of real episodes of its task.
+    /// Learner updates/s for a config, on batches of real episodes of its task, with the update's
+    /// FLOPs, the CPU's own matrix-product rate at its shapes, and libtorch's operator counts.
     Learner(LearnerBenchArgs),
-    /// How fast perception learns CircleSquare by supervision: informative vs random glimpses.
+    /// How fast perception learns by supervision: CircleSquare's informative vs random glimpses,
+    /// or a tactile task's random touches (`--config`), with or without the images.
     Perception(crate::perception::PerceptionBenchArgs),
     /// Weight broadcast latency: the config's network weights, publisher to decoding
     /// subscribers, through a router (`--connect`) or an in-process one.
