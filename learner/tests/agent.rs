@@ -596,3 +596,42 @@ fn ham_learns_to_classify_and_checkpoints() {
     let b = restored.update(&ham_batch(1), 0.5);
     assert_eq!(a, b);
 }
+
+/// The FLOP count's phases differ by exactly the passes the table in `tap_learner::flops`
+/// says each step makes.
+#[test]
+fn each_flop_phase_counts_the_passes_its_step_makes() {
+    use tap_learner::flops::UpdateFlops;
+    use tap_net::nn::flops::{total, ForwardGemms};
+    let s = spec(RenormConfig::batch_norm());
+    let with_delay = |algorithm| AgentConfig {
+        policy_delay: 2,
+        policy_updates: 2,
+        ..config(algorithm)
+    };
+    let (b, t) = (8, 8);
+    let g = ForwardGemms::of(&s, b, t + 1).expect("counted");
+    let rows = (b * (t + 1)) as f64;
+    let q_row = total(&g.critic_row);
+    let crossq = UpdateFlops::of(&s, &with_delay(Algorithm::CrossQ), b, t).expect("counted");
+    let critic = crossq.critic.expect("CrossQ has a critic step");
+    // The joint pass scores twice the rows the actor step's critic does.
+    assert!((critic.forward - crossq.actor.forward - q_row * rows).abs() < 1.0);
+    // Critic step: everything it runs with gradients, twice; the actor step's critic only
+    // passes its input gradient back.
+    let pi = total(&g.policy);
+    assert!((critic.backward - 2.0 * (critic.forward - pi)).abs() < 1.0);
+    assert!((crossq.actor.backward - (2.0 * crossq.actor.forward - q_row * rows)).abs() < 1.0);
+    assert_eq!(crossq.actor_steps_per_update, 1.0);
+    assert_eq!(crossq.per_update(), critic.total() + crossq.actor.total());
+    // TAP-RND: features and predictor only.
+    let rnd = UpdateFlops::of(&s, &with_delay(Algorithm::Rnd), b, t).expect("counted");
+    assert!(rnd.critic.is_none());
+    let p = total(&g.predictor) * t as f64 / (t + 1) as f64;
+    assert!((rnd.actor.forward - (g.features() + p)).abs() < 1.0);
+    // SAC's critic step adds the target network's features and critic.
+    let sac = UpdateFlops::of(&s, &with_delay(Algorithm::Sac), b, t).expect("counted");
+    let sac_critic = sac.critic.expect("SAC has a critic step");
+    assert!(sac_critic.forward > critic.forward + g.features() - q_row * rows);
+    assert!(UpdateFlops::of(&s, &with_delay(Algorithm::Ppo), b, t).is_none());
+}
