@@ -49,7 +49,12 @@ impl UpdateFlops {
     /// The FLOPs of `algorithm`'s update of `spec` on `b` episodes of `t` transitions; `None`
     /// for the on-policy systems and the LSTM or glimpse networks, which are not counted.
     pub fn of(spec: &NetworkSpec, config: &AgentConfig, b: i64, t: i64) -> Option<Self> {
-        let g = ForwardGemms::of(spec, b, t + 1)?;
+        Self::from_gemms(&ForwardGemms::of(spec, b, t + 1)?, config, b, t)
+    }
+
+    /// The same from the network's products `g` over `b` episodes of `t + 1` observations
+    /// (`ForwardGemms::of(spec, b, t + 1)`), for a caller that times those products too.
+    pub fn from_gemms(g: &ForwardGemms, config: &AgentConfig, b: i64, t: i64) -> Option<Self> {
         let rows = (b * (t + 1)) as f64;
         let f = g.features();
         // The predictor and policy heads: `ForwardGemms` counts them over every observation;

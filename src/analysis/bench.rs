@@ -509,11 +509,11 @@ fn report_ops(c: &crate::op_count::OpCounts, updates: u64, per_update: f64) {
 /// same shapes and threads, and so its model-FLOP utilisation.
 fn report_flops(lc: &tap_learner::process::LearnerConfig, steps: i64, per_update: f64) {
     let b = lc.agent.batch_episodes as i64;
-    let Some(flops) = tap_learner::flops::UpdateFlops::of(&lc.spec, &lc.agent, b, steps) else {
+    let counted = tap_net::nn::flops::ForwardGemms::of(&lc.spec, b, steps + 1).and_then(|g| {
+        tap_learner::flops::UpdateFlops::from_gemms(&g, &lc.agent, b, steps).map(|f| (g, f))
+    });
+    let Some((gemms, flops)) = counted else {
         println!("  FLOPs: not counted for this algorithm or backbone (transformer CrossQ, SAC, RND only)");
-        return;
-    };
-    let Some(gemms) = tap_net::nn::flops::ForwardGemms::of(&lc.spec, b, steps + 1) else {
         return;
     };
     let g = |x: f64| x / 1e9;

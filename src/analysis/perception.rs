@@ -60,7 +60,7 @@ pub struct PerceptionBenchArgs {
     /// prediction loss, as in training) instead of plain supervision of the predictor.
     #[arg(long)]
     agent: bool,
-    /// Diagnostic input scaling: glimpse values x become (x - 0.9) * GAIN (supervised mode).
+    /// Diagnostic input scaling: glimpse values x become (x - 0.9) * GAIN.
     #[arg(long)]
     glimpse_gain: Option<f64>,
     /// Override a field of the configuration (the network's sizes, dropout, learning rates).
@@ -229,7 +229,7 @@ fn circle_square_conditions(args: &PerceptionBenchArgs) -> Vec<Condition> {
 /// Zeroes every image field of `batch` (the fields the ViT reads).
 fn blank_images(batch: &mut EpisodeBatch, spec: &tap_net::nn::network::NetworkSpec) {
     for (field, x) in spec.fields.iter().zip(batch.fields.iter_mut()) {
-        if field.len() >= tap_net::nn::network::FLATTEN_BELOW {
+        if field.is_image() {
             *x = x.zeros_like();
         }
     }

@@ -10,7 +10,7 @@
 //! Transformer backbones only: the LSTM ablations and HAM's glimpse network are not listed.
 
 use crate::nn::critic::HIDDEN;
-use crate::nn::network::{NetworkSpec, FLATTEN_BELOW};
+use crate::nn::network::NetworkSpec;
 
 /// `count` independent products `[rows, inner] x [inner, cols]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -102,7 +102,7 @@ impl ForwardGemms {
         let mut encoder = Vec::new();
         let mut embedding = 0;
         for field in &spec.fields {
-            if field.len() < FLATTEN_BELOW {
+            if !field.is_image() {
                 embedding += field.len();
                 continue;
             }

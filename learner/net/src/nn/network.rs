@@ -47,6 +47,11 @@ impl ObsField {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Whether the field is an image for the ViT (else it is flattened).
+    pub fn is_image(&self) -> bool {
+        self.len() >= FLATTEN_BELOW
+    }
 }
 
 /// The sequence model over the steps (`network.backbone`).
@@ -156,10 +161,10 @@ impl NetworkSpec {
         self.fields
             .iter()
             .map(|f| {
-                if f.len() < FLATTEN_BELOW {
-                    f.len()
-                } else {
+                if f.is_image() {
                     self.vit.width
+                } else {
+                    f.len()
                 }
             })
             .collect()
@@ -265,13 +270,13 @@ impl TapNetwork {
             .fields
             .iter()
             .map(|f| {
-                if f.len() < FLATTEN_BELOW {
-                    widths.push(f.len());
-                    FieldEncoder::Flatten
-                } else {
+                if f.is_image() {
                     let vit = Vit::new(&(&root / "encoder" / f.name.as_str()), spec.vit);
                     widths.push(vit.width());
                     FieldEncoder::Image(Box::new(vit))
+                } else {
+                    widths.push(f.len());
+                    FieldEncoder::Flatten
                 }
             })
             .collect();
