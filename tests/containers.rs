@@ -599,15 +599,15 @@ async fn compose_deployment_survives_faults() {
         )
         .await;
     let stored = actor_stats(&final_stats, &survivor_host).map_or(0, |(_, a)| a.episodes);
-    eprintln!(
-        "actor {survivor_host}: published {published} episodes, the replay stored {stored} \
-         (lost to the network cut and the replay restart: {})",
-        published.saturating_sub(stored)
+    // Published means acknowledged: nothing sent across the cut and the replay's restart is
+    // missing, and nothing resent is stored twice.
+    assert!(published > 0, "the actor published nothing:\n{log}");
+    assert_eq!(
+        stored, published,
+        "actor {survivor_host}: published {published} episodes, the replay stored {stored}"
     );
-    assert!(
-        stored <= published && stored > 0,
-        "published {published}, stored {stored}"
-    );
+    let gaps = actor_stats(&final_stats, &survivor_host).map_or(0, |(_, a)| a.seq_gaps);
+    assert_eq!(gaps, 0, "episodes missing from {survivor_host}'s sequence");
 
     // 6. Every container is still up, none restarted but the crashed learner.
     let mut restarts = BTreeMap::new();

@@ -11,6 +11,12 @@
 //! publisher waits, the channel fills, and stepping pauses: episodes are held, never dropped.
 //! Only whole episodes are ever sent, so a killed actor leaves nothing partial behind.
 //!
+//! # Delivery
+//! Every episode sent is numbered and kept until the replay acknowledges it ([`crate::delivery`]);
+//! what stays unacknowledged for a while is sent again. An actor stopping (its episode budget
+//! spent, or a signal) steps no more and waits, up to [`ActorConfig::ack_timeout`], until the
+//! replay has everything it sent; it says what is missing if that bound runs out.
+//!
 //! # On-policy pacing
 //! A replay feeding an on-policy learner (its `fifo` mode, [`AdmitReply::OnPolicy`]) trains on
 //! each policy version's episodes once, so anything acted with an older version is waste: it
@@ -20,6 +26,7 @@
 //! holds a full batch then) or, for a while, for weights of that version, and restarts every
 //! environment when new weights arrive (their unfinished episodes could only end stale).
 
+use crate::delivery::{Outbox, ACK_EVERY, RESEND_AFTER};
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
 use crate::error::{zenoh_error, ActorError, Result};
 use crate::policy::Policy;
@@ -30,7 +37,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{
-    client, decode, encode, AdmitReply, AdmitRequest, Episode, RejectCounter, Weights,
+    client, decode, AckRequest, AdmitReply, AdmitRequest, Episode, RejectCounter, Weights,
     MAX_MESSAGE_BYTES,
 };
 use tokio::sync::mpsc;
@@ -59,6 +66,8 @@ pub struct ActorConfig {
     pub backlog: usize,
     /// Ask the replay's rate limiter before inserting (off: publish as fast as stepping goes).
     pub follow_rate_limiter: bool,
+    /// How long a stopping actor waits for the replay to acknowledge what it sent.
+    pub ack_timeout: Duration,
 }
 
 /// Counters an actor reports when it stops.
@@ -66,8 +75,15 @@ pub struct ActorConfig {
 pub struct ActorReport {
     /// Environment steps taken (auto-reset calls excluded).
     pub env_steps: u64,
-    /// Episodes published.
+    /// Episodes published: sent and acknowledged by the replay.
     pub episodes_published: u64,
+    /// Episodes sent that the replay had not acknowledged when the actor stopped.
+    pub episodes_unacknowledged: u64,
+    /// Sends of an episode after its first (the replay stores it once).
+    pub episodes_resent: u64,
+    /// Finished episodes never sent: still waiting for the replay or its rate limiter when the
+    /// actor stopped.
+    pub episodes_unsent: u64,
     /// Weights received and applied.
     pub weights_applied: u64,
     /// Weights received that the policy could not use.
@@ -285,27 +301,35 @@ pub async fn run(
         actor = %config.actor_id, task = %config.task, envs = config.num_envs,
         "actor started; waiting for a replay server"
     );
-    let mut published = 0u64;
+    let mut outbox = Outbox::new(rand::random());
     let mut announced_wait = false;
     let mut grants = Grants::new(u64::MAX, !config.follow_rate_limiter);
     tokio::pin!(shutdown);
     let mut log_tick = tokio::time::interval(Duration::from_secs(10));
+    let mut ack_tick = tokio::time::interval(ACK_EVERY);
+    ack_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let started = Instant::now();
     loop {
-        let episode = tokio::select! {
+        let mut episode = tokio::select! {
             _ = &mut shutdown => break,
+            _ = ack_tick.tick() => {
+                deliver(&session, &keys, &config.actor_id, &mut outbox, &publisher).await?;
+                continue;
+            }
             _ = log_tick.tick() => {
                 let steps = shared.env_steps.load(Ordering::Relaxed);
                 tracing::info!(
                     env_steps = steps,
-                    episodes = published,
+                    episodes = outbox.delivered(),
+                    unacknowledged = outbox.unacknowledged(),
                     dropped_stale = shared.episodes_dropped_stale.load(Ordering::Relaxed),
                     steps_per_s = steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
                     "actor progress"
                 );
                 continue;
             }
-            episode = rx.recv() => match episode {
+            // A full outbox takes nothing new until acknowledgements make room.
+            episode = rx.recv(), if !outbox.is_full() => match episode {
                 Some(e) => e,
                 None => break,
             },
@@ -391,30 +415,106 @@ pub async fn run(
             Held::ShutDown => break,
         }
         grants.credits = grants.credits.saturating_sub(1);
+        let frame = outbox.send(&mut episode, Instant::now());
         publisher
-            .put(encode(&episode))
+            .put(frame)
             .await
             .map_err(zenoh_error("publishing an episode"))?;
-        published += 1;
-        if config.max_episodes.is_some_and(|m| published >= m) {
+        if config.max_episodes.is_some_and(|m| outbox.sent() >= m) {
             break;
         }
     }
     shared.stop.store(true, Ordering::SeqCst);
+    let unsent = rx.len() as u64;
     drop(rx);
     if stepping.join().is_err() {
         tracing::error!("the stepping thread panicked");
     }
+    drain(&session, &keys, &config, &mut outbox, &publisher).await?;
     drop((weights_sub, replay_watch));
     let rejected = shared.rejects.lock().map(|r| r.total()).unwrap_or(0);
     Ok(ActorReport {
         env_steps: shared.env_steps.load(Ordering::SeqCst),
-        episodes_published: published,
+        episodes_published: outbox.delivered(),
+        episodes_unacknowledged: outbox.unacknowledged(),
+        episodes_resent: outbox.resent(),
+        episodes_unsent: unsent,
         weights_applied: shared.weights_applied.load(Ordering::SeqCst),
         weights_refused: shared.weights_refused.load(Ordering::SeqCst),
         rejected,
         episodes_dropped_stale: shared.episodes_dropped_stale.load(Ordering::SeqCst),
     })
+}
+
+/// One round of delivery: asks the replay what it has of this process's episodes, forgets those,
+/// and sends again the ones unacknowledged for [`RESEND_AFTER`]. A replay that does not answer
+/// leaves everything held for the next round.
+async fn deliver(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    actor_id: &str,
+    outbox: &mut Outbox,
+    publisher: &zenoh::pubsub::Publisher<'_>,
+) -> Result<()> {
+    if outbox.is_empty() {
+        return Ok(());
+    }
+    let request = AckRequest {
+        actor_id: actor_id.to_owned(),
+        incarnation: outbox.incarnation(),
+    };
+    match client::acknowledged(session, keys, &request, Duration::from_secs(1)).await {
+        Ok(ack) => {
+            outbox.acknowledge(&ack);
+        }
+        Err(e) => {
+            tracing::debug!("asking for acknowledgements: {e}");
+            return Ok(());
+        }
+    }
+    let due = outbox.due(Instant::now(), RESEND_AFTER);
+    if !due.is_empty() {
+        tracing::info!(
+            episodes = due.len(),
+            missing = %outbox.missing(),
+            "sending again what the replay has not acknowledged"
+        );
+    }
+    for frame in due {
+        publisher
+            .put(frame)
+            .await
+            .map_err(zenoh_error("publishing an episode again"))?;
+    }
+    Ok(())
+}
+
+/// A stopping actor's last rounds of delivery: until the replay has everything sent, or
+/// `config.ack_timeout` has passed (then the log says which episodes it misses).
+async fn drain(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    config: &ActorConfig,
+    outbox: &mut Outbox,
+    publisher: &zenoh::pubsub::Publisher<'_>,
+) -> Result<()> {
+    let deadline = Instant::now() + config.ack_timeout;
+    while !outbox.is_empty() && Instant::now() < deadline {
+        deliver(session, keys, &config.actor_id, outbox, publisher).await?;
+        if !outbox.is_empty() {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    if !outbox.is_empty() {
+        tracing::error!(
+            sent = outbox.sent(),
+            acknowledged = outbox.delivered(),
+            missing = %outbox.missing(),
+            "stopping with episodes the replay has not acknowledged within {:?}",
+            config.ack_timeout
+        );
+    }
+    Ok(())
 }
 
 /// Inserts the current replay process has granted this actor.

@@ -161,6 +161,7 @@ mod tests {
         Episode {
             actor_id: "e".into(),
             episode_id: 0,
+            incarnation: 0,
             policy_version: 1,
             task: "t".into(),
             steps: 2,

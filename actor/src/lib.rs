@@ -13,6 +13,8 @@
 //! - [`recorder`]: turns a stream of steps into whole [`tap_proto::Episode`]s.
 //! - [`acting`]: the actor process: steps N environments, publishes each finished episode once,
 //!   follows the replay's rate-limiter gate, applies weights broadcast by the learner.
+//! - [`delivery`]: numbered episodes kept until the replay acknowledges them, and resent when it
+//!   does not.
 //!
 //! # Design
 //! Environment stepping is CPU-bound and runs on its own thread; zenoh I/O runs on the process's
@@ -23,6 +25,7 @@
 
 pub mod acting;
 pub mod data;
+pub mod delivery;
 pub mod env;
 pub mod error;
 pub mod evaluation;

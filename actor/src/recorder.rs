@@ -155,6 +155,8 @@ impl EpisodeRecorder {
         let episode = Episode {
             actor_id: self.actor_id.clone(),
             episode_id,
+            // The publisher numbers what it sends (`Episode::incarnation`).
+            incarnation: 0,
             policy_version: self.policy_version.unwrap_or(0),
             task: self.spec.task.clone(),
             steps,

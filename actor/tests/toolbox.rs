@@ -38,6 +38,7 @@ fn targets_follow_the_noisy_pose_and_evaluation_decodes_them() {
     let episode = |preds: Vec<f32>| Episode {
         actor_id: "t".into(),
         episode_id: 0,
+        incarnation: 0,
         policy_version: 1,
         task: "toolbox".into(),
         steps: 1,

@@ -7,6 +7,7 @@
 
 pub mod agent;
 pub mod batch;
+pub mod checkpoint;
 pub mod flat;
 pub mod flops;
 pub mod metrics;

@@ -11,6 +11,10 @@
 
 use crate::agent::{Agent, AgentConfig};
 use crate::batch::EpisodeBatch;
+pub use crate::checkpoint::load_network;
+use crate::checkpoint::{
+    load_checkpoint, read_published_version, save_checkpoint, write_published_version, Progress,
+};
 use crate::metrics::MetricsLog;
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -21,7 +25,7 @@ use std::time::{Duration, Instant};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{client, encode, EvalReport, LearnerStatus, RunDir, SampleReply, SampleRequest};
-use tch::{Device, Tensor};
+use tch::Device;
 use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
@@ -70,7 +74,7 @@ pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
 
 impl LearnerError {
     /// `action` on `path` failed with `e`.
-    fn file(action: &'static str, path: &Path, e: impl std::fmt::Display) -> Self {
+    pub(crate) fn file(action: &'static str, path: &Path, e: impl std::fmt::Display) -> Self {
         Self::File {
             action,
             path: path.to_owned(),
@@ -123,107 +127,6 @@ pub struct LearnerReport {
     pub weights_version: u64,
     /// Latest evaluation received.
     pub last_eval: Option<EvalReport>,
-}
-
-/// Counters saved beside the agent's tensors.
-#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
-struct Progress {
-    env_steps: u64,
-    weights_version: u64,
-}
-
-/// The newest version broadcast before (0 if none is recorded). The newest weights version a
-/// run has broadcast is kept beside the checkpoint: a learner that resumes from a checkpoint
-/// older than its last broadcast goes on above it, since actors ignore versions no newer than
-/// what they hold and an on-policy replay would hand the restarted learner the dead one's
-/// episodes as its own.
-fn read_published_version(dir: &RunDir) -> Result<u64> {
-    let path = dir.published_version();
-    match std::fs::read_to_string(&path) {
-        Ok(text) => text
-            .trim()
-            .parse()
-            .map_err(|_| LearnerError::file("reading", &path, "not a version")),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
-        Err(e) => Err(LearnerError::file("reading", &path, e)),
-    }
-}
-
-/// Records `version` before it goes out, so a killed learner leaves the old number or the new
-/// one. (No fsync per broadcast: it guards against the process dying, not the machine.)
-fn write_published_version(dir: &RunDir, version: u64) -> Result<()> {
-    let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).map_err(|e| LearnerError::file("creating", &folder, e))?;
-    replace_file(
-        &dir.published_version(),
-        format!("{version}\n").as_bytes(),
-        false,
-    )
-}
-
-/// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader (or a
-/// restart after a crash) sees the old file or the new one, whole; `durable` syncs the
-/// temporary file first, so a power loss cannot leave the new name empty.
-fn replace_file(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes)
-        .and_then(|()| match durable {
-            true => std::fs::File::open(&tmp).and_then(|f| f.sync_all()),
-            false => Ok(()),
-        })
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| LearnerError::file("writing", path, e))
-}
-
-/// Writes the agent and the counters; each file goes to a temporary name first and is renamed,
-/// and the counters last, so a crash leaves the previous checkpoint or the new one.
-fn save_checkpoint(dir: &RunDir, agent: &Agent, progress: &Progress) -> Result<()> {
-    let folder = dir.checkpoint();
-    std::fs::create_dir_all(&folder).map_err(|e| LearnerError::file("creating", &folder, e))?;
-    let tmp = dir.checkpoint_tensors_partial();
-    let state: Vec<(String, Tensor)> = agent.state();
-    Tensor::save_multi(&state, &tmp).map_err(|e| LearnerError::file("saving", &tmp, e))?;
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .and_then(|()| std::fs::rename(&tmp, dir.checkpoint_tensors()))
-        .map_err(|e| LearnerError::file("saving", &tmp, e))?;
-    let counters = serde_json::to_vec_pretty(progress)
-        .map_err(|e| LearnerError::file("writing", &dir.progress(), e))?;
-    replace_file(&dir.progress(), &counters, true)
-}
-
-/// Loads the run's checkpoint into `agent`, if there is one.
-fn load_checkpoint(dir: &RunDir, agent: &mut Agent) -> Result<Option<Progress>> {
-    let (tensors, counters) = (dir.checkpoint_tensors(), dir.progress());
-    if !tensors.exists() || !counters.exists() {
-        return Ok(None);
-    }
-    let state = Tensor::load_multi_with_device(&tensors, agent.vs.device())
-        .map_err(|e| LearnerError::file("reading", &tensors, e))?;
-    agent
-        .load_state(state)
-        .map_err(|e| LearnerError::file("loading", &tensors, e))?;
-    let progress: Progress = std::fs::read(&counters)
-        .map_err(|e| e.to_string())
-        .and_then(|bytes| serde_json::from_slice(&bytes).map_err(|e| e.to_string()))
-        .map_err(|e| LearnerError::file("reading", &counters, e))?;
-    Ok(Some(progress))
-}
-
-/// Loads only the network of a run's checkpoint (for evaluation).
-pub fn load_network(
-    dir: &RunDir,
-    spec: &NetworkSpec,
-    config: &AgentConfig,
-    device: Device,
-) -> Result<Agent> {
-    let mut agent = Agent::new(spec.clone(), config.clone(), device, 0);
-    match load_checkpoint(dir, &mut agent)? {
-        Some(_) => Ok(agent),
-        None => Err(LearnerError::NoCheckpoint(dir.checkpoint())),
-    }
 }
 
 /// Averages of metrics since the last flush.
@@ -406,7 +309,13 @@ pub async fn run(
             last_broadcast.put(weights).await?;
         }
         if updates.is_multiple_of(config.agent.checkpoint_every) {
-            tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))?;
+            // A checkpoint the disk refuses leaves the previous one; training goes on and the
+            // next period tries again (the closing checkpoint's failure ends the run in error).
+            if let Err(e) =
+                tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))
+            {
+                tracing::error!(updates, "checkpoint failed, the previous one stays: {e}");
+            }
         }
         while let Ok(Some(sample)) = evals.try_recv() {
             if let Ok(report) = serde_json::from_slice::<EvalReport>(&sample.payload().to_bytes()) {

@@ -1,5 +1,5 @@
 //! The update math on tiny batches: rewards, the CrossQ joint pass, where gradients go,
-//! checkpoints, and that perception learns.
+//! checkpoints (and a failed checkpoint write), and that perception learns.
 
 use std::collections::BTreeMap;
 use tap_learner::agent::*;
@@ -99,6 +99,7 @@ fn episode(id: u64, label: u32) -> Episode {
     Episode {
         actor_id: "a".into(),
         episode_id: id,
+        incarnation: 1,
         policy_version: 0,
         task: "test".into(),
         steps: t as u32,
@@ -357,6 +358,65 @@ fn checkpoints_restore_identical_outputs_and_updates() {
     let fa = a.net.features(&probe.fields, false);
     let fb = b.net.features(&probe.fields, false);
     assert_eq!((fa - fb).abs().max().double_value(&[]), 0.0);
+}
+
+#[test]
+fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
+    use tap_learner::checkpoint::{load_checkpoint, save_checkpoint, Progress};
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let run = tap_proto::RunDir::new(dir.path());
+    let new_agent = || {
+        Agent::new(
+            spec(RenormConfig::batch_renorm()),
+            config(Algorithm::Sac),
+            Device::Cpu,
+            3,
+        )
+    };
+    let mut a = new_agent();
+    a.update(&batch(0), 0.1);
+    a.update(&batch(1), 0.1);
+    let first = Progress {
+        env_steps: 100,
+        weights_version: 3,
+    };
+    save_checkpoint(&run, &a, &first).unwrap();
+    let saved = std::fs::read(run.checkpoint_tensors()).unwrap();
+    a.update(&batch(2), 0.1);
+    let later = Progress {
+        env_steps: 200,
+        weights_version: 4,
+    };
+    // Each file's write fails as on a full disk (`/dev/full` stands for it).
+    let mut counters_tmp = run.progress().into_os_string();
+    counters_tmp.push(".tmp");
+    for tmp in [run.checkpoint_tensors_partial(), counters_tmp.into()] {
+        std::os::unix::fs::symlink("/dev/full", &tmp).unwrap();
+        assert!(
+            save_checkpoint(&run, &a, &later).is_err(),
+            "{}",
+            tmp.display()
+        );
+        assert!(
+            !tmp.exists(),
+            "the failed write is cleaned up: {}",
+            tmp.display()
+        );
+        assert_eq!(std::fs::read(run.checkpoint_tensors()).unwrap(), saved);
+        let mut b = new_agent();
+        let progress = load_checkpoint(&run, &mut b)
+            .unwrap()
+            .expect("a checkpoint");
+        assert_eq!((progress.env_steps, progress.weights_version), (100, 3));
+        assert_eq!(b.updates(), 2, "the previous checkpoint, whole");
+    }
+    save_checkpoint(&run, &a, &later).unwrap();
+    let mut b = new_agent();
+    let progress = load_checkpoint(&run, &mut b)
+        .unwrap()
+        .expect("a checkpoint");
+    assert_eq!((progress.env_steps, b.updates()), (200, 3));
 }
 
 #[test]

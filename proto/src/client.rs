@@ -2,7 +2,9 @@
 
 use crate::codec::{decode, encode, Reject, WireMessage, MAX_MESSAGE_BYTES};
 use crate::keys::RunKeys;
-use crate::messages::{AdmitReply, AdmitRequest, ReplayStats, SampleReply, SampleRequest};
+use crate::messages::{
+    AckReply, AckRequest, AdmitReply, AdmitRequest, ReplayStats, SampleReply, SampleRequest,
+};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 
@@ -99,6 +101,16 @@ pub async fn admit(
 ) -> Result<AdmitReply, ClientError> {
     let timeout = Duration::from_millis(u64::from(request.max_wait_ms)) + slack;
     query(session, keys.admit(), request, timeout, 1 << 16).await
+}
+
+/// Asks the replay how many of an actor process's episodes it has received.
+pub async fn acknowledged(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    request: &AckRequest,
+    timeout: Duration,
+) -> Result<AckReply, ClientError> {
+    query(session, keys.ack(), request, timeout, 1 << 16).await
 }
 
 /// The replay's latest stats snapshot (`None` if it has published none yet).

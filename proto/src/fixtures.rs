@@ -9,6 +9,7 @@ pub fn episode(actor_id: &str, episode_id: u64, steps: u32) -> Episode {
     Episode {
         actor_id: actor_id.into(),
         episode_id,
+        incarnation: 1,
         policy_version: 0,
         task: "circle-square".into(),
         steps,

@@ -6,6 +6,7 @@
 //! | `tap/<run>/weights` | [`crate::Weights`] puts from the learner |
 //! | `tap/<run>/replay/sample` | queryable: [`crate::SampleRequest`] in, [`crate::SampleReply`] out |
 //! | `tap/<run>/replay/admit` | queryable: [`crate::AdmitRequest`] in, [`crate::AdmitReply`] out |
+//! | `tap/<run>/replay/ack` | queryable: [`crate::AckRequest`] in, [`crate::AckReply`] out |
 //! | `tap/<run>/replay/stats` | [`crate::ReplayStats`] as JSON, published and answered on `get` |
 //! | `tap/<run>/eval` | [`crate::EvalReport`] JSON from evaluation actors |
 //! | `tap/<run>/learner/status` | [`crate::LearnerStatus`] JSON |
@@ -106,6 +107,11 @@ impl RunKeys {
     /// The replay's insert-admission queryable.
     pub fn admit(&self) -> String {
         format!("tap/{}/replay/admit", self.run)
+    }
+
+    /// The replay's delivery-acknowledgement queryable.
+    pub fn ack(&self) -> String {
+        format!("tap/{}/replay/ack", self.run)
     }
 
     /// The replay's stats topic (and queryable).

@@ -39,4 +39,4 @@ pub use run_dir::RunDir;
 
 /// The protocol version every binary message carries. Bump it on any change of a message's
 /// layout; receivers reject other versions.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;

@@ -66,8 +66,14 @@ pub enum Targets {
 pub struct Episode {
     /// The publishing actor's id (unique per actor process).
     pub actor_id: String,
-    /// Sequence number of this episode within its actor, from 0.
+    /// Sequence number of this episode among those its actor process published, from 0 and
+    /// without gaps: the replay acknowledges the contiguous prefix it has ([`AckReply`]) and
+    /// stores a resent episode once.
     pub episode_id: u64,
+    /// Drawn at random when the actor process starts: an actor restarted under the same id
+    /// numbers its episodes from 0 again, and `(actor_id, incarnation, episode_id)` still names
+    /// each episode once.
+    pub incarnation: u64,
     /// Version of the weights the actor acted with (0: no learned weights, e.g. random actions).
     pub policy_version: u64,
     /// Task id, e.g. `circle-square`.
@@ -198,6 +204,10 @@ pub struct ReplayStats {
     /// Episodes dropped unsampled by the `fifo` mode because an older policy acted them.
     #[serde(default)]
     pub episodes_discarded_stale: u64,
+    /// Episodes received that the replay could not store (the disk refused them); they are
+    /// not acknowledged, so their actors send them again.
+    #[serde(default)]
+    pub insert_failures: u64,
     /// Per-actor counters, by actor id.
     pub actors: BTreeMap<String, ActorStats>,
     /// Rejected messages, by reason (see [`crate::Reject::label`]).
@@ -223,6 +233,17 @@ pub struct ActorStats {
     pub last_policy_version: u64,
     /// Time of its latest episode (ms since the Unix epoch; 0 if none since start).
     pub last_insert_unix_ms: u64,
+    /// Episodes missing from its sequences now: numbers below the highest received that have
+    /// not arrived (yet; a resend fills them), summed over its processes.
+    #[serde(default)]
+    pub seq_gaps: u64,
+    /// Episodes received a second time (resends of what had arrived) and not stored again,
+    /// since this replay process started.
+    #[serde(default)]
+    pub duplicates: u64,
+    /// Processes (incarnations) seen under this actor id.
+    #[serde(default)]
+    pub incarnations: u64,
 }
 
 /// A samples-per-insert rate limiter's state (Reverb's `SampleToInsertRatio` semantics).
@@ -292,6 +313,26 @@ pub enum AdmitReply {
         /// The oldest policy version the learner will still train on.
         min_policy_version: u64,
     },
+}
+
+/// An actor's question: how many of its episodes has the replay received?
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AckRequest {
+    /// The asking actor.
+    pub actor_id: String,
+    /// Its process's [`Episode::incarnation`].
+    pub incarnation: u64,
+}
+
+/// The replay's answer to an [`AckRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AckReply {
+    /// Episodes `0..received` of that actor process have reached the replay's log (or were
+    /// discarded there as stale by the `fifo` mode); an actor resends from here.
+    pub received: u64,
+    /// Numbers above `received` the replay also has (episodes that arrived after a gap),
+    /// ascending, at most [`crate::validate::MAX_ACK_BEYOND`] of them.
+    pub beyond: Vec<u64>,
 }
 
 /// The result of evaluating a policy on a task's evaluation split (JSON on `tap/<run>/eval`).

@@ -9,6 +9,8 @@ pub const MAX_EPISODE_STEPS: u32 = 4096;
 pub const MAX_NAME_LEN: usize = 128;
 /// Most observation columns per episode.
 pub const MAX_OBS_COLUMNS: usize = 32;
+/// Most numbers an [`AckReply`] lists above its whole prefix.
+pub const MAX_ACK_BEYOND: usize = 4096;
 /// Largest batch a sample request may ask for.
 pub const MAX_SAMPLE_BATCH: u32 = 4096;
 
@@ -205,6 +207,38 @@ impl WireMessage for AdmitReply {
     const KIND: u8 = 6;
 
     fn validate(&self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+impl WireMessage for AckRequest {
+    const KIND: u8 = 7;
+
+    fn validate(&self) -> Result<(), String> {
+        check_name("actor_id", &self.actor_id)
+    }
+}
+
+impl WireMessage for AckReply {
+    const KIND: u8 = 8;
+
+    fn validate(&self) -> Result<(), String> {
+        if self.beyond.len() > MAX_ACK_BEYOND {
+            return Err(format!(
+                "{} numbers beyond the prefix, at most {MAX_ACK_BEYOND}",
+                self.beyond.len()
+            ));
+        }
+        let mut last = self.received;
+        for &n in &self.beyond {
+            if n <= last {
+                return Err(format!(
+                    "beyond must ascend above received = {}: {n} after {last}",
+                    self.received
+                ));
+            }
+            last = n;
+        }
         Ok(())
     }
 }

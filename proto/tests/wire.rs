@@ -8,6 +8,7 @@ fn episode(steps: u32) -> Episode {
     Episode {
         actor_id: "actor-1".into(),
         episode_id: 7,
+        incarnation: 11,
         policy_version: 3,
         task: "circle-square".into(),
         steps,

@@ -4,6 +4,8 @@
 //! # Layout
 //! - [`table`]: the episodes in memory, bounded by transitions, FIFO eviction, uniform sampling.
 //! - [`rate_limiter`]: Reverb's `SampleToInsertRatio` / `MinSize` semantics.
+//! - [`sequences`]: which numbered episodes of each actor process have arrived (acknowledgements,
+//!   resends stored once, gaps).
 //! - [`storage`]: the append-only episode log and state file that survive restarts and crashes.
 //! - [`server`]: [`server::run`], the process: subscribes to episodes, answers sample queries,
 //!   publishes stats, tracks actors' liveliness, checkpoints.
@@ -16,6 +18,7 @@
 #![deny(missing_docs)]
 
 pub mod rate_limiter;
+pub mod sequences;
 pub mod server;
 pub mod storage;
 pub mod table;

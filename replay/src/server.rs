@@ -2,9 +2,12 @@
 //!
 //! # Keys (see `tap_proto::keys`)
 //! - subscribes to `tap/<run>/episodes/*`: each put is one whole episode, validated, appended to
-//!   the log, then stored; the key's last chunk must equal the episode's `actor_id`;
+//!   the log, then stored; the key's last chunk must equal the episode's `actor_id`; a resend of
+//!   an episode already received is counted and dropped;
 //! - answers `tap/<run>/replay/admit` queries (an `AdmitRequest`) with an `AdmitReply`: insert
 //!   grants from the rate limiter, held while none is allowed;
+//! - answers `tap/<run>/replay/ack` queries (an `AckRequest`) with an `AckReply`: which of an
+//!   actor process's numbered episodes have reached the log (see [`crate::sequences`]);
 //! - answers `tap/<run>/replay/sample` queries (a `SampleRequest` payload) with a `SampleReply`,
 //!   holding a query up to its `max_wait_ms` while the rate limiter blocks sampling;
 //! - publishes `ReplayStats` JSON on `tap/<run>/replay/stats` every `stats_every` (and at once
@@ -12,6 +15,7 @@
 //! - watches `tap/<run>/alive/actor/*` and holds `tap/<run>/alive/replay/<id>`.
 
 use crate::rate_limiter::{RateLimiter, RateLimiterConfig};
+use crate::sequences::Sequences;
 use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState, StorageError};
 use crate::table::{StoredEpisode, Table};
 use rand_pcg::Pcg64;
@@ -22,7 +26,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{
-    decode, encode, encode_sample_batch, ActorStats, AdmitReply, AdmitRequest, Episode,
+    decode, encode, encode_sample_batch, AckRequest, ActorStats, AdmitReply, AdmitRequest, Episode,
     RejectCounter, ReplayStats, SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
 };
 use tokio::sync::Notify;
@@ -184,6 +188,10 @@ struct Core {
     episodes_evicted: u64,
     state: ReplayState,
     actors: BTreeMap<String, ActorStats>,
+    /// Which numbered episodes of each actor process have arrived.
+    sequences: Sequences,
+    /// Episodes the log refused to take (not acknowledged, so resent).
+    insert_failures: u64,
     rejects: RejectCounter,
     rng: Pcg64,
     waiting_samplers: u64,
@@ -220,10 +228,12 @@ impl Core {
             })
             .collect();
         let mut dropped = restored.header.clone();
+        let mut sequences = restored.header.sequences.clone();
         let mut dead_records = 0;
         let restored_episodes = restored.episodes.len() as u64;
         let mut transitions = restored.header.base_transitions;
         for episode in restored.episodes {
+            sequences.mark(&episode.actor_id, episode.incarnation, episode.seq);
             let a = actors.entry(episode.actor_id.clone()).or_default();
             a.episodes += 1;
             a.transitions += episode.steps;
@@ -267,6 +277,8 @@ impl Core {
             transitions_inserted: transitions,
             state: restored.state,
             actors,
+            sequences,
+            insert_failures: 0,
             rejects: RejectCounter::default(),
             rng: Pcg64::new(0x007e_91a7_u128 ^ u128::from(config.seed), 0x5a3),
             waiting_samplers: 0,
@@ -338,9 +350,25 @@ impl Core {
         Some(granted)
     }
 
-    /// Stores one validated episode frame: log first, then the table.
-    fn insert(&mut self, stored: StoredEpisode) -> Result<()> {
-        self.log.append(&stored.frame)?;
+    /// Stores one validated episode frame: log first, then the table. A resend of an episode
+    /// already received is counted against its actor and dropped (`Ok(false)`).
+    fn insert(&mut self, stored: StoredEpisode) -> Result<bool> {
+        if self
+            .sequences
+            .has(&stored.actor_id, stored.incarnation, stored.seq)
+        {
+            self.actors
+                .entry(stored.actor_id.clone())
+                .or_default()
+                .duplicates += 1;
+            return Ok(false);
+        }
+        if let Err(e) = self.log.append(&stored.frame) {
+            self.insert_failures += 1;
+            return Err(e.into());
+        }
+        self.sequences
+            .mark(&stored.actor_id, stored.incarnation, stored.seq);
         if self.limiter.config().samples_per_insert.is_some() {
             match self.reservations.get_mut(&stored.actor_id) {
                 Some((n, _)) if *n > 0 => *n -= 1,
@@ -360,15 +388,21 @@ impl Core {
             self.episodes_evicted += 1;
             count_dropped(&mut self.dropped, &old);
         }
-        // Compact once the log holds more dead episodes than live ones.
+        // Compact once the log holds more dead episodes than live ones. The episode is stored
+        // whether or not that succeeds (a full disk keeps the longer log until it has room).
         if self.dead_records > self.table.len().max(64) {
-            self.compact_log()?;
+            if let Err(e) = self.compact_log() {
+                tracing::warn!("compacting the episode log failed, kept as it is: {e:#}");
+            }
         }
-        Ok(())
+        Ok(true)
     }
 
     /// Rewrites the log with only the table's episodes (the header keeps the all-time counts).
     fn compact_log(&mut self) -> Result<()> {
+        // The new header stands for every episode received so far; the records kept after it
+        // mark theirs again at restore, which changes nothing.
+        self.dropped.sequences.clone_from(&self.sequences);
         self.log
             .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
         tracing::debug!(
@@ -423,7 +457,20 @@ impl Core {
             inserts_per_s: self.rates.0,
             samples_per_s: self.rates.1,
             transitions_per_s: self.rates.2,
-            actors: self.actors.clone(),
+            insert_failures: self.insert_failures,
+            actors: self
+                .actors
+                .iter()
+                .map(|(id, a)| {
+                    let (seq_gaps, incarnations) = self.sequences.summary(id);
+                    let a = ActorStats {
+                        seq_gaps,
+                        incarnations,
+                        ..a.clone()
+                    };
+                    (id.clone(), a)
+                })
+                .collect(),
             rejected: self.rejects.counts().clone(),
             rejected_total: self.rejects.total(),
             rate_limiter: self.limiter_state(),
@@ -486,16 +533,19 @@ impl Shared {
         }
         let stored = StoredEpisode {
             steps: episode.transitions(),
+            incarnation: episode.incarnation,
+            seq: episode.episode_id,
             actor_id: episode.actor_id,
             policy_version: episode.policy_version,
             frame: payload,
         };
-        if let Err(e) = self.core().insert(stored) {
-            // The disk refused it: the episode is not stored (nor sampleable). Say so loudly.
-            tracing::error!("storing an episode failed, episode dropped: {e:#}");
-            return;
+        match self.core().insert(stored) {
+            Ok(true) => self.inserted.notify_waiters(),
+            Ok(false) => {}
+            // The disk refused it: the episode is neither stored nor acknowledged, so its actor
+            // sends it again.
+            Err(e) => tracing::error!("storing an episode failed, not acknowledged: {e:#}"),
         }
-        self.inserted.notify_waiters();
     }
 
     /// Serves one on-policy request: waits up to the request's deadline for `batch_size` fresh
@@ -764,6 +814,20 @@ pub async fn run(
         keys.admit(),
         &shared,
         |shared, request| async move { encode(&shared.admit(request).await) },
+    )
+    .await?;
+    let _acknowledger = serve_requests(
+        &session,
+        keys.ack(),
+        &shared,
+        |shared, request: AckRequest| async move {
+            encode(
+                &shared
+                    .core()
+                    .sequences
+                    .ack(&request.actor_id, request.incarnation),
+            )
+        },
     )
     .await?;
 

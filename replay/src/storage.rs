@@ -7,7 +7,8 @@
 //! then per episode: <u32 LE frame length> <u32 LE crc32 of the frame> <Episode frame>
 //! ```
 //! The header carries the counters of the episodes that compaction has removed from the log, so
-//! all-time counts survive compaction. `state.json` holds the sampling counters.
+//! all-time counts survive compaction, and which numbered episodes of each actor process had
+//! arrived, so that resends stay deduplicated across restarts. `state.json` holds the sampling counters.
 //!
 //! # Crash safety
 //! Every episode is appended (and handed to the OS) before it becomes sampleable, so a killed
@@ -49,6 +50,11 @@ pub struct LogHeader {
     pub base_transitions: u64,
     /// Per-actor counts of those episodes.
     pub base_actors: BTreeMap<String, ActorCounts>,
+    /// Which numbered episodes of each actor process had arrived when the header was written
+    /// (the records after it add theirs at restore), so that a resend after a restart of the
+    /// replay is still stored once.
+    #[serde(default)]
+    pub sequences: crate::sequences::Sequences,
 }
 
 /// Sampling counters, saved at each checkpoint.
@@ -143,6 +149,8 @@ pub fn stored_from_frame(frame: Vec<u8>) -> Result<StoredEpisode, tap_proto::Rej
     let episode: Episode = decode(&frame, MAX_MESSAGE_BYTES)?;
     Ok(StoredEpisode {
         steps: episode.transitions(),
+        incarnation: episode.incarnation,
+        seq: episode.episode_id,
         actor_id: episode.actor_id,
         policy_version: episode.policy_version,
         frame,
@@ -302,13 +310,39 @@ impl EpisodeLog {
         self.records
     }
 
-    /// Appends one validated episode frame and hands it to the OS.
+    /// Appends one validated episode frame and hands it to the OS. If that fails (a full disk),
+    /// the log is cut back to its last whole record, so that the records appended once space
+    /// returns follow it directly and a restart reads every one of them.
     pub fn append(&mut self, frame: &[u8]) -> Result<(), StorageError> {
         let path = self.path();
-        let n = write_record(&mut self.writer, frame).map_err(io_err(&path))?;
-        self.writer.flush().map_err(io_err(&path))?;
-        self.bytes += n;
-        self.records += 1;
+        let written =
+            write_record(&mut self.writer, frame).and_then(|n| self.writer.flush().map(|()| n));
+        match written {
+            Ok(n) => {
+                self.bytes += n;
+                self.records += 1;
+                Ok(())
+            }
+            Err(e) => {
+                if let Err(cut) = self.cut_back() {
+                    tracing::error!("cutting the log back after a failed append: {cut}");
+                }
+                Err(io_err(&path)(e))
+            }
+        }
+    }
+
+    /// Drops what the writer still buffers and truncates the file to the last whole record.
+    fn cut_back(&mut self) -> Result<(), StorageError> {
+        let path = self.path();
+        let file = self.writer.get_ref().try_clone().map_err(io_err(&path))?;
+        // `into_parts` hands the unwritten bytes back instead of writing them.
+        let (_, _unwritten) =
+            std::mem::replace(&mut self.writer, BufWriter::new(file)).into_parts();
+        let file = self.writer.get_mut();
+        file.set_len(self.bytes).map_err(io_err(&path))?;
+        file.seek(SeekFrom::Start(self.bytes))
+            .map_err(io_err(&path))?;
         Ok(())
     }
 
@@ -335,7 +369,7 @@ impl EpisodeLog {
         let tmp = path.with_extension("compact");
         let mut bytes = 0;
         let mut records = 0;
-        {
+        let written = (|| {
             let file = File::create(&tmp).map_err(io_err(&tmp))?;
             let mut out = BufWriter::new(file);
             bytes += write_header(&mut out, header).map_err(io_err(&tmp))?;
@@ -344,7 +378,12 @@ impl EpisodeLog {
                 records += 1;
             }
             let file = out.into_inner().map_err(|e| io_err(&tmp)(e.into_error()))?;
-            file.sync_all().map_err(io_err(&tmp))?;
+            file.sync_all().map_err(io_err(&tmp))
+        })();
+        if let Err(e) = written {
+            // A full disk: the old log stays as it was, and the partial copy gives its space back.
+            let _ = fs::remove_file(&tmp);
+            return Err(e);
         }
         fs::rename(&tmp, &path).map_err(io_err(&path))?;
         sync_dir(&path)?;

@@ -14,6 +14,10 @@ pub struct StoredEpisode {
     pub frame: Vec<u8>,
     /// The publishing actor.
     pub actor_id: String,
+    /// Its process ([`tap_proto::Episode::incarnation`]).
+    pub incarnation: u64,
+    /// The episode's number within that process ([`tap_proto::Episode::episode_id`]).
+    pub seq: u64,
     /// Its transitions.
     pub steps: u64,
     /// The weights version the actor acted with.
@@ -130,6 +134,8 @@ mod tests {
         StoredEpisode {
             frame: vec![id],
             actor_id: "a".into(),
+            incarnation: 1,
+            seq: u64::from(id),
             steps,
             policy_version,
         }

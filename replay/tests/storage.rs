@@ -12,6 +12,8 @@ fn stored(actor: &str, id: u64, steps: u32) -> StoredEpisode {
         policy_version: episode.policy_version,
         frame: encode(&episode),
         actor_id: actor.into(),
+        incarnation: episode.incarnation,
+        seq: id,
         steps: u64::from(steps),
     }
 }

@@ -333,7 +333,8 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let frames: Vec<Vec<u8>> = (0..256)
+    // Each episode its own number: the replay stores a resent number once.
+    let frames: Vec<Vec<u8>> = (0..args.episodes)
         .map(|i| encode(&tap_proto::fixtures::episode("bench-actor", i, args.steps)))
         .collect();
     let bytes = frames[0].len();
@@ -344,9 +345,9 @@ async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
         .map_err(AnalysisError::zenoh("declaring the episode publisher"))?;
     let expected = args.episodes * u64::from(args.steps);
     let started = Instant::now();
-    for i in 0..args.episodes {
+    for frame in frames {
         publisher
-            .put(frames[(i % 256) as usize].clone())
+            .put(frame)
             .await
             .map_err(AnalysisError::zenoh("publishing an episode"))?;
     }

@@ -41,6 +41,10 @@ pub struct ActorArgs {
     /// Publish even while the replay's rate limiter closes its insert gate.
     #[arg(long)]
     ignore_rate_limiter: bool,
+    /// How long a stopping actor waits for the replay to acknowledge the episodes it sent; it
+    /// exits with an error naming the missing ones if the replay has not got them by then.
+    #[arg(long, default_value_t = 15.0)]
+    ack_timeout_secs: f64,
     /// With `--config`: act with its network (random until the learner's first weights
     /// arrive); its run name and task replace --run and --task.
     #[command(flatten)]
@@ -80,6 +84,7 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         max_episodes: args.max_episodes,
         backlog: args.backlog.unwrap_or(2 * envs),
         follow_rate_limiter: !args.ignore_rate_limiter,
+        ack_timeout: super::seconds("ack-timeout-secs", args.ack_timeout_secs)?,
     };
     // A configuration the task refuses fails before a session is opened.
     let policy: Box<dyn tap_actor::policy::Policy> = match &train {
@@ -93,11 +98,21 @@ pub async fn run(args: ActorArgs) -> Result<()> {
     tracing::info!(
         env_steps = report.env_steps,
         episodes = report.episodes_published,
+        unacknowledged = report.episodes_unacknowledged,
+        resent = report.episodes_resent,
+        unsent = report.episodes_unsent,
         weights_applied = report.weights_applied,
         weights_refused = report.weights_refused,
         rejected = report.rejected,
         dropped_stale = report.episodes_dropped_stale,
         "actor stopped"
     );
+    if report.episodes_unacknowledged > 0 {
+        anyhow::bail!(
+            "the replay has not acknowledged {} of the {} episodes sent",
+            report.episodes_unacknowledged,
+            report.episodes_published + report.episodes_unacknowledged
+        );
+    }
     Ok(())
 }

@@ -134,3 +134,12 @@ async fn open_session(
         .await
         .with_context(|| format!("{role}: opening the zenoh session"))
 }
+
+/// A duration flag's value: a positive number of seconds, or an error naming `--{what}`.
+pub(crate) fn seconds(what: &str, s: f64) -> anyhow::Result<std::time::Duration> {
+    if s.is_finite() && s > 0.0 {
+        Ok(std::time::Duration::from_secs_f64(s))
+    } else {
+        anyhow::bail!("--{what} must be a positive number of seconds, got {s}")
+    }
+}

@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
-use std::time::Duration;
 use tap_proto::ZenohArgs;
 use tap_replay::rate_limiter::RateLimiterConfig;
 use tap_replay::server::{self, ReplayConfig};
@@ -58,14 +57,6 @@ pub struct ReplayArgs {
     config: tap_run::config_args::OptionalConfigArgs,
 }
 
-fn seconds(what: &str, s: f64) -> Result<Duration> {
-    if s.is_finite() && s > 0.0 {
-        Ok(Duration::from_secs_f64(s))
-    } else {
-        anyhow::bail!("--{what} must be a positive number of seconds, got {s}")
-    }
-}
-
 /// The replay's configuration: from the training configuration when one is named, else from
 /// the flags.
 fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
@@ -75,8 +66,8 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
             config.dir = dir.clone();
         }
         config.id = args.id.clone();
-        config.checkpoint_every = seconds("checkpoint-secs", args.checkpoint_secs)?;
-        config.stats_every = seconds("stats-secs", args.stats_secs)?;
+        config.checkpoint_every = super::seconds("checkpoint-secs", args.checkpoint_secs)?;
+        config.stats_every = super::seconds("stats-secs", args.stats_secs)?;
         config.max_message_bytes = args.max_message_bytes;
         if let Some(sampling) = args.sampling {
             config.sampling = sampling;
@@ -98,8 +89,8 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
                 .error_buffer
                 .unwrap_or_else(|| 10.0 * ratio.unwrap_or(1.0).max(1.0)),
         },
-        checkpoint_every: seconds("checkpoint-secs", args.checkpoint_secs)?,
-        stats_every: seconds("stats-secs", args.stats_secs)?,
+        checkpoint_every: super::seconds("checkpoint-secs", args.checkpoint_secs)?,
+        stats_every: super::seconds("stats-secs", args.stats_secs)?,
         max_message_bytes: args.max_message_bytes,
         seed: args.seed,
         sampling: args.sampling.unwrap_or_default(),

@@ -221,6 +221,18 @@ pub fn render_table(s: &ReplayStats) -> String {
         format!("{} ({})", s.rejected_total, reasons.join(", "))
     };
     line("rejected messages", rejected);
+    let (gaps, duplicates) = s
+        .actors
+        .values()
+        .fold((0, 0), |(g, d), a| (g + a.seq_gaps, d + a.duplicates));
+    line(
+        "delivery",
+        format!(
+            "{gaps} episodes missing from actors' sequences, {duplicates} resends dropped, \
+             {} the disk refused",
+            s.insert_failures
+        ),
+    );
     line(
         "storage",
         format!(
@@ -232,18 +244,20 @@ pub fn render_table(s: &ReplayStats) -> String {
         ),
     );
     t.push_str(&format!(
-        "\n{:<32} {:>6} {:>10} {:>12} {:>8} {:>12}\n",
-        "actor", "alive", "episodes", "transitions", "policy", "last insert"
+        "\n{:<32} {:>6} {:>10} {:>12} {:>8} {:>12} {:>6} {:>6}\n",
+        "actor", "alive", "episodes", "transitions", "policy", "last insert", "gaps", "dups"
     ));
     for (id, a) in &s.actors {
         t.push_str(&format!(
-            "{:<32} {:>6} {:>10} {:>12} {:>8} {:>12}\n",
+            "{:<32} {:>6} {:>10} {:>12} {:>8} {:>12} {:>6} {:>6}\n",
             id,
             if a.alive { "yes" } else { "no" },
             a.episodes,
             a.transitions,
             a.last_policy_version,
-            age(a.last_insert_unix_ms)
+            age(a.last_insert_unix_ms),
+            a.seq_gaps,
+            a.duplicates
         ));
     }
     t
@@ -263,6 +277,17 @@ mod tests {
         assert!(table.contains("samples/insert 69.63,"), "{table}");
         assert!(table.contains("error buffer 1234.6,"), "{table}");
         assert!(table.contains("37.6 episodes"), "{table}");
+        stats.actors.insert(
+            "a1".into(),
+            tap_proto::ActorStats {
+                seq_gaps: 3,
+                duplicates: 5,
+                ..Default::default()
+            },
+        );
+        let table = render_table(&stats);
+        assert!(table.contains("3 episodes missing"), "{table}");
+        assert!(table.contains("5 resends dropped"), "{table}");
         assert!(
             !table.contains("69.6285") && !table.contains("37.619"),
             "{table}"

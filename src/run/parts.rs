@@ -269,6 +269,7 @@ pub struct Parts {
     /// Stops the learner early (it checkpoints first).
     pub stop_learner: watch::Sender<bool>,
     stop_rest: watch::Sender<bool>,
+    stop_replay: watch::Sender<bool>,
     actors: Vec<JoinHandle<Result<acting::ActorReport, ActorError>>>,
     evaluator: JoinHandle<Result<Vec<tap_proto::EvalReport>, ActorError>>,
     replay: JoinHandle<Result<(), ReplayError>>,
@@ -284,6 +285,7 @@ impl Parts {
         member: &ZenohArgs,
     ) -> Result<Self> {
         let (stop_rest, rest_rx) = watch::channel(false);
+        let (stop_replay, replay_rx) = watch::channel(false);
         let (stop_learner, learner_rx) = watch::channel(false);
         let open = |args: &ZenohArgs, mode: &'static str| {
             let args = args.clone();
@@ -297,7 +299,7 @@ impl Parts {
         let replay = tokio::spawn(tap_replay::server::run(
             replay_config(config)?,
             replay_session.clone(),
-            stopped(rest_rx.clone()),
+            stopped(replay_rx),
         ));
         let mut sessions = vec![replay_session];
         let mut actors = Vec::new();
@@ -316,6 +318,9 @@ impl Parts {
                 // Small: held episodes are stale by the time the rate limiter admits them.
                 backlog: 2 * envs,
                 follow_rate_limiter: true,
+                // The actors stop before the replay, so their last episodes are acknowledged
+                // within milliseconds; the bound only matters if the replay has failed.
+                ack_timeout: Duration::from_secs(5),
             };
             let policy = actor_policy(config, envs, seed)?;
             actors.push(tokio::spawn(acting::run(
@@ -346,6 +351,7 @@ impl Parts {
             learner: Some(learner),
             stop_learner,
             stop_rest,
+            stop_replay,
             actors,
             evaluator,
             replay,
@@ -353,7 +359,8 @@ impl Parts {
         })
     }
 
-    /// Stops actors, evaluator and replay (after the learner has ended) and closes the sessions.
+    /// Stops actors and evaluator, then the replay once the actors' last episodes are in (after
+    /// the learner has ended), and closes the sessions.
     pub async fn stop_all(self) {
         self.stop_rest.send_replace(true);
         for a in self.actors {
@@ -361,6 +368,7 @@ impl Parts {
                 Ok(Ok(r)) => tracing::info!(
                     env_steps = r.env_steps,
                     episodes = r.episodes_published,
+                    unacknowledged = r.episodes_unacknowledged,
                     dropped_stale = r.episodes_dropped_stale,
                     "actor stopped"
                 ),
@@ -371,6 +379,7 @@ impl Parts {
         if let Ok(Err(e)) = self.evaluator.await {
             tracing::error!("evaluator: {e:#}");
         }
+        self.stop_replay.send_replace(true);
         if let Ok(Err(e)) = self.replay.await {
             tracing::error!("replay: {e:#}");
         }

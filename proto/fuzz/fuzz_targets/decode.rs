@@ -9,7 +9,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use tap_proto::{
-    decode, encode, AdmitReply, AdmitRequest, Episode, SampleReply, SampleRequest, Weights,
+    decode, encode, AckReply, AckRequest, AdmitReply, AdmitRequest, Episode, SampleReply, SampleRequest, Weights,
     WireMessage, PROTOCOL_VERSION,
 };
 
@@ -34,13 +34,15 @@ fn framed<M: WireMessage>(body: &[u8]) -> Vec<u8> {
 
 fuzz_target!(|data: &[u8]| {
     match data.split_first() {
-        Some((mode, rest)) if mode % 2 == 1 => match mode / 2 % 6 {
+        Some((mode, rest)) if mode % 2 == 1 => match mode / 2 % 8 {
             0 => roundtrip::<Episode>(&framed::<Episode>(rest)),
             1 => roundtrip::<Weights>(&framed::<Weights>(rest)),
             2 => roundtrip::<SampleRequest>(&framed::<SampleRequest>(rest)),
             3 => roundtrip::<SampleReply>(&framed::<SampleReply>(rest)),
             4 => roundtrip::<AdmitRequest>(&framed::<AdmitRequest>(rest)),
-            _ => roundtrip::<AdmitReply>(&framed::<AdmitReply>(rest)),
+            5 => roundtrip::<AdmitReply>(&framed::<AdmitReply>(rest)),
+            6 => roundtrip::<AckRequest>(&framed::<AckRequest>(rest)),
+            _ => roundtrip::<AckReply>(&framed::<AckReply>(rest)),
         },
         _ => {
             roundtrip::<Episode>(data);
@@ -49,6 +51,8 @@ fuzz_target!(|data: &[u8]| {
             roundtrip::<SampleReply>(data);
             roundtrip::<AdmitRequest>(data);
             roundtrip::<AdmitReply>(data);
+            roundtrip::<AckRequest>(data);
+            roundtrip::<AckReply>(data);
         }
     }
 });
