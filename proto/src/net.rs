@@ -64,6 +64,33 @@ pub struct ZenohArgs {
         requires = "user"
     )]
     pub password_file: Option<PathBuf>,
+    /// The deployment's CA certificate (PEM): with `--tls-cert` and `--tls-key`, `tls/`
+    /// endpoints use mutual TLS, each side proving itself with a certificate this CA signed
+    /// (`tap deploy tls` makes them). The certificate's common name is the process's identity
+    /// in the router's access rules.
+    #[arg(
+        long = "tls-ca",
+        value_name = "FILE",
+        env = "TAP_TLS_CA",
+        requires_all = ["tls_cert", "tls_key"]
+    )]
+    pub tls_ca: Option<PathBuf>,
+    /// This process's certificate (PEM), signed by `--tls-ca`.
+    #[arg(
+        long = "tls-cert",
+        value_name = "FILE",
+        env = "TAP_TLS_CERT",
+        requires = "tls_ca"
+    )]
+    pub tls_cert: Option<PathBuf>,
+    /// This process's private key (PEM).
+    #[arg(
+        long = "tls-key",
+        value_name = "FILE",
+        env = "TAP_TLS_KEY",
+        requires = "tls_ca"
+    )]
+    pub tls_key: Option<PathBuf>,
 }
 
 /// Why a session could not be configured or opened.
@@ -80,6 +107,14 @@ pub enum NetError {
     /// The password file could not be read.
     #[error("zenoh password file {path}: {message}")]
     Password {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// A TLS file is missing or unreadable.
+    #[error("TLS file {path}: {message}")]
+    TlsFile {
         /// The file.
         path: String,
         /// What went wrong.
@@ -119,6 +154,21 @@ fn read_password(path: &std::path::Path) -> Result<String, NetError> {
         return Err(err("the first line is empty".into()));
     }
     Ok(password.to_owned())
+}
+
+/// A TLS file's path as zenoh takes it, once it is known to be readable (zenoh's own error on
+/// a missing file does not name it).
+fn readable(path: &std::path::Path) -> Result<String, NetError> {
+    std::fs::File::open(path).map_err(|e| NetError::TlsFile {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    path.to_str()
+        .map(str::to_owned)
+        .ok_or_else(|| NetError::TlsFile {
+            path: path.display().to_string(),
+            message: "not valid UTF-8".into(),
+        })
 }
 
 impl ZenohArgs {
@@ -195,6 +245,20 @@ impl ZenohArgs {
                 "transport/auth/usrpwd/password",
                 &json_string(&password),
             )?;
+        }
+        if let (Some(ca), Some(cert), Some(key)) = (&self.tls_ca, &self.tls_cert, &self.tls_key) {
+            let tls = "transport/link/tls";
+            for (name, path) in [
+                ("root_ca_certificate", ca),
+                ("connect_certificate", cert),
+                ("connect_private_key", key),
+                ("listen_certificate", cert),
+                ("listen_private_key", key),
+            ] {
+                let path = readable(path)?;
+                insert(&mut config, &format!("{tls}/{name}"), &json_string(&path))?;
+            }
+            insert(&mut config, &format!("{tls}/enable_mtls"), "true")?;
         }
         for kv in &self.cfg {
             let (key, value) = kv.split_once(':').ok_or_else(|| NetError::Config {

@@ -1,6 +1,7 @@
 //! Argument parsing and dispatch for every subcommand.
 
 mod actor;
+mod deploy;
 mod env;
 mod eval;
 mod evaluator;
@@ -62,6 +63,9 @@ enum Command {
     /// Benchmarks (environment steps/s, replay throughput).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Deployment files: TLS certificates and the router's access rules.
+    #[command(subcommand)]
+    Deploy(deploy::DeployCommand),
 }
 
 /// Logs to stderr; `RUST_LOG` wins over `-v`.
@@ -88,6 +92,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => runtime()?.block_on(train::run(args)),
         Command::Learner(args) => runtime()?.block_on(learner::run(args)),
         Command::Bench(cmd) => Ok(bench::run(cmd)?),
+        Command::Deploy(cmd) => deploy::run(cmd),
         Command::Sensor(cmd) => sensor::run(cmd),
         Command::Render(args) => Ok(render::run(args)?),
         Command::Plot(args) => Ok(plot::run(args)?),

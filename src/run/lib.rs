@@ -12,6 +12,7 @@
 //!   ...) and [`Parts`], every role of a run in one process, each on its own zenoh session
 //!   (what `tap train` runs).
 //! - [`evaluation`]: a checkpoint evaluated on the evaluation split.
+//! - [`deploy_tls`]: a TLS deployment's certificates and router configuration.
 //!
 //! The run folder's layout is [`tap_proto::RunDir`]'s.
 
@@ -19,6 +20,7 @@
 
 pub mod config;
 pub mod config_args;
+pub mod deploy_tls;
 pub mod evaluation;
 pub mod parts;
 pub mod process;
