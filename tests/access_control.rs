@@ -4,7 +4,8 @@
 //! must train through it (episodes stored, the learner samples and its weights reach the actor,
 //! and an actor that joins later),
 //! while a session without credentials, or with a wrong password, cannot connect, and a session
-//! with another role's credentials can neither publish episodes or weights nor read them.
+//! with another role's credentials can neither publish episodes or weights nor read them, nor
+//! sample the replay, nor stand in for the replay's queryables.
 
 mod common;
 
@@ -13,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tap_proto::keys::RunKeys;
 use tap_proto::{encode, fixtures, LearnerStatus, Weights, ZenohArgs};
+use zenoh::Wait;
 
 const RUN: &str = "it-acl";
 const ROLES: [&str; 5] = ["replay", "learner", "evaluator", "actor", "observer"];
@@ -300,15 +302,19 @@ async fn only_credentialed_roles_publish_and_read() {
                 .unwrap()
         }
     };
-    let (pub_actor, pub_observer, pub_learner) = (
+    let (pub_actor, pub_observer, pub_learner, pub_replay, pub_evaluator) = (
         publisher("actor").await,
         publisher("observer").await,
         publisher("learner").await,
+        publisher("replay").await,
+        publisher("evaluator").await,
     );
     tokio::time::sleep(Duration::from_millis(500)).await;
     put(&pub_actor, keys.weights(), weights(1_000_001)).await;
     put(&pub_observer, keys.weights(), weights(1_000_002)).await;
     put(&pub_learner, keys.weights(), weights(1_000_003)).await;
+    put(&pub_replay, keys.weights(), weights(1_000_004)).await;
+    put(&pub_evaluator, keys.weights(), weights(1_000_005)).await;
     put(
         &pub_observer,
         keys.episodes("intruder-observer"),
@@ -356,9 +362,71 @@ async fn only_credentialed_roles_publish_and_read() {
         "the learner's weights did not reach an actor: {versions:?}"
     );
     assert!(
-        !versions.contains(&1_000_001) && !versions.contains(&1_000_002),
+        [1_000_001, 1_000_002, 1_000_004, 1_000_005]
+            .iter()
+            .all(|v| !versions.contains(v)),
         "weights from a non-learner reached an actor: {versions:?}"
     );
+
+    // 6. Episodes leave the replay only through sampling, and only the learner may sample: an
+    //    actor's or an observer's sample query is not delivered.
+    let request = tap_proto::SampleRequest {
+        batch_size: 1,
+        max_wait_ms: 500,
+        samples_per_insert: None,
+        min_policy_version: None,
+    };
+    let slack = Duration::from_secs(2);
+    assert!(
+        tap_proto::client::sample(&pub_learner, &keys, &request, slack)
+            .await
+            .is_ok(),
+        "the learner's sample query is answered (positive control)"
+    );
+    for (who, session) in [("actor", &as_actor), ("observer", &observer)] {
+        let answer = tap_proto::client::sample(session, &keys, &request, slack).await;
+        assert!(
+            !matches!(answer, Ok(tap_proto::SampleReply::Batch { .. })),
+            "an {who} sampled episodes: {answer:?}"
+        );
+    }
+
+    // 7. Only the replay serves the replay's queryables: an actor that declares one to feed
+    //    the learner its own batches, or grants, is never asked.
+    let mut fakes = Vec::new();
+    for key in [keys.sample(), keys.admit(), keys.ack()] {
+        let queryable = pub_actor
+            .declare_queryable(&key)
+            .callback(|query| {
+                let _ = query
+                    .reply(query.key_expr().clone(), b"FAKE".to_vec())
+                    .wait();
+            })
+            .await
+            .unwrap();
+        fakes.push(queryable);
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let replies = pub_learner
+        .get(keys.sample())
+        .payload(encode(&request))
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_secs(3))
+        .await
+        .unwrap();
+    let mut answers = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            answers.push(sample.payload().to_bytes().to_vec());
+        }
+    }
+    assert!(!answers.is_empty(), "the replay answers (positive control)");
+    assert!(
+        answers.iter().all(|a| a.as_slice() != b"FAKE"),
+        "an actor's queryable answered the learner's sample query"
+    );
+    drop(fakes);
 
     // 5. What the replay stored: the second actor's episode, nothing of the intruders or of the
     //    refused processes (their puts never reached it, so nothing was even rejected).
@@ -389,6 +457,8 @@ async fn only_credentialed_roles_publish_and_read() {
         pub_actor,
         pub_observer,
         pub_learner,
+        pub_replay,
+        pub_evaluator,
     ] {
         let _ = s.close().await;
     }

@@ -446,9 +446,25 @@ async fn compose_deployment_survives_faults() {
         .await;
     let l = l.unwrap();
     let log = project.logs("learner");
+    // Where it resumed: at most one checkpoint period (20 updates, the test's setting) before
+    // where it was killed, and not from scratch.
+    let resumed_at = log
+        .lines()
+        .filter(|l| l.contains("resumed from checkpoint"))
+        .find_map(|l| {
+            l.split("updates=")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .parse::<u64>()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("the learner did not resume:\n{log}"));
     assert!(
-        log.contains("resumed from checkpoint"),
-        "the learner did not resume:\n{log}"
+        resumed_at > 0 && resumed_at + 20 >= status.updates && resumed_at <= l.updates,
+        "killed at {} updates, resumed at {resumed_at}, back at {}",
+        status.updates,
+        l.updates
     );
     assert!(
         inspect(&learner_id, "{{.RestartCount}}") != "0",

@@ -28,6 +28,8 @@ pub enum BenchCommand {
     Broadcast(crate::bench_net::BroadcastBenchArgs),
     /// Policy-version lag of a running training's actors behind its learner.
     Lag(crate::bench_net::LagBenchArgs),
+    /// Sample-query latency (p50, p90, p99) against a live replay, as a learner sees it.
+    Sample(crate::bench_net::SampleBenchArgs),
 }
 
 /// Arguments of `tap bench learner`.
@@ -94,6 +96,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             crate::runtime()?.block_on(crate::bench_net::broadcast(args))
         }
         BenchCommand::Lag(args) => crate::runtime()?.block_on(crate::bench_net::lag(args)),
+        BenchCommand::Sample(args) => crate::runtime()?.block_on(crate::bench_net::sample(args)),
     }
 }
 

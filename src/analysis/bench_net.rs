@@ -1,6 +1,7 @@
 //! Network benchmarks of a deployment: how long the learner's weight broadcast takes to reach
-//! actors (`tap bench broadcast`) and how far the actors' policy lags behind the learner in a
-//! running training (`tap bench lag`).
+//! actors (`tap bench broadcast`), how far the actors' policy lags behind the learner in a
+//! running training (`tap bench lag`), and how long a learner's sample query takes against a
+//! live replay (`tap bench sample`).
 
 use crate::error::{AnalysisError, Result};
 use clap::Args;
@@ -45,6 +46,25 @@ pub struct LagBenchArgs {
     /// Seconds to watch.
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
+}
+
+/// Arguments of `tap bench sample`.
+#[derive(Args, Debug)]
+pub struct SampleBenchArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// The run whose replay is sampled.
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Episodes per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: u32,
+    /// Seconds to sample.
+    #[arg(long, default_value_t = 30.0)]
+    seconds: f64,
+    /// Pause between queries, in milliseconds (a learner's pace; 0: back to back).
+    #[arg(long, default_value_t = 0)]
+    interval_ms: u64,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -223,6 +243,61 @@ pub async fn lag(args: LagBenchArgs) -> Result<()> {
         lags.last().copied().unwrap_or(f64::NAN),
         percentile(&seconds_behind, 0.5),
         percentile(&seconds_behind, 0.9)
+    );
+    Ok(())
+}
+
+/// Sample-query latency against a live replay, as a learner sees it (request to decoded
+/// batch), with no ratio set so the rate limiter does not hold the queries.
+pub async fn sample(args: SampleBenchArgs) -> Result<()> {
+    let keys = RunKeys::new(&args.run).map_err(AnalysisError::RunName)?;
+    let zenoh = args.zenoh.or_local_default();
+    let session = zenoh.open(tap_proto::net::MEMBER_MODE).await?;
+    let request = tap_proto::SampleRequest {
+        batch_size: args.batch,
+        max_wait_ms: 1000,
+        samples_per_insert: None,
+        min_policy_version: None,
+    };
+    let slack = Duration::from_secs(5);
+    let started = Instant::now();
+    let (mut latencies_ms, mut not_ready, mut failed, mut transitions) =
+        (Vec::new(), 0u64, 0u64, 0u64);
+    while started.elapsed().as_secs_f64() < args.seconds {
+        let t = Instant::now();
+        match tap_proto::client::sample(&session, &keys, &request, slack).await {
+            Ok(tap_proto::SampleReply::Batch { episodes, .. }) => {
+                latencies_ms.push(t.elapsed().as_secs_f64() * 1e3);
+                transitions += episodes.iter().map(|e| u64::from(e.steps)).sum::<u64>();
+            }
+            Ok(tap_proto::SampleReply::NotReady { .. }) => not_ready += 1,
+            Err(_) => failed += 1,
+        }
+        if args.interval_ms > 0 {
+            tokio::time::sleep(Duration::from_millis(args.interval_ms)).await;
+        }
+    }
+    let _ = session.close().await;
+    if latencies_ms.is_empty() {
+        return Err(AnalysisError::Measurement(format!(
+            "no batch from the replay of run `{}` within {} s ({not_ready} not ready, {failed} \
+             failed)",
+            args.run, args.seconds
+        )));
+    }
+    latencies_ms.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "sample latency, batches of {} episodes ({} batches, {} transitions, {not_ready} not \
+         ready, {failed} failed over {:.0} s): p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max \
+         {:.2} ms",
+        args.batch,
+        latencies_ms.len(),
+        transitions,
+        args.seconds,
+        percentile(&latencies_ms, 0.5),
+        percentile(&latencies_ms, 0.9),
+        percentile(&latencies_ms, 0.99),
+        latencies_ms.last().copied().unwrap_or(f64::NAN)
     );
     Ok(())
 }
