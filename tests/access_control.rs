@@ -387,7 +387,7 @@ async fn only_credentialed_roles_publish_and_read() {
         let answer = tap_proto::client::sample(session, &keys, &request, slack).await;
         assert!(
             !matches!(answer, Ok(tap_proto::SampleReply::Batch { .. })),
-            "an {who} sampled episodes: {answer:?}"
+            "an {who} sampled episodes"
         );
     }
 

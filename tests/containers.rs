@@ -534,6 +534,7 @@ async fn compose_deployment_survives_faults() {
     if let ObsData::F32(v) = &mut nan.observations[0].data {
         v[3] = f32::NAN;
     }
+    let learner_rejected = observer.learner().await.map_or(0, |l| l.rejected);
     let episodes = keys.episodes("intruder");
     put(session, episodes.clone(), b"\x00\x01garbage".to_vec()).await;
     put(session, episodes.clone(), wrong_version).await;
@@ -563,7 +564,13 @@ async fn compose_deployment_survives_faults() {
         .wait(
             "the rejections to be counted",
             Duration::from_secs(30),
-            |s, _| s.rejected_total >= before.rejected_total + 6,
+            // The replay's own: four episodes and two requests; the learner's: the report
+            // on the eval topic. (Junk on the status and stats topics reaches only observers,
+            // this one included, which skip what does not parse.)
+            |s, l| {
+                s.rejected_total >= before.rejected_total + 6
+                    && l.is_some_and(|l| l.rejected > learner_rejected)
+            },
         )
         .await;
     let diff = |reason: &str| {

@@ -222,6 +222,8 @@ pub async fn run(
     };
     let mut last_broadcast = Broadcast::new(weights_pub);
     let mut last_eval = None;
+    // Evaluation reports that did not parse (the status says how many).
+    let mut rejected = 0u64;
     let slack = Duration::from_secs(5);
     let utd = config.agent.utd();
     let ratio = |env_steps: u64| {
@@ -318,9 +320,15 @@ pub async fn run(
             }
         }
         while let Ok(Some(sample)) = evals.try_recv() {
-            if let Ok(report) = serde_json::from_slice::<EvalReport>(&sample.payload().to_bytes()) {
-                write_eval(&mut log, progress.env_steps, updates, &report)?;
-                last_eval = Some(report);
+            match serde_json::from_slice::<EvalReport>(&sample.payload().to_bytes()) {
+                Ok(report) => {
+                    write_eval(&mut log, progress.env_steps, updates, &report)?;
+                    last_eval = Some(report);
+                }
+                Err(e) => {
+                    rejected += 1;
+                    tracing::warn!(topic = %keys.eval(), "rejected an evaluation report: {e}");
+                }
             }
         }
         if status_at.elapsed() >= Duration::from_secs(1) {
@@ -341,6 +349,7 @@ pub async fn run(
                 weights_version: progress.weights_version,
                 metrics,
                 finished: false,
+                rejected,
             };
             // Best effort, like the put: a status that does not serialise is not sent.
             if let Ok(bytes) = serde_json::to_vec(&status) {
@@ -361,6 +370,7 @@ pub async fn run(
         weights_version: progress.weights_version,
         metrics: averages.take(),
         finished,
+        rejected,
     };
     if let Ok(bytes) = serde_json::to_vec(&status) {
         let _ = status_pub.put(bytes).await;

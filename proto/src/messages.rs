@@ -382,4 +382,7 @@ pub struct LearnerStatus {
     pub metrics: std::collections::BTreeMap<String, f64>,
     /// Whether the learner has reached its step budget.
     pub finished: bool,
+    /// Messages the learner refused so far: evaluation reports that do not parse.
+    #[serde(default)]
+    pub rejected: u64,
 }

@@ -84,7 +84,15 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         let stats = match next.take() {
             Some(s) => s,
             None => match tokio::time::timeout(timeout, subscriber.recv_async()).await {
-                Ok(Ok(sample)) => parse(&sample.payload().to_bytes())?,
+                // Anyone who may publish on the topic can put junk there: skip it, keep
+                // watching.
+                Ok(Ok(sample)) => match parse(&sample.payload().to_bytes()) {
+                    Ok(stats) => stats,
+                    Err(e) => {
+                        tracing::warn!(topic = %keys.stats(), "skipping a message: {e:#}");
+                        continue;
+                    }
+                },
                 Ok(Err(e)) => bail!("stats subscription closed: {e}"),
                 Err(_) => bail!(
                     "no stats from a replay of run `{}` within {:.1} s (is `tap replay --run {}` \
