@@ -5,16 +5,18 @@
 # during the second half. At the end every actor stops (SIGTERM) and the script checks that the
 # replay holds exactly what each actor counts as published (acknowledged), with no gap, and that
 # the stats' totals are the sum over actors; it reports the replay's peak resident memory and
-# the sample latencies. Exits non-zero if a check fails.
+# the sample latencies. Exits non-zero if a check fails. With `--max-episodes N` the actors
+# instead spend a budget of N episodes each at full speed and exit by themselves, all at once.
 #
 #   deploy/load-actors.sh [--actors 64] [--seconds 300] [--task circle-square]
-#                         [--capacity 1000000] [--binary target/release/tap]
+#                         [--capacity 1000000] [--max-episodes N] [--binary target/release/tap]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 actors=64
 seconds=300
 task=circle-square
 capacity=1000000
+max_episodes=""
 tap="$root/target/release/tap"
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -22,6 +24,7 @@ while [ $# -gt 0 ]; do
     --seconds) seconds=$2; shift 2 ;;
     --task) task=$2; shift 2 ;;
     --capacity) capacity=$2; shift 2 ;;
+    --max-episodes) max_episodes=$2; shift 2 ;;
     --binary) tap=$2; shift 2 ;;
     *) echo "load-actors: unknown argument $1" >&2; exit 2 ;;
   esac
@@ -44,8 +47,10 @@ router_pid=$!
   > "$work/replay.log" 2>&1 &
 replay_pid=$!
 start_actor() {
+  local budget=()
+  [ -n "$max_episodes" ] && budget=(--max-episodes "$max_episodes")
   "$tap" actor --run "$run" --task "$task" --connect "$endpoint" --id "load-$1" --envs 1 \
-    --seed "$1" --ack-timeout-secs 60 > "$work/actor-$1.log" 2>&1 &
+    --seed "$1" --ack-timeout-secs 60 "${budget[@]}" > "$work/actor-$1.log" 2>&1 &
   pids[$1]=$!
 }
 stop_actors() {
@@ -68,12 +73,23 @@ sleep_watching() {
   local end=$((SECONDS + $1))
   while [ $SECONDS -lt $end ]; do watch_rss; sleep 5; done
 }
+sleep 2
 for i in $(seq 0 $((actors - 1))); do start_actor "$i"; done
+status=0
+leave=0
+if [ -n "$max_episodes" ]; then
+  echo "load-actors: $actors actors on $task through $endpoint, $max_episodes episodes each" >&2
+  for i in "${!pids[@]}"; do
+    while kill -0 "${pids[$i]}" 2>/dev/null; do watch_rss; sleep 2; done
+    wait "${pids[$i]}" || { echo "load-actors: actor load-$i exited with an error" >&2; status=1; }
+    unset "pids[$i]"
+  done
+  echo "sample latency: not measured with --max-episodes" > "$work/sample.txt"
+else
 echo "load-actors: $actors actors on $task through $endpoint, $seconds s (logs in $work)" >&2
 half=$((seconds / 2))
 sleep_watching "$half"
 leave=$((actors / 4))
-status=0
 stop_actors $(seq 0 $((leave - 1))) || status=1
 for i in $(seq "$actors" $((actors + leave - 1))); do start_actor "$i"; done
 "$tap" bench sample --connect "$endpoint" --run "$run" --batch 32 --interval-ms 20 \
@@ -82,11 +98,13 @@ sampler=$!
 sleep_watching $((seconds - half))
 wait "$sampler" || status=1
 stop_actors "${!pids[@]}" || status=1
+fi
 sleep 2
 "$tap" stats --connect "$endpoint" --run "$run" --once --json --timeout 5 > "$work/stats.json"
-python3 - "$work" "$actors" "$leave" "$peak_rss" <<'EOF' || status=1
+python3 - "$work" "$actors" "$leave" "$peak_rss" "${max_episodes:-0}" <<'EOF' || status=1
 import json, pathlib, re, sys
 work, actors, leave, peak_rss = pathlib.Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+budget = int(sys.argv[5])
 stats = json.loads((work / "stats.json").read_text())
 published, bad = {}, []
 for log in sorted(work.glob("actor-*.log")):
@@ -98,6 +116,8 @@ for log in sorted(work.glob("actor-*.log")):
         continue
     published["load-" + log.stem.split("-", 1)[1]] = int(n.group(1))
 for actor, n in published.items():
+    if budget and n != budget:
+        bad.append(f"{actor}: published {n} of its {budget}")
     a = stats["actors"].get(actor)
     if a is None or a["episodes"] != n or a["seq_gaps"] != 0:
         bad.append(f"{actor}: published {n}, replay {a and (a['episodes'], a['seq_gaps'])}")
