@@ -73,13 +73,7 @@ fn actors_exiting_at_full_speed_through_a_router_leave_all_they_sent() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
     let mut replay = replay_behind(dir.path(), &endpoint, &[]);
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
+    wait_replay_up(&endpoint, RUN);
 
     // Their episode budget spent, all at once, three times over (the loss was intermittent).
     for round in 0..3 {
@@ -100,10 +94,8 @@ fn actors_exiting_at_full_speed_through_a_router_leave_all_they_sent() {
             .collect();
         let mut expected = Vec::new();
         for actor in actors {
-            let (name, log) = (actor.name.clone(), actor.log.clone());
-            let status = actor.wait(Duration::from_secs(180));
-            let text = std::fs::read_to_string(&log).unwrap_or_default();
-            assert!(status.success(), "{name} failed:\n{text}");
+            let name = actor.name.clone();
+            let text = exits_cleanly(actor, Duration::from_secs(180));
             assert_eq!(published(&name, &text), budget, "{name}'s own count");
             expected.push((name, budget));
         }
@@ -139,10 +131,8 @@ fn actors_exiting_at_full_speed_through_a_router_leave_all_they_sent() {
     }
     let mut expected = Vec::new();
     for actor in actors {
-        let (name, log) = (actor.name.clone(), actor.log.clone());
-        let status = actor.wait(Duration::from_secs(30));
-        let text = std::fs::read_to_string(&log).unwrap_or_default();
-        assert!(status.success(), "{name}:\n{text}");
+        let name = actor.name.clone();
+        let text = exits_cleanly(actor, Duration::from_secs(30));
         let n = published(&name, &text);
         assert!(n >= 100, "{name} published {n}");
         expected.push((name, n));
@@ -162,13 +152,7 @@ fn an_actor_sends_again_what_a_killed_replay_did_not_log() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
     let replay = replay_behind(dir.path(), &endpoint, &[]);
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
+    wait_replay_up(&endpoint, RUN);
     let budget = 6_000u64;
     let actor = start_actor(
         dir.path(),
@@ -188,10 +172,7 @@ fn an_actor_sends_again_what_a_killed_replay_did_not_log() {
     replay.kill9();
     std::thread::sleep(Duration::from_millis(500));
     let _replay = replay_behind(dir.path(), &endpoint, &[]);
-    let log = actor.log.clone();
-    let status = actor.wait(Duration::from_secs(180));
-    let text = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "{text}");
+    exits_cleanly(actor, Duration::from_secs(180));
     let settled = assert_holds_exactly(&endpoint, &[("a1".into(), budget)]);
     assert!(
         settled.storage.restored_episodes > 0,
@@ -310,10 +291,7 @@ fn episodes_made_while_no_replay_is_up_are_all_published_once_one_is() {
     }
     std::thread::sleep(Duration::from_secs(1));
     let _replay = replay_behind(dir.path(), &endpoint, &[]);
-    let log = actor.log.clone();
-    let status = actor.wait(Duration::from_secs(120));
-    let text = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "{text}");
+    let text = exits_cleanly(actor, Duration::from_secs(120));
     assert_eq!(published("early", &text), budget);
     assert_holds_exactly(&endpoint, &[("early".into(), budget)]);
 }

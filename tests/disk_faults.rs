@@ -136,13 +136,7 @@ async fn a_full_disk_refuses_inserts_loses_nothing_and_takes_them_once_space_ret
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let replay = disk.replay(dir.path(), &endpoint, "replay");
     let session = test_session(&endpoint).await;
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
+    wait_replay_up(&endpoint, RUN);
     let budget = 1_000u64;
     let actor = start_actor(
         dir.path(),
@@ -177,10 +171,7 @@ async fn a_full_disk_refuses_inserts_loses_nothing_and_takes_them_once_space_ret
 
     // Space returns: the actor's unacknowledged episodes go in, each once.
     disk.sh("rm \"$0/filler\"");
-    let log = actor.log.clone();
-    let status = actor.wait(Duration::from_secs(150));
-    let text = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "{text}");
+    exits_cleanly(actor, Duration::from_secs(150));
     let settled = wait_stats(
         &endpoint,
         RUN,

@@ -188,13 +188,7 @@ async fn mutual_tls_admits_the_deployment_and_binds_each_actor_to_its_key() {
         ],
         &tls_flags(&certs, &certs, "actor-a1"),
     );
-    let log = actor.log.clone();
-    let status = actor.wait(Duration::from_secs(120));
-    assert!(
-        status.success(),
-        "{}",
-        std::fs::read_to_string(log).unwrap_or_default()
-    );
+    exits_cleanly(actor, Duration::from_secs(120));
     let stats = stats_as(&endpoint, &observer).expect("stats");
     assert_eq!(stats.actors["a1"].episodes, 40);
     assert_eq!(stats.actors["a1"].seq_gaps, 0);
@@ -271,13 +265,7 @@ fn the_wire_check_sees_plaintext_without_tls() {
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let _replay = start_replay(dir.path(), &endpoint, RUN, &[]);
-    wait_stats(
-        &endpoint,
-        RUN,
-        Duration::from_secs(30),
-        "the replay",
-        |_| true,
-    );
+    wait_replay_up(&endpoint, RUN);
     let relay = Relay::to(port);
     let actor = start_actor(
         dir.path(),
@@ -286,6 +274,6 @@ fn the_wire_check_sees_plaintext_without_tls() {
         "a1",
         &["--max-episodes", "5"],
     );
-    assert!(actor.wait(Duration::from_secs(60)).success());
+    exits_cleanly(actor, Duration::from_secs(60));
     assert!(relay.saw("circle-square") && relay.saw(RUN));
 }

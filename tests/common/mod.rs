@@ -179,6 +179,22 @@ pub fn wait_stats(
     panic!("timed out waiting for {what}; last stats: {last:#?}");
 }
 
+/// Waits until the replay of `run` at `endpoint` publishes its stats.
+pub fn wait_replay_up(endpoint: &str, run: &str) -> ReplayStats {
+    wait_stats(endpoint, run, Duration::from_secs(30), "the replay", |_| {
+        true
+    })
+}
+
+/// Waits for a process that must exit by itself, and successfully, within `timeout`; its log.
+pub fn exits_cleanly(process: Proc, timeout: Duration) -> String {
+    let (name, log) = (process.name.clone(), process.log.clone());
+    let status = process.wait(timeout);
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(status.success(), "{name} failed:\n{text}");
+    text
+}
+
 /// Starts a replay server on `endpoint` storing in `dir/replay`; `extra` flags replace the
 /// test defaults of the same name (stats every 0.2 s, a checkpoint every 0.5 s).
 pub fn start_replay(dir: &Path, endpoint: &str, run: &str, extra: &[&str]) -> Proc {
