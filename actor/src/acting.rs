@@ -13,7 +13,8 @@
 //!
 //! # Delivery
 //! Every episode sent is numbered and kept until the replay acknowledges it ([`crate::delivery`]);
-//! what stays unacknowledged for a while is sent again. An actor stopping (its episode budget
+//! what the replay lacks is sent again (soon when it is a gap, later or to a new replay process
+//! when it is the tail). An actor stopping (its episode budget
 //! spent, or a signal) steps no more and waits, up to [`ActorConfig::ack_timeout`], until the
 //! replay has everything it sent; it says what is missing if that bound runs out.
 //!
@@ -26,7 +27,7 @@
 //! holds a full batch then) or, for a while, for weights of that version, and restarts every
 //! environment when new weights arrive (their unfinished episodes could only end stale).
 
-use crate::delivery::{Outbox, ACK_EVERY, RESEND_AFTER};
+use crate::delivery::{Outbox, ACK_EVERY};
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
 use crate::error::{zenoh_error, ActorError, Result};
 use crate::policy::Policy;
@@ -313,7 +314,8 @@ pub async fn run(
         let mut episode = tokio::select! {
             _ = &mut shutdown => break,
             _ = ack_tick.tick() => {
-                deliver(&session, &keys, &config.actor_id, &mut outbox, &publisher).await?;
+                let epoch = shared.replay_epoch.load(Ordering::SeqCst);
+                deliver(&session, &keys, &config.actor_id, &mut outbox, &publisher, epoch).await?;
                 continue;
             }
             _ = log_tick.tick() => {
@@ -415,7 +417,8 @@ pub async fn run(
             Held::ShutDown => break,
         }
         grants.credits = grants.credits.saturating_sub(1);
-        let frame = outbox.send(&mut episode, Instant::now());
+        let epoch = shared.replay_epoch.load(Ordering::SeqCst);
+        let frame = outbox.send(&mut episode, Instant::now(), epoch);
         publisher
             .put(frame)
             .await
@@ -430,7 +433,7 @@ pub async fn run(
     if stepping.join().is_err() {
         tracing::error!("the stepping thread panicked");
     }
-    drain(&session, &keys, &config, &mut outbox, &publisher).await?;
+    drain(&session, &keys, &config, &mut outbox, &publisher, &shared).await?;
     drop((weights_sub, replay_watch));
     let rejected = shared.rejects.lock().map(|r| r.total()).unwrap_or(0);
     Ok(ActorReport {
@@ -447,14 +450,15 @@ pub async fn run(
 }
 
 /// One round of delivery: asks the replay what it has of this process's episodes, forgets those,
-/// and sends again the ones unacknowledged for [`RESEND_AFTER`]. A replay that does not answer
-/// leaves everything held for the next round.
+/// and sends again the ones [`Outbox::due`] names; `replay_epoch` counts the replay processes
+/// seen so far. A replay that does not answer leaves everything held for the next round.
 async fn deliver(
     session: &zenoh::Session,
     keys: &RunKeys,
     actor_id: &str,
     outbox: &mut Outbox,
     publisher: &zenoh::pubsub::Publisher<'_>,
+    replay_epoch: u64,
 ) -> Result<()> {
     if outbox.is_empty() {
         return Ok(());
@@ -472,7 +476,7 @@ async fn deliver(
             return Ok(());
         }
     }
-    let due = outbox.due(Instant::now(), RESEND_AFTER);
+    let due = outbox.due(Instant::now(), replay_epoch);
     if !due.is_empty() {
         tracing::info!(
             episodes = due.len(),
@@ -497,10 +501,12 @@ async fn drain(
     config: &ActorConfig,
     outbox: &mut Outbox,
     publisher: &zenoh::pubsub::Publisher<'_>,
+    shared: &Shared,
 ) -> Result<()> {
     let deadline = Instant::now() + config.ack_timeout;
     while !outbox.is_empty() && Instant::now() < deadline {
-        deliver(session, keys, &config.actor_id, outbox, publisher).await?;
+        let epoch = shared.replay_epoch.load(Ordering::SeqCst);
+        deliver(session, keys, &config.actor_id, outbox, publisher, epoch).await?;
         if !outbox.is_empty() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }

@@ -8,6 +8,13 @@
 //! actor process ([`Episode::incarnation`] tells the processes of one actor id apart), the
 //! replay stores a resent episode once, and the [`Outbox`] keeps what is unacknowledged, in the
 //! order sent, bounded by [`MAX_HELD`] episodes and [`MAX_HELD_BYTES`].
+//!
+//! # When to send again
+//! zenoh delivers one publisher's puts in order, so an episode the replay lacks while it has a
+//! later one was lost: it goes again after [`RESEND_GAP_AFTER`]. An episode with nothing later
+//! acknowledged may only be waiting in a busy replay's queue, and a resend would add to that
+//! queue: it goes again after [`RESEND_TAIL_AFTER`], or at once to a new replay process (what
+//! had not reached the old one's log is gone).
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -17,10 +24,14 @@ use zenoh::bytes::ZBytes;
 /// How often an actor with unacknowledged episodes asks the replay what it has.
 pub const ACK_EVERY: Duration = Duration::from_millis(250);
 
-/// An episode unacknowledged this long after it was sent is sent again. A replay serves an
-/// acknowledgement within milliseconds of storing an episode; this much later, the episode was
-/// lost on the way or the replay restarted without it.
-pub const RESEND_AFTER: Duration = Duration::from_secs(3);
+/// An episode missing below one the replay has is sent again this long after it was sent (the
+/// replay has had time to store it, and a later one got through).
+pub const RESEND_GAP_AFTER: Duration = Duration::from_secs(1);
+
+/// An episode with nothing later acknowledged is sent again this long after it was sent. With 64
+/// actors on 2 cores, acknowledgements came more than 3 s late often enough that a 3 s bound
+/// resent 4,999 of 4.39 M episodes that had not been lost (`deploy/load-actors.sh`).
+pub const RESEND_TAIL_AFTER: Duration = Duration::from_secs(10);
 
 /// Most unacknowledged episodes an actor holds before it stops taking new ones.
 pub const MAX_HELD: usize = 4096;
@@ -35,6 +46,8 @@ struct Unacked {
     frame: ZBytes,
     bytes: usize,
     sent_at: Instant,
+    /// The replay process it was last sent to (the actor's count of replay tokens seen).
+    replay_epoch: u64,
 }
 
 /// The episodes an actor process has sent and the replay has not acknowledged yet.
@@ -44,6 +57,8 @@ pub struct Outbox {
     held: VecDeque<Unacked>,
     held_bytes: usize,
     resent: u64,
+    /// One past the highest number the replay has acknowledged (0: none).
+    acked_end: u64,
 }
 
 impl Outbox {
@@ -55,6 +70,7 @@ impl Outbox {
             held: VecDeque::new(),
             held_bytes: 0,
             resent: 0,
+            acked_end: 0,
         }
     }
 
@@ -64,8 +80,9 @@ impl Outbox {
     }
 
     /// Numbers `episode` as the next one sent and encodes it: the frame to put, kept (a cheap
-    /// reference to the same bytes) until acknowledged.
-    pub fn send(&mut self, episode: &mut Episode, now: Instant) -> ZBytes {
+    /// reference to the same bytes) until acknowledged; `replay_epoch` names the replay process
+    /// it goes to (a count of the replay processes seen).
+    pub fn send(&mut self, episode: &mut Episode, now: Instant, replay_epoch: u64) -> ZBytes {
         episode.episode_id = self.next_seq;
         episode.incarnation = self.incarnation;
         let frame = encode(episode);
@@ -76,6 +93,7 @@ impl Outbox {
             frame: frame.clone(),
             bytes,
             sent_at: now,
+            replay_epoch,
         });
         self.held_bytes += bytes;
         self.next_seq += 1;
@@ -84,6 +102,8 @@ impl Outbox {
 
     /// Drops what `ack` says the replay has; returns how many episodes that acknowledged.
     pub fn acknowledge(&mut self, ack: &AckReply) -> u64 {
+        let highest = ack.beyond.last().map_or(ack.received, |&n| n + 1);
+        self.acked_end = self.acked_end.max(highest);
         let before = self.held.len();
         let mut beyond = ack.beyond.iter().peekable();
         self.held.retain(|u| {
@@ -97,11 +117,20 @@ impl Outbox {
         (before - self.held.len()) as u64
     }
 
-    /// The frames sent `after` ago or longer and still unacknowledged, marked as sent now.
-    pub fn due(&mut self, now: Instant, after: Duration) -> Vec<ZBytes> {
+    /// The unacknowledged frames to send again now (the module's doc says which), marked as
+    /// sent now to the replay process `replay_epoch`.
+    pub fn due(&mut self, now: Instant, replay_epoch: u64) -> Vec<ZBytes> {
         let mut frames = Vec::new();
+        let acked_end = self.acked_end;
         for u in &mut self.held {
-            if now.saturating_duration_since(u.sent_at) >= after {
+            let waited = now.saturating_duration_since(u.sent_at);
+            let lost = if u.seq < acked_end {
+                waited >= RESEND_GAP_AFTER
+            } else {
+                u.replay_epoch != replay_epoch || waited >= RESEND_TAIL_AFTER
+            };
+            if lost {
+                u.replay_epoch = replay_epoch;
                 u.sent_at = now;
                 frames.push(u.frame.clone());
             }
@@ -174,7 +203,7 @@ mod tests {
         let t0 = Instant::now();
         for _ in 0..n {
             let mut e = fixtures::episode("a", 100, 4);
-            out.send(&mut e, t0);
+            out.send(&mut e, t0, 1);
         }
         (out, t0)
     }
@@ -183,11 +212,11 @@ mod tests {
     fn episodes_are_numbered_in_send_order_and_carry_the_incarnation() {
         let mut out = Outbox::new(9);
         let mut e = fixtures::episode("a", 100, 4);
-        let frame = out.send(&mut e, Instant::now());
+        let frame = out.send(&mut e, Instant::now(), 1);
         assert_eq!((e.episode_id, e.incarnation), (0, 9));
         let back: Episode = tap_proto::decode(&frame.to_bytes(), usize::MAX).unwrap();
         assert_eq!(back, e);
-        out.send(&mut e, Instant::now());
+        out.send(&mut e, Instant::now(), 1);
         assert_eq!(e.episode_id, 1);
         assert_eq!((out.sent(), out.delivered()), (2, 0));
     }
@@ -214,19 +243,22 @@ mod tests {
     }
 
     #[test]
-    fn only_episodes_unacknowledged_for_the_resend_interval_are_due() {
-        let (mut out, t0) = outbox_with(3);
-        assert!(out
-            .due(t0 + Duration::from_secs(1), RESEND_AFTER)
-            .is_empty());
-        let later = t0 + RESEND_AFTER;
-        assert_eq!(out.due(later, RESEND_AFTER).len(), 3);
-        assert!(
-            out.due(later + Duration::from_secs(1), RESEND_AFTER)
-                .is_empty(),
-            "a resend restarts the interval"
-        );
-        assert_eq!(out.resent(), 3);
+    fn a_gap_goes_again_soon_and_the_tail_only_late_or_to_a_new_replay() {
+        let (mut out, t0) = outbox_with(4);
+        out.acknowledge(&AckReply {
+            received: 1,
+            beyond: vec![2],
+        });
+        assert_eq!(out.missing(), "1, 3");
+        assert!(out.due(t0, 1).is_empty(), "just sent");
+        let gap = t0 + RESEND_GAP_AFTER;
+        assert_eq!(out.due(gap, 1).len(), 1, "1 is lost: 2 got through");
+        assert!(out.due(gap, 1).is_empty(), "a resend restarts the wait");
+        assert_eq!(out.due(gap, 2).len(), 1, "3 to a new replay at once");
+        assert!(out.due(gap, 2).is_empty(), "and once");
+        let tail = gap + RESEND_TAIL_AFTER;
+        assert_eq!(out.due(tail, 2).len(), 2, "both, long unacknowledged");
+        assert_eq!(out.resent(), 4);
     }
 
     #[test]
