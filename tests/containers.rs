@@ -448,17 +448,7 @@ async fn compose_deployment_survives_faults() {
     let log = project.logs("learner");
     // Where it resumed: at most one checkpoint period (20 updates, the test's setting) before
     // where it was killed, and not from scratch.
-    let resumed_at = log
-        .lines()
-        .filter(|l| l.contains("resumed from checkpoint"))
-        .find_map(|l| {
-            l.split("updates=")
-                .nth(1)?
-                .split_whitespace()
-                .next()?
-                .parse::<u64>()
-                .ok()
-        })
+    let resumed_at = logged_number(&log, "resumed from checkpoint", "updates")
         .unwrap_or_else(|| panic!("the learner did not resume:\n{log}"));
     assert!(
         resumed_at > 0 && resumed_at + 20 >= status.updates && resumed_at <= l.updates,
@@ -602,17 +592,7 @@ async fn compose_deployment_survives_faults() {
     docker(&["stop", "--time", "20", survivor]);
     let log = text(&docker(&["logs", survivor]))
         + &String::from_utf8_lossy(&docker(&["logs", survivor]).stderr);
-    let published = log
-        .lines()
-        .filter(|l| l.contains("actor stopped"))
-        .find_map(|l| {
-            l.split("episodes=")
-                .nth(1)?
-                .split_whitespace()
-                .next()?
-                .parse::<u64>()
-                .ok()
-        })
+    let published = logged_number(&log, "actor stopped", "episodes")
         .unwrap_or_else(|| panic!("no final count in the actor's log:\n{log}"));
     let (final_stats, _) = observer
         .wait(

@@ -18,16 +18,7 @@ const ACTORS: usize = 8;
 
 /// The count an actor's closing log line gives as published (acknowledged by the replay).
 fn published(name: &str, log: &str) -> u64 {
-    log.lines()
-        .filter(|l| l.contains("actor stopped"))
-        .find_map(|l| {
-            l.split(" episodes=")
-                .nth(1)?
-                .split_whitespace()
-                .next()?
-                .parse()
-                .ok()
-        })
+    logged_number(log, "actor stopped", "episodes")
         .unwrap_or_else(|| panic!("{name}: no closing count in its log:\n{log}"))
 }
 

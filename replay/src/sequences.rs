@@ -79,6 +79,10 @@ impl Sequences {
 
     /// Records an episode; false if it had been received already.
     pub fn mark(&mut self, actor: &str, incarnation: u64, seq: u64) -> bool {
+        // Every insert passes here: no new key string for an actor already known.
+        if let Some(processes) = self.by_actor.get_mut(actor) {
+            return processes.entry(incarnation).or_default().mark(seq);
+        }
         self.by_actor
             .entry(actor.to_owned())
             .or_default()

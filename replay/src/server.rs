@@ -531,14 +531,7 @@ impl Shared {
             ));
             return self.reject(key, &reject);
         }
-        let stored = StoredEpisode {
-            steps: episode.transitions(),
-            incarnation: episode.incarnation,
-            seq: episode.episode_id,
-            actor_id: episode.actor_id,
-            policy_version: episode.policy_version,
-            frame: payload,
-        };
+        let stored = StoredEpisode::new(episode, payload);
         match self.core().insert(stored) {
             Ok(true) => self.inserted.notify_waiters(),
             Ok(false) => {}

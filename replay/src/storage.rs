@@ -147,14 +147,7 @@ fn read_full(reader: &mut impl Read, buf: &mut [u8]) -> io::Result<bool> {
 /// Decodes a stored frame back into what the table keeps.
 pub fn stored_from_frame(frame: Vec<u8>) -> Result<StoredEpisode, tap_proto::Reject> {
     let episode: Episode = decode(&frame, MAX_MESSAGE_BYTES)?;
-    Ok(StoredEpisode {
-        steps: episode.transitions(),
-        incarnation: episode.incarnation,
-        seq: episode.episode_id,
-        actor_id: episode.actor_id,
-        policy_version: episode.policy_version,
-        frame,
-    })
+    Ok(StoredEpisode::new(episode, frame))
 }
 
 /// Writes `bytes` to `path` atomically: temporary file, fsync, rename, fsync of the folder.

@@ -24,6 +24,20 @@ pub struct StoredEpisode {
     pub policy_version: u64,
 }
 
+impl StoredEpisode {
+    /// What the table keeps of `episode`, validated and arrived as `frame`.
+    pub fn new(episode: tap_proto::Episode, frame: Vec<u8>) -> Self {
+        Self {
+            steps: episode.transitions(),
+            incarnation: episode.incarnation,
+            seq: episode.episode_id,
+            actor_id: episode.actor_id,
+            policy_version: episode.policy_version,
+            frame,
+        }
+    }
+}
+
 /// What [`Table::take_oldest`] took out of the table.
 #[derive(Debug, Default)]
 pub struct Taken {

@@ -8,14 +8,8 @@ use tap_replay::table::StoredEpisode;
 
 fn stored(actor: &str, id: u64, steps: u32) -> StoredEpisode {
     let episode = fixtures::episode(actor, id, steps);
-    StoredEpisode {
-        policy_version: episode.policy_version,
-        frame: encode(&episode),
-        actor_id: actor.into(),
-        incarnation: episode.incarnation,
-        seq: id,
-        steps: u64::from(steps),
-    }
+    let frame = encode(&episode);
+    StoredEpisode::new(episode, frame)
 }
 
 #[test]

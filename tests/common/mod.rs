@@ -179,6 +179,20 @@ pub fn wait_stats(
     panic!("timed out waiting for {what}; last stats: {last:#?}");
 }
 
+/// The number after ` field=` on the first log line that contains `marker` and has it
+/// (tracing's `key=value` fields), e.g. `logged_number(log, "actor stopped", "episodes")`.
+pub fn logged_number(log: &str, marker: &str, field: &str) -> Option<u64> {
+    let key = format!(" {field}=");
+    log.lines().filter(|l| l.contains(marker)).find_map(|l| {
+        l.split(key.as_str())
+            .nth(1)?
+            .split_whitespace()
+            .next()?
+            .parse()
+            .ok()
+    })
+}
+
 /// Waits until the replay of `run` at `endpoint` publishes its stats.
 pub fn wait_replay_up(endpoint: &str, run: &str) -> ReplayStats {
     wait_stats(endpoint, run, Duration::from_secs(30), "the replay", |_| {
