@@ -280,6 +280,43 @@ pub struct StorageState {
     pub log_bytes: u64,
     /// Last time the state file was written (ms since the Unix epoch).
     pub last_checkpoint_unix_ms: u64,
+    /// What the replay holds in memory.
+    #[serde(default)]
+    pub memory: MemoryState,
+}
+
+/// The replay's memory: an index entry per stored episode, and the frames used lately up to a
+/// bound; every other frame is read from the episode log when sampled.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MemoryState {
+    /// Bytes of frames the cache may hold (`--memory-mb`).
+    pub cache_limit_bytes: u64,
+    /// Bytes of frames it holds.
+    pub cache_bytes: u64,
+    /// Episodes whose frames it holds.
+    pub cache_episodes: u64,
+    /// Bytes of the index (an entry per stored episode).
+    pub index_bytes: u64,
+    /// Sampled frames found in the cache, since start.
+    pub cache_hits: u64,
+    /// Sampled frames read from the log instead, since start.
+    pub cache_misses: u64,
+    /// Bytes read from the log for them.
+    pub log_read_bytes: u64,
+    /// The process's resident memory (`VmRSS`; 0 where the system does not say).
+    pub resident_bytes: u64,
+}
+
+impl MemoryState {
+    /// Hits over hits and misses (1 before any sample).
+    pub fn hit_rate(&self) -> f64 {
+        let total = self.cache_hits + self.cache_misses;
+        if total == 0 {
+            1.0
+        } else {
+            self.cache_hits as f64 / total as f64
+        }
+    }
 }
 
 /// An actor's request for permission to insert episodes (the rate limiter's insert side).

@@ -14,12 +14,14 @@
 //!   when the insert gate flips), and answers `get`s on that key with the latest snapshot;
 //! - watches `tap/<run>/alive/actor/*` and holds `tap/<run>/alive/replay/<id>`.
 
+use crate::cache::FrameCache;
 use crate::rate_limiter::{RateLimiter, RateLimiterConfig};
 use crate::sequences::Sequences;
 use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState, StorageError};
 use crate::table::{StoredEpisode, Table};
+use bytes::Bytes;
 use rand_pcg::Pcg64;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -27,7 +29,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tap_proto::keys::{Role, RunKeys};
 use tap_proto::{
     decode, encode, encode_sample_batch, AckRequest, ActorStats, AdmitReply, AdmitRequest, Episode,
-    RejectCounter, ReplayStats, SampleReply, SampleRequest, StorageState, PROTOCOL_VERSION,
+    MemoryState, RejectCounter, ReplayStats, SampleReply, SampleRequest, StorageState,
+    PROTOCOL_VERSION,
 };
 use tokio::sync::Notify;
 use zenoh::sample::SampleKind;
@@ -94,6 +97,8 @@ pub struct ReplayConfig {
     pub dir: PathBuf,
     /// Transitions stored before FIFO eviction.
     pub capacity_transitions: u64,
+    /// Bytes of episode frames held in memory (the cache); the rest are read from the log.
+    pub memory_bytes: u64,
     /// The rate limiter.
     pub rate_limiter: RateLimiterConfig,
     /// Checkpoint period (fsync of the log + state file).
@@ -172,6 +177,10 @@ fn now_ms() -> u64 {
 /// Everything the tasks share, behind one lock (each critical section is short).
 struct Core {
     table: Table,
+    /// Frames held in memory.
+    cache: FrameCache,
+    /// One name per actor, shared by its index entries.
+    actor_names: HashSet<Arc<str>>,
     /// Episodes the `fifo` mode discarded because an older policy acted them.
     episodes_discarded_stale: u64,
     /// The `fifo` mode: the oldest policy version its learner will still train on, which
@@ -232,13 +241,15 @@ impl Core {
         let mut dead_records = 0;
         let restored_episodes = restored.episodes.len() as u64;
         let mut transitions = restored.header.base_transitions;
-        for episode in restored.episodes {
+        let mut actor_names = HashSet::new();
+        for mut episode in restored.episodes {
+            episode.actor_id = intern(&mut actor_names, &episode.actor_id);
             sequences.mark(&episode.actor_id, episode.incarnation, episode.seq);
-            let a = actors.entry(episode.actor_id.clone()).or_default();
+            let a = actors.entry(episode.actor_id.to_string()).or_default();
             a.episodes += 1;
             a.transitions += episode.steps;
             transitions += episode.steps;
-            for old in table.insert(episode) {
+            for old in table.insert(episode).1 {
                 dead_records += 1;
                 count_dropped(&mut dropped, &old);
             }
@@ -266,6 +277,8 @@ impl Core {
         }
         Ok(Self {
             table,
+            cache: FrameCache::new(config.memory_bytes),
+            actor_names,
             episodes_discarded_stale: 0,
             keep_from_version: 0,
             limiter,
@@ -309,6 +322,9 @@ impl Core {
             self.dead_records += 1;
             count_dropped(&mut self.dropped, old);
         }
+        for old in &taken.stale {
+            self.cache.remove(old.record);
+        }
         // Each episode once, across crashes too: a taken episode left in the log would come
         // back at restart as fresh. The queue is one batch long, so the rewrite is small.
         if self.dead_records > 0 {
@@ -350,32 +366,38 @@ impl Core {
         Some(granted)
     }
 
-    /// Stores one validated episode frame: log first, then the table. A resend of an episode
-    /// already received is counted against its actor and dropped (`Ok(false)`).
-    fn insert(&mut self, stored: StoredEpisode) -> Result<bool> {
+    /// Stores one validated episode, arrived as `frame`: log first, then the index and the
+    /// cache. A resend of an episode already received is counted against its actor and dropped
+    /// (`Ok(false)`).
+    fn insert(&mut self, episode: Episode, frame: Vec<u8>) -> Result<bool> {
         if self
             .sequences
-            .has(&stored.actor_id, stored.incarnation, stored.seq)
+            .has(&episode.actor_id, episode.incarnation, episode.episode_id)
         {
             self.actors
-                .entry(stored.actor_id.clone())
+                .entry(episode.actor_id.clone())
                 .or_default()
                 .duplicates += 1;
             return Ok(false);
         }
-        if let Err(e) = self.log.append(&stored.frame) {
-            self.insert_failures += 1;
-            return Err(e.into());
-        }
+        let location = match self.log.append(&frame) {
+            Ok(location) => location,
+            Err(e) => {
+                self.insert_failures += 1;
+                return Err(e.into());
+            }
+        };
+        let mut stored = StoredEpisode::new(episode, location);
+        stored.actor_id = intern(&mut self.actor_names, &stored.actor_id);
         self.sequences
             .mark(&stored.actor_id, stored.incarnation, stored.seq);
         if self.limiter.config().samples_per_insert.is_some() {
-            match self.reservations.get_mut(&stored.actor_id) {
+            match self.reservations.get_mut(&*stored.actor_id) {
                 Some((n, _)) if *n > 0 => *n -= 1,
                 _ => self.inserts_without_grant += 1,
             }
         }
-        let actor = self.actors.entry(stored.actor_id.clone()).or_default();
+        let actor = self.actors.entry(stored.actor_id.to_string()).or_default();
         actor.episodes += 1;
         actor.transitions += stored.steps;
         actor.last_policy_version = stored.policy_version;
@@ -383,10 +405,13 @@ impl Core {
         self.episodes_inserted += 1;
         self.transitions_inserted += stored.steps;
         self.limiter.inserted(self.table.len() + 1);
-        for old in self.table.insert(stored) {
+        let (record, evicted) = self.table.insert(stored);
+        self.cache.put(record, Bytes::from(frame));
+        for old in evicted {
             self.dead_records += 1;
             self.episodes_evicted += 1;
             count_dropped(&mut self.dropped, &old);
+            self.cache.remove(old.record);
         }
         // Compact once the log holds more dead episodes than live ones. The episode is stored
         // whether or not that succeeds (a full disk keeps the longer log until it has room).
@@ -403,8 +428,10 @@ impl Core {
         // The new header stands for every episode received so far; the records kept after it
         // mark theirs again at restore, which changes nothing.
         self.dropped.sequences.clone_from(&self.sequences);
-        self.log
-            .compact(&self.dropped, self.table.iter().map(|e| &**e))?;
+        let moved = self
+            .log
+            .compact(&self.dropped, self.table.iter().map(|e| &e.location))?;
+        self.table.relocate(moved);
         tracing::debug!(
             dropped = self.dead_records,
             kept = self.table.len(),
@@ -420,6 +447,20 @@ impl Core {
         self.log.checkpoint(&self.state)?;
         self.last_checkpoint_ms = self.state.saved_unix_ms;
         Ok(())
+    }
+
+    fn memory(&self) -> MemoryState {
+        let cache = self.cache.state();
+        MemoryState {
+            cache_limit_bytes: cache.limit,
+            cache_bytes: cache.bytes,
+            cache_episodes: cache.frames,
+            index_bytes: self.table.len() * StoredEpisode::INDEX_BYTES,
+            cache_hits: cache.hits,
+            cache_misses: cache.misses,
+            log_read_bytes: cache.read_bytes,
+            resident_bytes: resident_bytes().unwrap_or(0),
+        }
     }
 
     fn stats(&mut self, config: &ReplayConfig, started: Instant) -> ReplayStats {
@@ -479,15 +520,37 @@ impl Core {
                 restored_episodes: self.restored_episodes,
                 log_bytes: self.log.bytes(),
                 last_checkpoint_unix_ms: self.last_checkpoint_ms,
+                memory: self.memory(),
             },
         }
     }
 }
 
+/// This process's resident memory, from `/proc/self/status` (Linux).
+fn resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// The one shared copy of actor name `id`.
+fn intern(names: &mut HashSet<Arc<str>>, id: &str) -> Arc<str> {
+    if let Some(name) = names.get(id) {
+        return name.clone();
+    }
+    let name: Arc<str> = id.into();
+    names.insert(name.clone());
+    name
+}
+
 fn count_dropped(header: &mut LogHeader, old: &StoredEpisode) {
     header.base_episodes += 1;
     header.base_transitions += old.steps;
-    let c: &mut ActorCounts = header.base_actors.entry(old.actor_id.clone()).or_default();
+    let c: &mut ActorCounts = header
+        .base_actors
+        .entry(old.actor_id.to_string())
+        .or_default();
     c.episodes += 1;
     c.transitions += old.steps;
 }
@@ -531,13 +594,82 @@ impl Shared {
             ));
             return self.reject(key, &reject);
         }
-        let stored = StoredEpisode::new(episode, payload);
-        match self.core().insert(stored) {
+        match self.core().insert(episode, payload) {
             Ok(true) => self.inserted.notify_waiters(),
             Ok(false) => {}
             // The disk refused it: the episode is neither stored nor acknowledged, so its actor
             // sends it again.
             Err(e) => tracing::error!("storing an episode failed, not acknowledged: {e:#}"),
+        }
+    }
+
+    /// The frames of `batch`, in order: from the cache, the others read from the log off the
+    /// async threads (and then cached). `taken`: the episodes have left the table (the `fifo`
+    /// mode), so their frames leave the cache rather than stay for another sample.
+    async fn frames(
+        &self,
+        batch: &[Arc<StoredEpisode>],
+        taken: bool,
+    ) -> Result<Vec<Bytes>, String> {
+        let mut frames: Vec<Option<Bytes>> = {
+            let mut core = self.core();
+            batch
+                .iter()
+                .map(|e| {
+                    if taken {
+                        core.cache.take(e.record)
+                    } else {
+                        core.cache.get(e.record)
+                    }
+                })
+                .collect()
+        };
+        let missing: Vec<(usize, crate::storage::Location)> = frames
+            .iter()
+            .enumerate()
+            .filter(|(_, frame)| frame.is_none())
+            .map(|(i, _)| (i, batch[i].location.clone()))
+            .collect();
+        if !missing.is_empty() {
+            let read = tokio::task::spawn_blocking(move || {
+                missing
+                    .into_iter()
+                    .map(|(i, location)| location.read().map(|frame| (i, Bytes::from(frame))))
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .await
+            .map_err(|e| format!("the log-reading task: {e}"))?
+            .map_err(|e| e.to_string())?;
+            let mut core = self.core();
+            for (i, frame) in read {
+                core.cache.count_read(frame.len() as u64);
+                if !taken {
+                    core.cache.put(batch[i].record, frame.clone());
+                }
+                frames[i] = Some(frame);
+            }
+        }
+        Ok(frames.into_iter().flatten().collect())
+    }
+
+    /// The reply carrying `batch`, or why it could not be read.
+    async fn reply_with(
+        &self,
+        batch: &[Arc<StoredEpisode>],
+        transitions_inserted: u64,
+        taken: bool,
+    ) -> Vec<u8> {
+        match self.frames(batch, taken).await {
+            Ok(frames) => {
+                let frames: Vec<&[u8]> = frames.iter().map(|f| &f[..]).collect();
+                encode_sample_batch(&frames, transitions_inserted)
+            }
+            Err(e) => {
+                tracing::error!("reading sampled episodes from the log failed: {e}");
+                encode(&SampleReply::NotReady {
+                    reason: format!("reading the episode log: {e}"),
+                })
+            }
         }
     }
 
@@ -565,8 +697,7 @@ impl Shared {
             // deadline.
             self.room.notify_waiters();
             if let Some((batch, transitions)) = taken {
-                let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
-                return encode_sample_batch(&frames, transitions);
+                return self.reply_with(&batch, transitions, true).await;
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
                 let core = self.core();
@@ -604,7 +735,7 @@ impl Shared {
             let notified = self.inserted.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            {
+            let drawn = {
                 let mut core = self.core();
                 if !core.limiter.can_ever_sample(n) {
                     break encode(&SampleReply::NotReady {
@@ -620,19 +751,21 @@ impl Shared {
                     core.limiter.sampled(n);
                     core.state.episodes_sampled += n;
                     core.state.sample_batches += 1;
-                    let transitions = core.transitions_inserted;
                     if counted_wait {
                         core.waiting_samplers -= 1;
                     }
-                    drop(core);
-                    self.room.notify_waiters();
-                    let frames: Vec<&[u8]> = batch.iter().map(|e| e.frame.as_slice()).collect();
-                    return encode_sample_batch(&frames, transitions);
+                    Some((batch, core.transitions_inserted))
+                } else {
+                    if !counted_wait {
+                        core.waiting_samplers += 1;
+                        counted_wait = true;
+                    }
+                    None
                 }
-                if !counted_wait {
-                    core.waiting_samplers += 1;
-                    counted_wait = true;
-                }
+            };
+            if let Some((batch, transitions)) = drawn {
+                self.room.notify_waiters();
+                return self.reply_with(&batch, transitions, false).await;
             }
             if tokio::time::timeout_at(deadline, notified).await.is_err() {
                 let core = self.core();
@@ -944,7 +1077,8 @@ pub fn read_stored(dir: &std::path::Path, capacity_transitions: u64) -> Result<V
     table
         .iter()
         .map(|e| {
-            decode::<Episode>(&e.frame, usize::MAX).map_err(|r| ReplayError::Decode(r.to_string()))
+            let frame = e.location.read()?;
+            decode::<Episode>(&frame, usize::MAX).map_err(|r| ReplayError::Decode(r.to_string()))
         })
         .collect()
 }

@@ -19,13 +19,25 @@
 //! synced and renamed over the old one, so a reader sees either the old or the new file, whole.
 //! Frames are decoded and validated again on restore: a log from another protocol version is
 //! refused rather than served.
+//!
+//! # Serving from the log
+//! The log is also where the episodes are read from: the table in memory holds only an index
+//! entry per episode, its [`Location`] (which file, which byte, how long), and sampling reads
+//! the frames it does not find in the [`cache`](crate::cache) with positioned reads
+//! (`pread`), which need no lock on the file and no seek shared with the writer. A record read
+//! back is checked against its length and CRC again, so a disk that changed bytes under a
+//! running replay is reported rather than served. Compaction writes a new file and hands back
+//! where each kept record now lies; locations into the old file stay readable (an open file
+//! outlives its rename) until the last one is dropped.
 
 use crate::table::StoredEpisode;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use tap_proto::{decode, Episode, MAX_MESSAGE_BYTES};
 
 const MAGIC: &[u8; 8] = b"TAPLOG01";
@@ -99,11 +111,85 @@ fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StorageError + '_ {
     }
 }
 
+/// One generation of the log file, open for positioned reads.
+#[derive(Debug)]
+pub struct LogFile {
+    file: File,
+    path: PathBuf,
+}
+
+impl LogFile {
+    fn open(path: &Path) -> Result<Arc<Self>, StorageError> {
+        let file = File::open(path).map_err(io_err(path))?;
+        Ok(Arc::new(Self {
+            file,
+            path: path.to_owned(),
+        }))
+    }
+}
+
+/// Where one episode's record lies in the log.
+#[derive(Clone, Debug)]
+pub struct Location {
+    file: Arc<LogFile>,
+    /// First byte of the record (its length prefix).
+    offset: u64,
+    /// Bytes of the frame.
+    len: u32,
+}
+
+impl Location {
+    /// Bytes of the frame.
+    pub fn frame_len(&self) -> usize {
+        self.len as usize
+    }
+
+    /// First byte of the record in its file.
+    pub fn offset(&self) -> u64 {
+        self.offset
+    }
+
+    /// A location in no log (`/dev/null`), for the table's own tests.
+    #[cfg(test)]
+    pub(crate) fn unreadable() -> Self {
+        Self {
+            file: LogFile::open(Path::new("/dev/null")).expect("/dev/null opens"),
+            offset: 0,
+            len: 0,
+        }
+    }
+
+    /// Reads the frame back, checking the record's length and CRC again.
+    pub fn read(&self) -> Result<Vec<u8>, StorageError> {
+        let LogFile { file, path } = &*self.file;
+        let mut prefix = [0u8; 8];
+        file.read_exact_at(&mut prefix, self.offset)
+            .map_err(io_err(path))?;
+        let mut frame = vec![0u8; self.len as usize];
+        file.read_exact_at(&mut frame, self.offset + 8)
+            .map_err(io_err(path))?;
+        let (len, crc) = prefix.split_at(4);
+        let intact = len == self.len.to_le_bytes()
+            && crc == crc32fast::hash(&frame).to_le_bytes().as_slice();
+        if !intact {
+            return Err(StorageError::Corrupt {
+                path: path.clone(),
+                message: format!(
+                    "the record at byte {} changed on disk after it was written (length or CRC \
+                     mismatch)",
+                    self.offset
+                ),
+            });
+        }
+        Ok(frame)
+    }
+}
+
 /// What [`EpisodeLog::open`] found on disk.
 pub struct Restored {
     /// The log header.
     pub header: LogHeader,
-    /// The episodes in the log, oldest first.
+    /// The episodes in the log, oldest first, as index entries (their frames stay on disk).
     pub episodes: Vec<StoredEpisode>,
     /// The saved sampling counters (default if none were saved).
     pub state: ReplayState,
@@ -115,6 +201,8 @@ pub struct Restored {
 pub struct EpisodeLog {
     dir: PathBuf,
     writer: BufWriter<File>,
+    /// The current file, for the locations of the records appended to it.
+    reader: Arc<LogFile>,
     bytes: u64,
     records: u64,
 }
@@ -144,12 +232,6 @@ fn read_full(reader: &mut impl Read, buf: &mut [u8]) -> io::Result<bool> {
     }
 }
 
-/// Decodes a stored frame back into what the table keeps.
-pub fn stored_from_frame(frame: Vec<u8>) -> Result<StoredEpisode, tap_proto::Reject> {
-    let episode: Episode = decode(&frame, MAX_MESSAGE_BYTES)?;
-    Ok(StoredEpisode::new(episode, frame))
-}
-
 /// Writes `bytes` to `path` atomically: temporary file, fsync, rename, fsync of the folder.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), StorageError> {
     let tmp = path.with_extension("tmp");
@@ -172,7 +254,8 @@ fn sync_dir(path: &Path) -> Result<(), StorageError> {
 }
 
 impl EpisodeLog {
-    /// Opens (or creates) the log in `dir` and reads back everything it holds.
+    /// Opens (or creates) the log in `dir` and reads back everything it holds: each record is
+    /// validated and indexed, one at a time, so memory holds one frame whatever the log's size.
     pub fn open(dir: &Path) -> Result<(Self, Restored), StorageError> {
         fs::create_dir_all(dir).map_err(io_err(dir))?;
         let path = dir.join(LOG_FILE);
@@ -215,6 +298,7 @@ impl EpisodeLog {
         let header: LogHeader =
             serde_json::from_slice(&json).map_err(|e| corrupt(format!("header: {e}")))?;
         let mut good = (MAGIC.len() + 8 + header_len) as u64;
+        let reader_file = LogFile::open(&path)?;
         let mut episodes = Vec::new();
         loop {
             let mut crc = [0u8; 4];
@@ -241,9 +325,14 @@ impl EpisodeLog {
                     episodes.len()
                 )));
             }
-            let stored = stored_from_frame(frame)
+            let episode: Episode = decode(&frame, MAX_MESSAGE_BYTES)
                 .map_err(|e| corrupt(format!("record at byte {good}: {e}")))?;
-            episodes.push(stored);
+            let location = Location {
+                file: reader_file.clone(),
+                offset: good,
+                len: frame_len as u32,
+            };
+            episodes.push(StoredEpisode::new(episode, location));
             good += 8 + frame_len as u64;
         }
         drop(reader);
@@ -272,6 +361,7 @@ impl EpisodeLog {
             Self {
                 dir: dir.to_owned(),
                 writer: BufWriter::new(file),
+                reader: reader_file,
                 bytes: good,
                 records,
             },
@@ -303,18 +393,24 @@ impl EpisodeLog {
         self.records
     }
 
-    /// Appends one validated episode frame and hands it to the OS. If that fails (a full disk),
-    /// the log is cut back to its last whole record, so that the records appended once space
-    /// returns follow it directly and a restart reads every one of them.
-    pub fn append(&mut self, frame: &[u8]) -> Result<(), StorageError> {
+    /// Appends one validated episode frame and hands it to the OS (so that a positioned read
+    /// finds it at once); returns where it lies. If that fails (a full disk), the log is cut back
+    /// to its last whole record, so that the records appended once space returns follow it
+    /// directly and a restart reads every one of them.
+    pub fn append(&mut self, frame: &[u8]) -> Result<Location, StorageError> {
         let path = self.path();
         let written =
             write_record(&mut self.writer, frame).and_then(|n| self.writer.flush().map(|()| n));
         match written {
             Ok(n) => {
+                let location = Location {
+                    file: self.reader.clone(),
+                    offset: self.bytes,
+                    len: frame.len() as u32,
+                };
                 self.bytes += n;
                 self.records += 1;
-                Ok(())
+                Ok(location)
             }
             Err(e) => {
                 if let Err(cut) = self.cut_back() {
@@ -352,23 +448,26 @@ impl EpisodeLog {
     }
 
     /// Rewrites the log to hold only `live` (the table's episodes, oldest first) under `header`
-    /// (which must count everything dropped), replacing the old log atomically.
+    /// (which must count everything dropped), replacing the old log atomically; returns where
+    /// each kept record lies in the new file, in `live`'s order. The records are copied from the
+    /// log itself (checked again as they are read), so compaction needs no frame in memory.
     pub fn compact<'a>(
         &mut self,
         header: &LogHeader,
-        live: impl Iterator<Item = &'a StoredEpisode>,
-    ) -> Result<(), StorageError> {
+        live: impl Iterator<Item = &'a Location>,
+    ) -> Result<Vec<Location>, StorageError> {
         let path = self.path();
         let tmp = path.with_extension("compact");
         let mut bytes = 0;
-        let mut records = 0;
+        let mut kept = Vec::new();
         let written = (|| {
             let file = File::create(&tmp).map_err(io_err(&tmp))?;
             let mut out = BufWriter::new(file);
             bytes += write_header(&mut out, header).map_err(io_err(&tmp))?;
-            for episode in live {
-                bytes += write_record(&mut out, &episode.frame).map_err(io_err(&tmp))?;
-                records += 1;
+            for location in live {
+                let frame = location.read()?;
+                kept.push((bytes, location.len));
+                bytes += write_record(&mut out, &frame).map_err(io_err(&tmp))?;
             }
             let file = out.into_inner().map_err(|e| io_err(&tmp)(e.into_error()))?;
             file.sync_all().map_err(io_err(&tmp))
@@ -385,9 +484,18 @@ impl EpisodeLog {
             .open(&path)
             .map_err(io_err(&path))?;
         file.seek(SeekFrom::End(0)).map_err(io_err(&path))?;
+        let reader = LogFile::open(&path)?;
         self.writer = BufWriter::new(file);
+        self.reader = reader;
         self.bytes = bytes;
-        self.records = records;
-        Ok(())
+        self.records = kept.len() as u64;
+        Ok(kept
+            .into_iter()
+            .map(|(offset, len)| Location {
+                file: self.reader.clone(),
+                offset,
+                len,
+            })
+            .collect())
     }
 }

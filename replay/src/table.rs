@@ -1,19 +1,27 @@
-//! Whole-episode storage bounded by transitions, with FIFO eviction and uniform sampling.
+//! The index of the stored episodes, bounded by transitions, with FIFO eviction and uniform
+//! sampling.
 //!
-//! Episodes are kept as the validated wire frames they arrived in: sampling splices frames into
-//! a reply without decoding or copying episodes (see `tap_proto::encode_sample_batch`).
+//! An entry is what sampling, eviction and the counters need of an episode, and where its
+//! validated wire frame lies in the episode log; the frames themselves stay on disk and in the
+//! byte-bounded [`cache`](crate::cache), so the table's memory is a few dozen bytes per episode
+//! whatever the episodes' size. Sampling splices frames into a reply without decoding them (see
+//! `tap_proto::encode_sample_batch`).
 
+use crate::storage::Location;
 use rand::Rng;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-/// One stored episode.
-#[derive(Clone, Debug, PartialEq)]
+/// One stored episode: its index entry.
+#[derive(Clone, Debug)]
 pub struct StoredEpisode {
-    /// The validated `Episode` frame.
-    pub frame: Vec<u8>,
-    /// The publishing actor.
-    pub actor_id: String,
+    /// Where its validated `Episode` frame lies in the log.
+    pub location: Location,
+    /// Its number in this table, from 0 in the order of insertion (the cache's key: it does not
+    /// change when compaction moves the frame).
+    pub record: u64,
+    /// The publishing actor (one allocation per actor, shared by its entries).
+    pub actor_id: Arc<str>,
     /// Its process ([`tap_proto::Episode::incarnation`]).
     pub incarnation: u64,
     /// The episode's number within that process ([`tap_proto::Episode::episode_id`]).
@@ -25,17 +33,23 @@ pub struct StoredEpisode {
 }
 
 impl StoredEpisode {
-    /// What the table keeps of `episode`, validated and arrived as `frame`.
-    pub fn new(episode: tap_proto::Episode, frame: Vec<u8>) -> Self {
+    /// What the table keeps of `episode`, validated and logged at `location` (the table numbers
+    /// it when it is inserted).
+    pub fn new(episode: tap_proto::Episode, location: Location) -> Self {
         Self {
             steps: episode.transitions(),
             incarnation: episode.incarnation,
             seq: episode.episode_id,
-            actor_id: episode.actor_id,
+            actor_id: episode.actor_id.into(),
             policy_version: episode.policy_version,
-            frame,
+            record: 0,
+            location,
         }
     }
+
+    /// Memory one entry takes in the table (the entry, its reference count and its slot), for
+    /// the stats.
+    pub const INDEX_BYTES: u64 = (std::mem::size_of::<Self>() + 16 + 8) as u64;
 }
 
 /// What [`Table::take_oldest`] took out of the table.
@@ -53,6 +67,7 @@ pub struct Table {
     episodes: VecDeque<Arc<StoredEpisode>>,
     transitions: u64,
     capacity: u64,
+    next_record: u64,
 }
 
 impl Table {
@@ -62,6 +77,7 @@ impl Table {
             episodes: VecDeque::new(),
             transitions: 0,
             capacity,
+            next_record: 0,
         }
     }
 
@@ -85,8 +101,12 @@ impl Table {
         self.capacity
     }
 
-    /// Stores `episode`, evicting the oldest episodes beyond capacity; returns the evicted ones.
-    pub fn insert(&mut self, episode: StoredEpisode) -> Vec<Arc<StoredEpisode>> {
+    /// Stores `episode` under the next record number (returned with the evicted), evicting the
+    /// oldest episodes beyond capacity.
+    pub fn insert(&mut self, mut episode: StoredEpisode) -> (u64, Vec<Arc<StoredEpisode>>) {
+        episode.record = self.next_record;
+        self.next_record += 1;
+        let record = episode.record;
         self.transitions += episode.steps;
         self.episodes.push_back(Arc::new(episode));
         let mut evicted = Vec::new();
@@ -96,7 +116,17 @@ impl Table {
                 evicted.push(old);
             }
         }
-        evicted
+        (record, evicted)
+    }
+
+    /// Points the entries, oldest first, at where compaction moved their frames.
+    pub fn relocate(&mut self, locations: Vec<Location>) {
+        debug_assert_eq!(locations.len(), self.episodes.len());
+        for (entry, location) in self.episodes.iter_mut().zip(locations) {
+            let mut moved = StoredEpisode::clone(entry);
+            moved.location = location;
+            *entry = Arc::new(moved);
+        }
     }
 
     /// `n` episodes drawn uniformly with replacement (empty if the table is).
@@ -146,7 +176,8 @@ mod tests {
 
     fn versioned(id: u8, steps: u64, policy_version: u64) -> StoredEpisode {
         StoredEpisode {
-            frame: vec![id],
+            location: Location::unreadable(),
+            record: 0,
             actor_id: "a".into(),
             incarnation: 1,
             seq: u64::from(id),
@@ -162,7 +193,7 @@ mod tests {
             t.insert(versioned(id, 10, version));
         }
         let taken = t.take_oldest(2, 2);
-        let ids = |v: &[Arc<StoredEpisode>]| v.iter().map(|e| e.frame[0]).collect::<Vec<_>>();
+        let ids = |v: &[Arc<StoredEpisode>]| v.iter().map(|e| e.seq).collect::<Vec<_>>();
         assert_eq!(ids(&taken.stale), [1, 3]);
         assert_eq!(ids(&taken.batch), [2, 4]);
         assert_eq!((t.len(), t.transitions()), (1, 10));
@@ -179,14 +210,15 @@ mod tests {
     #[test]
     fn evicts_oldest_beyond_capacity() {
         let mut t = Table::new(40);
-        assert!(t.insert(ep(1, 16)).is_empty());
-        assert!(t.insert(ep(2, 16)).is_empty());
-        let evicted = t.insert(ep(3, 16));
+        assert!(t.insert(ep(1, 16)).1.is_empty());
+        assert!(t.insert(ep(2, 16)).1.is_empty());
+        let (record, evicted) = t.insert(ep(3, 16));
+        assert_eq!(record, 2);
         assert_eq!(evicted.len(), 1);
-        assert_eq!(evicted[0].frame, [1]);
+        assert_eq!(evicted[0].seq, 1);
         assert_eq!((t.len(), t.transitions()), (2, 32));
         // An episode larger than the capacity is still kept, alone.
-        let evicted = t.insert(ep(4, 100));
+        let (_, evicted) = t.insert(ep(4, 100));
         assert_eq!(evicted.len(), 2);
         assert_eq!((t.len(), t.transitions()), (1, 100));
     }
@@ -200,7 +232,7 @@ mod tests {
         let mut rng = Pcg64::new(3, 5);
         let mut counts = [0usize; 4];
         for e in t.sample(40_000, &mut rng) {
-            counts[e.frame[0] as usize] += 1;
+            counts[e.seq as usize] += 1;
         }
         for c in counts {
             assert!((9_000..11_000).contains(&c), "{counts:?}");

@@ -4,19 +4,19 @@ use crate::error::{AnalysisError, Result};
 use clap::{Args, Subcommand};
 use rand::Rng;
 use rand_pcg::Pcg64;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use tap_actor::env::{registry, Split, VectorEnv};
 use tap_actor::objects::ObjectsConfig;
-use tap_proto::keys::RunKeys;
-use tap_proto::{encode, SampleReply, SampleRequest, ZenohArgs};
+use tap_proto::encode;
 
 /// The benchmarks.
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Environment steps/s on one thread, random actions, auto-reset included.
     Env(EnvBenchArgs),
-    /// Replay insert and sample throughput over loopback zenoh (in-process server and client).
-    Replay(ReplayBenchArgs),
+    /// Replay insert and sample throughput over loopback zenoh (in-process server and client),
+    /// in memory or from a log beyond it.
+    Replay(crate::bench_replay::ReplayBenchArgs),
     /// Learner updates/s for a config, on batches of real episodes of its task, with the update's
     /// FLOPs, the CPU's own matrix-product rate at its shapes, and libtorch's operator counts.
     Learner(LearnerBenchArgs),
@@ -65,31 +65,11 @@ pub struct EnvBenchArgs {
     objects: tap_run::config_args::ObjectsArg,
 }
 
-/// Arguments of `tap bench replay`.
-#[derive(Args, Debug)]
-pub struct ReplayBenchArgs {
-    /// Episodes to insert.
-    #[arg(long, default_value_t = 20_000)]
-    episodes: u64,
-    /// Transitions per episode (CircleSquare-shaped episodes).
-    #[arg(long, default_value_t = 16)]
-    steps: u32,
-    /// Episodes per sample batch.
-    #[arg(long, default_value_t = 8)]
-    batch: u32,
-    /// Seconds of sampling.
-    #[arg(long, default_value_t = 3.0)]
-    seconds: f64,
-    /// Loopback port for the in-process replay.
-    #[arg(long, default_value_t = 17447)]
-    port: u16,
-}
-
 /// `tap bench`: runs one benchmark.
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(args) => bench_env(args),
-        BenchCommand::Replay(args) => crate::runtime()?.block_on(bench_replay(args)),
+        BenchCommand::Replay(args) => crate::runtime()?.block_on(crate::bench_replay::run(args)),
         BenchCommand::Learner(args) => bench_learner(args),
         BenchCommand::Perception(args) => crate::perception::run(args),
         BenchCommand::Broadcast(args) => {
@@ -285,142 +265,6 @@ fn thread_cpu_seconds() -> Option<f64> {
     let utime: f64 = fields.get(11)?.parse().ok()?;
     let stime: f64 = fields.get(12)?.parse().ok()?;
     Some((utime + stime) / 100.0)
-}
-
-async fn bench_replay(args: ReplayBenchArgs) -> Result<()> {
-    let temp = tempfile::tempdir()
-        .map_err(|e| AnalysisError::file("creating", &std::env::temp_dir(), e))?;
-    let dir = temp.path().to_path_buf();
-    let endpoint = format!("tcp/127.0.0.1:{}", args.port);
-    let run = "bench";
-    let keys = RunKeys::new(run).map_err(AnalysisError::RunName)?;
-    let server_session = ZenohArgs::listen_on(&endpoint)
-        .open(tap_proto::net::RENDEZVOUS_MODE)
-        .await?;
-    let config = tap_replay::server::ReplayConfig {
-        run: run.into(),
-        id: "bench-replay".into(),
-        dir: dir.clone(),
-        capacity_transitions: u64::MAX,
-        rate_limiter: Default::default(),
-        checkpoint_every: Duration::from_secs(3600),
-        stats_every: Duration::from_secs(1),
-        max_message_bytes: 64 << 20,
-        seed: 0,
-        sampling: tap_replay::server::Sampling::Uniform,
-    };
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(tap_replay::server::run(config, server_session, async {
-        let _ = stop_rx.await;
-    }));
-    let client = ZenohArgs::connect_to(&endpoint)
-        .open(tap_proto::net::MEMBER_MODE)
-        .await?;
-    let probe = SampleRequest {
-        batch_size: 1,
-        max_wait_ms: 0,
-        samples_per_insert: None,
-        min_policy_version: None,
-    };
-    let slack = Duration::from_secs(5);
-    // Wait until the server answers.
-    let started = Instant::now();
-    while !matches!(
-        tap_proto::client::sample(&client, &keys, &probe, slack).await,
-        Ok(SampleReply::NotReady { .. })
-    ) {
-        if started.elapsed() > Duration::from_secs(20) {
-            return Err(AnalysisError::Measurement(
-                "the in-process replay did not answer within 20 s".into(),
-            ));
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    // Each episode its own number: the replay stores a resent number once.
-    let frames: Vec<Vec<u8>> = (0..args.episodes)
-        .map(|i| encode(&tap_proto::fixtures::episode("bench-actor", i, args.steps)))
-        .collect();
-    let bytes = frames[0].len();
-    let publisher = client
-        .declare_publisher(keys.episodes("bench-actor"))
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .await
-        .map_err(AnalysisError::zenoh("declaring the episode publisher"))?;
-    let expected = args.episodes * u64::from(args.steps);
-    let started = Instant::now();
-    for frame in frames {
-        publisher
-            .put(frame)
-            .await
-            .map_err(AnalysisError::zenoh("publishing an episode"))?;
-    }
-    let sent = started.elapsed().as_secs_f64();
-    loop {
-        if let Ok(SampleReply::Batch {
-            transitions_inserted,
-            ..
-        }) = tap_proto::client::sample(&client, &keys, &probe, slack).await
-        {
-            if transitions_inserted >= expected {
-                break;
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(5)).await;
-    }
-    let stored = started.elapsed().as_secs_f64();
-    println!(
-        "insert: {} episodes of {} steps ({bytes} B each): {:.0} episodes/s stored \
-         ({:.0}/s published), logged to disk",
-        args.episodes,
-        args.steps,
-        args.episodes as f64 / stored,
-        args.episodes as f64 / sent
-    );
-    let request = SampleRequest {
-        batch_size: args.batch,
-        max_wait_ms: 1000,
-        samples_per_insert: None,
-        min_policy_version: None,
-    };
-    for concurrency in [1usize, 4] {
-        let started = Instant::now();
-        let mut batches = 0u64;
-        while started.elapsed().as_secs_f64() < args.seconds {
-            let calls: Vec<_> = (0..concurrency)
-                .map(|_| {
-                    let (client, keys, request) = (client.clone(), keys.clone(), request.clone());
-                    tokio::spawn(async move {
-                        tap_proto::client::sample(&client, &keys, &request, slack).await
-                    })
-                })
-                .collect();
-            for call in calls {
-                match call.await?? {
-                    SampleReply::Batch { episodes, .. } => {
-                        assert_eq!(episodes.len(), args.batch as usize);
-                        batches += 1;
-                    }
-                    SampleReply::NotReady { reason } => {
-                        return Err(AnalysisError::Measurement(format!(
-                            "the replay refused a sample: {reason}"
-                        )))
-                    }
-                }
-            }
-        }
-        let dt = started.elapsed().as_secs_f64();
-        println!(
-            "sample: batches of {} episodes, {concurrency} request(s) in flight: {:.0} batches/s \
-             ({:.0} episodes/s, {:.2} ms per batch, decoded and validated)",
-            args.batch,
-            batches as f64 / dt,
-            (batches * u64::from(args.batch)) as f64 / dt,
-            dt * 1e3 / batches as f64
-        );
-    }
-    let _ = stop_tx.send(());
-    server.await??;
-    Ok(())
 }
 
 fn bench_learner(args: LearnerBenchArgs) -> Result<()> {

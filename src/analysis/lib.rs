@@ -1,8 +1,8 @@
 //! Looking at tap runs, apart from the product's runtime path: learning curves as PNG
 //! ([`plot`]), runs side by side and against the official curves ([`compare`],
 //! [`reference`]), evaluation episodes drawn ([`render`]), PNG files ([`png`]), and the
-//! benchmarks that the project's numbers come from ([`bench`], [`bench_net`], [`perception`],
-//! on [`random_episodes`]).
+//! benchmarks that the project's numbers come from ([`bench`], [`bench_net`],
+//! [`bench_replay`], [`perception`], on [`random_episodes`]).
 //! Their errors are [`error::AnalysisError`].
 //!
 //! Each command module has its `clap` arguments and a `run` that the `tap` binary dispatches to.
@@ -11,6 +11,7 @@
 
 pub mod bench;
 pub mod bench_net;
+pub mod bench_replay;
 pub mod compare;
 pub mod error;
 pub mod heap;

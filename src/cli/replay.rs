@@ -21,6 +21,10 @@ pub struct ReplayArgs {
     /// Transitions kept before the oldest episodes are evicted.
     #[arg(long, default_value_t = 1_000_000)]
     capacity: u64,
+    /// MiB of episode frames held in memory; the others stay in the log on disk and are read
+    /// back when sampled (default: the config's `replay.memory_mb`, else 2048).
+    #[arg(long)]
+    memory_mb: Option<u64>,
     /// Target episodes sampled per episode inserted (unset: no ratio, only --min-size).
     #[arg(long)]
     samples_per_insert: Option<f64>,
@@ -66,6 +70,9 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
             config.dir = dir.clone();
         }
         config.id = args.id.clone();
+        if let Some(mb) = args.memory_mb {
+            config.memory_bytes = mb << 20;
+        }
         config.checkpoint_every = super::seconds("checkpoint-secs", args.checkpoint_secs)?;
         config.stats_every = super::seconds("stats-secs", args.stats_secs)?;
         config.max_message_bytes = args.max_message_bytes;
@@ -82,6 +89,10 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         run: args.run.clone(),
         id: args.id.clone(),
         capacity_transitions: args.capacity,
+        memory_bytes: args
+            .memory_mb
+            .unwrap_or(tap_run::config::DEFAULT_REPLAY_MEMORY_MB)
+            << 20,
         rate_limiter: RateLimiterConfig {
             samples_per_insert: ratio,
             min_size_to_sample: args.min_size,

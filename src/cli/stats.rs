@@ -251,6 +251,29 @@ pub fn render_table(s: &ReplayStats) -> String {
             age(s.storage.last_checkpoint_unix_ms)
         ),
     );
+    let m = &s.storage.memory;
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    line(
+        "memory",
+        format!(
+            "cache {:.1} of {:.1} MiB ({} episodes), index {:.1} MiB, resident {:.1} MiB",
+            mib(m.cache_bytes),
+            mib(m.cache_limit_bytes),
+            m.cache_episodes,
+            mib(m.index_bytes),
+            mib(m.resident_bytes)
+        ),
+    );
+    line(
+        "cache hit rate",
+        format!(
+            "{:.1}% ({} hits, {} read from the log, {:.1} MiB)",
+            100.0 * m.hit_rate(),
+            m.cache_hits,
+            m.cache_misses,
+            mib(m.log_read_bytes)
+        ),
+    );
     t.push_str(&format!(
         "\n{:<32} {:>6} {:>10} {:>12} {:>8} {:>12} {:>6} {:>6}\n",
         "actor", "alive", "episodes", "transitions", "policy", "last insert", "gaps", "dups"

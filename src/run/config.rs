@@ -210,12 +210,25 @@ impl Default for NetworkSection {
 pub struct ReplaySection {
     /// Transitions stored (the paper's runs never overwrite).
     pub capacity: u64,
+    /// MiB of episode frames the replay holds in memory; the others are read from its log on
+    /// disk when sampled.
+    #[serde(default = "default_replay_memory_mb")]
+    pub memory_mb: u64,
+}
+
+/// The replay's default frame cache: a CircleSquare run's whole table, and about a tenth of a
+/// tactile run's (the paper's budgets store 16 to 32 GB, `docs/results.md`).
+pub const DEFAULT_REPLAY_MEMORY_MB: u64 = 2048;
+
+fn default_replay_memory_mb() -> u64 {
+    DEFAULT_REPLAY_MEMORY_MB
 }
 
 impl Default for ReplaySection {
     fn default() -> Self {
         Self {
             capacity: 10_000_000,
+            memory_mb: DEFAULT_REPLAY_MEMORY_MB,
         }
     }
 }

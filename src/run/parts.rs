@@ -133,6 +133,7 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
         id: "replay".into(),
         dir: config.run_dir().replay(),
         capacity_transitions: config.replay.capacity,
+        memory_bytes: config.replay.memory_mb << 20,
         rate_limiter,
         checkpoint_every: Duration::from_secs(10),
         stats_every: Duration::from_secs(1),
