@@ -161,8 +161,7 @@ fn a_record_changed_after_it_was_written_is_not_served() {
     f.write_all_at(&[original ^ 0x10], at).unwrap();
     let err = first
         .read()
-        .err()
-        .expect("a changed record must not be served");
+        .expect_err("a changed record must not be served");
     assert!(err.to_string().contains("changed on disk"), "{err}");
     assert_eq!(second.read().unwrap(), frame("a", 1, 4));
 }
