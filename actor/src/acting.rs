@@ -69,6 +69,15 @@ pub struct ActorConfig {
     pub follow_rate_limiter: bool,
     /// How long a stopping actor waits for the replay to acknowledge what it sent.
     pub ack_timeout: Duration,
+    /// Shards of the replay (1: unsharded); the actor sends to the one its id hashes to.
+    pub replay_shards: u32,
+}
+
+/// Whether the replay whose liveliness token is `token` stores the episodes of shard `shard`:
+/// any replay when unsharded, else the one whose id ends in the shard's chunk (shards are
+/// named `<id>-<i>-of-<n>`, see `tap_proto::keys::Shard::replay_id`).
+fn serves_shard(token: &str, shard: tap_proto::keys::Shard) -> bool {
+    shard.count() == 1 || RunKeys::last_chunk(token).ends_with(&format!("-{}", shard.chunk()))
 }
 
 /// Counters an actor reports when it stops.
@@ -208,8 +217,15 @@ pub async fn run(
     policy: Box<dyn Policy>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<ActorReport> {
-    let keys = RunKeys::new(&config.run).map_err(ActorError::RunName)?;
     tap_proto::keys::check_process_id(&config.actor_id).map_err(ActorError::ActorId)?;
+    let shard = tap_proto::keys::Shard::of_actor(&config.actor_id, config.replay_shards);
+    if shard.count() > 1 {
+        tracing::info!(actor = %config.actor_id, %shard, "sending to replay shard");
+    }
+    // Episodes, admission and acknowledgements go to this actor's shard.
+    let keys = RunKeys::new(&config.run)
+        .map_err(ActorError::RunName)?
+        .with_shard(shard);
     let envs = (0..config.num_envs.max(1))
         .map(|_| registry::make_with(&config.task, Split::Train, &config.objects))
         .collect::<Result<Vec<_>, _>>()?;
@@ -227,6 +243,10 @@ pub async fn run(
             .callback(move |sample| {
                 let Ok(mut live) = live.lock() else { return };
                 let key = sample.key_expr().as_str().to_owned();
+                // A sharded replay: only this actor's shard stores its episodes.
+                if !serves_shard(&key, shard) {
+                    return;
+                }
                 match sample.kind() {
                     SampleKind::Put => {
                         shared.replay_epoch.fetch_add(1, Ordering::SeqCst);

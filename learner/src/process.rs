@@ -36,6 +36,9 @@ pub enum LearnerError {
     /// The run's name cannot stand in a zenoh key.
     #[error("run name: {0}")]
     RunName(String),
+    /// A setting is out of range; the message names it.
+    #[error("{0}")]
+    Config(String),
     /// zenoh refused a declaration or a put.
     #[error("{what}: {message}")]
     Zenoh {
@@ -114,6 +117,9 @@ pub struct LearnerConfig {
     pub steps_per_episode: u64,
     /// Env steps to train for.
     pub total_env_steps: u64,
+    /// Shards of the replay (1: unsharded); batches are drawn across them in proportion to
+    /// their sizes.
+    pub replay_shards: u32,
 }
 
 /// What the learner did.
@@ -230,6 +236,8 @@ pub async fn run(
         let p = (env_steps as f64 / config.total_env_steps as f64).min(1.0);
         utd.samples_per_insert(p, config.steps_per_episode, config.agent.batch_episodes)
     };
+    let mut sampler = client::ShardedSampler::new(&keys, config.replay_shards, config.seed)
+        .map_err(|e| LearnerError::Config(format!("replay_shards: {e}")))?;
     let mut averages = Averages::default();
     let mut status_at = Instant::now();
     let mut updates_at_status = agent.updates();
@@ -256,7 +264,7 @@ pub async fn run(
         let asked = Instant::now();
         let reply = tokio::select! {
             _ = &mut shutdown => break,
-            r = client::sample(&session, &keys, &request, slack) => r,
+            r = sampler.sample(&session, &request, slack) => r,
         };
         let sample_ms = asked.elapsed().as_secs_f64() * 1e3;
         let episodes = match reply {

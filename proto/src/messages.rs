@@ -175,6 +175,9 @@ pub struct ReplayStats {
     pub time_unix_ms: u64,
     /// Seconds since this replay process started.
     pub uptime_s: f64,
+    /// Which shard this replay is (`i/n`), when the replay is split into shards.
+    #[serde(default)]
+    pub shard: Option<String>,
     /// Episodes currently stored.
     pub episodes_stored: u64,
     /// Transitions currently stored.
@@ -220,6 +223,100 @@ pub struct ReplayStats {
     pub storage: StorageState,
 }
 
+impl ReplayStats {
+    /// The stats of a replay split into shards, from each shard's (any order): counts, rates
+    /// and memory summed, actors and rejections merged, the rate limiter's state of the
+    /// shard that published last (its `diff` is over all shards already). `shard` lists the
+    /// shards summed (`0/4,1/4,...`).
+    pub fn sum(shards: &[ReplayStats]) -> ReplayStats {
+        let mut parts: Vec<&ReplayStats> = shards.iter().collect();
+        parts.sort_by(|a, b| a.shard.cmp(&b.shard));
+        let Some(&latest) = parts.iter().max_by_key(|s| s.time_unix_ms) else {
+            return ReplayStats::default();
+        };
+        let mut total = ReplayStats {
+            protocol_version: latest.protocol_version,
+            run: latest.run.clone(),
+            time_unix_ms: latest.time_unix_ms,
+            uptime_s: parts.iter().map(|s| s.uptime_s).fold(0.0, f64::max),
+            shard: Some(
+                parts
+                    .iter()
+                    .map(|s| s.shard.clone().unwrap_or_else(|| "whole".into()))
+                    .collect::<Vec<_>>()
+                    .join(","),
+            ),
+            sampling: latest.sampling.clone(),
+            rate_limiter: RateLimiterState {
+                credit: 0.0,
+                samples: 0,
+                reserved_inserts: 0,
+                inserts_without_grant: 0,
+                waiting_samplers: 0,
+                ..latest.rate_limiter.clone()
+            },
+            ..ReplayStats::default()
+        };
+        let dirs: Vec<&str> = parts.iter().map(|s| s.storage.dir.as_str()).collect();
+        total.storage.dir = dirs.join(", ");
+        for s in parts {
+            total.episodes_stored += s.episodes_stored;
+            total.transitions_stored += s.transitions_stored;
+            total.capacity_transitions = total
+                .capacity_transitions
+                .saturating_add(s.capacity_transitions);
+            total.episodes_inserted += s.episodes_inserted;
+            total.transitions_inserted += s.transitions_inserted;
+            total.episodes_evicted += s.episodes_evicted;
+            total.episodes_sampled += s.episodes_sampled;
+            total.sample_batches += s.sample_batches;
+            total.inserts_per_s += s.inserts_per_s;
+            total.samples_per_s += s.samples_per_s;
+            total.transitions_per_s += s.transitions_per_s;
+            total.episodes_discarded_stale += s.episodes_discarded_stale;
+            total.insert_failures += s.insert_failures;
+            total.rejected_total += s.rejected_total;
+            for (reason, n) in &s.rejected {
+                *total.rejected.entry(reason.clone()).or_default() += n;
+            }
+            // Every shard sees every actor's liveliness; only its own shard has its episodes.
+            for (id, a) in &s.actors {
+                let t = total.actors.entry(id.clone()).or_default();
+                t.alive |= a.alive;
+                t.episodes += a.episodes;
+                t.transitions += a.transitions;
+                t.seq_gaps += a.seq_gaps;
+                t.duplicates += a.duplicates;
+                t.incarnations += a.incarnations;
+                if a.last_insert_unix_ms >= t.last_insert_unix_ms {
+                    t.last_insert_unix_ms = a.last_insert_unix_ms;
+                    t.last_policy_version = a.last_policy_version;
+                }
+            }
+            let (t, m) = (&mut total.storage, &s.storage);
+            t.restored_episodes += m.restored_episodes;
+            t.log_bytes += m.log_bytes;
+            t.last_checkpoint_unix_ms = t.last_checkpoint_unix_ms.max(m.last_checkpoint_unix_ms);
+            let (t, m) = (&mut t.memory, &m.memory);
+            t.cache_limit_bytes += m.cache_limit_bytes;
+            t.cache_bytes += m.cache_bytes;
+            t.cache_episodes += m.cache_episodes;
+            t.index_bytes += m.index_bytes;
+            t.cache_hits += m.cache_hits;
+            t.cache_misses += m.cache_misses;
+            t.log_read_bytes += m.log_read_bytes;
+            t.resident_bytes += m.resident_bytes;
+            let (t, l) = (&mut total.rate_limiter, &s.rate_limiter);
+            t.credit += l.credit;
+            t.samples += l.samples;
+            t.reserved_inserts += l.reserved_inserts;
+            t.inserts_without_grant += l.inserts_without_grant;
+            t.waiting_samplers += l.waiting_samplers;
+        }
+        total
+    }
+}
+
 /// What the replay knows of one actor.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ActorStats {
@@ -255,8 +352,16 @@ pub struct RateLimiterState {
     pub min_size_to_sample: u64,
     /// Tolerated deviation from the ratio, in samples.
     pub error_buffer: f64,
-    /// `inserts * samples_per_insert - samples`, counted since the limiter started.
+    /// `inserts * samples_per_insert - samples`, counted since the limiter started (over all
+    /// shards of a sharded replay).
     pub diff: f64,
+    /// Credit this replay's own inserts earned (`inserts * samples_per_insert` at a fixed
+    /// ratio): what the other shards of a sharded replay add to theirs.
+    #[serde(default)]
+    pub credit: f64,
+    /// Episodes sampled from this replay.
+    #[serde(default)]
+    pub samples: u64,
     /// Whether a one-episode sample would be allowed now.
     pub can_sample: bool,
     /// Whether one more insert would be allowed now (actors pause while it is false).

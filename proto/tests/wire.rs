@@ -274,6 +274,56 @@ fn keys_refuse_wildcards_and_separators() {
 }
 
 #[test]
+fn shards_have_their_own_keys_and_one_shard_is_the_unsharded_layout() {
+    use keys::Shard;
+    let k = keys::RunKeys::new("demo").unwrap();
+    let s: Shard = "2/4".parse().unwrap();
+    assert_eq!(
+        (s.index(), s.count(), s.to_string()),
+        (2, 4, "2/4".to_string())
+    );
+    for bad in ["4/4", "1/0", "x/2", "1", "1/2/3", "0/257"] {
+        assert!(bad.parse::<Shard>().is_err(), "{bad:?}");
+    }
+    let sharded = k.with_shard(s);
+    assert_eq!(sharded.episodes("a1"), "tap/demo/episodes/a1/2-of-4");
+    assert_eq!(sharded.episodes_any(), "tap/demo/episodes/*/2-of-4");
+    assert_eq!(sharded.sample(), "tap/demo/replay/sample/2-of-4");
+    assert_eq!(sharded.ack(), "tap/demo/replay/ack/2-of-4");
+    assert_eq!(sharded.stats(), "tap/demo/replay/stats/2-of-4");
+    // Weights, liveliness and evaluations are the run's, whatever the shard.
+    assert_eq!(sharded.weights(), k.weights());
+    assert_eq!(
+        sharded.alive(keys::Role::Actor, "a"),
+        k.alive(keys::Role::Actor, "a")
+    );
+    assert_eq!(k.with_shard(Shard::WHOLE), k);
+    assert_eq!(
+        keys::RunKeys::episode_actor("tap/demo/episodes/a1/2-of-4"),
+        Some("a1")
+    );
+    assert_eq!(
+        keys::RunKeys::episode_actor("tap/demo/episodes/a1"),
+        Some("a1")
+    );
+    assert_eq!(keys::RunKeys::episode_actor("tap/demo/weights"), None);
+    // The hash is part of the protocol: every process, on any platform, agrees.
+    assert_eq!(
+        Shard::of_actor("actor-0", 4).index(),
+        Shard::of_actor("actor-0", 4).index()
+    );
+    let spread: std::collections::BTreeSet<u32> = (0..64)
+        .map(|i| Shard::of_actor(&format!("actor-{i}"), 4).index())
+        .collect();
+    assert_eq!(spread.len(), 4, "64 actors reach every one of 4 shards");
+    assert_eq!(
+        Shard::of_actor("", 4).index(),
+        (0xcbf2_9ce4_8422_2325u64 % 4) as u32
+    );
+    assert_eq!(s.replay_id("replay"), "replay-2-of-4");
+}
+
+#[test]
 fn spliced_sample_batches_equal_encoded_ones() {
     let episodes = vec![episode(3), episode(16), episode(1)];
     let frames: Vec<Vec<u8>> = episodes.iter().map(encode).collect();

@@ -13,6 +13,13 @@
 //!
 //! Without a ratio (`samples_per_insert = None`) this is Reverb's `MinSize`: sampling needs `m`
 //! stored episodes, inserting is always allowed.
+//!
+//! # Shards
+//! A replay split into shards limits the whole: each shard adds the other shards' counters
+//! ([`Peers`], from their stats topics) to its own, so `diff`, the stored size and the
+//! reserved inserts are sums over the shards and the window is the one a single replay would
+//! have. The peers' counters are as old as their last stats (a fraction of a second): a shard
+//! may let through what the others sampled or granted in that time, beyond the error buffer.
 
 use serde::{Deserialize, Serialize};
 use tap_proto::RateLimiterState;
@@ -63,6 +70,19 @@ impl RateLimiterConfig {
     }
 }
 
+/// The other shards' counters, summed (all zero for an unsharded replay).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Peers {
+    /// Credit their inserts earned.
+    pub credit: f64,
+    /// Episodes sampled from them.
+    pub samples: u64,
+    /// Episodes they store.
+    pub stored: u64,
+    /// Inserts they granted that have not arrived.
+    pub reserved: u64,
+}
+
 /// The limiter: its configuration and the counters it compares.
 ///
 /// To let a learner ramp its update-to-data ratio, the ratio can change during a run
@@ -76,6 +96,7 @@ pub struct RateLimiter {
     samples: u64,
     credit: f64,
     centre: Option<f64>,
+    peers: Peers,
 }
 
 /// The counters a checkpoint keeps.
@@ -101,6 +122,7 @@ impl RateLimiter {
             samples: 0,
             credit: 0.0,
             centre: None,
+            peers: Peers::default(),
         };
         match saved {
             Some(c) => {
@@ -153,15 +175,32 @@ impl RateLimiter {
         Ok(())
     }
 
-    /// Position in the window: `credit - centre - samples`, in [-error_buffer, error_buffer]
-    /// when the limiter holds (0 before the minimum size is reached and nothing was sampled).
+    /// Replaces the other shards' counters.
+    pub fn set_peers(&mut self, peers: Peers) {
+        self.peers = peers;
+    }
+
+    /// This shard's own counters, as its peers add them (`credit`, `samples`).
+    pub fn own(&self) -> (f64, u64) {
+        (self.credit, self.samples)
+    }
+
+    /// Credit earned by every shard's inserts.
+    fn all_credit(&self) -> f64 {
+        self.credit + self.peers.credit
+    }
+
+    /// Position in the window: `credit - centre - samples` over all shards, in
+    /// [-error_buffer, error_buffer] when the limiter holds (0 before the minimum size is
+    /// reached and nothing was sampled).
     fn relative(&self) -> f64 {
-        self.credit - self.centre.unwrap_or(self.credit) - self.samples as f64
+        let credit = self.all_credit();
+        credit - self.centre.unwrap_or(credit) - (self.samples + self.peers.samples) as f64
     }
 
     /// Whether `n` episodes may be sampled from a table holding `stored` episodes.
     pub fn can_sample(&self, n: u64, stored: u64) -> bool {
-        if stored < self.config.min_size_to_sample {
+        if stored + self.peers.stored < self.config.min_size_to_sample {
             return false;
         }
         match self.config.samples_per_insert {
@@ -185,15 +224,19 @@ impl RateLimiter {
     pub fn grantable(&self, stored: u64, reserved: u64, want: u64) -> Option<u64> {
         let s = self.config.samples_per_insert?;
         let min = self.config.min_size_to_sample;
+        let stored = stored + self.peers.stored;
+        let reserved = reserved + self.peers.reserved;
+        let credit = self.all_credit();
+        let samples = (self.samples + self.peers.samples) as f64;
         // The centre, or where it will be once the pending inserts reach the minimum size.
         let centre = self
             .centre
-            .unwrap_or(self.credit + min.saturating_sub(stored) as f64 * s);
+            .unwrap_or(credit + min.saturating_sub(stored) as f64 * s);
         let mut granted = 0;
         while granted < want {
             let before = reserved + granted;
             let below_min = stored + before < min;
-            let after = self.credit + (before + 1) as f64 * s - centre - self.samples as f64;
+            let after = credit + (before + 1) as f64 * s - centre - samples;
             if !(below_min || after <= self.config.error_buffer) {
                 break;
             }
@@ -206,8 +249,8 @@ impl RateLimiter {
     pub fn inserted(&mut self, stored: u64) {
         self.inserts += 1;
         self.credit += self.config.samples_per_insert.unwrap_or(0.0);
-        if self.centre.is_none() && stored >= self.config.min_size_to_sample {
-            self.centre = Some(self.credit);
+        if self.centre.is_none() && stored + self.peers.stored >= self.config.min_size_to_sample {
+            self.centre = Some(self.all_credit());
         }
     }
 
@@ -234,6 +277,8 @@ impl RateLimiter {
             min_size_to_sample: self.config.min_size_to_sample,
             error_buffer: self.config.error_buffer,
             diff: self.relative(),
+            credit: self.credit,
+            samples: self.samples,
             can_sample: self.can_sample(1, stored),
             can_insert: self.grantable(stored, reserved_inserts, 1) != Some(0),
             waiting_samplers,
@@ -298,6 +343,53 @@ mod tests {
         assert_eq!(l.totals(), (5, 8));
         // Reverb's diff 2 * 5 - 8 = 2, relative to the window centre 2 * 2 = 4.
         assert_eq!(l.state(5, 0, 0, 0).diff, -2.0);
+    }
+
+    #[test]
+    fn shards_limit_the_sum_of_their_counters() {
+        // Two shards, 1 sample per insert, min size 4, error buffer 2: the window is the one
+        // a single replay would have, whatever shard the episodes went to.
+        let mut a = ratio(1.0, 4, 2.0);
+        let mut b = ratio(1.0, 4, 2.0);
+        let sync = |a: &mut RateLimiter, b: &mut RateLimiter, stored: (u64, u64)| {
+            let peer = |l: &RateLimiter, stored: u64| {
+                let (credit, samples) = l.own();
+                Peers {
+                    credit,
+                    samples,
+                    stored,
+                    reserved: 0,
+                }
+            };
+            let (pa, pb) = (peer(a, stored.0), peer(b, stored.1));
+            a.set_peers(pb);
+            b.set_peers(pa);
+        };
+        // Three episodes into a, one into b: neither alone holds the minimum size.
+        for stored in 1..=3 {
+            a.inserted(stored);
+        }
+        sync(&mut a, &mut b, (3, 0));
+        assert!(!b.can_sample(1, 0));
+        b.inserted(1);
+        sync(&mut a, &mut b, (3, 1));
+        assert!(a.can_sample(1, 3) && b.can_sample(1, 1), "4 stored in all");
+        // Two more inserts fill the window (relative 2); a third is refused on either shard.
+        a.inserted(4);
+        sync(&mut a, &mut b, (4, 1));
+        b.inserted(2);
+        sync(&mut a, &mut b, (4, 2));
+        assert!(!a.can_insert(4) && !b.can_insert(2));
+        // Samples taken from b open the window for inserts into a.
+        assert!(b.can_sample(4, 2) && !b.can_sample(5, 2));
+        b.sampled(3);
+        sync(&mut a, &mut b, (4, 2));
+        assert!(a.can_insert(4));
+        assert!(
+            !a.can_sample(2, 4),
+            "one sample left in the window, counted on b"
+        );
+        assert_eq!(a.state(4, 0, 0, 0).diff, b.state(2, 0, 0, 0).diff);
     }
 
     #[test]

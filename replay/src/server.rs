@@ -13,9 +13,14 @@
 //! - publishes `ReplayStats` JSON on `tap/<run>/replay/stats` every `stats_every` (and at once
 //!   when the insert gate flips), and answers `get`s on that key with the latest snapshot;
 //! - watches `tap/<run>/alive/actor/*` and holds `tap/<run>/alive/replay/<id>`.
+//!
+//! A shard (`ReplayConfig::shard`) does the same under its shard's keys (see
+//! `tap_proto::keys`): it stores the episodes of the actors that hash to it, and follows the
+//! other shards' stats so that its rate limiter limits the sum (see
+//! [`crate::rate_limiter`]).
 
 use crate::cache::FrameCache;
-use crate::rate_limiter::{RateLimiter, RateLimiterConfig};
+use crate::rate_limiter::{Peers, RateLimiter, RateLimiterConfig};
 use crate::sequences::Sequences;
 use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState, StorageError};
 use crate::table::{StoredEpisode, Table};
@@ -26,7 +31,7 @@ use std::future::Future;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tap_proto::keys::{Role, RunKeys};
+use tap_proto::keys::{Role, RunKeys, Shard};
 use tap_proto::{
     decode, encode, encode_sample_batch, AckRequest, ActorStats, AdmitReply, AdmitRequest, Episode,
     MemoryState, RejectCounter, ReplayStats, SampleReply, SampleRequest, StorageState,
@@ -111,6 +116,16 @@ pub struct ReplayConfig {
     pub seed: u64,
     /// How batches are drawn.
     pub sampling: Sampling,
+    /// Which shard of a sharded replay this server is (`None`: the whole replay).
+    pub shard: Option<Shard>,
+}
+
+impl ReplayConfig {
+    /// The keys this server serves (its shard's, when sharded).
+    pub fn keys(&self) -> Result<RunKeys> {
+        let keys = RunKeys::new(&self.run).map_err(|e| ReplayError::Config(format!("run: {e}")))?;
+        Ok(keys.with_shard(self.shard.unwrap_or(Shard::WHOLE)))
+    }
 }
 
 /// How the replay draws batches.
@@ -202,6 +217,8 @@ struct Core {
     /// Episodes the log refused to take (not acknowledged, so resent).
     insert_failures: u64,
     rejects: RejectCounter,
+    /// The other shards' limiter counters, by their stats key.
+    peers: BTreeMap<String, Peers>,
     rng: Pcg64,
     waiting_samplers: u64,
     /// Inserts granted per actor and not yet used, with the time of the latest grant.
@@ -293,6 +310,7 @@ impl Core {
             sequences,
             insert_failures: 0,
             rejects: RejectCounter::default(),
+            peers: BTreeMap::new(),
             rng: Pcg64::new(0x007e_91a7_u128 ^ u128::from(config.seed), 0x5a3),
             waiting_samplers: 0,
             reservations: BTreeMap::new(),
@@ -485,6 +503,7 @@ impl Core {
             run: run.to_owned(),
             time_unix_ms: now_ms(),
             uptime_s: started.elapsed().as_secs_f64(),
+            shard: config.shard.map(|s| s.to_string()),
             episodes_stored: self.table.len(),
             transitions_stored: self.table.transitions(),
             capacity_transitions: self.table.capacity(),
@@ -580,19 +599,80 @@ impl Shared {
         self.core().rejects.record(topic, reject);
     }
 
+    /// Takes another shard's stats (published on `key`) into the rate limiter's sums.
+    fn peer_stats(&self, key: &str, payload: &[u8]) {
+        let Some(own) = self.config.shard else {
+            return;
+        };
+        let from = RunKeys::last_chunk(key);
+        if from == own.chunk() {
+            return;
+        }
+        let peer = match serde_json::from_slice::<ReplayStats>(payload) {
+            Ok(stats) => stats,
+            Err(e) => {
+                let reject = tap_proto::Reject::Invalid(format!("stats: {e}"));
+                return self.reject(key, &reject);
+            }
+        };
+        // Only the shards of this split: another split of the same run is a mistake, and
+        // counting it would limit against episodes this learner never samples.
+        let same_split = peer
+            .shard
+            .as_deref()
+            .and_then(|s| s.parse::<Shard>().ok())
+            .is_some_and(|s| s.count() == own.count() && s.chunk() == from);
+        if !same_split {
+            let reject = tap_proto::Reject::Invalid(format!(
+                "stats of shard {:?} on `{key}`, not one of {} shards",
+                peer.shard,
+                own.count()
+            ));
+            return self.reject(key, &reject);
+        }
+        let counters = Peers {
+            credit: peer.rate_limiter.credit,
+            samples: peer.rate_limiter.samples,
+            stored: peer.episodes_stored,
+            reserved: peer.rate_limiter.reserved_inserts,
+        };
+        let mut core = self.core();
+        core.peers.insert(from.to_owned(), counters);
+        let sum = core.peers.values().fold(Peers::default(), |a, p| Peers {
+            credit: a.credit + p.credit,
+            samples: a.samples + p.samples,
+            stored: a.stored + p.stored,
+            reserved: a.reserved + p.reserved,
+        });
+        core.limiter.set_peers(sum);
+        drop(core);
+        // The sums moved: waiting samplers and admissions look again.
+        self.inserted.notify_waiters();
+        self.room.notify_waiters();
+    }
+
     /// Validates and stores one episode put on `key`.
     fn handle_episode(&self, key: &str, payload: Vec<u8>) {
         let episode: Episode = match decode(&payload, self.config.max_message_bytes) {
             Ok(e) => e,
             Err(reject) => return self.reject(key, &reject),
         };
-        let from = RunKeys::last_chunk(key);
-        if from != episode.actor_id {
+        if RunKeys::episode_actor(key) != Some(episode.actor_id.as_str()) {
             let reject = tap_proto::Reject::Invalid(format!(
                 "episode of actor `{}` published on `{key}`",
                 episode.actor_id
             ));
             return self.reject(key, &reject);
+        }
+        if let Some(shard) = self.config.shard {
+            let owner = Shard::of_actor(&episode.actor_id, shard.count());
+            if owner != shard {
+                let reject = tap_proto::Reject::Invalid(format!(
+                    "actor `{}` belongs to shard {owner}, not {shard}",
+                    episode.actor_id
+                ));
+                return self.reject(key, &reject);
+            }
         }
         match self.core().insert(episode, payload) {
             Ok(true) => self.inserted.notify_waiters(),
@@ -892,7 +972,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<()> {
     config.validate()?;
-    let keys = RunKeys::new(&config.run).map_err(ReplayError::Config)?;
+    let keys = config.keys()?;
     let core = Core::restore(&config)?;
     let shared = Arc::new(Shared {
         core: Mutex::new(core),
@@ -980,6 +1060,23 @@ pub async fn run(
             .map_err(zerr("declaring the stats queryable"))?
     };
 
+    // A shard follows the others' stats: its rate limiter limits the sum.
+    let _peer_watch = match config.shard {
+        Some(_) => {
+            let shared = shared.clone();
+            Some(
+                session
+                    .declare_subscriber(keys.stats_all())
+                    .callback(move |sample| {
+                        shared.peer_stats(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                    })
+                    .await
+                    .map_err(zerr("following the other shards' stats"))?,
+            )
+        }
+        None => None,
+    };
+
     let _actor_watch = {
         let shared = shared.clone();
         session
@@ -1007,10 +1104,17 @@ pub async fn run(
         .map_err(zerr("declaring the liveliness token"))?;
     tracing::info!(
         run = %config.run, dir = %config.dir.display(),
-        capacity = config.capacity_transitions, "replay server ready"
+        capacity = config.capacity_transitions,
+        shard = %config.shard.map_or("whole".to_owned(), |s| s.to_string()),
+        "replay server ready"
     );
 
-    let mut stats_tick = tokio::time::interval(config.stats_every);
+    // Shards publish at least ten times a second: their peers' limiters count on it.
+    let stats_every = match config.shard {
+        Some(_) => config.stats_every.min(Duration::from_millis(100)),
+        None => config.stats_every,
+    };
+    let mut stats_tick = tokio::time::interval(stats_every);
     let mut checkpoint_tick = tokio::time::interval(config.checkpoint_every);
     checkpoint_tick.tick().await;
     tokio::pin!(shutdown);

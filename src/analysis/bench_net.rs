@@ -65,6 +65,9 @@ pub struct SampleBenchArgs {
     /// Pause between queries, in milliseconds (a learner's pace; 0: back to back).
     #[arg(long, default_value_t = 0)]
     interval_ms: u64,
+    /// Shards of the replay: batches are drawn across them as the learner draws them.
+    #[arg(long, default_value_t = 1)]
+    replay_shards: u32,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -260,12 +263,14 @@ pub async fn sample(args: SampleBenchArgs) -> Result<()> {
         min_policy_version: None,
     };
     let slack = Duration::from_secs(5);
+    let mut sampler = tap_proto::client::ShardedSampler::new(&keys, args.replay_shards, 0)
+        .map_err(AnalysisError::Measurement)?;
     let started = Instant::now();
     let (mut latencies_ms, mut not_ready, mut failed, mut transitions) =
         (Vec::new(), 0u64, 0u64, 0u64);
     while started.elapsed().as_secs_f64() < args.seconds {
         let t = Instant::now();
-        match tap_proto::client::sample(&session, &keys, &request, slack).await {
+        match sampler.sample(&session, &request, slack).await {
             Ok(tap_proto::SampleReply::Batch { episodes, .. }) => {
                 latencies_ms.push(t.elapsed().as_secs_f64() * 1e3);
                 transitions += episodes.iter().map(|e| u64::from(e.steps)).sum::<u64>();

@@ -145,6 +145,7 @@ pub async fn run(args: ReplayBenchArgs) -> Result<()> {
         max_message_bytes: 64 << 20,
         seed: 0,
         sampling: tap_replay::server::Sampling::Uniform,
+        shard: None,
     };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(tap_replay::server::run(config, server_session, async {

@@ -45,6 +45,10 @@ pub struct ActorArgs {
     /// exits with an error naming the missing ones if the replay has not got them by then.
     #[arg(long, default_value_t = 15.0)]
     ack_timeout_secs: f64,
+    /// Shards of the replay (default: the config's `replay.shards`, else 1): episodes go to the
+    /// shard this actor's id hashes to.
+    #[arg(long, env = "TAP_REPLAY_SHARDS")]
+    replay_shards: Option<u32>,
     /// With `--config`: act with its network (random until the learner's first weights
     /// arrive); its run name and task replace --run and --task.
     #[command(flatten)]
@@ -85,6 +89,10 @@ pub async fn run(args: ActorArgs) -> Result<()> {
         backlog: args.backlog.unwrap_or(2 * envs),
         follow_rate_limiter: !args.ignore_rate_limiter,
         ack_timeout: super::seconds("ack-timeout-secs", args.ack_timeout_secs)?,
+        replay_shards: args
+            .replay_shards
+            .or(train.as_ref().map(|t| t.replay.shards))
+            .unwrap_or(1),
     };
     // A configuration the task refuses fails before a session is opened.
     let policy: Box<dyn tap_actor::policy::Policy> = match &train {

@@ -15,7 +15,7 @@ pub struct ReplayArgs {
     /// Run name: every key of the run lives under `tap/<run>/`.
     #[arg(long, default_value = "default")]
     run: String,
-    /// Storage folder (default: runs/<run>/replay).
+    /// Storage folder (default: runs/<run>/replay, a shard's under it).
     #[arg(long)]
     dir: Option<PathBuf>,
     /// Transitions kept before the oldest episodes are evicted.
@@ -46,9 +46,14 @@ pub struct ReplayArgs {
     /// Sampler seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// This server's id.
-    #[arg(long, default_value = "replay")]
-    id: String,
+    /// This server's id (default: `replay`); a shard's gets `-<i>-of-<n>` appended.
+    #[arg(long)]
+    id: Option<String>,
+    /// Serve shard `i` of `n` (`0/4` is the first of four): store the episodes of the actors
+    /// whose ids hash to it, under the shard's keys; the rate limiter counts all shards
+    /// (default: the whole replay; with `--config`, `replay.shards` must be `n`).
+    #[arg(long, env = "TAP_SHARD")]
+    shard: Option<tap_proto::keys::Shard>,
     /// How batches are drawn: `uniform` (with replacement, off-policy) or `fifo` (each episode
     /// once, oldest first, only from the policy version a request names: on-policy); default:
     /// uniform, or what `--config`'s algorithm needs.
@@ -66,10 +71,9 @@ pub struct ReplayArgs {
 fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
     if let Some(train) = args.config.load()? {
         let mut config = tap_run::parts::replay_config(&train)?;
-        if let Some(dir) = &args.dir {
-            config.dir = dir.clone();
-        }
-        config.id = args.id.clone();
+        config.id = replay_id(args);
+        config.shard = shard(args, train.replay.shards)?;
+        config.dir = storage_dir(args, config.dir, config.shard);
         if let Some(mb) = args.memory_mb {
             config.memory_bytes = mb << 20;
         }
@@ -82,12 +86,12 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         return Ok(config);
     }
     let ratio = args.samples_per_insert;
+    let shard = shard(args, args.shard.map_or(1, |s| s.count()))?;
+    let run_dir = tap_proto::RunDir::of(std::path::Path::new("runs"), &args.run).replay();
     Ok(ReplayConfig {
-        dir: args.dir.clone().unwrap_or_else(|| {
-            tap_proto::RunDir::of(std::path::Path::new("runs"), &args.run).replay()
-        }),
+        dir: storage_dir(args, run_dir, shard),
         run: args.run.clone(),
-        id: args.id.clone(),
+        id: replay_id(args),
         capacity_transitions: args.capacity,
         memory_bytes: args
             .memory_mb
@@ -105,7 +109,47 @@ fn replay_config(args: &ReplayArgs) -> Result<ReplayConfig> {
         max_message_bytes: args.max_message_bytes,
         seed: args.seed,
         sampling: args.sampling.unwrap_or_default(),
+        shard,
     })
+}
+
+/// The shard to serve (`None`: the whole replay), checked against the shards the
+/// configuration splits the replay into.
+fn shard(args: &ReplayArgs, configured: u32) -> Result<Option<tap_proto::keys::Shard>> {
+    match args.shard {
+        Some(shard) if shard.count() != configured => anyhow::bail!(
+            "--shard {shard}: the configuration's replay.shards is {configured}, so the actors \
+             and the learner expect {configured} shards"
+        ),
+        Some(shard) if shard.count() > 1 => Ok(Some(shard)),
+        Some(_) => Ok(None),
+        None if configured > 1 => anyhow::bail!(
+            "replay.shards is {configured}: start one replay per shard with --shard i/{configured}"
+        ),
+        None => Ok(None),
+    }
+}
+
+/// The storage folder: `--dir`, else the run's replay folder (a shard's own under it).
+fn storage_dir(
+    args: &ReplayArgs,
+    run_dir: PathBuf,
+    shard: Option<tap_proto::keys::Shard>,
+) -> PathBuf {
+    match (&args.dir, shard) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(shard)) => run_dir.join(format!("shard-{}", shard.chunk())),
+        (None, None) => run_dir,
+    }
+}
+
+/// The server's id: the flag's, else one naming its shard.
+fn replay_id(args: &ReplayArgs) -> String {
+    let base = args.id.as_deref().unwrap_or("replay");
+    match args.shard {
+        Some(shard) if shard.count() > 1 => shard.replay_id(base),
+        _ => base.to_owned(),
+    }
 }
 
 pub async fn run(args: ReplayArgs) -> Result<()> {

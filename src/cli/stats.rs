@@ -63,33 +63,34 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         .declare_token(keys.alive(tap_proto::keys::Role::Observer, &observer_id))
         .await
         .map_err(|e| anyhow!("declaring the liveliness token: {e}"))?;
+    // Every replay of the run: the whole one, or each of its shards, shown summed.
     let subscriber = session
-        .declare_subscriber(keys.stats())
+        .declare_subscriber(keys.stats_all())
         .await
-        .map_err(|e| anyhow!("subscribing to {}: {e}", keys.stats()))?;
+        .map_err(|e| anyhow!("subscribing to {}: {e}", keys.stats_all()))?;
     let deadline = tokio::time::Instant::now() + timeout;
-    let mut first = None;
-    // The latest snapshot answers a `get`; retry while the connection comes up.
-    while first.is_none() && tokio::time::Instant::now() < deadline {
-        match tap_proto::client::stats(&session, &keys, Duration::from_secs(1)).await {
-            Ok(Some(stats)) => first = Some(stats),
-            Ok(None) | Err(tap_proto::client::ClientError::NoReply(_)) => {
-                tokio::time::sleep(Duration::from_millis(200)).await
-            }
-            Err(e) => return Err(anyhow!("{}: {e}", keys.stats())),
+    let mut latest = std::collections::BTreeMap::new();
+    // The latest snapshots answer a `get`; retry while the connection comes up.
+    while latest.is_empty() && tokio::time::Instant::now() < deadline {
+        match tap_proto::client::stats_all(&session, &keys, Duration::from_secs(1)).await {
+            Ok(all) if !all.is_empty() => latest.extend(all),
+            Ok(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+            Err(e) => return Err(anyhow!("{}: {e}", keys.stats_all())),
         }
     }
-    let mut next = first;
+    let mut fresh = !latest.is_empty();
+    let mut shown_at: Option<tokio::time::Instant> = None;
     loop {
-        let stats = match next.take() {
-            Some(s) => s,
-            None => match tokio::time::timeout(timeout, subscriber.recv_async()).await {
+        if !fresh {
+            match tokio::time::timeout(timeout, subscriber.recv_async()).await {
                 // Anyone who may publish on the topic can put junk there: skip it, keep
                 // watching.
                 Ok(Ok(sample)) => match parse(&sample.payload().to_bytes()) {
-                    Ok(stats) => stats,
+                    Ok(stats) => {
+                        latest.insert(sample.key_expr().as_str().to_owned(), stats);
+                    }
                     Err(e) => {
-                        tracing::warn!(topic = %keys.stats(), "skipping a message: {e:#}");
+                        tracing::warn!(topic = %sample.key_expr(), "skipping a message: {e:#}");
                         continue;
                     }
                 },
@@ -102,7 +103,18 @@ pub async fn run(args: StatsArgs) -> Result<()> {
                     run,
                     zenoh.connect
                 ),
-            },
+            }
+            // Shards publish several times a second each: show at most twice a second.
+            if shown_at.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
+                continue;
+            }
+        }
+        fresh = false;
+        shown_at = Some(tokio::time::Instant::now());
+        let parts: Vec<ReplayStats> = latest.values().cloned().collect();
+        let stats = match parts.as_slice() {
+            [one] if one.shard.is_none() => one.clone(),
+            _ => ReplayStats::sum(&parts),
         };
         let mut out = std::io::stdout().lock();
         if args.json {
@@ -110,6 +122,9 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         } else {
             if !args.once && std::io::stdout().is_terminal() {
                 write!(out, "\x1b[2J\x1b[H")?;
+            }
+            if parts.len() > 1 || parts.iter().any(|p| p.shard.is_some()) {
+                write!(out, "{}", render_shards(&parts))?;
             }
             write!(out, "{}", render_table(&stats))?;
         }
@@ -167,12 +182,36 @@ fn age(unix_ms: u64) -> String {
     format!("{:.1}s ago", now.saturating_sub(unix_ms) as f64 / 1000.0)
 }
 
+/// One line per shard, above the table of their sum.
+fn render_shards(parts: &[ReplayStats]) -> String {
+    let mut t = format!(
+        "{:<10} {:>10} {:>12} {:>12} {:>10} {:>9}\n",
+        "shard", "stored", "inserted", "sampled", "inserts/s", "actors"
+    );
+    for s in parts {
+        t.push_str(&format!(
+            "{:<10} {:>10} {:>12} {:>12} {:>10.1} {:>9}\n",
+            s.shard.as_deref().unwrap_or("whole"),
+            s.episodes_stored,
+            s.episodes_inserted,
+            s.episodes_sampled,
+            s.inserts_per_s,
+            s.actors.len()
+        ));
+    }
+    t.push('\n');
+    t
+}
+
 /// The stats as a human-readable table.
 pub fn render_table(s: &ReplayStats) -> String {
     let l = &s.rate_limiter;
     let mut t = String::new();
     let mut line = |k: &str, v: String| t.push_str(&format!("{k:<24} {v}\n"));
     line("run", format!("{} (up {:.0} s)", s.run, s.uptime_s));
+    if let Some(shards) = &s.shard {
+        line("shards", shards.clone());
+    }
     line(
         "stored",
         format!(

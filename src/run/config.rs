@@ -214,6 +214,14 @@ pub struct ReplaySection {
     /// disk when sampled.
     #[serde(default = "default_replay_memory_mb")]
     pub memory_mb: u64,
+    /// Replay servers the episodes are spread over (`tap replay --shard i/n`, one process per
+    /// shard); actors send to the shard their id hashes to, the learner samples them all.
+    #[serde(default = "default_replay_shards")]
+    pub shards: u32,
+}
+
+fn default_replay_shards() -> u32 {
+    1
 }
 
 /// The replay's default frame cache: a CircleSquare run's whole table, and about a tenth of a
@@ -229,6 +237,7 @@ impl Default for ReplaySection {
         Self {
             capacity: 10_000_000,
             memory_mb: DEFAULT_REPLAY_MEMORY_MB,
+            shards: 1,
         }
     }
 }
@@ -340,7 +349,11 @@ impl TrainConfig {
             .glimpse
             .as_ref()
             .is_none_or(|g| g.reading >= 1 && g.location >= 1 && !g.location_fields.is_empty());
-        let checks: [(&str, bool); 15] = [
+        let checks: [(&str, bool); 16] = [
+            (
+                "replay.shards",
+                (1..=tap_proto::keys::MAX_SHARDS).contains(&self.replay.shards),
+            ),
             ("agent.gamma", (0.0..=1.0).contains(&a.gamma)),
             (
                 "agent.lr_actor",

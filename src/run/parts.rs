@@ -140,7 +140,33 @@ pub fn replay_config(config: &TrainConfig) -> Result<ReplayConfig> {
         max_message_bytes: 64 << 20,
         seed: config.run.seed,
         sampling,
+        shard: None,
     })
+}
+
+/// The replay servers of a run: the whole replay, or one per shard (`replay.shards`), each
+/// with its own id and storage folder.
+pub fn shard_configs(config: &TrainConfig) -> Result<Vec<ReplayConfig>> {
+    let whole = replay_config(config)?;
+    let count = config.replay.shards;
+    if count <= 1 {
+        return Ok(vec![whole]);
+    }
+    let shards = tap_proto::keys::Shard::all(count).map_err(|e| {
+        RunError::Config(ConfigError::Field {
+            field: "replay.shards".into(),
+            message: e,
+        })
+    })?;
+    Ok(shards
+        .into_iter()
+        .map(|shard| ReplayConfig {
+            id: shard.replay_id("replay"),
+            dir: whole.dir.join(format!("shard-{}", shard.chunk())),
+            shard: Some(shard),
+            ..whole.clone()
+        })
+        .collect())
 }
 
 /// The learner of a run.
@@ -160,6 +186,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         learning_starts: config.task.learning_starts,
         steps_per_episode: u64::from(env.step_limit),
         total_env_steps: config.task.total_env_steps,
+        replay_shards: config.replay.shards,
     })
 }
 
@@ -273,7 +300,7 @@ pub struct Parts {
     stop_replay: watch::Sender<bool>,
     actors: Vec<JoinHandle<Result<acting::ActorReport, ActorError>>>,
     evaluator: JoinHandle<Result<Vec<tap_proto::EvalReport>, ActorError>>,
-    replay: JoinHandle<Result<(), ReplayError>>,
+    replays: Vec<JoinHandle<Result<(), ReplayError>>>,
     sessions: Vec<zenoh::Session>,
 }
 
@@ -296,13 +323,21 @@ impl Parts {
                     .map_err(|e| RunError::Session(e.to_string()))
             }
         };
-        let replay_session = open(rendezvous, tap_proto::net::RENDEZVOUS_MODE).await?;
-        let replay = tokio::spawn(tap_replay::server::run(
-            replay_config(config)?,
-            replay_session.clone(),
-            stopped(replay_rx),
-        ));
-        let mut sessions = vec![replay_session];
+        let mut sessions = Vec::new();
+        let mut replays = Vec::new();
+        for (i, replay) in shard_configs(config)?.into_iter().enumerate() {
+            // The first replay is the rendezvous; the other shards join it.
+            let session = match i {
+                0 => open(rendezvous, tap_proto::net::RENDEZVOUS_MODE).await?,
+                _ => open(member, tap_proto::net::MEMBER_MODE).await?,
+            };
+            replays.push(tokio::spawn(tap_replay::server::run(
+                replay,
+                session.clone(),
+                stopped(replay_rx.clone()),
+            )));
+            sessions.push(session);
+        }
         let mut actors = Vec::new();
         for i in 0..config.task.actors {
             let session = open(member, tap_proto::net::MEMBER_MODE).await?;
@@ -322,6 +357,7 @@ impl Parts {
                 // The actors stop before the replay, so their last episodes are acknowledged
                 // within milliseconds; the bound only matters if the replay has failed.
                 ack_timeout: Duration::from_secs(5),
+                replay_shards: config.replay.shards,
             };
             let policy = actor_policy(config, envs, seed)?;
             actors.push(tokio::spawn(acting::run(
@@ -355,7 +391,7 @@ impl Parts {
             stop_replay,
             actors,
             evaluator,
-            replay,
+            replays,
             sessions,
         })
     }
@@ -381,8 +417,10 @@ impl Parts {
             tracing::error!("evaluator: {e:#}");
         }
         self.stop_replay.send_replace(true);
-        if let Ok(Err(e)) = self.replay.await {
-            tracing::error!("replay: {e:#}");
+        for replay in self.replays {
+            if let Ok(Err(e)) = replay.await {
+                tracing::error!("replay: {e:#}");
+            }
         }
         for s in self.sessions {
             let _ = s.close().await;
