@@ -681,3 +681,62 @@ async fn compose_deployment_survives_faults() {
     );
     let _ = observer.session.close().await;
 }
+
+#[test]
+fn the_shards_override_splits_the_replay_for_every_role() {
+    let Some(compose) = compose_command() else {
+        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
+            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
+            return;
+        }
+        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    };
+    let script = format!("{ROOT}/deploy/compose-shards.sh");
+    for bad in ["1", "x", "257"] {
+        let out = Command::new("bash").args([&script, bad]).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "N = {bad}");
+    }
+    let out = Command::new("bash").args([&script, "3"]).output().unwrap();
+    assert!(out.status.success());
+    let dir = tempfile::tempdir().unwrap();
+    let shards = dir.path().join("docker-compose.shards.yml");
+    std::fs::write(&shards, &out.stdout).unwrap();
+    let base = format!("{ROOT}/deploy/docker-compose.yml");
+    let out = Command::new(&compose[0])
+        .args(&compose[1..])
+        .args(["-f", &base, "-f", shards.to_str().unwrap(), "config"])
+        .env("TAP_SET", "run.name=sharded")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let config = String::from_utf8_lossy(&out.stdout);
+    // One service per shard, each told its shard; every role told the split, the user's own
+    // overrides kept after it.
+    for (service, shard) in [("replay", "0/3"), ("replay-1", "1/3"), ("replay-2", "2/3")] {
+        let block = config
+            .split(&format!("\n  {service}:\n"))
+            .nth(1)
+            .unwrap_or_else(|| panic!("no service {service}:\n{config}"));
+        // Up to the next service (the next line indented by two spaces only).
+        let block: String = block
+            .lines()
+            .take_while(|l| !(l.starts_with("  ") && !l.starts_with("   ")))
+            .collect::<Vec<_>>()
+            .join("\n");
+        assert!(
+            block.contains(&format!("TAP_SHARD: {shard}")),
+            "{service}:\n{block}"
+        );
+    }
+    assert_eq!(
+        config
+            .matches("TAP_SET: replay.shards=3;run.name=sharded")
+            .count(),
+        6,
+        "every role but the router:\n{config}"
+    );
+}

@@ -11,7 +11,8 @@
 //! - `router-tls.json5`: the access rules of `deploy/zenoh/router-secure.json5` (the same roles,
 //!   the same keys) with identities taken from certificates instead of passwords, mutual TLS on
 //!   `tls/0.0.0.0:7447`, and one policy per actor whose only episode key is
-//!   `tap/*/episodes/<id>`: an actor cannot publish as another.
+//!   `tap/*/episodes/<id>` (and its shards' `tap/*/episodes/<id>/*`): an actor cannot publish
+//!   as another.
 //!
 //! A process then runs with `--connect tls/<router>:7447 --tls-ca ca.pem --tls-cert <name>.pem
 //! --tls-key <name>.key`, and the router with `tap router --zenoh-config router-tls.json5`.
@@ -205,7 +206,7 @@ pub fn router_config(deployment: &TlsDeployment) -> Result<Value, DeployError> {
             "permission": "allow",
             "flows": ["ingress"],
             "messages": ["put"],
-            "key_exprs": [format!("tap/*/episodes/{id}")],
+            "key_exprs": [format!("tap/*/episodes/{id}"), format!("tap/*/episodes/{id}/*")],
         }));
         subjects.push(json!({ "id": name, "cert_common_names": [name] }));
         let mut own = actor_rules.clone();
@@ -296,7 +297,10 @@ mod tests {
             .iter()
             .find(|r| r["id"] == "publish-episodes-a1")
             .unwrap();
-        assert_eq!(rule["key_exprs"], json!(["tap/*/episodes/a1"]));
+        assert_eq!(
+            rule["key_exprs"],
+            json!(["tap/*/episodes/a1", "tap/*/episodes/a1/*"])
+        );
         let policy = |id: &str| {
             acl["policies"]
                 .as_array()
