@@ -7,8 +7,10 @@
 # the stats' totals are the sum over actors; it reports the replay's peak resident memory and
 # the sample latencies. Exits non-zero if a check fails. With `--max-episodes N` the actors
 # instead spend a budget of N episodes each at full speed and exit by themselves, all at once.
+# With `--shards N` the replay is N shard processes (`tap replay --shard i/N`), the actors send
+# to theirs and the sampler draws across them; the peak memory is the shards' summed.
 #
-#   deploy/load-actors.sh [--actors 64] [--seconds 300] [--task circle-square]
+#   deploy/load-actors.sh [--actors 64] [--seconds 300] [--task circle-square] [--shards 1]
 #                         [--capacity 1000000] [--max-episodes N] [--binary target/release/tap]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -17,6 +19,7 @@ seconds=300
 task=circle-square
 capacity=1000000
 max_episodes=""
+shards=1
 tap="$root/target/release/tap"
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -25,6 +28,7 @@ while [ $# -gt 0 ]; do
     --task) task=$2; shift 2 ;;
     --capacity) capacity=$2; shift 2 ;;
     --max-episodes) max_episodes=$2; shift 2 ;;
+    --shards) shards=$2; shift 2 ;;
     --binary) tap=$2; shift 2 ;;
     *) echo "load-actors: unknown argument $1" >&2; exit 2 ;;
   esac
@@ -37,20 +41,26 @@ endpoint=tcp/127.0.0.1:$port
 declare -A pids=()
 cleanup() {
   for pid in "${pids[@]}"; do kill -9 "$pid" 2>/dev/null || true; done
-  kill -9 "${replay_pid:-}" "${router_pid:-}" 2>/dev/null || true
+  kill -9 "${replay_pids[@]}" "${router_pid:-}" 2>/dev/null || true
 }
+replay_pids=()
 trap cleanup EXIT
 export RUST_LOG=info,zenoh=warn
 "$tap" router --listen "$endpoint" > "$work/router.log" 2>&1 &
 router_pid=$!
-"$tap" replay --run "$run" --connect "$endpoint" --dir "$work/replay" --capacity "$capacity" \
-  > "$work/replay.log" 2>&1 &
-replay_pid=$!
+for ((s = 0; s < shards; s++)); do
+  split=()
+  [ "$shards" -gt 1 ] && split=(--shard "$s/$shards")
+  "$tap" replay --run "$run" --connect "$endpoint" --dir "$work/replay-$s" --capacity "$capacity" \
+    "${split[@]}" > "$work/replay-$s.log" 2>&1 &
+  replay_pids+=($!)
+done
 start_actor() {
   local budget=()
   [ -n "$max_episodes" ] && budget=(--max-episodes "$max_episodes")
   "$tap" actor --run "$run" --task "$task" --connect "$endpoint" --id "load-$1" --envs 1 \
-    --seed "$1" --ack-timeout-secs 60 "${budget[@]}" > "$work/actor-$1.log" 2>&1 &
+    --seed "$1" --ack-timeout-secs 60 --replay-shards "$shards" "${budget[@]}" \
+    > "$work/actor-$1.log" 2>&1 &
   pids[$1]=$!
 }
 stop_actors() {
@@ -64,9 +74,12 @@ stop_actors() {
 }
 peak_rss=0
 watch_rss() {
-  local rss
-  rss=$(ps -o rss= -p "$replay_pid" 2>/dev/null | tr -d ' ' || echo 0)
-  [ -n "$rss" ] && [ "$rss" -gt "$peak_rss" ] && peak_rss=$rss
+  local rss=0 one pid
+  for pid in "${replay_pids[@]}"; do
+    one=$(ps -o rss= -p "$pid" 2>/dev/null | tr -d ' ' || true)
+    rss=$((rss + ${one:-0}))
+  done
+  [ "$rss" -gt "$peak_rss" ] && peak_rss=$rss
   return 0
 }
 sleep_watching() {
@@ -86,13 +99,15 @@ if [ -n "$max_episodes" ]; then
   done
   echo "sample latency: not measured with --max-episodes" > "$work/sample.txt"
 else
-echo "load-actors: $actors actors on $task through $endpoint, $seconds s (logs in $work)" >&2
+echo "load-actors: $actors actors on $task through $endpoint to $shards replay process(es)," \
+  "$seconds s (logs in $work)" >&2
 half=$((seconds / 2))
 sleep_watching "$half"
 leave=$((actors / 4))
 stop_actors $(seq 0 $((leave - 1))) || status=1
 for i in $(seq "$actors" $((actors + leave - 1))); do start_actor "$i"; done
 "$tap" bench sample --connect "$endpoint" --run "$run" --batch 32 --interval-ms 20 \
+  --replay-shards "$shards" \
   --seconds $((seconds - half - 15)) > "$work/sample.txt" 2> "$work/sample.log" &
 sampler=$!
 sleep_watching $((seconds - half))
@@ -130,6 +145,7 @@ print(f"episodes published (acknowledged): {total}; replay: inserted {stats['epi
 dups = sum(a.get("duplicates", 0) for a in stats["actors"].values())
 print(f"resends dropped as duplicates: {dups}; rejected: {stats['rejected_total']}; "
       f"disk refused: {stats.get('insert_failures', 0)}")
+print(f"shards: {stats.get('shard') or 'whole'}")
 print(f"replay peak RSS: {peak_rss / 1024:.0f} MiB; log {stats['storage']['log_bytes'] / 2**20:.0f} MiB")
 print((work / "sample.txt").read_text().strip())
 if total != stats["episodes_inserted"] or by_actor != total:
