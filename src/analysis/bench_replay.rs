@@ -194,7 +194,9 @@ pub async fn run(args: ReplayBenchArgs) -> Result<()> {
             peak_mib = peak_mib.max(rss);
             if let Ok(s) = stats(&client, &keys).await {
                 let m = &s.storage.memory;
-                progress.println(format!(
+                // Printed whether or not the bar is drawn (it is hidden off a terminal).
+                progress.suspend(|| {
+                    println!(
                     "  {:>5.1}% published: log {:.2} GB, resident {rss:.0} MiB (cache {:.0} MiB, \
                      index {:.1} MiB), {:.0} episodes/s",
                     100.0 * (id + 1) as f64 / episodes as f64,
@@ -202,7 +204,8 @@ pub async fn run(args: ReplayBenchArgs) -> Result<()> {
                     m.cache_bytes as f64 / f64::from(1 << 20),
                     m.index_bytes as f64 / f64::from(1 << 20),
                     (id + 1) as f64 / started.elapsed().as_secs_f64()
-                ));
+                    )
+                });
             }
         }
     }
