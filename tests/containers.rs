@@ -708,11 +708,7 @@ fn the_shards_override_splits_the_replay_for_every_role() {
         .env("TAP_SET", "run.name=sharded")
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let config = String::from_utf8_lossy(&out.stdout);
     // One service per shard, each told its shard; every role told the split, the user's own
     // overrides kept after it.
