@@ -720,7 +720,7 @@ fn the_shards_override_splits_the_replay_for_every_role() {
         // Up to the next service (the next line indented by two spaces only).
         let block: String = block
             .lines()
-            .take_while(|l| !(l.starts_with("  ") && !l.starts_with("   ")))
+            .take_while(|l| !l.starts_with("  ") || l.starts_with("   "))
             .collect::<Vec<_>>()
             .join("\n");
         assert!(
