@@ -261,11 +261,17 @@ async fn the_rate_limiter_counts_the_sum_of_the_shards() {
             sampled += episodes.len() as u64;
         }
     }
+    // However they were spread over the shards, the samples opened the window of the sum:
+    // inserts refill it to where one replay would hold them (inserted - sampled at the top of
+    // the window), not to three windows.
     let after = settled("inserts to stop again");
-    let more = after.episodes_inserted - s.episodes_inserted;
+    let held = after.episodes_inserted - after.episodes_sampled;
+    assert!(after.episodes_sampled >= 60);
     assert!(
-        (40..=150).contains(&more),
-        "{more} more inserted after 60 samples"
+        (single - 10..2 * single).contains(&held),
+        "inserted {} - sampled {} = {held} over 3 shards, one replay holds {single}",
+        after.episodes_inserted,
+        after.episodes_sampled
     );
 }
 
