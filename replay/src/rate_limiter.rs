@@ -249,8 +249,13 @@ impl RateLimiter {
     pub fn inserted(&mut self, stored: u64) {
         self.inserts += 1;
         self.credit += self.config.samples_per_insert.unwrap_or(0.0);
-        if self.centre.is_none() && stored + self.peers.stored >= self.config.min_size_to_sample {
-            self.centre = Some(self.all_credit());
+        let all_stored = stored + self.peers.stored;
+        let min = self.config.min_size_to_sample;
+        if self.centre.is_none() && all_stored >= min {
+            // The credit when the shards together held the minimum size, whichever shard saw
+            // it first (a single replay sees it at its own insert: all_stored == min).
+            let s = self.config.samples_per_insert.unwrap_or(0.0);
+            self.centre = Some(self.all_credit() - (all_stored - min) as f64 * s);
         }
     }
 
