@@ -70,7 +70,8 @@ pub struct SampleBenchArgs {
     replay_shards: u32,
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The `q` quantile of `sorted` latencies (NaN when empty), for the benchmarks' reports.
+pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }

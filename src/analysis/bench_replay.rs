@@ -6,6 +6,7 @@
 //! While the log fills it prints, at every tenth, the process's resident memory beside the
 //! log's size: with the frames on disk, the resident memory stays flat while the log grows.
 
+use crate::bench_net::percentile;
 use crate::error::{AnalysisError, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -113,13 +114,6 @@ async fn stats(client: &zenoh::Session, keys: &RunKeys) -> Result<ReplayStats> {
     Err(AnalysisError::Measurement(
         "the in-process replay published no stats".into(),
     ))
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 /// `tap bench replay`.
