@@ -1,71 +1,85 @@
-# Authentication and access control, layered over docker-compose.yml:
+# Mutual TLS and access control, layered over docker-compose.yml:
 #
-#   deploy/make-secrets.sh                       # once: random passwords under deploy/secrets/
+#   deploy/make-tls.sh                           # once: a CA and certificates under deploy/tls/
 #   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.secure.yml up
 #
-# The router only accepts sessions that authenticate with a user and password from its
-# dictionary (zenoh user/password authentication), and its access-control rules
-# (zenoh/router-secure.json5) let each user publish and read only what its role needs:
-# `actor` publishes episodes and reads weights, `learner` publishes weights and samples the
-# replay, `replay` stores episodes and answers sampling, `evaluator` reads weights and
-# publishes evaluations, `observer` reads the stats. A process without credentials cannot
-# connect at all. Passwords reach the containers as docker secrets (files), never as arguments.
+# Every link is TLS, and the router accepts only sessions whose client certificate the
+# deployment's CA signed (`tap deploy tls`, see deploy/README.md). Its access rules
+# (deploy/tls/router-tls.json5, made from zenoh/router-secure.json5) identify each session by its
+# certificate's common name and let it publish and read only what its role needs: `replay`,
+# `learner`, `evaluator` and `observer` have a certificate each; the actor service's replicas
+# share `actor-pool`, which may publish episodes under any id (as every actor may with
+# passwords); an actor with its own certificate (`--actor ID` to make-tls.sh) may publish only
+# under its id. A process without a certificate from this CA cannot connect at all, and nothing
+# crosses the network in plaintext. Certificates and keys reach the containers as docker
+# secrets (files under /run/secrets), never as arguments; the CA's key is not mounted.
+#
+# With a sharded replay, generate the shards' override with `compose-shards.sh --tls N` and
+# list it last.
 
-x-secure-env: &secure-env
+x-tls-env: &tls-env
   TAP_CONFIG: ${TAP_CONFIG:-/opt/tap/configs/circle_square_crossq.toml}
   TAP_SET: ${TAP_SET:-}
-  TAP_CONNECT: tcp/router:7447
+  TAP_CONNECT: tls/router:7447
+  TAP_TLS_CA: /run/secrets/ca.pem
   RUST_LOG: ${RUST_LOG:-info,zenoh=warn}
 
 services:
   router:
-    command:
-      - router
-      - --zenoh-config
-      - /opt/tap/zenoh/router-secure.json5
-      - --cfg
-      - 'transport/auth/usrpwd/dictionary_file:"/run/secrets/tap_users"'
-    secrets: [tap_users]
+    command: ["router", "--zenoh-config", "/run/secrets/router-tls.json5"]
+    secrets: [ca.pem, router.pem, router.key, router-tls.json5]
 
   replay:
     environment:
-      <<: *secure-env
-      TAP_ZENOH_USER: replay
-      TAP_ZENOH_PASSWORD_FILE: /run/secrets/tap_replay
-    secrets: [tap_replay]
+      <<: *tls-env
+      TAP_TLS_CERT: /run/secrets/replay.pem
+      TAP_TLS_KEY: /run/secrets/replay.key
+    secrets: [ca.pem, replay.pem, replay.key]
 
   learner:
     environment:
-      <<: *secure-env
+      <<: *tls-env
       OMP_NUM_THREADS: ${TAP_LEARNER_THREADS:-2}
-      TAP_ZENOH_USER: learner
-      TAP_ZENOH_PASSWORD_FILE: /run/secrets/tap_learner
-    secrets: [tap_learner]
+      TAP_TLS_CERT: /run/secrets/learner.pem
+      TAP_TLS_KEY: /run/secrets/learner.key
+    secrets: [ca.pem, learner.pem, learner.key]
 
   evaluator:
     environment:
-      <<: *secure-env
-      TAP_ZENOH_USER: evaluator
-      TAP_ZENOH_PASSWORD_FILE: /run/secrets/tap_evaluator
-    secrets: [tap_evaluator]
+      <<: *tls-env
+      TAP_TLS_CERT: /run/secrets/evaluator.pem
+      TAP_TLS_KEY: /run/secrets/evaluator.key
+    secrets: [ca.pem, evaluator.pem, evaluator.key]
 
   actor:
     environment:
-      <<: *secure-env
-      TAP_ZENOH_USER: actor
-      TAP_ZENOH_PASSWORD_FILE: /run/secrets/tap_actor
-    secrets: [tap_actor]
+      <<: *tls-env
+      TAP_TLS_CERT: /run/secrets/actor-pool.pem
+      TAP_TLS_KEY: /run/secrets/actor-pool.key
+    secrets: [ca.pem, actor-pool.pem, actor-pool.key]
 
 secrets:
-  tap_users:
-    file: ./secrets/users.txt
-  tap_replay:
-    file: ./secrets/replay
-  tap_learner:
-    file: ./secrets/learner
-  tap_evaluator:
-    file: ./secrets/evaluator
-  tap_actor:
-    file: ./secrets/actor
-  tap_observer:
-    file: ./secrets/observer
+  ca.pem:
+    file: ./tls/ca.pem
+  router.pem:
+    file: ./tls/router.pem
+  router.key:
+    file: ./tls/router.key
+  router-tls.json5:
+    file: ./tls/router-tls.json5
+  replay.pem:
+    file: ./tls/replay.pem
+  replay.key:
+    file: ./tls/replay.key
+  learner.pem:
+    file: ./tls/learner.pem
+  learner.key:
+    file: ./tls/learner.key
+  evaluator.pem:
+    file: ./tls/evaluator.pem
+  evaluator.key:
+    file: ./tls/evaluator.key
+  actor-pool.pem:
+    file: ./tls/actor-pool.pem
+  actor-pool.key:
+    file: ./tls/actor-pool.key

@@ -15,7 +15,7 @@
 # Topology: a bare zenoh router is the rendezvous, and every role is a client of it. A
 # separate router (rather than the replay listening, as `tap train` does) keeps the other
 # roles connected while the replay restarts, and is where access control is enforced
-# (docker-compose.secure.yml).
+# (docker-compose.secure.yml: mutual TLS; docker-compose.passwords.yml: passwords).
 
 x-tap: &tap
   image: ${TAP_IMAGE:-tap:latest}

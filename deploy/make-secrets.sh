@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Writes one random password per role into deploy/secrets/<role> and the router's user/password
 # dictionary into deploy/secrets/users.txt (`user:password` lines), for
-# docker-compose.secure.yml. Copy deploy/secrets/actor (and nothing else) to a host that should
+# docker-compose.passwords.yml. Copy deploy/secrets/actor (and nothing else) to a host that should
 # run actors. Existing files are kept unless --force.
 #
 #   deploy/make-secrets.sh [--force] [DIR]

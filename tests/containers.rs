@@ -6,8 +6,10 @@
 //! cannot be pulled); the stats are read from the host through the router's published port,
 //! bound to 127.0.0.1.
 //!
-//! Last, the same deployment with deploy/docker-compose.secure.yml: anonymous sessions are
-//! refused and the roles train through the access rules.
+//! Last, the same deployment with deploy/docker-compose.secure.yml (mutual TLS, certificates from
+//! deploy/make-tls.sh) and its replay in two shards (deploy/compose-shards.sh --tls 2): sessions
+//! without a certificate of the deployment's CA are refused, the roles train through the access
+//! rules, each shard stores the episodes of its actors and the learner samples both.
 //!
 //! Needs a Docker engine and Compose (v2 `docker compose` or v1 `docker-compose`); without one
 //! it fails, unless `TAP_SKIP_CONTAINERS=1` says to skip it.
@@ -46,8 +48,8 @@ fn text(out: &Output) -> String {
 /// A Compose project of the repository's deploy/docker-compose.yml; `down -v` when dropped.
 struct Project {
     name: String,
-    /// Compose files under deploy/, in order.
-    files: Vec<&'static str>,
+    /// Compose files in order: names under deploy/, or absolute paths.
+    files: Vec<String>,
     compose: Vec<String>,
     env: Vec<(String, String)>,
     logs: std::path::PathBuf,
@@ -60,7 +62,7 @@ impl Project {
     /// free loopback port, its containers' logs saved under `logs` when it goes down.
     fn new(
         name: String,
-        files: Vec<&'static str>,
+        files: Vec<String>,
         compose: &[String],
         (image, sets): (&str, &str),
         logs: std::path::PathBuf,
@@ -91,7 +93,11 @@ impl Project {
         let mut cmd = Command::new(&self.compose[0]);
         cmd.args(&self.compose[1..]).args(["-p", &self.name]);
         for file in &self.files {
-            cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
+            if file.starts_with('/') {
+                cmd.args(["-f", file]);
+            } else {
+                cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
+            }
         }
         cmd.args(args)
             .envs(self.env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
@@ -121,7 +127,14 @@ impl Project {
 
 impl Drop for Project {
     fn drop(&mut self) {
-        for service in ["router", "replay", "learner", "evaluator", "actor"] {
+        for service in [
+            "router",
+            "replay",
+            "replay-1",
+            "learner",
+            "evaluator",
+            "actor",
+        ] {
             let _ = std::fs::write(self.logs.join(format!("{service}.log")), self.logs(service));
         }
         let _ = self.cmd(&["down", "-v", "--timeout", "5"]).output();
@@ -187,11 +200,23 @@ struct Observer {
 }
 
 impl Observer {
+    /// The replay's stats, summed over its shards when it has several.
     async fn stats(&self) -> Option<ReplayStats> {
-        tap_proto::client::stats(&self.session, &self.keys, Duration::from_secs(2))
+        let shards = self.shards().await;
+        match shards.len() {
+            0 => None,
+            1 => shards.into_iter().next().map(|(_, s)| s),
+            _ => Some(ReplayStats::sum(
+                &shards.into_iter().map(|(_, s)| s).collect::<Vec<_>>(),
+            )),
+        }
+    }
+
+    /// Each shard's stats, by key.
+    async fn shards(&self) -> Vec<(String, ReplayStats)> {
+        tap_proto::client::stats_all(&self.session, &self.keys, Duration::from_secs(2))
             .await
-            .ok()
-            .flatten()
+            .unwrap_or_default()
     }
 
     async fn learner(&self) -> Option<LearnerStatus> {
@@ -278,7 +303,7 @@ async fn compose_deployment_survives_faults() {
     .join(";");
     let project = Project::new(
         format!("tapit{}", std::process::id()),
-        vec!["docker-compose.yml"],
+        vec!["docker-compose.yml".into()],
         &compose,
         (image, &sets),
         logs.path().to_owned(),
@@ -637,21 +662,37 @@ async fn compose_deployment_survives_faults() {
     let _ = observer.session.close().await;
     drop(project);
 
-    // 7. The same deployment with docker-compose.secure.yml: anonymous sessions are refused,
-    //    the roles train through the access rules with their docker-secret passwords.
-    run(Command::new("bash").arg(format!("{ROOT}/deploy/make-secrets.sh")));
+    // 7. The same deployment over mutual TLS, its replay in two shards: sessions without the
+    //    CA's certificate are refused; the roles train through the access rules with their
+    //    certificates (the actors sharing the pool's); each shard stores its actors' episodes.
+    let tap = env!("CARGO_BIN_EXE_tap");
+    run(Command::new("bash")
+        .arg(format!("{ROOT}/deploy/make-tls.sh"))
+        .env("TAP_BIN", tap));
+    let shards_file = logs.path().join("docker-compose.shards.yml");
+    let shards_yml =
+        run(Command::new("bash").args([&format!("{ROOT}/deploy/compose-shards.sh"), "--tls", "2"]));
+    std::fs::write(&shards_file, &shards_yml.stdout).unwrap();
     let secure = Project::new(
         format!("tapsec{}", std::process::id()),
-        vec!["docker-compose.yml", "docker-compose.secure.yml"],
+        vec![
+            "docker-compose.yml".into(),
+            "docker-compose.secure.yml".into(),
+            shards_file.display().to_string(),
+        ],
         &compose,
         (image, &sets),
         logs.path().join("secure"),
     );
-    secure.compose(&["up", "-d"]);
-    let endpoint = secure.endpoint();
+    secure.compose(&["up", "-d", "--scale", "actor=3"]);
+    let endpoint = format!("tls/127.0.0.1:{}", secure.port);
+    let tls = |name: &str, args: &mut ZenohArgs| {
+        args.tls_ca = Some(format!("{ROOT}/deploy/tls/ca.pem").into());
+        args.tls_cert = Some(format!("{ROOT}/deploy/tls/{name}.pem").into());
+        args.tls_key = Some(format!("{ROOT}/deploy/tls/{name}.key").into());
+    };
     let mut args = ZenohArgs::connect_to(&endpoint);
-    args.user = Some("observer".into());
-    args.password_file = Some(format!("{ROOT}/deploy/secrets/observer").into());
+    tls("observer", &mut args);
     let observer = Observer {
         session: args
             .open(tap_proto::net::MEMBER_MODE)
@@ -660,24 +701,93 @@ async fn compose_deployment_survives_faults() {
         endpoint: endpoint.clone(),
         keys: RunKeys::new(RUN).unwrap(),
     };
-    observer
+    let (stats, learner) = observer
         .wait(
-            "training through the access rules",
+            "training over TLS with two shards",
             Duration::from_secs(300),
             |s, l| {
                 s.actors
                     .values()
-                    .any(|a| a.alive && a.last_policy_version > 0)
+                    .filter(|a| a.alive && a.last_policy_version > 0)
+                    .count()
+                    == 3
                     && l.is_some_and(|l| l.updates > 0)
             },
         )
         .await;
-    let mut anonymous = ZenohArgs::connect_to(&endpoint);
-    anonymous.cfg.push("connect/timeout_ms:3000".into());
-    anonymous.cfg.push("connect/exit_on_failure:true".into());
+    eprintln!(
+        "secure: {} episodes over the shards, learner {learner:?}",
+        stats.episodes_stored
+    );
+    // Each shard holds exactly the actors whose ids hash to it, and only those.
+    let shards = observer.shards().await;
+    assert_eq!(shards.len(), 2, "{shards:#?}");
+    for (key, shard_stats) in &shards {
+        let shard: tap_proto::keys::Shard = shard_stats
+            .shard
+            .as_deref()
+            .unwrap_or_else(|| panic!("{key} does not say its shard"))
+            .parse()
+            .unwrap();
+        for (id, actor) in &shard_stats.actors {
+            assert_eq!(
+                tap_proto::keys::Shard::of_actor(id, 2),
+                shard,
+                "{key} stores actor {id}"
+            );
+            assert_eq!(actor.seq_gaps, 0, "{key}: gaps in {id}'s episodes");
+        }
+        assert_eq!(
+            shard_stats.rejected_total, 0,
+            "{key}: {:?}",
+            shard_stats.rejected
+        );
+    }
+    // Three actors over two shards: unless all three hash to one, both shards store episodes;
+    // either way their sum is every alive actor's.
+    let hashed: std::collections::BTreeSet<_> = stats
+        .actors
+        .keys()
+        .map(|id| tap_proto::keys::Shard::of_actor(id, 2))
+        .collect();
+    for (key, shard_stats) in &shards {
+        let shard: tap_proto::keys::Shard = shard_stats.shard.as_deref().unwrap().parse().unwrap();
+        assert_eq!(
+            shard_stats.episodes_stored > 0,
+            hashed.contains(&shard),
+            "{key}: {} episodes; shards with actors: {hashed:?}",
+            shard_stats.episodes_stored
+        );
+    }
+    // No certificate, another CA's, or plain TCP: refused at the handshake.
+    let refused = |mut args: ZenohArgs| {
+        args.cfg.push("connect/timeout_ms:3000".into());
+        args.cfg.push("connect/exit_on_failure:true".into());
+        args
+    };
+    let plain = refused(ZenohArgs::connect_to(&format!(
+        "tcp/127.0.0.1:{}",
+        secure.port
+    )));
     assert!(
-        anonymous.open(tap_proto::net::MEMBER_MODE).await.is_err(),
-        "an anonymous session reached the secured router"
+        plain.open(tap_proto::net::MEMBER_MODE).await.is_err(),
+        "a plain TCP session reached the TLS router"
+    );
+    let other_ca = tempfile::tempdir().unwrap();
+    run(Command::new(tap).args([
+        "deploy",
+        "tls",
+        "--out",
+        other_ca.path().to_str().unwrap(),
+        "--actor-pool",
+    ]));
+    let mut forged = refused(ZenohArgs::connect_to(&endpoint));
+    tls("observer", &mut forged);
+    forged.tls_cert = Some(other_ca.path().join("observer.pem"));
+    forged.tls_key = Some(other_ca.path().join("observer.key"));
+    assert!(
+        forged.open(tap_proto::net::MEMBER_MODE).await.is_err(),
+        "a certificate of another CA reached the TLS router"
     );
     let _ = observer.session.close().await;
 }
@@ -713,16 +823,7 @@ fn the_shards_override_splits_the_replay_for_every_role() {
     // One service per shard, each told its shard; every role told the split, the user's own
     // overrides kept after it.
     for (service, shard) in [("replay", "0/3"), ("replay-1", "1/3"), ("replay-2", "2/3")] {
-        let block = config
-            .split(&format!("\n  {service}:\n"))
-            .nth(1)
-            .unwrap_or_else(|| panic!("no service {service}:\n{config}"));
-        // Up to the next service (the next line indented by two spaces only).
-        let block: String = block
-            .lines()
-            .take_while(|l| !l.starts_with("  ") || l.starts_with("   "))
-            .collect::<Vec<_>>()
-            .join("\n");
+        let block = service_block(&config, service);
         assert!(
             block.contains(&format!("TAP_SHARD: {shard}")),
             "{service}:\n{block}"
@@ -735,4 +836,96 @@ fn the_shards_override_splits_the_replay_for_every_role() {
         6,
         "every role but the router:\n{config}"
     );
+}
+
+/// `docker compose config` of the base file and `overrides` (names under deploy/ or paths).
+fn compose_config(compose: &[String], overrides: &[&str]) -> String {
+    let mut cmd = Command::new(&compose[0]);
+    cmd.args(&compose[1..])
+        .args(["-f", &format!("{ROOT}/deploy/docker-compose.yml")]);
+    for file in overrides {
+        if file.starts_with('/') {
+            cmd.args(["-f", file]);
+        } else {
+            cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
+        }
+    }
+    let out = cmd.arg("config").output().unwrap();
+    assert_success(&out);
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The block of `service` in a `docker compose config` output.
+fn service_block(config: &str, service: &str) -> String {
+    let block = config
+        .split(&format!("\n  {service}:\n"))
+        .nth(1)
+        .unwrap_or_else(|| panic!("no service {service}:\n{config}"));
+    // Up to the next service (the next line indented by two spaces only).
+    block
+        .lines()
+        .take_while(|l| !l.starts_with("  ") || l.starts_with("   "))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn the_secure_overrides_give_every_role_its_identity() {
+    let Some(compose) = compose_command() else {
+        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
+            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
+            return;
+        }
+        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    };
+    // TLS, with a sharded replay: every role connects over TLS with its own certificate, the
+    // actors with the pool's, the added shard with the replay's.
+    let dir = tempfile::tempdir().unwrap();
+    let shards = dir.path().join("docker-compose.shards.yml");
+    let out = Command::new("bash")
+        .args([&format!("{ROOT}/deploy/compose-shards.sh"), "--tls", "2"])
+        .output()
+        .unwrap();
+    assert_success(&out);
+    std::fs::write(&shards, &out.stdout).unwrap();
+    let config = compose_config(
+        &compose,
+        &["docker-compose.secure.yml", shards.to_str().unwrap()],
+    );
+    assert!(
+        service_block(&config, "router").contains("/run/secrets/router-tls.json5"),
+        "{config}"
+    );
+    for (service, cert) in [
+        ("replay", "replay"),
+        ("replay-1", "replay"),
+        ("learner", "learner"),
+        ("evaluator", "evaluator"),
+        ("actor", "actor-pool"),
+    ] {
+        let block = service_block(&config, service);
+        for line in [
+            "TAP_CONNECT: tls/router:7447".to_owned(),
+            format!("TAP_TLS_CERT: /run/secrets/{cert}.pem"),
+            format!("TAP_TLS_KEY: /run/secrets/{cert}.key"),
+            format!("source: {cert}.key"),
+        ] {
+            assert!(block.contains(&line), "{service} lacks {line}:\n{block}");
+        }
+    }
+    assert!(
+        !config.contains("ca.key"),
+        "the CA's key is mounted:\n{config}"
+    );
+    // Passwords: the router reads the dictionary, each role its own password.
+    let config = compose_config(&compose, &["docker-compose.passwords.yml"]);
+    assert!(service_block(&config, "router").contains("dictionary_file"));
+    for role in ["replay", "learner", "evaluator", "actor"] {
+        let block = service_block(&config, role);
+        assert!(
+            block.contains(&format!("TAP_ZENOH_USER: {role}"))
+                && block.contains(&format!("TAP_ZENOH_PASSWORD_FILE: /run/secrets/tap_{role}")),
+            "{role}:\n{block}"
+        );
+    }
 }

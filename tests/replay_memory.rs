@@ -1,8 +1,9 @@
 //! A replay whose memory is bounded by `--memory-mb`, not by its capacity, through a real
 //! process: the frames beyond the cache are read back from the episode log, every sampled
 //! episode is the one that was published, sampling stays uniform over all of them (not only the
-//! cached ones), the cache stays within its bound, and eviction, compaction, a kill -9 restart
-//! and the `fifo` mode behave as with everything in memory.
+//! cached ones), the cache stays within its bound, resident memory stays flat while the log grows
+//! far past it, and eviction, compaction, a kill -9 restart and the `fifo` mode behave as with
+//! everything in memory.
 
 mod common;
 
@@ -165,4 +166,75 @@ async fn the_fifo_mode_hands_out_each_episode_once_from_the_log() {
     let s = stats_once(&endpoint, RUN).expect("stats");
     assert_eq!(s.episodes_stored, 0);
     assert_eq!(s.storage.memory.cache_misses, 40);
+}
+
+/// The replay's resident memory from its own stats once `n` episodes are stored, after its
+/// stats have caught up with them.
+fn resident_once_stored(endpoint: &str, run: &str, n: u64) -> (ReplayStats, u64) {
+    let s = stored(endpoint, run, n);
+    (s.clone(), s.storage.memory.resident_bytes)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn resident_memory_stays_flat_while_the_log_grows_past_the_cache() {
+    const RUN: &str = "it-memory-flat";
+    // Tactile-sized episodes (~115 kB each), ~340 MB of them through a 4 MiB cache.
+    const LONG: u32 = 1024;
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (_replay, session) = ready_replay(
+        dir.path(),
+        &endpoint,
+        RUN,
+        &["--memory-mb", "4", "--capacity", "100000000"],
+    )
+    .await;
+    let keys = RunKeys::new(RUN).unwrap();
+    let frame_bytes = encode(&fixtures::episode("a1", 0, LONG)).len() as u64;
+    let n = 3000u64;
+    let publish_long = |ids: std::ops::Range<u64>| {
+        let (session, keys) = (&session, &keys);
+        async move {
+            for id in ids {
+                put(
+                    session,
+                    keys.episodes("a1"),
+                    encode(&fixtures::episode("a1", id, LONG)),
+                )
+                .await;
+            }
+        }
+    };
+    let (_, idle) = resident_once_stored(&endpoint, RUN, 0);
+    // The first half warms up what every replay holds (zenoh's buffers, the cache, the
+    // allocator's arenas: measured, they stop growing after ~1,000 such episodes); from there
+    // on only the index may grow (104 bytes an episode).
+    publish_long(0..n / 2).await;
+    let (_, early) = resident_once_stored(&endpoint, RUN, n / 2);
+    publish_long(n / 2..n).await;
+    let (s, late) = resident_once_stored(&endpoint, RUN, n);
+    let added = (n - n / 2) * frame_bytes;
+    let grown = late.saturating_sub(early);
+    eprintln!(
+        "resident {} MiB idle, {} MiB after {} episodes, {} MiB after {n} ({} MiB of frames added)",
+        idle >> 20,
+        early >> 20,
+        n / 2,
+        late >> 20,
+        added >> 20
+    );
+    assert!(early > 0, "the replay reports no resident memory");
+    assert!(added > 150 << 20, "the log must grow well past the cache");
+    assert!(
+        grown < added / 8,
+        "resident memory grew {} MiB while {} MiB of frames went to the log: {:?}",
+        grown >> 20,
+        added >> 20,
+        s.storage.memory
+    );
+    assert!(
+        s.storage.memory.cache_bytes <= 4 << 20,
+        "{:?}",
+        s.storage.memory
+    );
 }

@@ -19,9 +19,23 @@ pub struct TlsArgs {
     /// Output folder (created; existing files of the same names are replaced).
     #[arg(long)]
     out: PathBuf,
-    /// An actor id that gets a certificate (repeat, or separate by commas).
-    #[arg(long = "actor", value_delimiter = ',', required = true)]
+    /// An actor id that gets a certificate bound to that id's episode key (repeat, or separate
+    /// by commas).
+    #[arg(
+        long = "actor",
+        value_delimiter = ',',
+        required_unless_present = "actor_pool"
+    )]
     actors: Vec<String>,
+    /// Also one certificate (`actor-pool`) that many actors share and that may publish
+    /// episodes under any id: for the replicas of a compose service.
+    #[arg(long)]
+    actor_pool: bool,
+    /// Private keys readable by everyone inside an output folder only its owner may enter, for
+    /// containers that run as another user and get the files bind-mounted (`ca.key` stays
+    /// private).
+    #[arg(long)]
+    keys_readable: bool,
     /// A name or address the router is reached at (repeat; default: router, localhost,
     /// 127.0.0.1). Clients check the router's certificate against the endpoint's host.
     #[arg(long = "router-name", value_delimiter = ',')]
@@ -57,9 +71,11 @@ fn tls(args: TlsArgs) -> Result<()> {
     };
     let deployment = TlsDeployment {
         actors: args.actors,
+        actor_pool: args.actor_pool,
         router_names,
         cert_dir_in_config: args.cert_dir_in_config.unwrap_or_else(|| out.clone()),
         days: args.days,
+        keys_readable: args.keys_readable,
     };
     let written = write_deployment(&out, &deployment)?;
     tracing::info!(

@@ -8,11 +8,18 @@
 //! - `router.pem` / `router.key`, valid for the router's names and addresses;
 //! - `replay`, `learner`, `evaluator`, `observer` (`.pem` / `.key`), common name = the role;
 //! - `actor-<id>.pem` / `.key` per actor, common name `actor-<id>`;
+//! - with [`TlsDeployment::actor_pool`], `actor-pool.pem` / `.key`: one certificate that many
+//!   actors share (the replicas of a compose service, which cannot each hold their own), allowed
+//!   to publish episodes under any id, as every actor is with passwords;
 //! - `router-tls.json5`: the access rules of `deploy/zenoh/router-secure.json5` (the same roles,
 //!   the same keys) with identities taken from certificates instead of passwords, mutual TLS on
 //!   `tls/0.0.0.0:7447`, and one policy per actor whose only episode key is
 //!   `tap/*/episodes/<id>` (and its shards' `tap/*/episodes/<id>/*`): an actor cannot publish
 //!   as another.
+//!
+//! Private keys are written readable by their owner only, unless
+//! [`TlsDeployment::keys_readable`]: then by everyone, in a folder only its owner may enter, for
+//! containers that run as another user and get each file bind-mounted (`ca.key` stays private).
 //!
 //! A process then runs with `--connect tls/<router>:7447 --tls-ca ca.pem --tls-cert <name>.pem
 //! --tls-key <name>.key`, and the router with `tap router --zenoh-config router-tls.json5`.
@@ -31,8 +38,11 @@ const ROUTER_SECURE: &str = include_str!("../../deploy/zenoh/router-secure.json5
 pub const ROLES: [&str; 4] = ["replay", "learner", "evaluator", "observer"];
 
 /// The rule of the role configuration that lets actors publish episodes under any id; each
-/// actor gets its own, narrowed to its id, instead.
+/// actor gets its own, narrowed to its id, instead, and only the actor pool keeps it.
 const ANY_EPISODES_RULE: &str = "publish-episodes";
+
+/// The common name of the certificate that a pool of actors shares.
+pub const ACTOR_POOL: &str = "actor-pool";
 
 /// What went wrong making a deployment.
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +76,9 @@ pub enum DeployError {
 pub struct TlsDeployment {
     /// Actor ids, one certificate and one episode key each.
     pub actors: Vec<String>,
+    /// Also a certificate ([`ACTOR_POOL`]) that any number of actors share, which may publish
+    /// episodes under any id.
+    pub actor_pool: bool,
     /// Names and addresses the router is reached at (DNS names or IPs), e.g. `router`,
     /// `localhost`, `127.0.0.1`, a host's public name.
     pub router_names: Vec<String>,
@@ -74,6 +87,8 @@ pub struct TlsDeployment {
     pub cert_dir_in_config: PathBuf,
     /// Days the certificates are valid.
     pub days: u32,
+    /// Private keys (but the CA's) readable by everyone, the folder by its owner only.
+    pub keys_readable: bool,
 }
 
 /// One generated certificate with its key.
@@ -197,7 +212,14 @@ pub fn router_config(deployment: &TlsDeployment) -> Result<Value, DeployError> {
     let rules = acl["rules"]
         .as_array_mut()
         .ok_or_else(|| template("no rules"))?;
-    rules.retain(|r| r["id"] != ANY_EPISODES_RULE);
+    if deployment.actor_pool {
+        subjects.push(json!({ "id": ACTOR_POOL, "cert_common_names": [ACTOR_POOL] }));
+        let mut pool = actor_rules.clone();
+        pool.push(Value::String(ANY_EPISODES_RULE.into()));
+        policies.push(json!({ "id": ACTOR_POOL, "subjects": [ACTOR_POOL], "rules": pool }));
+    } else {
+        rules.retain(|r| r["id"] != ANY_EPISODES_RULE);
+    }
     for id in &deployment.actors {
         let name = actor_common_name(id);
         let rule = format!("{ANY_EPISODES_RULE}-{id}");
@@ -218,17 +240,28 @@ pub fn router_config(deployment: &TlsDeployment) -> Result<Value, DeployError> {
     Ok(config)
 }
 
-fn write(path: &Path, text: &str, private: bool) -> Result<(), DeployError> {
-    let io = |source| DeployError::Io {
+fn set_mode(path: &Path, mode: u32) -> Result<(), DeployError> {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).map_err(|source| {
+        DeployError::Io {
+            path: path.to_owned(),
+            source,
+        }
+    })
+}
+
+/// Writes `text` to `path` with permissions `mode`.
+fn write(path: &Path, text: &str, mode: u32) -> Result<(), DeployError> {
+    // Opened private before anything is written, so a key is never readable by others on the
+    // way (a replaced file keeps its mode until `set_mode`, so truncate it private first).
+    if path.exists() {
+        set_mode(path, 0o600)?;
+    }
+    std::fs::write(path, text).map_err(|source| DeployError::Io {
         path: path.to_owned(),
         source,
-    };
-    std::fs::write(path, text).map_err(io)?;
-    if private {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).map_err(io)?;
-    }
-    Ok(())
+    })?;
+    set_mode(path, mode)
 }
 
 /// Writes the deployment into `out` (see the module's doc); returns the files written.
@@ -236,23 +269,41 @@ pub fn write_deployment(
     out: &Path,
     deployment: &TlsDeployment,
 ) -> Result<Vec<PathBuf>, DeployError> {
+    if deployment.actors.is_empty() && !deployment.actor_pool {
+        return Err(DeployError::ActorId(
+            "no actor certificate asked for (name actors, or the actor pool)".into(),
+        ));
+    }
     for id in &deployment.actors {
         tap_proto::keys::check_process_id(id).map_err(DeployError::ActorId)?;
+        if actor_common_name(id) == ACTOR_POOL {
+            return Err(DeployError::ActorId(format!(
+                "{id}: its certificate would be the actor pool's ({ACTOR_POOL})"
+            )));
+        }
     }
     std::fs::create_dir_all(out).map_err(|source| DeployError::Io {
         path: out.to_owned(),
         source,
     })?;
+    if deployment.keys_readable {
+        set_mode(out, 0o700)?;
+    }
     let ca = authority(deployment.days)?;
     let mut written = Vec::new();
-    let mut save = |name: &str, text: &str, private: bool| -> Result<(), DeployError> {
+    let mut save = |name: &str, text: &str, mode: u32| -> Result<(), DeployError> {
         let path = out.join(name);
-        write(&path, text, private)?;
+        write(&path, text, mode)?;
         written.push(path);
         Ok(())
     };
-    save("ca.pem", &ca.0.pem(), false)?;
-    save("ca.key", &ca.1.serialize_pem(), true)?;
+    let key_mode = if deployment.keys_readable {
+        0o644
+    } else {
+        0o600
+    };
+    save("ca.pem", &ca.0.pem(), 0o644)?;
+    save("ca.key", &ca.1.serialize_pem(), 0o600)?;
     let mut names: Vec<(String, Vec<String>)> =
         vec![("router".into(), deployment.router_names.clone())];
     names.extend(ROLES.iter().map(|r| (r.to_string(), vec![r.to_string()])));
@@ -262,15 +313,18 @@ pub fn write_deployment(
             .iter()
             .map(|id| (actor_common_name(id), vec![actor_common_name(id)])),
     );
+    if deployment.actor_pool {
+        names.push((ACTOR_POOL.into(), vec![ACTOR_POOL.into()]));
+    }
     for (name, sans) in &names {
         let issued = issue(name, sans, &ca, deployment.days)?;
-        save(&format!("{name}.pem"), &issued.cert_pem, false)?;
-        save(&format!("{name}.key"), &issued.key_pem, true)?;
+        save(&format!("{name}.pem"), &issued.cert_pem, 0o644)?;
+        save(&format!("{name}.key"), &issued.key_pem, key_mode)?;
     }
     let config = router_config(deployment)?;
     let text =
         serde_json::to_string_pretty(&config).map_err(|e| DeployError::Template(e.to_string()))?;
-    save("router-tls.json5", &text, false)?;
+    save("router-tls.json5", &text, 0o644)?;
     Ok(written)
 }
 
@@ -282,8 +336,10 @@ mod tests {
         TlsDeployment {
             actors: vec!["a1".into(), "a2".into()],
             router_names: vec!["router".into(), "127.0.0.1".into()],
+            actor_pool: false,
             cert_dir_in_config: "/etc/tap/tls".into(),
             days: 30,
+            keys_readable: false,
         }
     }
 
@@ -334,6 +390,81 @@ mod tests {
         // zenoh takes what is written.
         let text = serde_json::to_string(&config).unwrap();
         zenoh::Config::from_json5(&text).unwrap();
+    }
+
+    #[test]
+    fn the_actor_pool_alone_may_publish_under_any_id() {
+        let mut d = deployment();
+        d.actor_pool = true;
+        let config = router_config(&d).unwrap();
+        let acl = &config["access_control"];
+        let rules = |id: &str| -> Vec<Value> {
+            acl["policies"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|p| p["id"] == id)
+                .unwrap_or_else(|| panic!("no policy {id}"))["rules"]
+                .as_array()
+                .unwrap()
+                .clone()
+        };
+        let any = json!(ANY_EPISODES_RULE);
+        assert!(rules(ACTOR_POOL).contains(&any));
+        assert!(rules(ACTOR_POOL).contains(&json!("ask-admit")));
+        assert!(!rules("actor-a1").contains(&any));
+        assert!(acl["rules"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|r| r["id"] == any));
+        assert!(acl["subjects"]
+            .as_array()
+            .unwrap()
+            .contains(&json!({"id": ACTOR_POOL, "cert_common_names": [ACTOR_POOL]})));
+        zenoh::Config::from_json5(&serde_json::to_string(&config).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn keys_are_private_unless_asked_readable_in_a_private_folder() {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        let dir = tempfile::tempdir().unwrap();
+        let private = dir.path().join("private");
+        write_deployment(&private, &deployment()).unwrap();
+        assert_eq!(mode(&private.join("replay.key")), 0o600);
+        assert_eq!(mode(&private.join("actor-a1.key")), 0o600);
+        assert_eq!(mode(&private.join("replay.pem")), 0o644);
+        assert!(!private.join("actor-pool.pem").exists());
+        let shared = dir.path().join("shared");
+        let mut d = deployment();
+        d.actor_pool = true;
+        d.keys_readable = true;
+        write_deployment(&shared, &d).unwrap();
+        assert_eq!(mode(&shared), 0o700);
+        assert_eq!(mode(&shared.join("replay.key")), 0o644);
+        assert_eq!(mode(&shared.join("actor-pool.key")), 0o644);
+        assert_eq!(
+            mode(&shared.join("ca.key")),
+            0o600,
+            "the CA's key stays private"
+        );
+        // Written again private, the readable keys become private.
+        write_deployment(&shared, &deployment()).unwrap();
+        assert_eq!(mode(&shared.join("replay.key")), 0o600);
+    }
+
+    #[test]
+    fn a_deployment_without_actors_or_with_the_pools_name_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut d = deployment();
+        d.actors.clear();
+        let err = write_deployment(dir.path(), &d).unwrap_err().to_string();
+        assert!(err.contains("no actor"), "{err}");
+        d.actors.push("pool".into());
+        d.actor_pool = true;
+        let err = write_deployment(dir.path(), &d).unwrap_err().to_string();
+        assert!(err.contains("pool"), "{err}");
     }
 
     #[test]
