@@ -719,7 +719,8 @@ async fn compose_deployment_survives_faults() {
         "secure: {} episodes over the shards, learner {learner:?}",
         stats.episodes_stored
     );
-    // Each shard holds exactly the actors whose ids hash to it, and only those.
+    // Each shard stores the episodes of the actors whose ids hash to it, and only those (it
+    // lists every live actor, from their liveliness tokens).
     let shards = observer.shards().await;
     assert_eq!(shards.len(), 2, "{shards:#?}");
     for (key, shard_stats) in &shards {
@@ -730,11 +731,9 @@ async fn compose_deployment_survives_faults() {
             .parse()
             .unwrap();
         for (id, actor) in &shard_stats.actors {
-            assert_eq!(
-                tap_proto::keys::Shard::of_actor(id, 2),
-                shard,
-                "{key} stores actor {id}"
-            );
+            if tap_proto::keys::Shard::of_actor(id, 2) != shard {
+                assert_eq!(actor.episodes, 0, "{key} stores episodes of {id}");
+            }
             assert_eq!(actor.seq_gaps, 0, "{key}: gaps in {id}'s episodes");
         }
         assert_eq!(

@@ -1,6 +1,7 @@
 //! Mutual TLS with per-process identity, with real processes on loopback: `tap deploy tls`'s
 //! certificates get in and nothing else does, an actor publishes under its own id only, and the
-//! bytes on the wire are not plaintext (a relay in the test records them).
+//! bytes on the wire are not plaintext (a relay in the test records them); a replay in shards and
+//! actors sharing the pool's certificate work through the same rules.
 
 mod common;
 
@@ -64,10 +65,15 @@ impl Relay {
 }
 
 fn deploy(dir: &Path, actors: &str) -> PathBuf {
+    deploy_with(dir, actors, &[])
+}
+
+fn deploy_with(dir: &Path, actors: &str, extra: &[&str]) -> PathBuf {
     let out = dir.to_path_buf();
     let status = tap()
         .args(["deploy", "tls", "--out"])
         .arg(&out)
+        .args(extra)
         .args([
             "--actor",
             actors,
@@ -276,4 +282,105 @@ fn the_wire_check_sees_plaintext_without_tls() {
     );
     exits_cleanly(actor, Duration::from_secs(60));
     assert!(relay.saw("circle-square") && relay.saw(RUN));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sharded_replay_and_the_actor_pool_work_through_the_tls_rules() {
+    const SHARDS: u32 = 2;
+    const EPISODES: u64 = 20;
+    let dir = tempfile::tempdir().unwrap();
+    let certs = deploy_with(&dir.path().join("tls"), "a1", &["--actor-pool"]);
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let config = certs.join("router-tls.json5");
+    let _router = Proc::spawn(
+        "router",
+        dir.path(),
+        &[
+            "router",
+            "--zenoh-config",
+            config.to_str().unwrap(),
+            "--listen",
+            &endpoint,
+        ],
+    );
+    let shards = SHARDS.to_string();
+    let _replays: Vec<Proc> = (0..SHARDS)
+        .map(|i| {
+            let storage = dir.path().join(format!("replay-{i}"));
+            let shard = format!("{i}/{SHARDS}");
+            spawn_with(
+                &format!("replay-{i}"),
+                dir.path(),
+                &[
+                    "replay",
+                    "--run",
+                    RUN,
+                    "--connect",
+                    &endpoint,
+                    "--dir",
+                    storage.to_str().unwrap(),
+                    "--stats-secs",
+                    "0.2",
+                    "--shard",
+                    &shard,
+                ],
+                &tls_flags(&certs, &certs, "replay"),
+            )
+        })
+        .collect();
+    let observer = tls_flags(&certs, &certs, "observer");
+    let started = Instant::now();
+    while !stats_as(&endpoint, &observer)
+        .is_ok_and(|s| s.shard.as_deref() == Some("0/2,1/2"))
+    {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "the observer does not see both shards: {:?}",
+            stats_as(&endpoint, &observer)
+        );
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    // Two actors under the pool's certificate, with ids of their own choosing, one per shard.
+    let ids: Vec<String> = (0..SHARDS)
+        .map(|i| {
+            (0..)
+                .map(|n| format!("pool{n}"))
+                .find(|id| tap_proto::keys::Shard::of_actor(id, SHARDS).index() == i)
+                .unwrap()
+        })
+        .collect();
+    let actors: Vec<Proc> = ids
+        .iter()
+        .map(|id| {
+            spawn_with(
+                id,
+                dir.path(),
+                &[
+                    "actor",
+                    "--run",
+                    RUN,
+                    "--id",
+                    id,
+                    "--connect",
+                    &endpoint,
+                    "--replay-shards",
+                    &shards,
+                    "--max-episodes",
+                    &EPISODES.to_string(),
+                ],
+                &tls_flags(&certs, &certs, "actor-pool"),
+            )
+        })
+        .collect();
+    for actor in actors {
+        exits_cleanly(actor, Duration::from_secs(120));
+    }
+    let stats = stats_as(&endpoint, &observer).expect("stats");
+    for id in &ids {
+        assert_eq!(stats.actors[id].episodes, EPISODES, "{id}: {stats:#?}");
+        assert_eq!(stats.actors[id].seq_gaps, 0);
+    }
+    assert_eq!(stats.episodes_stored, EPISODES * u64::from(SHARDS));
+    assert_eq!(stats.rejected_total, 0, "{:?}", stats.rejected);
 }

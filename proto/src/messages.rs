@@ -297,15 +297,7 @@ impl ReplayStats {
             t.restored_episodes += m.restored_episodes;
             t.log_bytes += m.log_bytes;
             t.last_checkpoint_unix_ms = t.last_checkpoint_unix_ms.max(m.last_checkpoint_unix_ms);
-            let (t, m) = (&mut t.memory, &m.memory);
-            t.cache_limit_bytes += m.cache_limit_bytes;
-            t.cache_bytes += m.cache_bytes;
-            t.cache_episodes += m.cache_episodes;
-            t.index_bytes += m.index_bytes;
-            t.cache_hits += m.cache_hits;
-            t.cache_misses += m.cache_misses;
-            t.log_read_bytes += m.log_read_bytes;
-            t.resident_bytes += m.resident_bytes;
+            t.memory += &m.memory;
             let (t, l) = (&mut total.rate_limiter, &s.rate_limiter);
             t.credit += l.credit;
             t.samples += l.samples;
@@ -410,6 +402,20 @@ pub struct MemoryState {
     pub log_read_bytes: u64,
     /// The process's resident memory (`VmRSS`; 0 where the system does not say).
     pub resident_bytes: u64,
+}
+
+/// Several processes' memory together (the shards of one replay).
+impl std::ops::AddAssign<&MemoryState> for MemoryState {
+    fn add_assign(&mut self, m: &MemoryState) {
+        self.cache_limit_bytes += m.cache_limit_bytes;
+        self.cache_bytes += m.cache_bytes;
+        self.cache_episodes += m.cache_episodes;
+        self.index_bytes += m.index_bytes;
+        self.cache_hits += m.cache_hits;
+        self.cache_misses += m.cache_misses;
+        self.log_read_bytes += m.log_read_bytes;
+        self.resident_bytes += m.resident_bytes;
+    }
 }
 
 impl MemoryState {

@@ -77,13 +77,7 @@ fn template(steps: u32, episode_bytes: Option<f64>) -> Episode {
 
 /// The process's resident memory in MiB (`/proc/self/status`).
 fn resident_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            let line = s.lines().find(|l| l.starts_with("VmRSS:"))?.to_owned();
-            line.split_whitespace().nth(1)?.parse::<f64>().ok()
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
+    tap_replay::server::resident_bytes().map_or(0.0, |b| b as f64 / f64::from(1 << 20))
 }
 
 /// Asks the kernel to drop the file's cached pages (clean pages only: the log is synced first).
