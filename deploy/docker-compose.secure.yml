@@ -12,7 +12,8 @@
 # passwords); an actor with its own certificate (`--actor ID` to make-tls.sh) may publish only
 # under its id. A process without a certificate from this CA cannot connect at all, and nothing
 # crosses the network in plaintext. Certificates and keys reach the containers as docker
-# secrets (files under /run/secrets), never as arguments; the CA's key is not mounted.
+# secrets (files under /run/secrets), never as arguments; the CA's key is not mounted. They are
+# read from deploy/tls/, or from TAP_TLS_DIR (`make-tls.sh --dir DIR`).
 #
 # With a sharded replay, generate the shards' override with `compose-shards.sh --tls N` and
 # list it last.
@@ -60,26 +61,26 @@ services:
 
 secrets:
   ca.pem:
-    file: ./tls/ca.pem
+    file: ${TAP_TLS_DIR:-./tls}/ca.pem
   router.pem:
-    file: ./tls/router.pem
+    file: ${TAP_TLS_DIR:-./tls}/router.pem
   router.key:
-    file: ./tls/router.key
+    file: ${TAP_TLS_DIR:-./tls}/router.key
   router-tls.json5:
-    file: ./tls/router-tls.json5
+    file: ${TAP_TLS_DIR:-./tls}/router-tls.json5
   replay.pem:
-    file: ./tls/replay.pem
+    file: ${TAP_TLS_DIR:-./tls}/replay.pem
   replay.key:
-    file: ./tls/replay.key
+    file: ${TAP_TLS_DIR:-./tls}/replay.key
   learner.pem:
-    file: ./tls/learner.pem
+    file: ${TAP_TLS_DIR:-./tls}/learner.pem
   learner.key:
-    file: ./tls/learner.key
+    file: ${TAP_TLS_DIR:-./tls}/learner.key
   evaluator.pem:
-    file: ./tls/evaluator.pem
+    file: ${TAP_TLS_DIR:-./tls}/evaluator.pem
   evaluator.key:
-    file: ./tls/evaluator.key
+    file: ${TAP_TLS_DIR:-./tls}/evaluator.key
   actor-pool.pem:
-    file: ./tls/actor-pool.pem
+    file: ${TAP_TLS_DIR:-./tls}/actor-pool.pem
   actor-pool.key:
-    file: ./tls/actor-pool.key
+    file: ${TAP_TLS_DIR:-./tls}/actor-pool.key

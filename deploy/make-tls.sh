@@ -6,14 +6,15 @@
 # `127.0.0.1`); more names, and certificates bound to one actor id each for actors on other
 # hosts, are `tap deploy tls` arguments passed through:
 #
-#   deploy/make-tls.sh [--force] [--dir DIR] [--router-name router,localhost,127.0.0.1,HOST]
+#   deploy/make-tls.sh [--force] [--dir DIR (then TAP_TLS_DIR=DIR for compose)] [--router-name router,localhost,127.0.0.1,HOST]
 #                      [--actor host1-a,...] [--days N]
 #
 # Keys are readable inside a folder only you may enter, because the containers run as another
 # user and get each file bind-mounted as a docker secret; ca.key stays private and is not
 # mounted anywhere (it makes new certificates: keep it off the hosts). The `tap` that writes
 # them is $TAP_BIN, else `tap` on the PATH, else the image ($TAP_IMAGE, default tap:latest).
-# Existing files are kept unless --force.
+# Existing files are kept unless --force, which makes a new CA and new certificates: run it after
+# an upgrade of tap whose access rules changed (the router's configuration is made from them).
 set -euo pipefail
 force=0
 dir="$(cd "$(dirname "$0")" && pwd)/tls"

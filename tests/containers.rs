@@ -666,14 +666,16 @@ async fn compose_deployment_survives_faults() {
     //    CA's certificate are refused; the roles train through the access rules with their
     //    certificates (the actors sharing the pool's); each shard stores its actors' episodes.
     let tap = env!("CARGO_BIN_EXE_tap");
+    let tls_dir = logs.path().join("tls");
     run(Command::new("bash")
         .arg(format!("{ROOT}/deploy/make-tls.sh"))
+        .args(["--dir", tls_dir.to_str().unwrap()])
         .env("TAP_BIN", tap));
     let shards_file = logs.path().join("docker-compose.shards.yml");
     let shards_yml =
         run(Command::new("bash").args([&format!("{ROOT}/deploy/compose-shards.sh"), "--tls", "2"]));
     std::fs::write(&shards_file, &shards_yml.stdout).unwrap();
-    let secure = Project::new(
+    let mut secure = Project::new(
         format!("tapsec{}", std::process::id()),
         vec![
             "docker-compose.yml".into(),
@@ -684,12 +686,15 @@ async fn compose_deployment_survives_faults() {
         (image, &sets),
         logs.path().join("secure"),
     );
+    secure
+        .env
+        .push(("TAP_TLS_DIR".into(), tls_dir.display().to_string()));
     secure.compose(&["up", "-d", "--scale", "actor=3"]);
     let endpoint = format!("tls/127.0.0.1:{}", secure.port);
     let tls = |name: &str, args: &mut ZenohArgs| {
-        args.tls_ca = Some(format!("{ROOT}/deploy/tls/ca.pem").into());
-        args.tls_cert = Some(format!("{ROOT}/deploy/tls/{name}.pem").into());
-        args.tls_key = Some(format!("{ROOT}/deploy/tls/{name}.key").into());
+        args.tls_ca = Some(tls_dir.join("ca.pem"));
+        args.tls_cert = Some(tls_dir.join(format!("{name}.pem")));
+        args.tls_key = Some(tls_dir.join(format!("{name}.key")));
     };
     let mut args = ZenohArgs::connect_to(&endpoint);
     tls("observer", &mut args);

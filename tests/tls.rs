@@ -331,9 +331,7 @@ async fn a_sharded_replay_and_the_actor_pool_work_through_the_tls_rules() {
         .collect();
     let observer = tls_flags(&certs, &certs, "observer");
     let started = Instant::now();
-    while !stats_as(&endpoint, &observer)
-        .is_ok_and(|s| s.shard.as_deref() == Some("0/2,1/2"))
-    {
+    while !stats_as(&endpoint, &observer).is_ok_and(|s| s.shard.as_deref() == Some("0/2,1/2")) {
         assert!(
             started.elapsed() < Duration::from_secs(60),
             "the observer does not see both shards: {:?}",
