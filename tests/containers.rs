@@ -193,6 +193,22 @@ fn compose_command() -> Option<Vec<String>> {
     }
 }
 
+/// The Compose command; `None` (skip the test) without one when `TAP_SKIP_CONTAINERS=1` says
+/// so, a failure otherwise.
+fn compose_or_skip() -> Option<Vec<String>> {
+    let compose = compose_command();
+    if compose.is_none() {
+        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
+            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
+        } else {
+            panic!(
+                "the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)"
+            );
+        }
+    }
+    compose
+}
+
 struct Observer {
     endpoint: String,
     session: zenoh::Session,
@@ -271,12 +287,8 @@ fn actor_stats<'a>(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn compose_deployment_survives_faults() {
-    let Some(compose) = compose_command() else {
-        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
-            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
-            return;
-        }
-        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    let Some(compose) = compose_or_skip() else {
+        return;
     };
     let image = "tap:it";
     run(Command::new("bash").args([
@@ -798,12 +810,8 @@ async fn compose_deployment_survives_faults() {
 
 #[test]
 fn the_shards_override_splits_the_replay_for_every_role() {
-    let Some(compose) = compose_command() else {
-        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
-            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
-            return;
-        }
-        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    let Some(compose) = compose_or_skip() else {
+        return;
     };
     let script = format!("{ROOT}/deploy/compose-shards.sh");
     for bad in ["1", "x", "257"] {
@@ -875,12 +883,8 @@ fn service_block(config: &str, service: &str) -> String {
 
 #[test]
 fn the_secure_overrides_give_every_role_its_identity() {
-    let Some(compose) = compose_command() else {
-        if std::env::var("TAP_SKIP_CONTAINERS").as_deref() == Ok("1") {
-            eprintln!("skipped: no Docker Compose and TAP_SKIP_CONTAINERS=1");
-            return;
-        }
-        panic!("the container tests need Docker and Compose (set TAP_SKIP_CONTAINERS=1 to skip)");
+    let Some(compose) = compose_or_skip() else {
+        return;
     };
     // TLS, with a sharded replay: every role connects over TLS with its own certificate, the
     // actors with the pool's, the added shard with the replay's.

@@ -16,11 +16,21 @@ use tap_proto::{encode, fixtures, Episode, ReplayStats, SampleReply, SampleReque
 const STEPS: u32 = 64;
 
 async fn publish(session: &zenoh::Session, keys: &RunKeys, ids: std::ops::Range<u64>) {
+    publish_steps(session, keys, ids, STEPS).await;
+}
+
+/// Fixture episodes `ids` of actor `a1`, `steps` long each.
+async fn publish_steps(
+    session: &zenoh::Session,
+    keys: &RunKeys,
+    ids: std::ops::Range<u64>,
+    steps: u32,
+) {
     for id in ids {
         put(
             session,
             keys.episodes("a1"),
-            encode(&fixtures::episode("a1", id, STEPS)),
+            encode(&fixtures::episode("a1", id, steps)),
         )
         .await;
     }
@@ -192,26 +202,13 @@ async fn resident_memory_stays_flat_while_the_log_grows_past_the_cache() {
     let keys = RunKeys::new(RUN).unwrap();
     let frame_bytes = encode(&fixtures::episode("a1", 0, LONG)).len() as u64;
     let n = 3000u64;
-    let publish_long = |ids: std::ops::Range<u64>| {
-        let (session, keys) = (&session, &keys);
-        async move {
-            for id in ids {
-                put(
-                    session,
-                    keys.episodes("a1"),
-                    encode(&fixtures::episode("a1", id, LONG)),
-                )
-                .await;
-            }
-        }
-    };
     let (_, idle) = resident_once_stored(&endpoint, RUN, 0);
     // The first half warms up what every replay holds (zenoh's buffers, the cache, the
     // allocator's arenas: measured, they stop growing after ~1,000 such episodes); from there
     // on only the index may grow (104 bytes an episode).
-    publish_long(0..n / 2).await;
+    publish_steps(&session, &keys, 0..n / 2, LONG).await;
     let (_, early) = resident_once_stored(&endpoint, RUN, n / 2);
-    publish_long(n / 2..n).await;
+    publish_steps(&session, &keys, n / 2..n, LONG).await;
     let (s, late) = resident_once_stored(&endpoint, RUN, n);
     let added = (n - n / 2) * frame_bytes;
     let grown = late.saturating_sub(early);

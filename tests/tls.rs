@@ -123,6 +123,26 @@ fn refused(result: Result<tap_proto::ReplayStats, String>) -> bool {
     matches!(result, Err(e) if e.contains("opening the zenoh session"))
 }
 
+/// A router with the deployment's TLS configuration on a free loopback port: the process, the
+/// port and its endpoint.
+fn tls_router(dir: &Path, certs: &Path) -> (Proc, u16, String) {
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let config = certs.join("router-tls.json5");
+    let router = Proc::spawn(
+        "router",
+        dir,
+        &[
+            "router",
+            "--zenoh-config",
+            config.to_str().unwrap(),
+            "--listen",
+            &endpoint,
+        ],
+    );
+    (router, port, endpoint)
+}
+
 fn spawn_with(name: &str, dir: &Path, args: &[&str], flags: &[String]) -> Proc {
     let mut all: Vec<&str> = args.to_vec();
     all.extend(flags.iter().map(String::as_str));
@@ -134,20 +154,7 @@ async fn mutual_tls_admits_the_deployment_and_binds_each_actor_to_its_key() {
     let dir = tempfile::tempdir().unwrap();
     let certs = deploy(&dir.path().join("tls"), "a1,a2");
     let other = deploy(&dir.path().join("other-ca"), "a1");
-    let port = free_port();
-    let endpoint = format!("tls/127.0.0.1:{port}");
-    let config = certs.join("router-tls.json5");
-    let _router = Proc::spawn(
-        "router",
-        dir.path(),
-        &[
-            "router",
-            "--zenoh-config",
-            config.to_str().unwrap(),
-            "--listen",
-            &endpoint,
-        ],
-    );
+    let (_router, port, endpoint) = tls_router(dir.path(), &certs);
     let storage = dir.path().join("replay");
     let _replay = spawn_with(
         "replay",
@@ -290,20 +297,7 @@ async fn a_sharded_replay_and_the_actor_pool_work_through_the_tls_rules() {
     const EPISODES: u64 = 20;
     let dir = tempfile::tempdir().unwrap();
     let certs = deploy_with(&dir.path().join("tls"), "a1", &["--actor-pool"]);
-    let port = free_port();
-    let endpoint = format!("tls/127.0.0.1:{port}");
-    let config = certs.join("router-tls.json5");
-    let _router = Proc::spawn(
-        "router",
-        dir.path(),
-        &[
-            "router",
-            "--zenoh-config",
-            config.to_str().unwrap(),
-            "--listen",
-            &endpoint,
-        ],
-    );
+    let (_router, _, endpoint) = tls_router(dir.path(), &certs);
     let shards = SHARDS.to_string();
     let _replays: Vec<Proc> = (0..SHARDS)
         .map(|i| {
