@@ -737,8 +737,15 @@ async fn compose_deployment_survives_faults() {
         stats.episodes_stored
     );
     // Each shard stores the episodes of the actors whose ids hash to it, and only those (it
-    // lists every live actor, from their liveliness tokens).
-    let shards = observer.shards().await;
+    // lists every live actor, from their liveliness tokens). A shard busy with a batch may miss
+    // one stats query's 2 s: ask until both have answered together.
+    let started = Instant::now();
+    let shards = loop {
+        let shards = observer.shards().await;
+        if shards.len() == 2 || started.elapsed() > Duration::from_secs(60) {
+            break shards;
+        }
+    };
     assert_eq!(shards.len(), 2, "{shards:#?}");
     for (key, shard_stats) in &shards {
         let shard: tap_proto::keys::Shard = shard_stats
