@@ -93,11 +93,7 @@ impl Project {
         let mut cmd = Command::new(&self.compose[0]);
         cmd.args(&self.compose[1..]).args(["-p", &self.name]);
         for file in &self.files {
-            if file.starts_with('/') {
-                cmd.args(["-f", file]);
-            } else {
-                cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
-            }
+            cmd.args(["-f", &compose_file(file)]);
         }
         cmd.args(args)
             .envs(self.env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
@@ -218,14 +214,8 @@ struct Observer {
 impl Observer {
     /// The replay's stats, summed over its shards when it has several.
     async fn stats(&self) -> Option<ReplayStats> {
-        let shards = self.shards().await;
-        match shards.len() {
-            0 => None,
-            1 => shards.into_iter().next().map(|(_, s)| s),
-            _ => Some(ReplayStats::sum(
-                &shards.into_iter().map(|(_, s)| s).collect::<Vec<_>>(),
-            )),
-        }
+        let shards: Vec<ReplayStats> = self.shards().await.into_iter().map(|(_, s)| s).collect();
+        (!shards.is_empty()).then(|| ReplayStats::sum(&shards))
     }
 
     /// Each shard's stats, by key.
@@ -747,6 +737,12 @@ async fn compose_deployment_survives_faults() {
         }
     };
     assert_eq!(shards.len(), 2, "{shards:#?}");
+    // Three actors over two shards: unless all three hash to one, both shards store episodes.
+    let hashed: std::collections::BTreeSet<_> = stats
+        .actors
+        .keys()
+        .map(|id| tap_proto::keys::Shard::of_actor(id, 2))
+        .collect();
     for (key, shard_stats) in &shards {
         let shard: tap_proto::keys::Shard = shard_stats
             .shard
@@ -765,16 +761,6 @@ async fn compose_deployment_survives_faults() {
             "{key}: {:?}",
             shard_stats.rejected
         );
-    }
-    // Three actors over two shards: unless all three hash to one, both shards store episodes;
-    // either way their sum is every alive actor's.
-    let hashed: std::collections::BTreeSet<_> = stats
-        .actors
-        .keys()
-        .map(|id| tap_proto::keys::Shard::of_actor(id, 2))
-        .collect();
-    for (key, shard_stats) in &shards {
-        let shard: tap_proto::keys::Shard = shard_stats.shard.as_deref().unwrap().parse().unwrap();
         assert_eq!(
             shard_stats.episodes_stored > 0,
             hashed.contains(&shard),
@@ -857,17 +843,22 @@ fn the_shards_override_splits_the_replay_for_every_role() {
     );
 }
 
+/// A compose file named under deploy/, or an absolute path.
+fn compose_file(file: &str) -> String {
+    if file.starts_with('/') {
+        file.to_owned()
+    } else {
+        format!("{ROOT}/deploy/{file}")
+    }
+}
+
 /// `docker compose config` of the base file and `overrides` (names under deploy/ or paths).
 fn compose_config(compose: &[String], overrides: &[&str]) -> String {
     let mut cmd = Command::new(&compose[0]);
     cmd.args(&compose[1..])
         .args(["-f", &format!("{ROOT}/deploy/docker-compose.yml")]);
     for file in overrides {
-        if file.starts_with('/') {
-            cmd.args(["-f", file]);
-        } else {
-            cmd.args(["-f", &format!("{ROOT}/deploy/{file}")]);
-        }
+        cmd.args(["-f", &compose_file(file)]);
     }
     let out = cmd.arg("config").output().unwrap();
     assert_success(&out);

@@ -178,13 +178,6 @@ async fn the_fifo_mode_hands_out_each_episode_once_from_the_log() {
     assert_eq!(s.storage.memory.cache_misses, 40);
 }
 
-/// The replay's resident memory from its own stats once `n` episodes are stored, after its
-/// stats have caught up with them.
-fn resident_once_stored(endpoint: &str, run: &str, n: u64) -> (ReplayStats, u64) {
-    let s = stored(endpoint, run, n);
-    (s.clone(), s.storage.memory.resident_bytes)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn resident_memory_stays_flat_while_the_log_grows_past_the_cache() {
     const RUN: &str = "it-memory-flat";
@@ -202,14 +195,15 @@ async fn resident_memory_stays_flat_while_the_log_grows_past_the_cache() {
     let keys = RunKeys::new(RUN).unwrap();
     let frame_bytes = encode(&fixtures::episode("a1", 0, LONG)).len() as u64;
     let n = 3000u64;
-    let (_, idle) = resident_once_stored(&endpoint, RUN, 0);
+    let idle = stored(&endpoint, RUN, 0).storage.memory.resident_bytes;
     // The first half warms up what every replay holds (zenoh's buffers, the cache, the
     // allocator's arenas: measured, they stop growing after ~1,000 such episodes); from there
     // on only the index may grow (104 bytes an episode).
     publish_steps(&session, &keys, 0..n / 2, LONG).await;
-    let (_, early) = resident_once_stored(&endpoint, RUN, n / 2);
+    let early = stored(&endpoint, RUN, n / 2).storage.memory.resident_bytes;
     publish_steps(&session, &keys, n / 2..n, LONG).await;
-    let (s, late) = resident_once_stored(&endpoint, RUN, n);
+    let s = stored(&endpoint, RUN, n);
+    let late = s.storage.memory.resident_bytes;
     let added = (n - n / 2) * frame_bytes;
     let grown = late.saturating_sub(early);
     eprintln!(

@@ -143,6 +143,25 @@ fn tls_router(dir: &Path, certs: &Path) -> (Proc, u16, String) {
     (router, port, endpoint)
 }
 
+/// A replay with the deployment's replay certificate, storing in `dir/<name>`, with `extra`
+/// arguments.
+fn tls_replay(dir: &Path, certs: &Path, endpoint: &str, name: &str, extra: &[&str]) -> Proc {
+    let storage = dir.join(name);
+    let mut args = vec![
+        "replay",
+        "--run",
+        RUN,
+        "--connect",
+        endpoint,
+        "--dir",
+        storage.to_str().unwrap(),
+        "--stats-secs",
+        "0.2",
+    ];
+    args.extend_from_slice(extra);
+    spawn_with(name, dir, &args, &tls_flags(certs, certs, "replay"))
+}
+
 fn spawn_with(name: &str, dir: &Path, args: &[&str], flags: &[String]) -> Proc {
     let mut all: Vec<&str> = args.to_vec();
     all.extend(flags.iter().map(String::as_str));
@@ -155,23 +174,7 @@ async fn mutual_tls_admits_the_deployment_and_binds_each_actor_to_its_key() {
     let certs = deploy(&dir.path().join("tls"), "a1,a2");
     let other = deploy(&dir.path().join("other-ca"), "a1");
     let (_router, port, endpoint) = tls_router(dir.path(), &certs);
-    let storage = dir.path().join("replay");
-    let _replay = spawn_with(
-        "replay",
-        dir.path(),
-        &[
-            "replay",
-            "--run",
-            RUN,
-            "--connect",
-            &endpoint,
-            "--dir",
-            storage.to_str().unwrap(),
-            "--stats-secs",
-            "0.2",
-        ],
-        &tls_flags(&certs, &certs, "replay"),
-    );
+    let _replay = tls_replay(dir.path(), &certs, &endpoint, "replay", &[]);
     let observer = tls_flags(&certs, &certs, "observer");
     let started = Instant::now();
     while stats_as(&endpoint, &observer).is_err() {
@@ -301,26 +304,9 @@ async fn a_sharded_replay_and_the_actor_pool_work_through_the_tls_rules() {
     let shards = SHARDS.to_string();
     let _replays: Vec<Proc> = (0..SHARDS)
         .map(|i| {
-            let storage = dir.path().join(format!("replay-{i}"));
             let shard = format!("{i}/{SHARDS}");
-            spawn_with(
-                &format!("replay-{i}"),
-                dir.path(),
-                &[
-                    "replay",
-                    "--run",
-                    RUN,
-                    "--connect",
-                    &endpoint,
-                    "--dir",
-                    storage.to_str().unwrap(),
-                    "--stats-secs",
-                    "0.2",
-                    "--shard",
-                    &shard,
-                ],
-                &tls_flags(&certs, &certs, "replay"),
-            )
+            let name = format!("replay-{i}");
+            tls_replay(dir.path(), &certs, &endpoint, &name, &["--shard", &shard])
         })
         .collect();
     let observer = tls_flags(&certs, &certs, "observer");

@@ -227,8 +227,14 @@ impl ReplayStats {
     /// The stats of a replay split into shards, from each shard's (any order): counts, rates
     /// and memory summed, actors and rejections merged, the rate limiter's state of the
     /// shard that published last (its `diff` is over all shards already). `shard` lists the
-    /// shards summed (`0/4,1/4,...`).
+    /// shards summed (`0/4,1/4,...`). A whole (unsharded) replay's stats alone are their own
+    /// sum.
     pub fn sum(shards: &[ReplayStats]) -> ReplayStats {
+        if let [whole] = shards {
+            if whole.shard.is_none() {
+                return whole.clone();
+            }
+        }
         let mut parts: Vec<&ReplayStats> = shards.iter().collect();
         parts.sort_by(|a, b| a.shard.cmp(&b.shard));
         let Some(&latest) = parts.iter().max_by_key(|s| s.time_unix_ms) else {

@@ -112,10 +112,7 @@ pub async fn run(args: StatsArgs) -> Result<()> {
         fresh = false;
         shown_at = Some(tokio::time::Instant::now());
         let parts: Vec<ReplayStats> = latest.values().cloned().collect();
-        let stats = match parts.as_slice() {
-            [one] if one.shard.is_none() => one.clone(),
-            _ => ReplayStats::sum(&parts),
-        };
+        let stats = ReplayStats::sum(&parts);
         let mut out = std::io::stdout().lock();
         if args.json {
             writeln!(out, "{}", serde_json::to_string(&stats)?)?;

@@ -252,15 +252,24 @@ fn set_mode(path: &Path, mode: u32) -> Result<(), DeployError> {
 
 /// Writes `text` to `path` with permissions `mode`.
 fn write(path: &Path, text: &str, mode: u32) -> Result<(), DeployError> {
-    // Opened private before anything is written, so a key is never readable by others on the
-    // way (a replaced file keeps its mode until `set_mode`, so truncate it private first).
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    // Private while the text goes in, so a key is never readable by others on the way: a new
+    // file is created 0600, and a replaced one, which would keep its mode, is made 0600 first.
     if path.exists() {
         set_mode(path, 0o600)?;
     }
-    std::fs::write(path, text).map_err(|source| DeployError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(path)
+        .and_then(|mut file| file.write_all(text.as_bytes()))
+        .map_err(|source| DeployError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
     set_mode(path, mode)
 }
 
