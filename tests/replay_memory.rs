@@ -199,9 +199,25 @@ async fn resident_memory_stays_flat_while_the_log_grows_past_the_cache() {
     // The first half warms up what every replay holds (zenoh's buffers, the cache, the
     // allocator's arenas: measured, they stop growing after ~1,000 such episodes); from there
     // on only the index may grow (104 bytes an episode).
-    publish_steps(&session, &keys, 0..n / 2, LONG).await;
+    //
+    // The episodes go out in paced chunks, as actors' do. Unpaced, a replay that falls behind
+    // (2 cores shared with the other tests) fills its episode queue (256 of these episodes,
+    // ~29 MB) in whichever half it falls behind in, and the process keeps its peak heap
+    // (`keep_freed_memory`): a bounded peak that says nothing about the log.
+    const CHUNK: u64 = 128;
+    let publish_paced = |ids: std::ops::Range<u64>| {
+        let (session, keys, endpoint) = (&session, &keys, &endpoint);
+        async move {
+            for start in ids.clone().step_by(CHUNK as usize) {
+                let end = (start + CHUNK).min(ids.end);
+                publish_steps(session, keys, start..end, LONG).await;
+                stored(endpoint, RUN, end);
+            }
+        }
+    };
+    publish_paced(0..n / 2).await;
     let early = stored(&endpoint, RUN, n / 2).storage.memory.resident_bytes;
-    publish_steps(&session, &keys, n / 2..n, LONG).await;
+    publish_paced(n / 2..n).await;
     let s = stored(&endpoint, RUN, n);
     let late = s.storage.memory.resident_bytes;
     let added = (n - n / 2) * frame_bytes;
