@@ -174,13 +174,20 @@ pub fn digit_solid(pixels: &[u8], shape: &DigitShape) -> HeightField {
     let (cx, cy) = ((nx as f64 - 1.0) / 2.0, (ny as f64 - 1.0) / 2.0);
     let mut heights = vec![0f32; nx * ny];
     // The stroke's cross-section as a disk of grid offsets, laid at the grid sample nearest
-    // each skeleton pixel (within half a sample, 0.15 mm, of where it lies).
+    // each skeleton pixel (within half a sample, 0.15 mm, of where it lies). The disk is kept
+    // as one run of heights per row offset, so each stamp is a few slice-wide maxima (the
+    // skeleton's ~200 stamps of ~900 cells each were a tenth of a TactileMNIST step).
     let reach = (radius / spacing).ceil() as i64;
-    let disk: Vec<(i64, i64, f32)> = (-reach..=reach)
-        .flat_map(|dj| (-reach..=reach).map(move |di| (di, dj)))
-        .filter_map(|(di, dj)| {
-            let d2 = ((di * di + dj * dj) as f64 * spacing * spacing) / (radius * radius);
-            (d2 < 1.0).then(|| (di, dj, (shape.stroke_height * (1.0 - d2).sqrt()) as f32))
+    let disk_rows: Vec<(i64, i64, Vec<f32>)> = (-reach..=reach)
+        .filter_map(|dj| {
+            let run: Vec<(i64, f32)> = (-reach..=reach)
+                .filter_map(|di| {
+                    let d2 = ((di * di + dj * dj) as f64 * spacing * spacing) / (radius * radius);
+                    (d2 < 1.0).then(|| (di, (shape.stroke_height * (1.0 - d2).sqrt()) as f32))
+                })
+                .collect();
+            let first = run.first()?.0;
+            Some((dj, first, run.into_iter().map(|(_, h)| h).collect()))
         })
         .collect();
     for r in r0..=r1 {
@@ -193,11 +200,22 @@ pub fn digit_solid(pixels: &[u8], shape: &DigitShape) -> HeightField {
                 (x / spacing + cx).round() as i64,
                 (y / spacing + cy).round() as i64,
             );
-            for &(di, dj, h) in &disk {
-                let (i, j) = (gi + di, gj + dj);
-                if i >= 0 && j >= 0 && (i as usize) < nx && (j as usize) < ny {
-                    let cell = &mut heights[j as usize * nx + i as usize];
-                    *cell = cell.max(h);
+            for (dj, first, run) in &disk_rows {
+                let j = gj + dj;
+                if j < 0 || j as usize >= ny {
+                    continue;
+                }
+                // The run's cells clipped to the grid's row.
+                let start = gi + first;
+                let skip = (-start).max(0);
+                let end = (start + run.len() as i64).min(nx as i64);
+                if start + skip >= end {
+                    continue;
+                }
+                let row = &mut heights[j as usize * nx..(j as usize + 1) * nx];
+                let cells = &mut row[(start + skip) as usize..end as usize];
+                for (cell, h) in cells.iter_mut().zip(&run[skip as usize..]) {
+                    *cell = cell.max(*h);
                 }
             }
         }

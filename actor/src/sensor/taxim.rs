@@ -214,7 +214,9 @@ pub struct Taxim {
     sim: SimulatorParams,
     pixmm: f32,
     bins: usize,
-    poly: [Vec<f32>; 3],
+    /// The three channels' polynomial coefficients side by side per `[mag, dir]` bin (R's six,
+    /// G's, B's): one shading lookup touches one place, not three tables 375 kB apart.
+    poly: Vec<[[f32; 6]; 3]>,
     /// The gel surface at the output size, mm, maximum 0.
     gel: Vec<f32>,
     /// The background frame at the output size.
@@ -311,7 +313,9 @@ impl Taxim {
             sim,
             pixmm: pixmm as f32,
             bins: calib.sensor.num_bins,
-            poly: calib.poly.clone(),
+            poly: (0..calib.poly[0].len() / 6)
+                .map(|b| std::array::from_fn(|k| std::array::from_fn(|i| calib.poly[k][b * 6 + i])))
+                .collect(),
             gel,
             background,
             features,
@@ -414,20 +418,7 @@ impl Taxim {
         }
         let sx = (h as f64 / self.calib_h) as f32;
         let sy = (w as f64 / self.calib_w) as f32;
-        for y in 1..h - 1 {
-            for x in 1..w - 1 {
-                // The reference's "x" runs down the rows and its "y" along them.
-                let dzdx = (z[(y + 1) * w + x] - z[(y - 1) * w + x]) / 2.0 * sx;
-                let dzdy = (z[y * w + x + 1] - z[y * w + x - 1]) / 2.0 * sy;
-                let tan = (dzdx * dzdx + dzdy * dzdy).sqrt();
-                mag[y * w + x] = tan.atan();
-                dir[y * w + x] = if tan != 0.0 {
-                    (dzdx / tan).atan2(dzdy / tan)
-                } else {
-                    0.0
-                };
-            }
-        }
+        angles(z, h, w, sx, sy, &mut mag, &mut dir);
         for plane in [&mut mag, &mut dir] {
             for y in 0..h {
                 let sy = y.clamp(1, h - 2);
@@ -445,17 +436,20 @@ impl Taxim {
     /// The polynomial shading without background.
     fn shade(&self, mag: &[f32], dir: &[f32]) -> Image {
         let bins = self.bins;
-        let mag_bin = 0.5 * PI / (bins - 1) as f64;
-        let dir_bin = 2.0 * PI / (bins - 1) as f64;
+        let per_mag_bin = (bins - 1) as f64 / (0.5 * PI);
+        let per_dir_bin = (bins - 1) as f64 / (2.0 * PI);
         let mut img = Image::zeros(self.h, self.w, 3);
-        for (i, f) in self.features.iter().enumerate() {
-            // Both quotients are >= 0, where truncation (`as`) is the reference's floor.
-            let im = ((f64::from(mag[i]) / mag_bin) as usize).min(bins - 1);
-            let id = (((f64::from(dir[i]) + PI) / dir_bin).max(0.0) as usize).min(bins - 1);
-            let at = (im * bins + id) * 6;
-            for k in 0..3 {
-                let c = &self.poly[k][at..at + 6];
-                img.data[i * 3 + k] = f.iter().zip(c).map(|(a, b)| a * b).sum();
+        for (i, (f, px)) in self
+            .features
+            .iter()
+            .zip(img.data.chunks_exact_mut(3))
+            .enumerate()
+        {
+            // Both products are >= 0, where truncation (`as`) is the reference's floor.
+            let im = ((f64::from(mag[i]) * per_mag_bin) as usize).min(bins - 1);
+            let id = (((f64::from(dir[i]) + PI) * per_dir_bin).max(0.0) as usize).min(bins - 1);
+            for (out, c) in px.iter_mut().zip(&self.poly[im * bins + id]) {
+                *out = f.iter().zip(c).map(|(a, b)| a * b).sum();
             }
         }
         img
@@ -530,6 +524,139 @@ impl Taxim {
                     }
                 }
             }
+        }
+    }
+}
+/// `mag = atan(|g|)` and `dir = atan2(gx, gy)` of the central differences of `z` at the
+/// interior pixels (the reference's `atan2(gx / |g|, gy / |g|)`, the same angle), AVX2 where
+/// the CPU has it and bit-identical to the portable path.
+fn angles(z: &[f32], h: usize, w: usize, sx: f32, sy: f32, mag: &mut [f32], dir: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU was just checked to support AVX2.
+            return unsafe { angles_avx2(z, h, w, sx, sy, mag, dir) };
+        }
+    }
+    angles_generic(z, h, w, sx, sy, mag, dir)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn angles_avx2(z: &[f32], h: usize, w: usize, sx: f32, sy: f32, mag: &mut [f32], dir: &mut [f32]) {
+    angles_generic(z, h, w, sx, sy, mag, dir)
+}
+
+#[inline(always)]
+fn angles_generic(
+    z: &[f32],
+    h: usize,
+    w: usize,
+    sx: f32,
+    sy: f32,
+    mag: &mut [f32],
+    dir: &mut [f32],
+) {
+    for y in 1..h - 1 {
+        let (up, row, down) = (
+            &z[(y - 1) * w..y * w],
+            &z[y * w..(y + 1) * w],
+            &z[(y + 1) * w..],
+        );
+        let mag = &mut mag[y * w + 1..(y + 1) * w - 1];
+        let dir = &mut dir[y * w + 1..(y + 1) * w - 1];
+        for x in 0..w - 2 {
+            // The reference's "x" runs down the rows and its "y" along them.
+            let dzdx = (down[x + 1] - up[x + 1]) / 2.0 * sx;
+            let dzdy = (row[x + 2] - row[x]) / 2.0 * sy;
+            let tan = (dzdx * dzdx + dzdy * dzdy).sqrt();
+            mag[x] = atan_unit(tan.min(1.0 / tan), tan > 1.0);
+            dir[x] = if tan != 0.0 { atan2(dzdx, dzdy) } else { 0.0 };
+        }
+    }
+}
+
+/// `atan(s)` for `s` in [0, 1], or `pi / 2 - atan(s)` (= `atan(1 / s)`) when `reciprocal`:
+/// SLEEF's single-precision minimax polynomial (`xatanf`), within 2.5e-7 rad of the exact
+/// angle, against table bins 0.0127 rad wide. Branch-free so that the per-pixel loop
+/// vectorises; libm's `atanf` and `atan2f` were a fifth of a TactileMNIST step.
+#[inline(always)]
+fn atan_unit(s: f32, reciprocal: bool) -> f32 {
+    let t = s * s;
+    let mut u = 0.002_823_639_f32;
+    for c in [
+        -0.015_956_903_f32,
+        0.042_504_989,
+        -0.074_890_092,
+        0.106_347_93,
+        -0.142_027_36,
+        0.199_926_96,
+        -0.333_331_02,
+    ] {
+        u = u * t + c;
+    }
+    let a = s + s * (t * u);
+    if reciprocal {
+        std::f32::consts::FRAC_PI_2 - a
+    } else {
+        a
+    }
+}
+
+/// `atan2(y, x)` in [-pi, pi] from [`atan_unit`]; 0 at the origin.
+#[inline(always)]
+fn atan2(y: f32, x: f32) -> f32 {
+    let (ay, ax) = (y.abs(), x.abs());
+    let (lo, hi) = (ay.min(ax), ay.max(ax));
+    let s = if hi > 0.0 { lo / hi } else { 0.0 };
+    let a = atan_unit(s, ay > ax);
+    let a = if x < 0.0 { std::f32::consts::PI - a } else { a };
+    // By the sign bit, as libm's: atan2(-0, x < 0) is -pi.
+    if y.is_sign_negative() {
+        -a
+    } else {
+        a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{atan2, atan_unit};
+
+    #[test]
+    fn the_polynomial_angles_are_within_a_quarter_micro_radian() {
+        let mut worst = 0f64;
+        for k in 0..=200_000 {
+            let s = k as f32 / 200_000.0;
+            for (got, want) in [
+                (atan_unit(s, false), f64::from(s).atan()),
+                (
+                    atan_unit(s, true),
+                    std::f64::consts::FRAC_PI_2 - f64::from(s).atan(),
+                ),
+            ] {
+                worst = worst.max((f64::from(got) - want).abs());
+            }
+        }
+        assert!(worst < 2.5e-7, "atan off by {worst}");
+        let mut worst = 0f64;
+        for k in 0..20_000 {
+            let t = k as f64 / 20_000.0 * std::f64::consts::TAU;
+            for r in [1e-6f64, 0.3, 7.0, 1e4] {
+                let (y, x) = ((r * t.sin()) as f32, (r * t.cos()) as f32);
+                let want = f64::from(y).atan2(f64::from(x));
+                worst = worst.max((f64::from(atan2(y, x)) - want).abs());
+            }
+        }
+        assert!(worst < 5e-7, "atan2 off by {worst}");
+        for (y, x) in [
+            (0.0f32, 1.0f32),
+            (-0.0, -1.0),
+            (0.0, -1.0),
+            (1.0, 0.0),
+            (-1.0, -0.0),
+        ] {
+            assert_eq!(atan2(y, x), y.atan2(x), "atan2({y}, {x})");
         }
     }
 }
