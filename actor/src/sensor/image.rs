@@ -133,49 +133,75 @@ fn convolve_axis_generic(img: &Image, kernel: &[f32], axis: Axis) -> Image {
     let mut out = Image::zeros(h, w, c);
     match axis {
         Axis::Columns => {
-            // Each row mirror-padded once, then one contiguous multiply-add per tap (the
-            // inner loops vectorise; indexing the mirror per tap and pixel did not).
-            // The mirror map is the same for every row; single-channel rows copy by index
-            // (a per-pixel `copy_from_slice` was a `memmove` call per pixel).
-            let source: Vec<usize> = (0..w + 2 * half)
-                .map(|i| reflect(i as isize - half as isize, w))
+            // Each row mirror-padded once, then its taps summed as contiguous rows (the
+            // inner loops vectorise; indexing the mirror per tap and pixel did not). The row
+            // itself is the padded row's middle; only the `half` pixels on each side are
+            // mirrored, by index (a per-pixel `copy_from_slice` was a `memmove` call each).
+            let border: Vec<(usize, usize)> = (0..half)
+                .chain(half + w..w + 2 * half)
+                .map(|i| (i, reflect(i as isize - half as isize, w)))
                 .collect();
             let mut padded = vec![0f32; (w + 2 * half) * c];
+            let taps: Vec<usize> = (0..kernel.len()).map(|t| t * c).collect();
             for y in 0..h {
                 let row = &img.data[y * w * c..(y + 1) * w * c];
-                if c == 1 {
-                    for (p, &sx) in padded.iter_mut().zip(&source) {
-                        *p = row[sx];
-                    }
-                } else {
-                    for (chunk, &sx) in padded.chunks_exact_mut(c).zip(&source) {
-                        chunk.copy_from_slice(&row[sx * c..(sx + 1) * c]);
+                padded[half * c..(half + w) * c].copy_from_slice(row);
+                for &(i, sx) in &border {
+                    for k in 0..c {
+                        padded[i * c + k] = row[sx * c + k];
                     }
                 }
-                let dst = &mut out.data[y * w * c..(y + 1) * w * c];
-                for (t, kv) in kernel.iter().enumerate() {
-                    let src = &padded[t * c..t * c + w * c];
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        *d += kv * s;
-                    }
-                }
+                weighted_sum(
+                    &mut out.data[y * w * c..(y + 1) * w * c],
+                    &padded,
+                    &taps,
+                    kernel,
+                );
             }
         }
         Axis::Rows => {
             let half = half as isize;
-            for (t, kv) in kernel.iter().enumerate() {
-                for y in 0..h {
-                    let sy = reflect(y as isize + t as isize - half, h);
-                    let src = &img.data[sy * w * c..(sy + 1) * w * c];
-                    let dst = &mut out.data[y * w * c..(y + 1) * w * c];
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        *d += kv * s;
-                    }
-                }
+            let mut taps = Vec::with_capacity(kernel.len());
+            for (y, dst) in out.data.chunks_exact_mut(w * c).enumerate() {
+                taps.clear();
+                taps.extend(
+                    (0..kernel.len()).map(|t| reflect(y as isize + t as isize - half, h) * w * c),
+                );
+                weighted_sum(dst, &img.data, &taps, kernel);
             }
         }
     }
     out
+}
+
+/// `dst[x] = sum_t weights[t] * src[taps[t] + x]`: the inner loop of the blurs and resizes,
+/// each tap a row of `src` as long as `dst` starting at `taps[t]`. Each block of 64 outputs (a
+/// 64-pixel sensor row: eight AVX2 registers) is summed in registers over the taps and stored
+/// once (per-tap passes over `dst` spent their time storing and reloading it), in tap order
+/// from 0, as those passes did, so the results are the same bit for bit.
+#[inline(always)]
+fn weighted_sum(dst: &mut [f32], src: &[f32], taps: &[usize], weights: &[f32]) {
+    const BLOCK: usize = 64;
+    let n = dst.len();
+    let full = n - n % BLOCK;
+    for (b, out) in dst[..full].chunks_exact_mut(BLOCK).enumerate() {
+        let start = b * BLOCK;
+        let mut acc = [0f32; BLOCK];
+        for (&at, w) in taps.iter().zip(weights) {
+            let row = &src[at + start..at + start + BLOCK];
+            for (a, s) in acc.iter_mut().zip(row) {
+                *a += w * s;
+            }
+        }
+        out.copy_from_slice(&acc);
+    }
+    for (x, out) in dst.iter_mut().enumerate().skip(full) {
+        let mut acc = 0f32;
+        for (&at, w) in taps.iter().zip(weights) {
+            acc += w * src[at + x];
+        }
+        *out = acc;
+    }
 }
 
 /// The interpolation kernel of a resize.
@@ -305,21 +331,51 @@ impl Resizer {
     fn vertical(&self, img: &Image) -> Image {
         let (c, w) = (img.c, img.w);
         let mut out = Image::zeros(self.out_h, w, c);
-        for (y, (first, weights)) in self.wy.iter().enumerate() {
-            let dst = &mut out.data[y * w * c..(y + 1) * w * c];
-            for (t, wv) in weights.iter().enumerate() {
-                let sy = first + t;
-                let src = &img.data[sy * w * c..(sy + 1) * w * c];
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d += wv * s;
-                }
-            }
+        let mut taps = Vec::new();
+        for ((first, weights), dst) in self.wy.iter().zip(out.data.chunks_exact_mut(w * c)) {
+            taps.clear();
+            taps.extend((0..weights.len()).map(|t| (first + t) * w * c));
+            weighted_sum(dst, &img.data, &taps, weights);
         }
         out
     }
 
     #[inline(always)]
     fn horizontal(&self, img: &Image) -> Image {
+        match img.c {
+            1 => self.horizontal_channels::<1>(img),
+            3 => self.horizontal_channels::<3>(img),
+            _ => self.horizontal_any(img),
+        }
+    }
+
+    /// The horizontal pass for `C` channels, each output pixel summed in registers (in the same
+    /// order as [`Self::horizontal_any`], so the two agree bit for bit).
+    #[inline(always)]
+    fn horizontal_channels<const C: usize>(&self, img: &Image) -> Image {
+        let (in_w, out_w) = (img.w, self.out_w);
+        let mut out = Image::zeros(img.h, out_w, C);
+        for (row, dst_row) in img
+            .data
+            .chunks_exact(in_w * C)
+            .zip(out.data.chunks_exact_mut(out_w * C))
+        {
+            for ((first, weights), dst) in self.wx.iter().zip(dst_row.chunks_exact_mut(C)) {
+                let src = &row[first * C..(first + weights.len()) * C];
+                let mut acc = [0f32; C];
+                for (wv, px) in weights.iter().zip(src.chunks_exact(C)) {
+                    for (a, s) in acc.iter_mut().zip(px) {
+                        *a += wv * s;
+                    }
+                }
+                dst.copy_from_slice(&acc);
+            }
+        }
+        out
+    }
+
+    #[inline(always)]
+    fn horizontal_any(&self, img: &Image) -> Image {
         let (c, in_w, out_w) = (img.c, img.w, self.out_w);
         let mut out = Image::zeros(img.h, out_w, c);
         for y in 0..img.h {

@@ -79,12 +79,7 @@ impl HeightField {
         let (i0, j0) = (floor(fx), floor(fy));
         let (tx, ty) = ((fx - i0 as f64) as f32, (fy - j0 as f64) as f32);
         if i0 >= 0 && j0 >= 0 && i0 + 1 < self.nx as i64 && j0 + 1 < self.ny as i64 {
-            let at = j0 as usize * self.nx + i0 as usize;
-            let (a, b) = (self.heights[at], self.heights[at + 1]);
-            let (c, d) = (self.heights[at + self.nx], self.heights[at + self.nx + 1]);
-            let top = a * (1.0 - tx) + b * tx;
-            let bottom = c * (1.0 - tx) + d * tx;
-            return top * (1.0 - ty) + bottom * ty;
+            return self.bilinear(i0 as usize, j0 as usize, tx, ty);
         }
         let at = |i: i64, j: i64| -> f32 {
             if i < 0 || j < 0 || i >= self.nx as i64 || j >= self.ny as i64 {
@@ -96,6 +91,68 @@ impl HeightField {
         let top = at(i0, j0) * (1.0 - tx) + at(i0 + 1, j0) * tx;
         let bottom = at(i0, j0 + 1) * (1.0 - tx) + at(i0 + 1, j0 + 1) * tx;
         top * (1.0 - ty) + bottom * ty
+    }
+
+    /// Whether grid coordinates `(fx, fy)` have all four bilinear neighbours on the grid.
+    #[inline(always)]
+    fn interior(&self, fx: f64, fy: f64) -> bool {
+        fx >= 0.0 && fy >= 0.0 && fx < (self.nx - 1) as f64 && fy < (self.ny - 1) as f64
+    }
+
+    /// [`Self::sample_grid`] at coordinates known to be [`Self::interior`]: no bounds tests
+    /// and a plain truncation for the floor (the same arithmetic, so the same bits).
+    #[inline(always)]
+    fn sample_interior(&self, fx: f64, fy: f64) -> f32 {
+        // Through i32: one conversion instruction (f64 -> usize is a dozen), exact for grids
+        // under 2^31 samples a side.
+        let (i0, j0) = (fx as i32, fy as i32);
+        let (tx, ty) = ((fx - f64::from(i0)) as f32, (fy - f64::from(j0)) as f32);
+        self.bilinear(i0 as usize, j0 as usize, tx, ty)
+    }
+
+    #[inline(always)]
+    fn bilinear(&self, i0: usize, j0: usize, tx: f32, ty: f32) -> f32 {
+        let at = j0 * self.nx + i0;
+        let (a, b) = (self.heights[at], self.heights[at + 1]);
+        let (c, d) = (self.heights[at + self.nx], self.heights[at + self.nx + 1]);
+        let top = a * (1.0 - tx) + b * tx;
+        let bottom = c * (1.0 - tx) + d * tx;
+        top * (1.0 - ty) + bottom * ty
+    }
+
+    /// The columns `lo..hi` of a footprint row of `w` pixels, whose grid coordinates are
+    /// `at(c)` (affine in `c`), that are all [`Self::interior`]: most of a touch on an object
+    /// takes the test-free path. Solved from the line, one column inside, then checked at
+    /// both ends with `at` itself (the run between two interior points of a line is interior).
+    fn interior_columns(&self, w: usize, at: impl Fn(usize) -> (f64, f64)) -> (usize, usize) {
+        let (f0, f1) = (at(0), at(1));
+        let mut lo = 0f64;
+        let mut hi = w as f64;
+        for (start, step, n) in [(f0.0, f1.0 - f0.0, self.nx), (f0.1, f1.1 - f0.1, self.ny)] {
+            let top = (n - 1) as f64;
+            if step == 0.0 {
+                if !(start >= 0.0 && start < top) {
+                    return (0, 0);
+                }
+                continue;
+            }
+            let (a, b) = ((0.0 - start) / step, (top - start) / step);
+            lo = lo.max(a.min(b).floor() + 2.0);
+            hi = hi.min(a.max(b).ceil() - 1.0);
+        }
+        if !(lo < hi) {
+            return (0, 0);
+        }
+        let (lo, hi) = (lo as usize, hi as usize);
+        let inside = |c: usize| {
+            let (fx, fy) = at(c);
+            self.interior(fx, fy)
+        };
+        if inside(lo) && inside(hi - 1) {
+            (lo, hi)
+        } else {
+            (0, 0)
+        }
     }
 
     /// The corners of the field's bounding box in the plate frame under `pose`.
@@ -231,8 +288,15 @@ impl Footprint {
                 let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
                 let fx0 = (cs * dx + sn * dy) * inv + mid_x;
                 let fy0 = (-sn * dx + cs * dy) * inv + mid_y;
+                let at = |c: usize| (fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
+                let (lo, hi) = field.interior_columns(self.w, at);
                 for (c, p) in row.iter_mut().enumerate() {
-                    let v = field.sample_grid(fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
+                    let (fx, fy) = at(c);
+                    let v = if (lo..hi).contains(&c) {
+                        field.sample_interior(fx, fy)
+                    } else {
+                        field.sample_grid(fx, fy)
+                    };
                     if v > *p {
                         *p = v;
                     }
