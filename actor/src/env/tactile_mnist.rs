@@ -245,56 +245,70 @@ fn bounding_box(mask: &[bool], n: usize) -> Option<(usize, usize, usize, usize)>
 /// one-pixel skeleton, in place.
 fn thin(mask: &mut [bool], n: usize, bounds: (usize, usize, usize, usize)) {
     let (c0, c1, r0, r1) = bounds;
-    let at = |m: &[bool], r: i64, c: i64| -> u8 {
-        u8::from(
-            r >= 0
-                && c >= 0
-                && (r as usize) < n
-                && (c as usize) < n
-                && m[r as usize * n + c as usize],
-        )
-    };
+    // The mask inside a one-pixel border of zeros, so every pixel of `bounds` has its eight
+    // neighbours at fixed offsets; whether a pixel goes depends on those eight only, looked
+    // up per sub-iteration in a 256-entry table (the per-neighbour bounds tests were most of a
+    // digit solid's cost).
+    let stride = n + 2;
+    let mut grid = vec![0u8; stride * stride];
+    for r in r0..=r1 {
+        for c in c0..=c1 {
+            grid[(r + 1) * stride + c + 1] = u8::from(mask[r * n + c]);
+        }
+    }
+    let s = stride as isize;
+    // Neighbours P2..P9, clockwise from north.
+    let offsets: [isize; 8] = [-s, -s + 1, 1, s + 1, s, s - 1, -1, -s - 1];
+    let tables = [zhang_suen_table(0), zhang_suen_table(1)];
+    let mut remove = Vec::new();
     loop {
         let mut changed = false;
-        for pass in 0..2 {
-            let mut remove = Vec::new();
-            for r in r0 as i64..=r1 as i64 {
-                for c in c0 as i64..=c1 as i64 {
-                    if at(mask, r, c) == 0 {
+        for table in &tables {
+            remove.clear();
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    let i = (r + 1) * stride + c + 1;
+                    if grid[i] == 0 {
                         continue;
                     }
-                    // Neighbours P2..P9, clockwise from north.
-                    let p = [
-                        at(mask, r - 1, c),
-                        at(mask, r - 1, c + 1),
-                        at(mask, r, c + 1),
-                        at(mask, r + 1, c + 1),
-                        at(mask, r + 1, c),
-                        at(mask, r + 1, c - 1),
-                        at(mask, r, c - 1),
-                        at(mask, r - 1, c - 1),
-                    ];
-                    let b: u8 = p.iter().sum();
-                    let a = (0..8).filter(|&k| p[k] == 0 && p[(k + 1) % 8] == 1).count();
-                    let (first, second) = if pass == 0 {
-                        (p[0] * p[2] * p[4], p[2] * p[4] * p[6])
-                    } else {
-                        (p[0] * p[2] * p[6], p[0] * p[4] * p[6])
-                    };
-                    if (2..=6).contains(&b) && a == 1 && first == 0 && second == 0 {
-                        remove.push(r as usize * n + c as usize);
+                    let code = offsets.iter().enumerate().fold(0usize, |code, (k, o)| {
+                        code | usize::from(grid[i.wrapping_add_signed(*o)]) << k
+                    });
+                    if table[code] {
+                        remove.push(i);
                     }
                 }
             }
             changed |= !remove.is_empty();
-            for k in remove {
-                mask[k] = false;
+            for &i in &remove {
+                grid[i] = 0;
             }
         }
         if !changed {
-            return;
+            break;
         }
     }
+    for r in r0..=r1 {
+        for c in c0..=c1 {
+            mask[r * n + c] = grid[(r + 1) * stride + c + 1] != 0;
+        }
+    }
+}
+
+/// Zhang-Suen's test for sub-iteration `pass` (0 or 1) by neighbourhood: entry `code` says
+/// whether a set pixel whose neighbours P2..P9 are the bits of `code` (P2 lowest) is removed.
+fn zhang_suen_table(pass: usize) -> [bool; 256] {
+    std::array::from_fn(|code| {
+        let p: [u8; 8] = std::array::from_fn(|k| ((code >> k) & 1) as u8);
+        let b: u8 = p.iter().sum();
+        let a = (0..8).filter(|&k| p[k] == 0 && p[(k + 1) % 8] == 1).count();
+        let (first, second) = if pass == 0 {
+            (p[0] * p[2] * p[4], p[2] * p[4] * p[6])
+        } else {
+            (p[0] * p[2] * p[6], p[0] * p[4] * p[6])
+        };
+        (2..=6).contains(&b) && a == 1 && first == 0 && second == 0
+    })
 }
 
 /// Where the digits come from: MNIST images made solid (the default), or the meshes of
