@@ -98,7 +98,7 @@ pub fn gaussian_blur_owned(img: Image, sigma: (f64, f64)) -> Image {
     }
 }
 
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Debug)]
 enum Axis {
     /// Along x (within a row).
     Columns,
@@ -431,6 +431,60 @@ mod tests {
         let k = gaussian_kernel(1.0, 5);
         assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         assert!(k[2] > k[1] && k[1] > k[0] && (k[0] - k[4]).abs() < 1e-9);
+    }
+
+    /// The blur as per-tap passes over the output, in tap order from 0: what the blocked
+    /// [`weighted_sum`] must give bit for bit.
+    fn convolve_by_taps(img: &Image, kernel: &[f32], axis: Axis) -> Image {
+        let (h, w, c) = (img.h as isize, img.w as isize, img.c);
+        let half = (kernel.len() / 2) as isize;
+        let mut out = Image::zeros(img.h, img.w, c);
+        for (t, kv) in kernel.iter().enumerate() {
+            for y in 0..h {
+                for x in 0..w {
+                    let (sy, sx) = match axis {
+                        Axis::Rows => (reflect(y + t as isize - half, img.h), x as usize),
+                        Axis::Columns => (y as usize, reflect(x + t as isize - half, img.w)),
+                    };
+                    for k in 0..c {
+                        let d = &mut out.data[(y as usize * img.w + x as usize) * c + k];
+                        *d += kv * img.data[(sy * img.w + sx) * c + k];
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn blocked_blurs_equal_per_tap_passes_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        // Rows shorter than, equal to and longer than a block, with a tail; 1 and 3 channels.
+        for (h, w, c) in [
+            (7, 5, 1),
+            (64, 64, 1),
+            (64, 64, 3),
+            (20, 70, 3),
+            (9, 131, 1),
+        ] {
+            let data = (0..h * w * c).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let img = Image::new(h, w, c, data);
+            for sigma in [0.8, 3.05] {
+                let kernel = gaussian_kernel(sigma, gaussian_kernel_size(sigma));
+                for axis in [Axis::Rows, Axis::Columns] {
+                    let want = convolve_by_taps(&img, &kernel, axis);
+                    let got = convolve_axis_generic(&img, &kernel, axis);
+                    let bits = |i: &Image| i.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{h}x{w}x{c} sigma {sigma} {axis:?}"
+                    );
+                    assert_eq!(bits(&convolve_axis(&img, &kernel, axis)), bits(&want));
+                }
+            }
+        }
     }
 
     #[test]

@@ -140,7 +140,7 @@ impl HeightField {
             lo = lo.max(a.min(b).floor() + 2.0);
             hi = hi.min(a.max(b).ceil() - 1.0);
         }
-        if !(lo < hi) {
+        if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
             return (0, 0);
         }
         let (lo, hi) = (lo as usize, hi as usize);
@@ -330,6 +330,76 @@ mod tests {
             spacing,
             heights: vec![height; n * n],
         }
+    }
+
+    #[test]
+    fn the_interior_runs_sample_as_the_bounds_tested_lookup_does() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let (nx, ny) = (90, 70);
+        let field = HeightField {
+            nx,
+            ny,
+            spacing: 0.000_3,
+            heights: (0..nx * ny).map(|_| rng.gen_range(0.0..0.005)).collect(),
+        };
+        let fp = Footprint::new(64, 64);
+        let mut interior_rows = 0;
+        for _ in 0..200 {
+            let pose = Pose2::new(
+                rng.gen_range(-0.01..0.01),
+                rng.gen_range(-0.01..0.01),
+                rng.gen_range(-3.2..3.2),
+            );
+            // Axis-aligned too, where one coordinate is constant along a row.
+            let pose = if rng.gen_bool(0.2) {
+                Pose2 { yaw: 0.0, ..pose }
+            } else {
+                pose
+            };
+            let centre = [rng.gen_range(-0.02..0.02), rng.gen_range(-0.02..0.02)];
+            let got = fp.surface(centre, &[(&field, pose)]);
+            for (i, [ox, oy]) in fp.offsets.iter().enumerate() {
+                let [x, y] = pose.inverse_apply(centre[0] + ox, centre[1] + oy);
+                let want = field.sample(x, y).max(0.0);
+                assert!(
+                    (got[i] - want).abs() <= 1e-9,
+                    "pixel {i}: {} vs {want}",
+                    got[i]
+                );
+            }
+            let (sn, cs) = pose.yaw.sin_cos();
+            let inv = 1.0 / field.spacing;
+            let step_x = SURFACE_SIZE_M[0] / 64.0;
+            let [ox, oy] = fp.offsets[0];
+            let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
+            let f0 = (
+                (cs * dx + sn * dy) * inv + 44.5,
+                (-sn * dx + cs * dy) * inv + 34.5,
+            );
+            let (lo, hi) = field.interior_columns(64, |c| {
+                (
+                    f0.0 + c as f64 * cs * step_x * inv,
+                    f0.1 + c as f64 * -sn * step_x * inv,
+                )
+            });
+            interior_rows += usize::from(lo < hi);
+            for c in lo..hi {
+                let (fx, fy) = (
+                    f0.0 + c as f64 * cs * step_x * inv,
+                    f0.1 + c as f64 * -sn * step_x * inv,
+                );
+                assert!(field.interior(fx, fy));
+                assert_eq!(
+                    field.sample_interior(fx, fy).to_bits(),
+                    field.sample_grid(fx, fy).to_bits()
+                );
+            }
+        }
+        assert!(
+            interior_rows > 20,
+            "the fast path was taken {interior_rows} times"
+        );
     }
 
     #[test]
