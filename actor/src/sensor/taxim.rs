@@ -579,7 +579,7 @@ fn angles_generic(
 /// `atan(s)` for `s` in [0, 1], or `pi / 2 - atan(s)` (= `atan(1 / s)`) when `reciprocal`:
 /// SLEEF's single-precision minimax polynomial (`xatanf`), within 2.5e-7 rad of the exact
 /// angle, against table bins 0.0127 rad wide. Branch-free so that the per-pixel loop
-/// vectorises; libm's `atanf` and `atan2f` were a fifth of a TactileMNIST step.
+/// vectorises; libm's `atanf` alone was a tenth of a TactileMNIST step in `perf`.
 #[inline(always)]
 fn atan_unit(s: f32, reciprocal: bool) -> f32 {
     let t = s * s;
