@@ -61,13 +61,29 @@ impl HeightField {
 
     /// The height at grid coordinates `(fx, fy)` (sample `(i, j)` at `(i, j)`), bilinear,
     /// 0 off the grid.
-    #[inline]
+    #[inline(always)]
     fn sample_grid(&self, fx: f64, fy: f64) -> f32 {
+        // Most samples of a touch on an object have all four neighbours on the grid: four
+        // comparisons, then the floor of a non-negative value is its truncation, through i32
+        // (one instruction; f64 -> usize is a dozen; exact for grids under 2^31 a side).
+        if self.interior(fx, fy) {
+            let (i0, j0) = (fx as i32, fy as i32);
+            let (tx, ty) = ((fx - f64::from(i0)) as f32, (fy - f64::from(j0)) as f32);
+            return self.bilinear(i0 as usize, j0 as usize, tx, ty);
+        }
+        self.sample_edge(fx, fy)
+    }
+
+    /// [`Self::sample_grid`] anywhere, each neighbour tested against the grid's bounds (0 off
+    /// it): the grid's last row and column, its border and beyond. Out of line: inlined into
+    /// the footprint's loop it made a TactileMNIST step 0.12 M instructions longer.
+    #[inline(never)]
+    fn sample_edge(&self, fx: f64, fy: f64) -> f32 {
         if !(fx > -1.0 && fy > -1.0 && fx < self.nx as f64 && fy < self.ny as f64) {
             return 0.0;
         }
         // fx, fy > -1: truncation toward zero is floor except on (-1, 0), and this avoids
-        // a libm `floor` call per sample (the hot loop of every touch).
+        // a libm `floor` call per sample.
         let floor = |v: f64| -> i64 {
             let t = v as i64;
             if (t as f64) > v {
@@ -78,9 +94,6 @@ impl HeightField {
         };
         let (i0, j0) = (floor(fx), floor(fy));
         let (tx, ty) = ((fx - i0 as f64) as f32, (fy - j0 as f64) as f32);
-        if i0 >= 0 && j0 >= 0 && i0 + 1 < self.nx as i64 && j0 + 1 < self.ny as i64 {
-            return self.bilinear(i0 as usize, j0 as usize, tx, ty);
-        }
         let at = |i: i64, j: i64| -> f32 {
             if i < 0 || j < 0 || i >= self.nx as i64 || j >= self.ny as i64 {
                 0.0
@@ -99,17 +112,6 @@ impl HeightField {
         fx >= 0.0 && fy >= 0.0 && fx < (self.nx - 1) as f64 && fy < (self.ny - 1) as f64
     }
 
-    /// [`Self::sample_grid`] at coordinates known to be [`Self::interior`]: no bounds tests
-    /// and a plain truncation for the floor (the same arithmetic, so the same bits).
-    #[inline(always)]
-    fn sample_interior(&self, fx: f64, fy: f64) -> f32 {
-        // Through i32: one conversion instruction (f64 -> usize is a dozen), exact for grids
-        // under 2^31 samples a side.
-        let (i0, j0) = (fx as i32, fy as i32);
-        let (tx, ty) = ((fx - f64::from(i0)) as f32, (fy - f64::from(j0)) as f32);
-        self.bilinear(i0 as usize, j0 as usize, tx, ty)
-    }
-
     #[inline(always)]
     fn bilinear(&self, i0: usize, j0: usize, tx: f32, ty: f32) -> f32 {
         let at = j0 * self.nx + i0;
@@ -118,41 +120,6 @@ impl HeightField {
         let top = a * (1.0 - tx) + b * tx;
         let bottom = c * (1.0 - tx) + d * tx;
         top * (1.0 - ty) + bottom * ty
-    }
-
-    /// The columns `lo..hi` of a footprint row of `w` pixels, whose grid coordinates are
-    /// `at(c)` (affine in `c`), that are all [`Self::interior`]: most of a touch on an object
-    /// takes the test-free path. Solved from the line, one column inside, then checked at
-    /// both ends with `at` itself (the run between two interior points of a line is interior).
-    fn interior_columns(&self, w: usize, at: impl Fn(usize) -> (f64, f64)) -> (usize, usize) {
-        let (f0, f1) = (at(0), at(1));
-        let mut lo = 0f64;
-        let mut hi = w as f64;
-        for (start, step, n) in [(f0.0, f1.0 - f0.0, self.nx), (f0.1, f1.1 - f0.1, self.ny)] {
-            let top = (n - 1) as f64;
-            if step == 0.0 {
-                if !(start >= 0.0 && start < top) {
-                    return (0, 0);
-                }
-                continue;
-            }
-            let (a, b) = ((0.0 - start) / step, (top - start) / step);
-            lo = lo.max(a.min(b).floor() + 2.0);
-            hi = hi.min(a.max(b).ceil() - 1.0);
-        }
-        if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
-            return (0, 0);
-        }
-        let (lo, hi) = (lo as usize, hi as usize);
-        let inside = |c: usize| {
-            let (fx, fy) = at(c);
-            self.interior(fx, fy)
-        };
-        if inside(lo) && inside(hi - 1) {
-            (lo, hi)
-        } else {
-            (0, 0)
-        }
     }
 
     /// The corners of the field's bounding box in the plate frame under `pose`.
@@ -288,15 +255,8 @@ impl Footprint {
                 let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
                 let fx0 = (cs * dx + sn * dy) * inv + mid_x;
                 let fy0 = (-sn * dx + cs * dy) * inv + mid_y;
-                let at = |c: usize| (fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
-                let (lo, hi) = field.interior_columns(self.w, at);
                 for (c, p) in row.iter_mut().enumerate() {
-                    let (fx, fy) = at(c);
-                    let v = if (lo..hi).contains(&c) {
-                        field.sample_interior(fx, fy)
-                    } else {
-                        field.sample_grid(fx, fy)
-                    };
+                    let v = field.sample_grid(fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
                     if v > *p {
                         *p = v;
                     }
@@ -333,7 +293,7 @@ mod tests {
     }
 
     #[test]
-    fn the_interior_runs_sample_as_the_bounds_tested_lookup_does() {
+    fn the_interior_path_samples_as_the_bounds_tested_lookup_does() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
         let (nx, ny) = (90, 70);
@@ -344,7 +304,7 @@ mod tests {
             heights: (0..nx * ny).map(|_| rng.gen_range(0.0..0.005)).collect(),
         };
         let fp = Footprint::new(64, 64);
-        let mut interior_rows = 0;
+        let mut interior = 0;
         for _ in 0..200 {
             let pose = Pose2::new(
                 rng.gen_range(-0.01..0.01),
@@ -367,38 +327,19 @@ mod tests {
                     "pixel {i}: {} vs {want}",
                     got[i]
                 );
-            }
-            let (sn, cs) = pose.yaw.sin_cos();
-            let inv = 1.0 / field.spacing;
-            let step_x = SURFACE_SIZE_M[0] / 64.0;
-            let [ox, oy] = fp.offsets[0];
-            let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
-            let f0 = (
-                (cs * dx + sn * dy) * inv + 44.5,
-                (-sn * dx + cs * dy) * inv + 34.5,
-            );
-            let (lo, hi) = field.interior_columns(64, |c| {
-                (
-                    f0.0 + c as f64 * cs * step_x * inv,
-                    f0.1 + c as f64 * -sn * step_x * inv,
-                )
-            });
-            interior_rows += usize::from(lo < hi);
-            for c in lo..hi {
-                let (fx, fy) = (
-                    f0.0 + c as f64 * cs * step_x * inv,
-                    f0.1 + c as f64 * -sn * step_x * inv,
-                );
-                assert!(field.interior(fx, fy));
-                assert_eq!(
-                    field.sample_interior(fx, fy).to_bits(),
-                    field.sample_grid(fx, fy).to_bits()
-                );
+                let (fx, fy) = (x / field.spacing + 44.5, y / field.spacing + 34.5);
+                if field.interior(fx, fy) {
+                    interior += 1;
+                    assert_eq!(
+                        field.sample_grid(fx, fy).to_bits(),
+                        field.sample_edge(fx, fy).to_bits()
+                    );
+                }
             }
         }
         assert!(
-            interior_rows > 20,
-            "the fast path was taken {interior_rows} times"
+            interior > 20_000,
+            "the fast path was taken {interior} times"
         );
     }
 
