@@ -75,9 +75,7 @@ impl HeightField {
     }
 
     /// [`Self::sample_grid`] anywhere, each neighbour tested against the grid's bounds (0 off
-    /// it): the grid's last row and column, its border and beyond. Out of line: inlined into
-    /// the footprint's loop it made a TactileMNIST step 0.12 M instructions longer.
-    #[inline(never)]
+    /// it): the grid's last row and column, its border and beyond.
     fn sample_edge(&self, fx: f64, fy: f64) -> f32 {
         if !(fx > -1.0 && fy > -1.0 && fx < self.nx as f64 && fy < self.ny as f64) {
             return 0.0;
