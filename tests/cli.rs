@@ -442,6 +442,10 @@ fn objects_from_meshes_drive_rollouts_and_bad_ones_stop_a_run_before_it_starts()
         "nothing of the run was written"
     );
     // Objects on a task that takes none.
-    let out = rollout("starstruck", dir.path(), false);
+    let out = rollout("circle-square", dir.path(), false);
     assert!(String::from_utf8_lossy(&out.stderr).contains("takes no mesh objects"));
+    // Starstruck's classes are 0-2 (1-3 stars): the manifest's label 4 is refused by row.
+    let out = rollout("starstruck-depth", dir.path(), false);
+    let err = failure(&out);
+    assert!(err.contains("row 1") && err.contains("label 4"), "{err}");
 }

@@ -315,6 +315,7 @@ fn limits() -> Limits {
         cell: 0.12,
         margin: 0.01,
         spacing: SPACING,
+        at_origin: false,
     }
 }
 
@@ -557,4 +558,99 @@ fn a_dataset_in_the_reference_schema_loads_by_split() {
         .unwrap_err()
         .to_string();
     assert!(m.contains("train-00000-of-00001.parquet"), "{m}");
+}
+
+#[test]
+fn starstruck_scenes_from_a_dataset_stand_where_their_meshes_put_them() {
+    use rand_pcg::Pcg64;
+    use serde_json::json;
+    use tap_actor::env::starstruck::Starstruck;
+    use tap_actor::env::tactile::SensorKind;
+    use tap_actor::env::{Environment, Observation, Split};
+    let dir = temp();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    // Blocks 16 mm wide and 5 mm tall, as tall as the reference's stars.
+    let block = |x: f64, y: f64| cuboid([x - 0.008, y - 0.008, 0.0], [x + 0.008, y + 0.008, 0.005]);
+    let three = join(
+        join(block(0.03, 0.02), block(-0.03, 0.02)),
+        block(0.0, -0.035),
+    );
+    write_dataset(
+        &data.join("train-00000-of-00001.parquet"),
+        &[("three", 2, three)],
+    );
+    write_dataset(
+        &data.join("test-00000-of-00001.parquet"),
+        &[("one", 0, block(-0.02, -0.02))],
+    );
+    let objects = objects::ObjectsConfig::from_source(dir.path());
+    let kind = SensorKind::Depth;
+    let mut train = Starstruck::with_objects(Split::Train, kind, &objects).unwrap();
+    let mut rng = Pcg64::new(1, 2);
+    let mut obs = Observation::zeros(train.spec());
+    train.reset(&mut rng, &mut obs);
+    assert_eq!(train.label(), 2);
+    let episode = train.episode();
+    assert_eq!(episode["label"], 2);
+    assert!(
+        episode["object"].as_str().unwrap().contains("(id three)"),
+        "{episode}"
+    );
+    // Unturned and unmoved: the sensor rests 5 mm higher (on a block) exactly where the mesh
+    // has one than where a turned or mirrored scene would have one (on the plate).
+    let mut rests_at = |x: f64, y: f64| {
+        let mut start = episode.clone();
+        start["sensor_x"] = json!(x);
+        start["sensor_y"] = json!(y);
+        train.reset_to(&start, &mut obs).unwrap();
+        train.sensor_position()[2]
+    };
+    let plate = rests_at(0.0, 0.0);
+    for (x, y) in [(0.03, -0.02), (-0.03, -0.02), (0.0, 0.035)] {
+        let z = rests_at(x, y);
+        assert!(
+            (z - plate).abs() < 1e-9,
+            "({x}, {y}): {z} vs the plate's {plate}"
+        );
+    }
+    for (x, y) in [(0.03, 0.02), (-0.03, 0.02), (0.0, -0.035)] {
+        let z = rests_at(x, y);
+        assert!((z - plate - 0.005).abs() < 5e-4, "({x}, {y}): {z}");
+    }
+    // Evaluation draws the test split; a scene index past the split is refused.
+    let mut eval = Starstruck::with_objects(Split::Eval, kind, &objects).unwrap();
+    eval.reset(&mut rng, &mut obs);
+    assert_eq!(eval.label(), 0);
+    let mut past = episode.clone();
+    past["scene"] = json!(1);
+    let err = train.reset_to(&past, &mut obs).unwrap_err();
+    assert!(err.to_string().contains("out of range"), "{err}");
+
+    // A label beyond 3 stars, or a scene off the plate: one error naming the file and the row.
+    let bad = |rows: &[(&str, i64, Mesh)]| {
+        write_dataset(&data.join("train-00000-of-00001.parquet"), rows);
+        let source = temp();
+        let copy = source.path().join("data");
+        std::fs::create_dir_all(&copy).unwrap();
+        for f in [
+            "train-00000-of-00001.parquet",
+            "test-00000-of-00001.parquet",
+        ] {
+            std::fs::copy(data.join(f), copy.join(f)).unwrap();
+        }
+        // A fresh folder per case: sets are loaded once per process and source.
+        let objects = objects::ObjectsConfig::from_source(source.path());
+        Starstruck::with_objects(Split::Train, kind, &objects)
+            .err()
+            .unwrap()
+            .to_string()
+    };
+    let m = bad(&[("a", 1, block(0.0, 0.0)), ("b", 3, block(0.0, 0.0))]);
+    assert!(
+        m.contains("train-00000-of-00001.parquet, row 2") && m.contains("label 3"),
+        "{m}"
+    );
+    let m = bad(&[("a", 1, block(0.055, 0.0))]);
+    assert!(m.contains("row 1") && m.contains("reaches 63.0 mm"), "{m}");
 }

@@ -189,6 +189,7 @@ fn bench_bake(source: &std::path::Path) -> Result<()> {
         cell: f64::INFINITY,
         margin: 0.0,
         spacing,
+        at_origin: false,
     };
     let started = Instant::now();
     let set = objects::load(source, "train", limits)

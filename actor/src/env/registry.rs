@@ -29,7 +29,8 @@ pub fn make(task: &str, split: Split) -> Result<Box<dyn Environment>, EnvError> 
 }
 
 /// A new environment of `task` drawing from `split`, its objects from `objects`
-/// (TactileMNIST's digits, Toolbox's wrench; the procedural ones when it names no source).
+/// (TactileMNIST's digits, Starstruck's scenes, Toolbox's wrench; the procedural ones when it
+/// names no source).
 pub fn make_with(
     task: &str,
     split: Split,
@@ -42,8 +43,8 @@ pub fn make_with(
     let procedural = || match objects.source {
         None => Ok(()),
         Some(_) => Err(EnvError(format!(
-            "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits and Toolbox's \
-             wrench do; Starstruck's scenes are procedural only)"
+            "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits, Starstruck's \
+             scenes and Toolbox's wrench do)"
         ))),
     };
     let tactile_mnist = |kind| -> Result<Box<dyn Environment>, EnvError> {
@@ -53,8 +54,7 @@ pub fn make_with(
         Ok(Box::new(Toolbox::with_objects(split, kind, objects)?))
     };
     let starstruck = |kind| -> Result<Box<dyn Environment>, EnvError> {
-        procedural()?;
-        Ok(Box::new(Starstruck::new(split, kind)?))
+        Ok(Box::new(Starstruck::with_objects(split, kind, objects)?))
     };
     match task {
         // Synthetic: both splits draw from the same 1568 data points, as in ap-gym.

@@ -6,10 +6,15 @@
 //! centres uniform within +-(cell - padding - 20 mm) / 2 per axis (padding: the sensor's, 21.5 x
 //! 19.5 mm) and more than 20 mm apart (100 tries per object, then a new layout). No pose noise.
 //!
-//! The reference ships its scenes as a dataset with a test split; here a scene is a pure
-//! function of `(split, index)` (its own random stream), training scenes are indices
+//! The reference ships its scenes as a dataset with a test split (`tactile-mnist-starstruck`,
+//! 3,300 scenes, one mesh each, label = stars - 1). With `task.objects` ([`crate::objects`])
+//! those meshes are the scenes: training draws from `train`, evaluation from `test`, and each
+//! scene stands where its mesh's coordinates put it, unturned, at the plate's centre, lowest
+//! point on the plate (tactile-mnist 0.12.0 registers Starstruck with
+//! `randomize_initial_object_pose=False` and `perturb_object_pose=False`). Without it a scene
+//! is a pure function of `(split, index)` (its own random stream): training scenes are indices
 //! `0..TRAIN_SCENES` of the training stream and evaluation scenes `0..EVAL_SCENES` of another,
-//! so the evaluation scenes are a fixed held-out set and an episode names its scene.
+//! so the evaluation scenes are a fixed held-out set. Either way an episode names its scene.
 
 use super::tactile::{
     check_split, episode_number, observation_fields, random_start, SensorKind, SensorState,
@@ -17,11 +22,13 @@ use super::tactile::{
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
 };
+use crate::objects::{self, Limits, ObjectSet, ObjectsConfig};
 use crate::sensor::touch::{HeightField, Pose2, OUTER_SIZE_M};
 use rand::Rng;
 use rand_pcg::Pcg64;
 use serde_json::{json, Value};
 use std::f64::consts::PI;
+use std::sync::Arc;
 
 /// Plate side (m).
 pub const CELL_M: f64 = 0.12;
@@ -188,20 +195,68 @@ impl Scene {
     }
 }
 
+/// Where the scenes come from: laid out here (each shape baked once), or the meshes of
+/// `task.objects` (the reference's `tactile-mnist-starstruck` scenes, or a user's).
+enum Scenes {
+    Procedural([HeightField; 3]),
+    Meshes(Arc<ObjectSet>),
+}
+
 /// The Starstruck environment.
 pub struct Starstruck {
     spec: EnvSpec,
     split: Split,
     state: SensorState,
-    fields: [HeightField; 3],
+    scenes: Scenes,
+    /// The procedural scene of this episode (empty with meshes).
     scene: Scene,
+    /// The mesh scene of this episode, baked (none with procedural scenes).
+    mesh: Option<Arc<HeightField>>,
     index: u64,
+    label: u32,
     start: Value,
 }
 
 impl Starstruck {
-    /// An environment drawing scenes of `split`, sensed by `kind`.
+    /// An environment drawing procedural scenes of `split`, sensed by `kind`.
     pub fn new(split: Split, kind: SensorKind) -> Result<Self, EnvError> {
+        Self::with_objects(split, kind, &ObjectsConfig::procedural())
+    }
+
+    /// An environment drawing scenes of `split` from `objects` (procedural when it names no
+    /// source; else the `train` meshes for training and `objects.eval_split` for evaluation).
+    pub fn with_objects(
+        split: Split,
+        kind: SensorKind,
+        objects: &ObjectsConfig,
+    ) -> Result<Self, EnvError> {
+        let scenes = match &objects.source {
+            None => Scenes::Procedural(
+                [Shape::Star, Shape::Box, Shape::Cylinder].map(Shape::height_field),
+            ),
+            Some(_) => {
+                let name = match split {
+                    Split::Train => "train",
+                    Split::Eval => {
+                        objects::eval_split(objects).map_err(|e| EnvError(e.to_string()))?
+                    }
+                };
+                // A scene stands at its own coordinates, so it must lie on the plate (margin
+                // 0): the reference's scenes reach up to 50.25 mm from the centre, a star's tip
+                // at the padded cell's edge.
+                let limits = Limits {
+                    classes: 3,
+                    cell: CELL_M,
+                    margin: 0.0,
+                    spacing: SPACING_M,
+                    at_origin: true,
+                };
+                Scenes::Meshes(
+                    objects::shared_set(objects, name, limits)
+                        .map_err(|e| EnvError(e.to_string()))?,
+                )
+            }
+        };
         let task = match kind {
             SensorKind::Depth => "starstruck-depth",
             SensorKind::Taxim { .. } => "starstruck",
@@ -216,18 +271,25 @@ impl Starstruck {
             },
             split,
             state: SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?,
-            fields: [Shape::Star, Shape::Box, Shape::Cylinder].map(Shape::height_field),
+            scenes,
             scene: Scene {
                 objects: Vec::new(),
             },
+            mesh: None,
             index: 0,
+            label: 0,
             start: Value::Null,
         })
     }
 
-    /// The current scene.
+    /// The current procedural scene (no objects when the scenes are meshes).
     pub fn scene(&self) -> &Scene {
         &self.scene
+    }
+
+    /// The class of the current scene: stars - 1.
+    pub fn label(&self) -> u32 {
+        self.label
     }
 
     /// The sensor's position (m).
@@ -236,45 +298,70 @@ impl Starstruck {
     }
 
     fn scenes(&self) -> u64 {
-        match self.split {
-            Split::Train => TRAIN_SCENES,
-            Split::Eval => EVAL_SCENES,
+        match (&self.scenes, self.split) {
+            (Scenes::Meshes(set), _) => set.len() as u64,
+            (Scenes::Procedural(_), Split::Train) => TRAIN_SCENES,
+            (Scenes::Procedural(_), Split::Eval) => EVAL_SCENES,
         }
     }
 
     fn start_episode(&mut self, index: u64, sensor_xy: [f64; 2], obs: &mut Observation) {
         self.index = index;
-        self.scene = Scene::generate(self.split, index);
+        match &self.scenes {
+            Scenes::Procedural(_) => {
+                self.scene = Scene::generate(self.split, index);
+                self.label = self.scene.label();
+            }
+            Scenes::Meshes(set) => {
+                let i = index as usize;
+                self.mesh = Some(set.field(i));
+                self.label = set.objects[i].label;
+            }
+        }
         self.state.start(sensor_xy);
         self.start = json!({
             "split": self.split.name(),
             "scene": index,
-            "label": self.scene.label(),
+            "label": self.label,
             "sensor_x": sensor_xy[0], "sensor_y": sensor_xy[1],
         });
+        if let Scenes::Meshes(set) = &self.scenes {
+            self.start["object"] = json!(set.objects[index as usize].name);
+        }
         self.observe(obs);
     }
 
     fn observe(&mut self, obs: &mut Observation) {
-        let objects = scene_objects(&self.scene, &self.fields);
+        let objects = scene_objects(&self.scenes, &self.scene, self.mesh.as_deref());
         self.state.observe(&objects, obs);
     }
 }
 
-/// A scene's objects as the sensor meets them: each shape's baked field and its pose.
-fn scene_objects<'a>(scene: &Scene, fields: &'a [HeightField; 3]) -> Vec<(&'a HeightField, Pose2)> {
-    scene
-        .objects
-        .iter()
-        .map(|(shape, pose)| {
-            let field = match shape {
-                Shape::Star => &fields[0],
-                Shape::Box => &fields[1],
-                Shape::Cylinder => &fields[2],
-            };
-            (field, *pose)
-        })
-        .collect()
+/// A scene's objects as the sensor meets them: each baked field and its pose (a mesh scene at
+/// the plate's centre, unturned).
+fn scene_objects<'a>(
+    scenes: &'a Scenes,
+    scene: &Scene,
+    mesh: Option<&'a HeightField>,
+) -> Vec<(&'a HeightField, Pose2)> {
+    match scenes {
+        Scenes::Meshes(_) => mesh
+            .map(|field| (field, Pose2::new(0.0, 0.0, 0.0)))
+            .into_iter()
+            .collect(),
+        Scenes::Procedural(fields) => scene
+            .objects
+            .iter()
+            .map(|(shape, pose)| {
+                let field = match shape {
+                    Shape::Star => &fields[0],
+                    Shape::Box => &fields[1],
+                    Shape::Cylinder => &fields[2],
+                };
+                (field, *pose)
+            })
+            .collect(),
+    }
 }
 
 impl Environment for Starstruck {
@@ -311,10 +398,8 @@ impl Environment for Starstruck {
     }
 
     fn plate_view(&self, side: usize) -> Option<(crate::sensor::image::Image, f64)> {
-        Some((
-            super::tactile::plate_view(&scene_objects(&self.scene, &self.fields), CELL_M, side),
-            CELL_M,
-        ))
+        let objects = scene_objects(&self.scenes, &self.scene, self.mesh.as_deref());
+        Some((super::tactile::plate_view(&objects, CELL_M, side), CELL_M))
     }
 
     fn sensor_xy(&self) -> Option<[f64; 2]> {
@@ -330,7 +415,7 @@ impl Environment for Starstruck {
     ) -> StepResult {
         let (base_reward, terminated) = self.state.advance(action);
         self.observe(obs);
-        *target = Target::Class(self.scene.label());
+        *target = Target::Class(self.label);
         StepResult {
             base_reward,
             terminated,

@@ -381,6 +381,7 @@ impl TactileMnist {
                     cell: CELL_M,
                     margin: 0.01,
                     spacing: DIGIT_SPACING_M,
+                    at_origin: false,
                 };
                 Digits::Meshes(
                     objects::shared_set(objects, name, limits)

@@ -177,6 +177,7 @@ impl Toolbox {
                     cell: CELL_M,
                     margin: 0.01,
                     spacing: SPACING_M,
+                    at_origin: false,
                 };
                 // One wrench for training and evaluation alike (the reference evaluates on the
                 // training env from other start states).

@@ -5,14 +5,15 @@
 //!
 //! Placement follows the reference (`docs/reference/official-implementation.md`, "Objects of
 //! the tactile tasks"): a mesh keeps its own origin and scale (metres), is lifted so that its
-//! lowest point is at z = 0, and is then turned in yaw and moved in xy by the task.
+//! lowest point is at z = 0, and is then turned in yaw and moved in xy by the task (TactileMNIST,
+//! Toolbox) or left where its coordinates put it (Starstruck's scenes).
 //!
 //! A manifest is CSV with the header `file,label,split`: a mesh file (relative to the
 //! manifest's folder), its label, and the split it belongs to (`train`, `test`, `holdout`; empty:
 //! every split). `task.objects.source` names a manifest, a folder holding `manifest.csv`, or one
 //! mesh file (one object, label 0, in every split: Toolbox's wrench), or a folder of a Hugging
-//! Face dataset's parquet files ([`dataset`]: the reference's `tactile-mnist-mnist3d` and
-//! `tactile-mnist-wrench`). Every row is checked when the set loads; one bad row is one error
+//! Face dataset's parquet files ([`dataset`]: the reference's `tactile-mnist-mnist3d`,
+//! `tactile-mnist-starstruck` and `tactile-mnist-wrench`). Every row is checked when the set loads; one bad row is one error
 //! naming the file and the row, and nothing is used.
 
 pub mod bake;
@@ -189,6 +190,10 @@ pub struct Limits {
     pub margin: f64,
     /// Grid spacing of the baked fields (m).
     pub spacing: f64,
+    /// Whether objects stand where their mesh's own coordinates put them (Starstruck's scenes,
+    /// which the reference places unturned at the plate's centre): then the mesh itself, not
+    /// only its size, must lie inside the plate less the margin.
+    pub at_origin: bool,
 }
 
 /// The objects of one split of a source, and the cache of their baked fields.
@@ -302,7 +307,7 @@ pub fn shared_set(
     split: &str,
     limits: Limits,
 ) -> Result<Arc<ObjectSet>, ObjectError> {
-    type Key = (PathBuf, String, u32, u64, u64);
+    type Key = (PathBuf, String, u32, u64, u64, bool);
     static SETS: OnceLock<Mutex<HashMap<Key, Arc<ObjectSet>>>> = OnceLock::new();
     let source = config.source.clone().unwrap_or_default();
     let key = (
@@ -311,6 +316,7 @@ pub fn shared_set(
         limits.classes,
         limits.cell.to_bits(),
         config.cache_mb,
+        limits.at_origin,
     );
     let sets = SETS.get_or_init(Default::default);
     if let Some(set) = sets.lock().ok().and_then(|s| s.get(&key).cloned()) {
@@ -454,9 +460,26 @@ fn check_label(label: i64, limits: Limits) -> Result<u32, String> {
     }
 }
 
-/// Whether `mesh`, unturned, fits on the plate with the margin on every side.
+/// Whether `mesh`, unturned, fits on the plate with the margin on every side (and, for objects
+/// placed at their own origin, lies there).
 fn check_fits(mesh: &TriMesh, limits: Limits) -> Result<(), String> {
     let aabb = mesh.local_aabb();
+    if limits.at_origin {
+        let reach = [aabb.mins.x, aabb.maxs.x, aabb.mins.y, aabb.maxs.y]
+            .iter()
+            .map(|v| f64::from(v.abs()))
+            .fold(0.0, f64::max);
+        let room = limits.cell / 2.0 - limits.margin;
+        if reach > room + 1e-9 {
+            return Err(format!(
+                "the object reaches {:.1} mm from the centre of the {:.0} mm plate, where it \
+                 stands; it must stay within {:.1} mm",
+                reach * 1e3,
+                limits.cell * 1e3,
+                room * 1e3,
+            ));
+        }
+    }
     let size = [
         f64::from(aabb.maxs.x - aabb.mins.x),
         f64::from(aabb.maxs.y - aabb.mins.y),
