@@ -88,7 +88,7 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
     );
     let objects = args.objects.resolve(None);
     if let Some(source) = &objects.source {
-        bench_bake(source)?;
+        bench_bake(source, &args.task)?;
     }
     let memory = env_memory(&args.task, &objects, 8)?;
     for &n in &args.envs {
@@ -180,10 +180,15 @@ fn env_memory(task: &str, objects: &ObjectsConfig, more: usize) -> Result<Option
 }
 
 /// Bake time and size of every object of `source` (its `train` split and the unsplit
-/// objects), by the rasterizer, and by a ray per sample on the first object for comparison.
-fn bench_bake(source: &std::path::Path) -> Result<()> {
+/// objects) on `task`'s grid, by the rasterizer, and by a ray per sample on the first object
+/// for comparison.
+fn bench_bake(source: &std::path::Path, task: &str) -> Result<()> {
     use tap_actor::objects::{self, bake};
-    let spacing = tap_actor::env::tactile_mnist::DIGIT_SPACING_M;
+    let spacing = if task.starts_with("starstruck") || task.starts_with("Starstruck") {
+        tap_actor::env::starstruck::SPACING_M
+    } else {
+        tap_actor::env::tactile_mnist::DIGIT_SPACING_M
+    };
     let limits = objects::Limits {
         classes: u32::MAX,
         cell: f64::INFINITY,
