@@ -129,7 +129,8 @@ pub struct TaskSection {
     pub learning_starts: u64,
     /// Where the task's objects come from (`objects = "PATH"`, or a `[task.objects]` table;
     /// `--objects PATH` sets `source`):
-    /// TactileMNIST's digits and Toolbox's wrench as meshes, else the procedural ones.
+    /// TactileMNIST's digits, Starstruck's scenes and Toolbox's wrench as meshes, else the
+    /// procedural ones.
     #[serde(
         default = "ObjectsConfig::procedural",
         deserialize_with = "tap_actor::objects::deserialize_objects"

@@ -66,8 +66,9 @@ impl OptionalConfigArgs {
 /// `--objects PATH`: the task's objects from meshes, as `task.objects.source` (the flag wins).
 #[derive(Args, Debug, Clone, Default)]
 pub struct ObjectsArg {
-    /// The task's objects as meshes: a manifest CSV (`file,label,split`), a folder holding
-    /// `manifest.csv`, or one mesh file (OBJ, STL, PLY); sets `task.objects.source`.
+    /// The task's objects as meshes: a folder of a Hugging Face dataset's parquet files, a
+    /// manifest CSV (`file,label,split`), a folder holding `manifest.csv`, or one mesh file
+    /// (OBJ, STL, PLY); sets `task.objects.source`.
     #[arg(long, value_name = "PATH")]
     pub objects: Option<PathBuf>,
 }

@@ -17,12 +17,13 @@
 //! so the evaluation scenes are a fixed held-out set. Either way an episode names its scene.
 
 use super::tactile::{
-    check_split, episode_number, observation_fields, random_start, SensorKind, SensorState,
+    check_split, episode_number, observation_fields, random_start, split_objects, SensorKind,
+    SensorState,
 };
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
 };
-use crate::objects::{self, Limits, ObjectSet, ObjectsConfig};
+use crate::objects::{Limits, ObjectSet, ObjectsConfig};
 use crate::sensor::touch::{HeightField, Pose2, OUTER_SIZE_M};
 use rand::Rng;
 use rand_pcg::Pcg64;
@@ -235,12 +236,6 @@ impl Starstruck {
                 [Shape::Star, Shape::Box, Shape::Cylinder].map(Shape::height_field),
             ),
             Some(_) => {
-                let name = match split {
-                    Split::Train => "train",
-                    Split::Eval => {
-                        objects::eval_split(objects).map_err(|e| EnvError(e.to_string()))?
-                    }
-                };
                 // A scene stands at its own coordinates, so it must lie on the plate (margin
                 // 0): the reference's scenes reach up to 50.25 mm from the centre, a star's tip
                 // at the padded cell's edge.
@@ -251,10 +246,7 @@ impl Starstruck {
                     spacing: SPACING_M,
                     at_origin: true,
                 };
-                Scenes::Meshes(
-                    objects::shared_set(objects, name, limits)
-                        .map_err(|e| EnvError(e.to_string()))?,
-                )
+                Scenes::Meshes(split_objects(objects, split, limits)?)
             }
         };
         let task = match kind {

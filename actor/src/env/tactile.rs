@@ -16,6 +16,7 @@
 //! ```
 //! Keys are in gymnasium's sorted order, which the network concatenates them in.
 
+use crate::objects::{Limits, ObjectSet, ObjectsConfig};
 use crate::sensor::image::{Image, ResizeKernel, Resizer};
 use crate::sensor::taxim::{default_calibration_dir, Calibration, Taxim};
 use crate::sensor::touch::{Footprint, HeightField, Pose2, Touch, OUTER_SIZE_M};
@@ -241,6 +242,21 @@ pub fn plate_view(objects: &[(&HeightField, Pose2)], cell: f64, side: usize) -> 
         }
     }
     img
+}
+
+/// The objects of `split` from `objects.source` under `limits`: the `train` split for
+/// training, `objects.eval_split` (`test` unless asked) for evaluation.
+pub fn split_objects(
+    objects: &ObjectsConfig,
+    split: Split,
+    limits: Limits,
+) -> Result<Arc<ObjectSet>, EnvError> {
+    let error = |e: crate::objects::ObjectError| EnvError(e.to_string());
+    let name = match split {
+        Split::Train => "train",
+        Split::Eval => crate::objects::eval_split(objects).map_err(error)?,
+    };
+    crate::objects::shared_set(objects, name, limits).map_err(error)
 }
 
 /// Refuses an episode description of another split (an evaluation episode must never be

@@ -26,13 +26,13 @@
 
 use super::tactile::{
     check_split, episode_number, observation_fields, perturb, random_placement, random_start,
-    SensorKind, SensorState, TactileSensor,
+    split_objects, SensorKind, SensorState, TactileSensor,
 };
 use super::{
     EnvError, EnvSpec, Environment, Observation, PredictionSpec, Split, StepResult, Target,
 };
 use crate::data::mnist::{Mnist, SIDE};
-use crate::objects::{self, Limits, ObjectSet, ObjectsConfig};
+use crate::objects::{Limits, ObjectSet, ObjectsConfig};
 use crate::sensor::image::{gaussian_blur, resize, Image, ResizeKernel};
 use crate::sensor::touch::{HeightField, Pose2};
 use rand::{Rng, SeedableRng};
@@ -370,12 +370,6 @@ impl TactileMnist {
         let digits = match &objects.source {
             None => Digits::Mnist(shared_digits(split)?, DigitShape::of(objects)?),
             Some(_) => {
-                let name = match split {
-                    Split::Train => "train",
-                    Split::Eval => {
-                        objects::eval_split(objects).map_err(|e| EnvError(e.to_string()))?
-                    }
-                };
                 let limits = Limits {
                     classes: 10,
                     cell: CELL_M,
@@ -383,10 +377,7 @@ impl TactileMnist {
                     spacing: DIGIT_SPACING_M,
                     at_origin: false,
                 };
-                Digits::Meshes(
-                    objects::shared_set(objects, name, limits)
-                        .map_err(|e| EnvError(e.to_string()))?,
-                )
+                Digits::Meshes(split_objects(objects, split, limits)?)
             }
         };
         let state = SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?;
