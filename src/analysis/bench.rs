@@ -184,17 +184,16 @@ fn env_memory(task: &str, objects: &ObjectsConfig, more: usize) -> Result<Option
 /// for comparison.
 fn bench_bake(source: &std::path::Path, task: &str) -> Result<()> {
     use tap_actor::objects::{self, bake};
-    let spacing = if task.starts_with("starstruck") || task.starts_with("Starstruck") {
-        tap_actor::env::starstruck::SPACING_M
-    } else {
-        tap_actor::env::tactile_mnist::DIGIT_SPACING_M
-    };
+    let task_limits = registry::object_limits(task)
+        .ok_or_else(|| AnalysisError::Measurement(format!("`{task}` takes no mesh objects")))?;
+    let spacing = task_limits.spacing;
+    // Every object is measured, whatever the task would refuse.
     let limits = objects::Limits {
         classes: u32::MAX,
         cell: f64::INFINITY,
         margin: 0.0,
-        spacing,
         at_origin: false,
+        ..task_limits
     };
     let started = Instant::now();
     let set = objects::load(source, "train", limits)

@@ -5,8 +5,9 @@ use super::starstruck::Starstruck;
 use super::tactile::SensorKind;
 use super::tactile_mnist::TactileMnist;
 use super::toolbox::Toolbox;
+use super::{starstruck, tactile_mnist, toolbox};
 use super::{EnvError, Environment, Split};
-use crate::objects::ObjectsConfig;
+use crate::objects::{Limits, ObjectsConfig};
 
 /// Every task id `make` accepts (the reference's gym ids are accepted too).
 pub const TASKS: &[&str] = &[
@@ -36,49 +37,72 @@ pub fn make_with(
     split: Split,
     objects: &ObjectsConfig,
 ) -> Result<Box<dyn Environment>, EnvError> {
-    let taxim = SensorKind::Taxim { shadow: true };
-    // Taxim without its shadow pass is the reference's `shadow=False`.
-    let no_shadow = SensorKind::Taxim { shadow: false };
-    // The tasks whose objects are always procedural refuse a mesh source.
-    let procedural = || match objects.source {
-        None => Ok(()),
-        Some(_) => Err(EnvError(format!(
+    let Some(parsed) = Task::parse(task) else {
+        return Err(EnvError(format!(
+            "unknown task `{task}`; known tasks: {}",
+            TASKS.join(", ")
+        )));
+    };
+    if objects.source.is_some() && parsed.object_limits().is_none() {
+        return Err(EnvError(format!(
             "task.objects: `{task}` takes no mesh objects (TactileMNIST's digits, Starstruck's \
              scenes and Toolbox's wrench do)"
-        ))),
-    };
-    let tactile_mnist = |kind| -> Result<Box<dyn Environment>, EnvError> {
-        Ok(Box::new(TactileMnist::with_objects(split, kind, objects)?))
-    };
-    let toolbox = |kind| -> Result<Box<dyn Environment>, EnvError> {
-        Ok(Box::new(Toolbox::with_objects(split, kind, objects)?))
-    };
-    let starstruck = |kind| -> Result<Box<dyn Environment>, EnvError> {
-        Ok(Box::new(Starstruck::with_objects(split, kind, objects)?))
-    };
-    match task {
+        )));
+    }
+    Ok(match parsed {
         // Synthetic: both splits draw from the same 1568 data points, as in ap-gym.
-        "circle-square" | "CircleSquare-v0" => {
-            procedural()?;
-            Ok(Box::new(CircleSquare::new()))
+        Task::CircleSquare { easy: false } => Box::new(CircleSquare::new()),
+        Task::CircleSquare { easy: true } => Box::new(CircleSquare::easy()),
+        Task::TactileMnist(kind) => Box::new(TactileMnist::with_objects(split, kind, objects)?),
+        Task::Starstruck(kind) => Box::new(Starstruck::with_objects(split, kind, objects)?),
+        Task::Toolbox(kind) => Box::new(Toolbox::with_objects(split, kind, objects)?),
+    })
+}
+
+/// The limits `task` holds mesh objects to (classes, plate, margin, bake grid, placement), or
+/// `None` for an unknown task or one that takes none.
+pub fn object_limits(task: &str) -> Option<Limits> {
+    Task::parse(task)?.object_limits()
+}
+
+/// A task id, parsed: its environment and sensor.
+#[derive(Clone, Copy)]
+enum Task {
+    CircleSquare { easy: bool },
+    TactileMnist(SensorKind),
+    Starstruck(SensorKind),
+    Toolbox(SensorKind),
+}
+
+impl Task {
+    fn parse(task: &str) -> Option<Self> {
+        let taxim = SensorKind::Taxim { shadow: true };
+        // Taxim without its shadow pass is the reference's `shadow=False`.
+        let no_shadow = SensorKind::Taxim { shadow: false };
+        let depth = SensorKind::Depth;
+        Some(match task {
+            "circle-square" | "CircleSquare-v0" => Task::CircleSquare { easy: false },
+            "circle-square-easy" => Task::CircleSquare { easy: true },
+            "tactile-mnist" | "TactileMNIST-v0" => Task::TactileMnist(taxim),
+            "tactile-mnist-depth" | "TactileMNISTDepth-v0" => Task::TactileMnist(depth),
+            "tactile-mnist-noshadow" => Task::TactileMnist(no_shadow),
+            "starstruck" | "Starstruck-v0" => Task::Starstruck(taxim),
+            "starstruck-depth" | "Starstruck-Depth-v0" => Task::Starstruck(depth),
+            "starstruck-noshadow" => Task::Starstruck(no_shadow),
+            "toolbox" | "Toolbox-v0" => Task::Toolbox(taxim),
+            "toolbox-depth" | "Toolbox-Depth-v0" => Task::Toolbox(depth),
+            "toolbox-noshadow" => Task::Toolbox(no_shadow),
+            _ => return None,
+        })
+    }
+
+    fn object_limits(self) -> Option<Limits> {
+        match self {
+            Task::CircleSquare { .. } => None,
+            Task::TactileMnist(_) => Some(tactile_mnist::OBJECT_LIMITS),
+            Task::Starstruck(_) => Some(starstruck::OBJECT_LIMITS),
+            Task::Toolbox(_) => Some(toolbox::OBJECT_LIMITS),
         }
-        "circle-square-easy" => {
-            procedural()?;
-            Ok(Box::new(CircleSquare::easy()))
-        }
-        "tactile-mnist" | "TactileMNIST-v0" => tactile_mnist(taxim),
-        "tactile-mnist-depth" | "TactileMNISTDepth-v0" => tactile_mnist(SensorKind::Depth),
-        "tactile-mnist-noshadow" => tactile_mnist(no_shadow),
-        "starstruck" | "Starstruck-v0" => starstruck(taxim),
-        "starstruck-depth" | "Starstruck-Depth-v0" => starstruck(SensorKind::Depth),
-        "starstruck-noshadow" => starstruck(no_shadow),
-        "toolbox" | "Toolbox-v0" => toolbox(taxim),
-        "toolbox-depth" | "Toolbox-Depth-v0" => toolbox(SensorKind::Depth),
-        "toolbox-noshadow" => toolbox(no_shadow),
-        other => Err(EnvError(format!(
-            "unknown task `{other}`; known tasks: {}",
-            TASKS.join(", ")
-        ))),
     }
 }
 

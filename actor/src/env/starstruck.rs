@@ -47,6 +47,16 @@ pub const CYLINDER_RADIUS_M: f64 = 0.010;
 pub const MIN_SPACING_M: f64 = 0.020;
 /// Height-field sample spacing (m): finer than the 0.295 mm sensor pixel.
 pub const SPACING_M: f64 = 0.000_25;
+/// What a mesh scene must be (`task.objects`): a class 0-2, baked on the procedural grid, and,
+/// since a scene stands at its own coordinates, lying on the plate (margin 0: the reference's
+/// scenes reach up to 50.25 mm from the centre, a star's tip at the padded cell's edge).
+pub const OBJECT_LIMITS: Limits = Limits {
+    classes: 3,
+    cell: CELL_M,
+    margin: 0.0,
+    spacing: SPACING_M,
+    at_origin: true,
+};
 /// Scenes of the training split.
 pub const TRAIN_SCENES: u64 = 1_000_000;
 /// Scenes of the evaluation split.
@@ -214,7 +224,6 @@ pub struct Starstruck {
     /// The mesh scene of this episode, baked (none with procedural scenes).
     mesh: Option<Arc<HeightField>>,
     index: u64,
-    label: u32,
     start: Value,
 }
 
@@ -235,19 +244,7 @@ impl Starstruck {
             None => Scenes::Procedural(
                 [Shape::Star, Shape::Box, Shape::Cylinder].map(Shape::height_field),
             ),
-            Some(_) => {
-                // A scene stands at its own coordinates, so it must lie on the plate (margin
-                // 0): the reference's scenes reach up to 50.25 mm from the centre, a star's tip
-                // at the padded cell's edge.
-                let limits = Limits {
-                    classes: 3,
-                    cell: CELL_M,
-                    margin: 0.0,
-                    spacing: SPACING_M,
-                    at_origin: true,
-                };
-                Scenes::Meshes(split_objects(objects, split, limits)?)
-            }
+            Some(_) => Scenes::Meshes(split_objects(objects, split, OBJECT_LIMITS)?),
         };
         let task = match kind {
             SensorKind::Depth => "starstruck-depth",
@@ -269,7 +266,6 @@ impl Starstruck {
             },
             mesh: None,
             index: 0,
-            label: 0,
             start: Value::Null,
         })
     }
@@ -281,7 +277,10 @@ impl Starstruck {
 
     /// The class of the current scene: stars - 1.
     pub fn label(&self) -> u32 {
-        self.label
+        match &self.scenes {
+            Scenes::Procedural(_) => self.scene.label(),
+            Scenes::Meshes(set) => set.objects[self.index as usize].label,
+        }
     }
 
     /// The sensor's position (m).
@@ -300,21 +299,14 @@ impl Starstruck {
     fn start_episode(&mut self, index: u64, sensor_xy: [f64; 2], obs: &mut Observation) {
         self.index = index;
         match &self.scenes {
-            Scenes::Procedural(_) => {
-                self.scene = Scene::generate(self.split, index);
-                self.label = self.scene.label();
-            }
-            Scenes::Meshes(set) => {
-                let i = index as usize;
-                self.mesh = Some(set.field(i));
-                self.label = set.objects[i].label;
-            }
+            Scenes::Procedural(_) => self.scene = Scene::generate(self.split, index),
+            Scenes::Meshes(set) => self.mesh = Some(set.field(index as usize)),
         }
         self.state.start(sensor_xy);
         self.start = json!({
             "split": self.split.name(),
             "scene": index,
-            "label": self.label,
+            "label": self.label(),
             "sensor_x": sensor_xy[0], "sensor_y": sensor_xy[1],
         });
         if let Scenes::Meshes(set) = &self.scenes {
@@ -407,7 +399,7 @@ impl Environment for Starstruck {
     ) -> StepResult {
         let (base_reward, terminated) = self.state.advance(action);
         self.observe(obs);
-        *target = Target::Class(self.label);
+        *target = Target::Class(self.label());
         StepResult {
             base_reward,
             terminated,

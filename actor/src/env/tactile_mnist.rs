@@ -53,6 +53,15 @@ pub const DIGIT_HEIGHT_M: f32 = 0.005;
 /// Grid spacing of the digit solids, procedural or baked from meshes (m), about the sensor's
 /// 0.295 mm pixel.
 pub const DIGIT_SPACING_M: f64 = 0.000_3;
+/// What a mesh digit must be (`task.objects`): a class 0-9 fitting the plate within 1 cm
+/// margins, baked on the procedural digits' grid.
+pub const OBJECT_LIMITS: Limits = Limits {
+    classes: 10,
+    cell: CELL_M,
+    margin: 0.01,
+    spacing: DIGIT_SPACING_M,
+    at_origin: false,
+};
 /// Upsampling factor of the digit image before thinning.
 pub const UPSAMPLE: usize = 4;
 /// Steps per episode.
@@ -369,16 +378,7 @@ impl TactileMnist {
     ) -> Result<Self, EnvError> {
         let digits = match &objects.source {
             None => Digits::Mnist(shared_digits(split)?, DigitShape::of(objects)?),
-            Some(_) => {
-                let limits = Limits {
-                    classes: 10,
-                    cell: CELL_M,
-                    margin: 0.01,
-                    spacing: DIGIT_SPACING_M,
-                    at_origin: false,
-                };
-                Digits::Meshes(split_objects(objects, split, limits)?)
-            }
+            Some(_) => Digits::Meshes(split_objects(objects, split, OBJECT_LIMITS)?),
         };
         let state = SensorState::new(kind, [CELL_M, CELL_M], STEP_LIMIT).map_err(EnvError)?;
         let task = match kind {

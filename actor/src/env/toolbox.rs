@@ -39,6 +39,15 @@ pub const CELL_M: f64 = 0.30;
 pub const STEP_LIMIT: u32 = 64;
 /// Height-field sample spacing (m).
 pub const SPACING_M: f64 = 0.000_3;
+/// What a wrench mesh must be (`task.objects`): one object, fitting the plate within 1 cm
+/// margins, baked on the procedural grid.
+pub const OBJECT_LIMITS: crate::objects::Limits = crate::objects::Limits {
+    classes: 1,
+    cell: CELL_M,
+    margin: 0.01,
+    spacing: SPACING_M,
+    at_origin: false,
+};
 /// Evaluation start states.
 pub const EVAL_EPISODES: u64 = 10_000;
 
@@ -172,16 +181,9 @@ impl Toolbox {
         let field = match &objects.source {
             None => wrench_field(),
             Some(_) => {
-                let limits = crate::objects::Limits {
-                    classes: 1,
-                    cell: CELL_M,
-                    margin: 0.01,
-                    spacing: SPACING_M,
-                    at_origin: false,
-                };
                 // One wrench for training and evaluation alike (the reference evaluates on the
                 // training env from other start states).
-                let set = crate::objects::shared_set(objects, "train", limits)
+                let set = crate::objects::shared_set(objects, "train", OBJECT_LIMITS)
                     .map_err(|e| EnvError(e.to_string()))?;
                 set.field(0)
             }

@@ -13,8 +13,8 @@
 //! every split). `task.objects.source` names a manifest, a folder holding `manifest.csv`, or one
 //! mesh file (one object, label 0, in every split: Toolbox's wrench), or a folder of a Hugging
 //! Face dataset's parquet files ([`dataset`]: the reference's `tactile-mnist-mnist3d`,
-//! `tactile-mnist-starstruck` and `tactile-mnist-wrench`). Every row is checked when the set loads; one bad row is one error
-//! naming the file and the row, and nothing is used.
+//! `tactile-mnist-starstruck` and `tactile-mnist-wrench`). Every row is checked when the set
+//! loads; one bad row is one error naming the file and the row, and nothing is used.
 
 pub mod bake;
 pub mod dataset;
@@ -307,16 +307,20 @@ pub fn shared_set(
     split: &str,
     limits: Limits,
 ) -> Result<Arc<ObjectSet>, ObjectError> {
-    type Key = (PathBuf, String, u32, u64, u64, bool);
+    type Key = (PathBuf, String, u64, (u32, [u64; 3], bool));
     static SETS: OnceLock<Mutex<HashMap<Key, Arc<ObjectSet>>>> = OnceLock::new();
     let source = config.source.clone().unwrap_or_default();
+    // Every limit is part of the key: the same source under another task's limits (its
+    // classes, plate or bake grid) is another set.
     let key = (
         source.clone(),
         split.to_owned(),
-        limits.classes,
-        limits.cell.to_bits(),
         config.cache_mb,
-        limits.at_origin,
+        (
+            limits.classes,
+            [limits.cell, limits.margin, limits.spacing].map(f64::to_bits),
+            limits.at_origin,
+        ),
     );
     let sets = SETS.get_or_init(Default::default);
     if let Some(set) = sets.lock().ok().and_then(|s| s.get(&key).cloned()) {
@@ -460,8 +464,8 @@ fn check_label(label: i64, limits: Limits) -> Result<u32, String> {
     }
 }
 
-/// Whether `mesh`, unturned, fits on the plate with the margin on every side (and, for objects
-/// placed at their own origin, lies there).
+/// Whether `mesh`, unturned, fits on the plate with the margin on every side; for objects
+/// placed at their own origin, whether it lies there (which implies that it fits).
 fn check_fits(mesh: &TriMesh, limits: Limits) -> Result<(), String> {
     let aabb = mesh.local_aabb();
     if limits.at_origin {
@@ -479,6 +483,7 @@ fn check_fits(mesh: &TriMesh, limits: Limits) -> Result<(), String> {
                 room * 1e3,
             ));
         }
+        return Ok(());
     }
     let size = [
         f64::from(aabb.maxs.x - aabb.mins.x),
