@@ -184,8 +184,9 @@ fn env_memory(task: &str, objects: &ObjectsConfig, more: usize) -> Result<Option
 /// for comparison.
 fn bench_bake(source: &std::path::Path, task: &str) -> Result<()> {
     use tap_actor::objects::{self, bake};
-    let task_limits = registry::object_limits(task)
-        .ok_or_else(|| AnalysisError::Measurement(format!("`{task}` takes no mesh objects")))?;
+    let task_limits = registry::object_limits(task).ok_or_else(|| {
+        AnalysisError::Measurement(format!("task.objects: `{task}` takes no mesh objects"))
+    })?;
     let spacing = task_limits.spacing;
     // Every object is measured, whatever the task would refuse.
     let limits = objects::Limits {
