@@ -561,6 +561,64 @@ fn wait_for(what: &str, proc: &Proc, done: &dyn Fn() -> bool) {
     }
 }
 
+/// A run told to stop early (`task.stop_at_env_steps`) ends by itself there, checkpointed, with
+/// its schedules still set by `task.total_env_steps`: an exponential learning-rate decay over a
+/// million env steps is still near its start at the stop, where a schedule over the stop's
+/// budget would have reached its end. The same command with a later stop goes on from the
+/// checkpoint and stops there.
+#[test]
+fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = format!(
+        "{}/configs/circle_square_crossq.toml",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let runs = dir.path().join("runs");
+    let run = runs.join("it-stop");
+    let progress = || -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
+            .unwrap()
+    };
+    let mut env_steps = Vec::new();
+    for stop in [1_200u64, 2_400] {
+        let sets: Vec<String> = SMALL_TRANSFORMER
+            .iter()
+            .map(|s| s.to_string())
+            .chain([
+                "task.total_env_steps=1000000".into(),
+                format!("task.stop_at_env_steps={stop}"),
+                "task.learning_starts=400".into(),
+                "agent.lr_actor=1e-3".into(),
+                "agent.lr_schedule={ exponential = { final_value = 1e-7 } }".into(),
+                "eval.episodes=8".into(),
+            ])
+            .collect();
+        let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+        let args = train_args(&config, "it-stop", &runs, &sets);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let name = format!("stop-{stop}");
+        let status = Proc::spawn(&name, dir.path(), &args).wait(Duration::from_secs(600));
+        let log =
+            std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default();
+        assert!(status.success(), "{log}");
+        let reached = progress()["env_steps"].as_u64().unwrap();
+        // The learner checks after each batch, and actors run ahead of it by a few episodes.
+        assert!(
+            (stop..stop + 1_000).contains(&reached),
+            "stopped at {reached} env steps, asked {stop}\n{log}"
+        );
+        env_steps.push(reached);
+    }
+    assert!(env_steps[1] > env_steps[0], "{env_steps:?}");
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let lr = metric(&csv, "charts/lr_actor");
+    let last = *lr.last().expect("the learning rate is logged");
+    assert!(
+        last > 0.9e-3,
+        "the decay runs over 1M env steps, so at 2.4k the rate is near 1e-3: {last}"
+    );
+}
+
 /// The updates of the last row of a `metrics.csv` (0 if it has none).
 fn last_updates(csv: &str) -> u64 {
     csv.lines()

@@ -115,8 +115,11 @@ pub struct LearnerConfig {
     pub learning_starts: u64,
     /// Transitions per episode (for the samples-per-insert ratio).
     pub steps_per_episode: u64,
-    /// Env steps to train for.
+    /// Env steps the schedules run over.
     pub total_env_steps: u64,
+    /// Env steps at which this learner stops (at most `total_env_steps`; the run resumes from
+    /// the checkpoint it leaves).
+    pub stop_at_env_steps: u64,
     /// Shards of the replay (1: unsharded); batches are drawn across them in proportion to
     /// their sizes.
     pub replay_shards: u32,
@@ -250,7 +253,8 @@ pub async fn run(
         let weights = next_weights(&agent, &config, &mut progress)?;
         last_broadcast.put(weights).await?;
     }
-    while progress.env_steps < config.total_env_steps {
+    let stop_at = config.stop_at_env_steps.min(config.total_env_steps);
+    while progress.env_steps < stop_at {
         if actor_joined.swap(false, Ordering::SeqCst) {
             last_broadcast.repeat().await?;
         }

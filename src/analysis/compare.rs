@@ -1,6 +1,7 @@
 //! `tap compare`: runs side by side — one table of what each trained (task, system, env
 //! steps, updates, wall time) and how well (its final evaluation, and the best and last
 //! evaluations during training), optionally as CSV, and their learning curves in one PNG.
+//! Runs of one task and system (seeds) also get their evaluations' mean and spread.
 //!
 //! Everything is read from the run folders `tap train` / `tap learner` write: `config.toml`,
 //! `metrics.csv` and, when `tap eval` or the end of training wrote it, `eval.json`. With
@@ -145,6 +146,9 @@ pub fn run(args: CompareArgs) -> Result<()> {
          training)",
         args.metric
     );
+    for line in seed_lines(&rows) {
+        println!("{line}");
+    }
     for line in reference_lines(&rows, &references) {
         println!("{line}");
     }
@@ -180,6 +184,46 @@ pub fn run(args: CompareArgs) -> Result<()> {
         crate::plot::draw(&curves, &references, None, (900, 520), out)?;
     }
     Ok(())
+}
+
+/// Runs of one task and system taken together, as seeds of one configuration: how many, the env
+/// steps they reached, and the mean and sample standard deviation of their final evaluations
+/// (`eval.json`). Only groups of two or more runs with evaluations get a line.
+fn seed_lines(rows: &[Row]) -> Vec<String> {
+    let mut groups: std::collections::BTreeMap<(&str, &str), Vec<&Row>> = Default::default();
+    for r in rows {
+        groups.entry((&r.task, &r.system)).or_default().push(r);
+    }
+    let mut lines = Vec::new();
+    for ((task, system), group) in groups {
+        let avg: Vec<f64> = group.iter().filter_map(|r| r.eval_avg).collect();
+        let last: Vec<f64> = group.iter().filter_map(|r| r.eval_final).collect();
+        let (Some((avg_mean, avg_std)), Some((final_mean, final_std))) =
+            (mean_std(&avg), mean_std(&last))
+        else {
+            continue;
+        };
+        let steps = group.iter().map(|r| r.env_steps);
+        let (low, high) = steps.fold((f64::INFINITY, 0.0f64), |(l, h), s| (l.min(s), h.max(s)));
+        lines.push(format!(
+            "{system} on {task}, {} runs at {low:.0}-{high:.0} env steps: eval avg \
+             {avg_mean:.3} +- {avg_std:.3}, final {final_mean:.3} +- {final_std:.3} \
+             (mean +- sample std over the runs)",
+            avg.len().min(last.len())
+        ));
+    }
+    lines
+}
+
+/// Mean and sample standard deviation (n - 1), for two values or more.
+fn mean_std(values: &[f64]) -> Option<(f64, f64)> {
+    if values.len() < 2 {
+        return None;
+    }
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let variance = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    Some((mean, variance.sqrt()))
 }
 
 /// For each run, each reference curve's mean +- std at the env steps the run reached.
@@ -267,6 +311,32 @@ mod tests {
                 "b: reference crossq/train_final at 2000 env steps: outside the reference's range"
             ]
         );
+    }
+
+    #[test]
+    fn seeds_of_one_system_get_their_mean_and_spread() {
+        let row = |system: &str, avg: f64, last: f64, env_steps: f64| Row {
+            task: "circle-square".into(),
+            system: system.into(),
+            env_steps,
+            eval_avg: Some(avg),
+            eval_final: Some(last),
+            ..Default::default()
+        };
+        let rows = [
+            row("TAP-CrossQ", 0.8, 0.9, 60_100.0),
+            row("TAP-CrossQ", 0.7, 0.8, 60_300.0),
+            row("TAP-SAC", 0.5, 0.5, 1_000.0),
+            row("TAP-CrossQ", 0.9, 0.75, 60_200.0),
+        ];
+        assert_eq!(
+            seed_lines(&rows),
+            [
+                "TAP-CrossQ on circle-square, 3 runs at 60100-60300 env steps: eval avg \
+                 0.800 +- 0.100, final 0.817 +- 0.076 (mean +- sample std over the runs)"
+            ]
+        );
+        assert_eq!(mean_std(&[0.5]), None, "one run has no spread");
     }
 
     #[test]

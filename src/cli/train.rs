@@ -74,10 +74,14 @@ pub async fn run(args: TrainArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
 
+    let stop_at = config
+        .task
+        .stop_at_env_steps
+        .unwrap_or(config.task.total_env_steps);
     let bar = if args.no_progress {
         ProgressBar::hidden()
     } else {
-        ProgressBar::new(config.task.total_env_steps)
+        ProgressBar::new(stop_at)
     };
     bar.set_style(
         ProgressStyle::with_template(
@@ -126,7 +130,7 @@ pub async fn run(args: TrainArgs) -> Result<()> {
                 }
             }
         }
-        bar.set_position(stats.transitions_inserted.min(config.task.total_env_steps));
+        bar.set_position(stats.transitions_inserted.min(stop_at));
         bar.set_message(summary(&status, &stats, &eval));
     };
     bar.finish_and_clear();

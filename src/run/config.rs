@@ -116,8 +116,14 @@ pub struct RunSection {
 pub struct TaskSection {
     /// Task id.
     pub id: String,
-    /// Environment steps (over all actors) to train for.
+    /// Environment steps (over all actors) to train for: the length every schedule (learning
+    /// rate, UTD ramp, PPO's annealing) runs over.
     pub total_env_steps: u64,
+    /// Env steps at which this invocation stops, checkpointed and resumable, while the schedules
+    /// still run over `total_env_steps`: a 250k-step schedule trained to 60k, say, and later on
+    /// with a larger value (or none). Unset: `total_env_steps`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_at_env_steps: Option<u64>,
     /// Actor processes `tap train` starts.
     #[serde(default = "one")]
     pub actors: usize,
@@ -350,7 +356,11 @@ impl TrainConfig {
             .glimpse
             .as_ref()
             .is_none_or(|g| g.reading >= 1 && g.location >= 1 && !g.location_fields.is_empty());
-        let checks: [(&str, bool); 16] = [
+        let stop_ok = self
+            .task
+            .stop_at_env_steps
+            .is_none_or(|s| (1..=self.task.total_env_steps).contains(&s));
+        let checks: [(&str, bool); 17] = [
             (
                 "replay.shards",
                 (1..=tap_proto::keys::MAX_SHARDS).contains(&self.replay.shards),
@@ -374,6 +384,7 @@ impl TrainConfig {
             ("agent.utd_ramp", (0.0..=1.0).contains(&a.utd_ramp)),
             ("agent.weights_every", a.weights_every >= 1),
             ("task.total_env_steps", self.task.total_env_steps >= 1),
+            ("task.stop_at_env_steps", stop_ok),
             (
                 "task.actors",
                 self.task.actors >= 1 && self.task.envs_per_actor >= 1,
@@ -454,6 +465,22 @@ mod tests {
         assert!(format!("{err:#}").contains("dqn"), "{err:#}");
         let err = TrainConfig::parse(CROSSQ, &["nonsense".into()]).unwrap_err();
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
+    }
+
+    #[test]
+    fn a_run_stops_early_only_inside_its_schedule() {
+        let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(c.task.stop_at_env_steps, None);
+        let c = TrainConfig::parse(CROSSQ, &["task.stop_at_env_steps=60000".into()]).unwrap();
+        assert_eq!(c.task.stop_at_env_steps, Some(60_000));
+        for beyond in ["0", "250001"] {
+            let err = TrainConfig::parse(CROSSQ, &[format!("task.stop_at_env_steps={beyond}")])
+                .unwrap_err();
+            assert!(
+                format!("{err:#}").contains("task.stop_at_env_steps"),
+                "{err:#}"
+            );
+        }
     }
 
     #[test]
