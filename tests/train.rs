@@ -36,6 +36,16 @@ fn train_args(config: &str, name: &str, runs: &std::path::Path, sets: &[&str]) -
     args
 }
 
+/// The path of `configs/<name>.toml`.
+fn shipped_config(name: &str) -> String {
+    format!("{}/configs/{name}.toml", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A run folder's `checkpoint/progress.json`.
+fn read_progress(run: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap()).unwrap()
+}
+
 /// A small transformer, for runs that must go through the loop rather than learn the task.
 const SMALL_TRANSFORMER: [&str; 4] = [
     "network.width=32",
@@ -57,7 +67,7 @@ struct TrainRun {
 impl TrainRun {
     fn new(config: &str, name: &str, sets: &[&str], limit: Duration) -> Self {
         let dir = tempfile::tempdir().unwrap();
-        let config = format!("{}/configs/{config}.toml", env!("CARGO_MANIFEST_DIR"));
+        let config = shipped_config(config);
         let runs = dir.path().join("runs");
         let args = train_args(&config, name, &runs, sets);
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -527,10 +537,7 @@ fn a_killed_on_policy_run_resumes_above_its_last_broadcast() {
         log.contains(&format!("published={before}")),
         "the restarted learner did not start above version {before}:\n{log}"
     );
-    let progress: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(runs.join("it-resume/checkpoint/progress.json")).unwrap(),
-    )
-    .unwrap();
+    let progress = read_progress(&runs.join("it-resume"));
     // One version per update and two more (before the first, after the last), on top of the
     // first learner's: the restarted one's updates are the metrics' last row's (it had no
     // checkpoint, so it counts from 0).
@@ -569,16 +576,9 @@ fn wait_for(what: &str, proc: &Proc, done: &dyn Fn() -> bool) {
 #[test]
 fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
     let dir = tempfile::tempdir().unwrap();
-    let config = format!(
-        "{}/configs/circle_square_crossq.toml",
-        env!("CARGO_MANIFEST_DIR")
-    );
+    let config = shipped_config("circle_square_crossq");
     let runs = dir.path().join("runs");
     let run = runs.join("it-stop");
-    let progress = || -> serde_json::Value {
-        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
-            .unwrap()
-    };
     let mut env_steps = Vec::new();
     for stop in [1_200u64, 2_400] {
         let sets: Vec<String> = SMALL_TRANSFORMER
@@ -601,7 +601,7 @@ fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
         let log =
             std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default();
         assert!(status.success(), "{log}");
-        let reached = progress()["env_steps"].as_u64().unwrap();
+        let reached = read_progress(&run)["env_steps"].as_u64().unwrap();
         // The learner checks after each batch, and actors run ahead of it by a few episodes.
         assert!(
             (stop..stop + 1_000).contains(&reached),
@@ -635,10 +635,7 @@ fn last_updates(csv: &str) -> u64 {
 #[test]
 fn a_run_stopped_by_sigint_checkpoints_and_a_restart_resumes_from_it() {
     let dir = tempfile::tempdir().unwrap();
-    let config = format!(
-        "{}/configs/circle_square_crossq.toml",
-        env!("CARGO_MANIFEST_DIR")
-    );
+    let config = shipped_config("circle_square_crossq");
     let runs = dir.path().join("runs");
     let run = runs.join("it-sigint");
     let sets: Vec<&str> = SMALL_TRANSFORMER
@@ -665,9 +662,7 @@ fn a_run_stopped_by_sigint_checkpoints_and_a_restart_resumes_from_it() {
     let log = first.log_text();
     let status = first.wait(Duration::from_secs(60));
     assert!(status.success(), "{log}");
-    let progress: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run.join("checkpoint/progress.json")).unwrap())
-            .unwrap();
+    let progress = read_progress(&run);
     let stopped_at = last_updates(&metrics());
     let rows_before = metrics().lines().count();
     assert!(progress["env_steps"].as_u64().unwrap() > 400, "{progress}");
