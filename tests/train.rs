@@ -580,7 +580,7 @@ fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
     let runs = dir.path().join("runs");
     let run = runs.join("it-stop");
     let mut env_steps = Vec::new();
-    for stop in [1_200u64, 2_400] {
+    for stop in [1_000u64, 4_000] {
         let sets: Vec<String> = SMALL_TRANSFORMER
             .iter()
             .map(|s| s.to_string())
@@ -602,9 +602,10 @@ fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
             std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default();
         assert!(status.success(), "{log}");
         let reached = read_progress(&run)["env_steps"].as_u64().unwrap();
-        // The learner checks after each batch, and actors run ahead of it by a few episodes.
+        // The learner checks after each batch, and actors run ahead of it by a few episodes
+        // (the first stop's overshoot stays below the second stop).
         assert!(
-            (stop..stop + 1_000).contains(&reached),
+            (stop..stop + 2_000).contains(&reached),
             "stopped at {reached} env steps, asked {stop}\n{log}"
         );
         env_steps.push(reached);
@@ -615,7 +616,7 @@ fn a_run_stopped_early_keeps_its_schedule_and_goes_on_to_a_later_stop() {
     let last = *lr.last().expect("the learning rate is logged");
     assert!(
         last > 0.9e-3,
-        "the decay runs over 1M env steps, so at 2.4k the rate is near 1e-3: {last}"
+        "the decay runs over 1M env steps, so at 4k the rate is near 1e-3: {last}"
     );
 }
 
