@@ -116,8 +116,8 @@ pub struct RunSection {
 pub struct TaskSection {
     /// Task id.
     pub id: String,
-    /// Environment steps (over all actors) to train for: the length every schedule (learning
-    /// rate, UTD ramp, PPO's annealing) runs over.
+    /// Environment steps (over all actors) to train for: the length the schedules (learning
+    /// rate, UTD ramp) run over.
     pub total_env_steps: u64,
     /// Env steps at which this invocation stops, checkpointed and resumable, while the schedules
     /// still run over `total_env_steps`: a 250k-step schedule trained to 60k, say, and later on
