@@ -51,7 +51,7 @@ pub use soft_actor_critic::joint_q;
 
 use crate::batch::{BatchTargets, EpisodeBatch};
 use crate::flat::FlatParams;
-use crate::optim::{exponential_decay, warmup_cosine, AdamWConfig};
+use crate::optim::{exponential_decay, linear_ramp, warmup_cosine, AdamWConfig};
 use crate::utd::UtdSchedule;
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
@@ -96,6 +96,13 @@ pub enum LrSchedule {
     },
     /// Exponential decay from the configured rate to `final_value` at the end (HAM).
     Exponential {
+        /// The rate at the end of training.
+        final_value: f64,
+    },
+    /// Linear from the configured rate to `final_value` at the end (the official PPO-LSTM
+    /// experiment's `schedule_type: LINEAR`, to its default `final_value` of 0;
+    /// `docs/comparison-systems.md`).
+    Linear {
         /// The rate at the end of training.
         final_value: f64,
     },
@@ -292,14 +299,16 @@ const GROUPS: [&[&str]; 3] = [
 ];
 
 impl AgentConfig {
-    /// The learning rate of `peak` at `progress` under the schedule.
-    fn lr(&self, peak: f64, progress: f64) -> f64 {
+    /// The learning rate of `peak` at `progress` (0 to 1 over `task.total_env_steps`) under the
+    /// schedule.
+    pub fn lr(&self, peak: f64, progress: f64) -> f64 {
         match self.lr_schedule {
             LrSchedule::Constant => peak,
             LrSchedule::WarmupCosine { warmup } => warmup_cosine(peak, warmup, progress),
             LrSchedule::Exponential { final_value } => {
                 exponential_decay(peak, final_value, progress)
             }
+            LrSchedule::Linear { final_value } => linear_ramp(peak, final_value, 1.0, progress),
         }
     }
 }

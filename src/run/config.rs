@@ -418,6 +418,14 @@ impl TrainConfig {
                     "must be positive",
                 ));
             }
+            LrSchedule::Linear { final_value }
+                if !(final_value >= 0.0 && final_value.is_finite()) =>
+            {
+                return Err(ConfigError::field(
+                    "agent.lr_schedule.linear.final_value",
+                    "must be finite and at least 0",
+                ));
+            }
             _ => {}
         }
         if a.algorithm == Algorithm::Ham && !(0.0..1.0).contains(&a.ham.momentum) {
@@ -478,6 +486,35 @@ mod tests {
                 .unwrap_err();
             assert!(
                 format!("{err:#}").contains("task.stop_at_env_steps"),
+                "{err:#}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_linear_learning_rate_runs_from_the_rate_to_its_final_value() {
+        let c = TrainConfig::parse(
+            CROSSQ,
+            &["agent.lr_schedule={ linear = { final_value = 1e-4 } }".into()],
+        )
+        .unwrap();
+        assert_eq!(c.agent.lr(1e-3, 0.0), 1e-3);
+        assert!((c.agent.lr(1e-3, 0.5) - 5.5e-4).abs() < 1e-15);
+        assert!((c.agent.lr(1e-3, 1.0) - 1e-4).abs() < 1e-15);
+        assert!(
+            (c.agent.lr(1e-3, 2.0) - 1e-4).abs() < 1e-15,
+            "it stays at the end"
+        );
+        for bad in ["-1e-6", "nan"] {
+            let err = TrainConfig::parse(
+                CROSSQ,
+                &[format!(
+                    "agent.lr_schedule={{ linear = {{ final_value = {bad} }} }}"
+                )],
+            )
+            .unwrap_err();
+            assert!(
+                format!("{err:#}").contains("agent.lr_schedule.linear.final_value"),
                 "{err:#}"
             );
         }
