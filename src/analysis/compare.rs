@@ -196,20 +196,25 @@ fn seed_lines(rows: &[Row]) -> Vec<String> {
     }
     let mut lines = Vec::new();
     for ((task, system), group) in groups {
-        let avg: Vec<f64> = group.iter().filter_map(|r| r.eval_avg).collect();
-        let last: Vec<f64> = group.iter().filter_map(|r| r.eval_final).collect();
+        // The runs with a final evaluation, and only they, make the line.
+        let evaluated: Vec<&Row> = group
+            .into_iter()
+            .filter(|r| r.eval_avg.is_some() && r.eval_final.is_some())
+            .collect();
+        let avg: Vec<f64> = evaluated.iter().filter_map(|r| r.eval_avg).collect();
+        let last: Vec<f64> = evaluated.iter().filter_map(|r| r.eval_final).collect();
         let (Some((avg_mean, avg_std)), Some((final_mean, final_std))) =
             (mean_std(&avg), mean_std(&last))
         else {
             continue;
         };
-        let steps = group.iter().map(|r| r.env_steps);
+        let steps = evaluated.iter().map(|r| r.env_steps);
         let (low, high) = steps.fold((f64::INFINITY, 0.0f64), |(l, h), s| (l.min(s), h.max(s)));
         lines.push(format!(
             "{system} on {task}, {} runs at {low:.0}-{high:.0} env steps: eval avg \
              {avg_mean:.3} +- {avg_std:.3}, final {final_mean:.3} +- {final_std:.3} \
              (mean +- sample std over the runs)",
-            avg.len().min(last.len())
+            evaluated.len()
         ));
     }
     lines

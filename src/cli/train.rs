@@ -74,10 +74,7 @@ pub async fn run(args: TrainArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
 
-    let stop_at = config
-        .task
-        .stop_at_env_steps
-        .unwrap_or(config.task.total_env_steps);
+    let stop_at = config.task.stop_at();
     let bar = if args.no_progress {
         ProgressBar::hidden()
     } else {

@@ -287,6 +287,13 @@ fn four() -> usize {
     4
 }
 
+impl TaskSection {
+    /// The env steps at which this invocation stops: `stop_at_env_steps`, else the schedule's end.
+    pub fn stop_at(&self) -> u64 {
+        self.stop_at_env_steps.unwrap_or(self.total_env_steps)
+    }
+}
+
 fn default_learning_starts() -> u64 {
     5000
 }
@@ -475,18 +482,27 @@ mod tests {
         assert!(format!("{err:#}").contains("section.key=value"), "{err:#}");
     }
 
+    /// `set` on the CrossQ config is refused with an error naming `field`.
+    fn assert_refused(set: &str, field: &str) {
+        let err = TrainConfig::parse(CROSSQ, &[set.to_owned()]).unwrap_err();
+        assert!(format!("{err:#}").contains(field), "{set}: {err:#}");
+    }
+
     #[test]
     fn a_run_stops_early_only_inside_its_schedule() {
         let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
         assert_eq!(c.task.stop_at_env_steps, None);
         let c = TrainConfig::parse(CROSSQ, &["task.stop_at_env_steps=60000".into()]).unwrap();
         assert_eq!(c.task.stop_at_env_steps, Some(60_000));
+        assert_eq!(c.task.stop_at(), 60_000);
+        assert_eq!(
+            TrainConfig::parse(CROSSQ, &[]).unwrap().task.stop_at(),
+            250_000
+        );
         for beyond in ["0", "250001"] {
-            let err = TrainConfig::parse(CROSSQ, &[format!("task.stop_at_env_steps={beyond}")])
-                .unwrap_err();
-            assert!(
-                format!("{err:#}").contains("task.stop_at_env_steps"),
-                "{err:#}"
+            assert_refused(
+                &format!("task.stop_at_env_steps={beyond}"),
+                "task.stop_at_env_steps",
             );
         }
     }
@@ -506,16 +522,9 @@ mod tests {
             "it stays at the end"
         );
         for bad in ["-1e-6", "nan"] {
-            let err = TrainConfig::parse(
-                CROSSQ,
-                &[format!(
-                    "agent.lr_schedule={{ linear = {{ final_value = {bad} }} }}"
-                )],
-            )
-            .unwrap_err();
-            assert!(
-                format!("{err:#}").contains("agent.lr_schedule.linear.final_value"),
-                "{err:#}"
+            assert_refused(
+                &format!("agent.lr_schedule={{ linear = {{ final_value = {bad} }} }}"),
+                "agent.lr_schedule.linear.final_value",
             );
         }
     }

@@ -186,10 +186,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         learning_starts: config.task.learning_starts,
         steps_per_episode: u64::from(env.step_limit),
         total_env_steps: config.task.total_env_steps,
-        stop_at_env_steps: config
-            .task
-            .stop_at_env_steps
-            .unwrap_or(config.task.total_env_steps),
+        stop_at_env_steps: config.task.stop_at(),
         replay_shards: config.replay.shards,
     })
 }
