@@ -89,6 +89,31 @@ fn block(b: i64, t: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
     ]
 }
 
+/// The products of [`block`]'s first token alone (`Block::forward_first`, the ViT's last
+/// block): the key-value projection still covers every token, the rest one row per sequence.
+fn first_token_block(b: i64, t: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
+    let dh = width / heads;
+    [
+        // One projection gives q, k and v for every token; only the first token's q is read.
+        Gemm::dense(b * t, width, 3 * width),
+        Gemm {
+            rows: 1,
+            inner: dh,
+            cols: t,
+            count: b * heads,
+        },
+        Gemm {
+            rows: 1,
+            inner: t,
+            cols: dh,
+            count: b * heads,
+        },
+        Gemm::dense(b, width, width),
+        Gemm::dense(b, width, mlp),
+        Gemm::dense(b, mlp, width),
+    ]
+}
+
 impl ForwardGemms {
     /// The forward products of `spec` over `b` sequences of `t` observations; `None` for the
     /// LSTM and glimpse variants, which are not listed.
@@ -112,8 +137,10 @@ impl ForwardGemms {
                 vit.patch * vit.patch * vit.channels,
                 vit.width,
             ));
-            for _ in 0..vit.layers {
-                encoder.extend(block(
+            for layer in 0..vit.layers {
+                let last = layer + 1 == vit.layers;
+                let per_block = if last { first_token_block } else { block };
+                encoder.extend(per_block(
                     rows,
                     patches + 1,
                     vit.width,
@@ -207,8 +234,9 @@ mod tests {
         assert_eq!(total(&g.critic_row), 2.0 * critic);
     }
 
-    /// An image field goes through the ViT once per image: 16 patches of 8 x 8 x 3 and four
-    /// blocks over 17 tokens of width 32, and adds 32 values to the input layer.
+    /// An image field goes through the ViT once per image: 16 patches of 8 x 8 x 3, three
+    /// blocks over 17 tokens of width 32 and a last one over the CLS token's row (keys and
+    /// values of all 17), and adds 32 values to the input layer.
     #[test]
     fn an_image_field_adds_the_vit_per_image() {
         let image = ObsField {
@@ -225,7 +253,8 @@ mod tests {
         let with_image = ForwardGemms::of(&spec(vec![image, pos]), 8, 17).expect("counted");
         let images = 8.0 * 17.0;
         let vit_block = 2.0 * 17.0 * (4.0 * 32.0 * 32.0 + 2.0 * 32.0 * 32.0 + 2.0 * 17.0 * 32.0);
-        let vit = images * (2.0 * 16.0 * 192.0 * 32.0 + 4.0 * vit_block);
+        let last_block = 2.0 * (17.0 * 3.0 * 32.0 * 32.0 + 3.0 * 32.0 * 32.0 + 2.0 * 17.0 * 32.0);
+        let vit = images * (2.0 * 16.0 * 192.0 * 32.0 + 3.0 * vit_block + last_block);
         let input_growth = 2.0 * images * 32.0 * 128.0;
         let grown = total(&with_image.encoder) - total(&flat.encoder);
         assert!(

@@ -169,6 +169,16 @@ impl Block {
         let h = h + self.attend(&q, &k, &v, bias, train);
         &h + self.mlp(&h, train)
     }
+
+    /// [`Block::forward`] without a bias, for the first token alone: `h: [B, T, width]` to
+    /// `[B, width]`. Every token's keys and values still enter, but only the first token's
+    /// query, attention, projection and MLP are computed: a block whose other outputs nobody
+    /// reads (the ViT's last, whose CLS token is the embedding) skips 16 of 17 tokens' rows.
+    pub fn forward_first(&self, h: &Tensor, train: bool) -> Tensor {
+        let (q, k, v) = self.qkv(h);
+        let first = h.narrow(1, 0, 1) + self.attend(&q.narrow(2, 0, 1), &k, &v, None, train);
+        (&first + self.mlp(&first, train)).squeeze_dim(1)
+    }
 }
 
 /// Keys and values of every block for a batch of sequences being acted on.
@@ -405,6 +415,22 @@ mod tests {
             .apply(&block.fc2);
         let expected = &h + mlp;
         assert!(max_abs(&(got - expected)) < 1e-5);
+    }
+
+    #[test]
+    fn the_first_token_alone_equals_its_row_of_the_whole_block() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let block = Block::new(&(vs.root() / "b"), 16, 4, 8, 0.1);
+        let x = Tensor::randn([3, 6, 16], (Kind::Float, Device::Cpu));
+        let first = block.forward_first(&x, false);
+        assert_eq!(first.size(), [3, 16]);
+        let whole = block.forward(&x, None, false).select(1, 0);
+        assert!(max_abs(&(&first - whole)) < 1e-6);
+        // The other tokens' keys and values enter: changing the last token changes it.
+        let changed = x.copy();
+        let _ = changed.narrow(1, 5, 1).fill_(3.0);
+        assert!(max_abs(&(block.forward_first(&changed, false) - first)) > 1e-3);
     }
 
     #[test]

@@ -2,6 +2,8 @@
 //! input, 8x8 patches (16 of them), width 32, 4 blocks of 8 heads with MLP 32, a CLS token and
 //! learned position embeddings; the CLS output is the image embedding, taken from the residual
 //! stream without a final LayerNorm (the official configuration's `add_final_layer_norm: false`).
+//! The last block computes the CLS token's row alone ([`Block::forward_first`]): the other 16
+//! rows of its output are never read.
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
@@ -124,10 +126,14 @@ impl Vit {
             1,
         ) + &self.position;
         let mut h = dropout(&tokens, c.dropout, train);
-        for block in &self.blocks {
+        let Some((last, rest)) = self.blocks.split_last() else {
+            return h.select(1, 0);
+        };
+        for block in rest {
             h = block.forward(&h, None, train);
         }
-        h.select(1, 0)
+        // Only the CLS token's output is read: the last block computes that row alone.
+        last.forward_first(&h, train)
     }
 }
 
