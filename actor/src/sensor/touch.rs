@@ -74,6 +74,106 @@ impl HeightField {
         self.sample_edge(fx, fy)
     }
 
+    /// Raises `row[c]` to the height at grid coordinates `start + c * step` where that is
+    /// higher: one footprint row over this field. On x86-64 CPUs with AVX2, four pixels at a
+    /// time whose neighbours are all on the grid take a gathered path (bit-identical to
+    /// [`Self::sample_grid`]: the same operations in the same order, no fused multiply-adds);
+    /// the rest, and other CPUs, go pixel by pixel.
+    fn raise_row(&self, row: &mut [f32], start: [f64; 2], step: [f64; 2]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU was just checked to support AVX2.
+                return unsafe { self.raise_row_avx2(row, start, step) };
+            }
+        }
+        self.raise_pixels(row, start, step, 0..row.len());
+    }
+
+    /// [`Self::raise_row`] pixel by pixel over the columns `columns`.
+    #[inline(always)]
+    fn raise_pixels(
+        &self,
+        row: &mut [f32],
+        start: [f64; 2],
+        step: [f64; 2],
+        columns: std::ops::Range<usize>,
+    ) {
+        for c in columns {
+            let v = self.sample_grid(start[0] + c as f64 * step[0], start[1] + c as f64 * step[1]);
+            if v > row[c] {
+                row[c] = v;
+            }
+        }
+    }
+
+    /// [`Self::raise_row`] four pixels at a time: their coordinates in f64 lanes, the four
+    /// bilinear neighbours gathered, the interpolation and the maximum in f32 lanes.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn raise_row_avx2(&self, row: &mut [f32], start: [f64; 2], step: [f64; 2]) {
+        use std::arch::x86_64::*;
+        // Gathers index with i32 lanes: fall back where the grid is too large for them.
+        if self.heights.len() >= i32::MAX as usize {
+            return self.raise_pixels(row, start, step, 0..row.len());
+        }
+        let lanes = _mm256_set_pd(3.0, 2.0, 1.0, 0.0);
+        let (x0, y0) = (_mm256_set1_pd(start[0]), _mm256_set1_pd(start[1]));
+        let (dx, dy) = (_mm256_set1_pd(step[0]), _mm256_set1_pd(step[1]));
+        let zero = _mm256_setzero_pd();
+        let last_x = _mm256_set1_pd((self.nx - 1) as f64);
+        let last_y = _mm256_set1_pd((self.ny - 1) as f64);
+        let nx = _mm_set1_epi32(self.nx as i32);
+        let one = _mm_set1_ps(1.0);
+        let heights = self.heights.as_ptr();
+        let mut c = 0;
+        while c + 4 <= row.len() {
+            let columns = _mm256_add_pd(_mm256_set1_pd(c as f64), lanes);
+            let fx = _mm256_add_pd(x0, _mm256_mul_pd(columns, dx));
+            let fy = _mm256_add_pd(y0, _mm256_mul_pd(columns, dy));
+            // `interior` in every lane (ordered comparisons: NaN is not interior).
+            let inside = _mm256_and_pd(
+                _mm256_and_pd(
+                    _mm256_cmp_pd::<_CMP_GE_OQ>(fx, zero),
+                    _mm256_cmp_pd::<_CMP_GE_OQ>(fy, zero),
+                ),
+                _mm256_and_pd(
+                    _mm256_cmp_pd::<_CMP_LT_OQ>(fx, last_x),
+                    _mm256_cmp_pd::<_CMP_LT_OQ>(fy, last_y),
+                ),
+            );
+            if _mm256_movemask_pd(inside) != 0b1111 {
+                self.raise_pixels(row, start, step, c..c + 4);
+                c += 4;
+                continue;
+            }
+            let (i0, j0) = (_mm256_cvttpd_epi32(fx), _mm256_cvttpd_epi32(fy));
+            let tx = _mm256_cvtpd_ps(_mm256_sub_pd(fx, _mm256_cvtepi32_pd(i0)));
+            let ty = _mm256_cvtpd_ps(_mm256_sub_pd(fy, _mm256_cvtepi32_pd(j0)));
+            let at = _mm_add_epi32(_mm_mullo_epi32(j0, nx), i0);
+            // SAFETY: every lane is interior, so `at`, `at + 1`, `at + nx` and `at + nx + 1`
+            // index samples of the grid.
+            let (a, b, lower, d) = unsafe {
+                (
+                    _mm_i32gather_ps::<4>(heights, at),
+                    _mm_i32gather_ps::<4>(heights.add(1), at),
+                    _mm_i32gather_ps::<4>(heights.add(self.nx), at),
+                    _mm_i32gather_ps::<4>(heights.add(self.nx + 1), at),
+                )
+            };
+            let (rest_x, rest_y) = (_mm_sub_ps(one, tx), _mm_sub_ps(one, ty));
+            let top = _mm_add_ps(_mm_mul_ps(a, rest_x), _mm_mul_ps(b, tx));
+            let bottom = _mm_add_ps(_mm_mul_ps(lower, rest_x), _mm_mul_ps(d, tx));
+            let v = _mm_add_ps(_mm_mul_ps(top, rest_y), _mm_mul_ps(bottom, ty));
+            let out = row[c..c + 4].as_mut_ptr();
+            // SAFETY: `c + 4 <= row.len()`. `max(v, p)` is `p` unless `v > p`, as the
+            // pixel-by-pixel path keeps it.
+            unsafe { _mm_storeu_ps(out, _mm_max_ps(v, _mm_loadu_ps(out))) };
+            c += 4;
+        }
+        self.raise_pixels(row, start, step, c..row.len());
+    }
+
     /// [`Self::sample_grid`] anywhere, each neighbour tested against the grid's bounds (0 off
     /// it): the grid's last row and column, its border and beyond.
     fn sample_edge(&self, fx: f64, fy: f64) -> f32 {
@@ -253,12 +353,7 @@ impl Footprint {
                 let (dx, dy) = (centre[0] + ox - pose.x, centre[1] + oy - pose.y);
                 let fx0 = (cs * dx + sn * dy) * inv + mid_x;
                 let fy0 = (-sn * dx + cs * dy) * inv + mid_y;
-                for (c, p) in row.iter_mut().enumerate() {
-                    let v = field.sample_grid(fx0 + c as f64 * col_fx, fy0 + c as f64 * col_fy);
-                    if v > *p {
-                        *p = v;
-                    }
-                }
+                field.raise_row(row, [fx0, fy0], [col_fx, col_fy]);
             }
         }
         s
@@ -339,6 +434,32 @@ mod tests {
             interior > 20_000,
             "the fast path was taken {interior} times"
         );
+    }
+
+    /// The gathered rows equal the pixel-by-pixel ones bit for bit, at rows that run onto the
+    /// grid, across it and off it, in every direction.
+    #[test]
+    fn a_row_at_a_time_equals_pixel_by_pixel() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(12);
+        let (nx, ny) = (61, 47);
+        let field = HeightField {
+            nx,
+            ny,
+            spacing: 0.000_3,
+            heights: (0..nx * ny).map(|_| rng.gen_range(0.0..0.005)).collect(),
+        };
+        for _ in 0..2_000 {
+            let start = [rng.gen_range(-20.0..80.0), rng.gen_range(-20.0..70.0)];
+            let step = [rng.gen_range(-1.5..1.5), rng.gen_range(-1.5..1.5)];
+            let width = rng.gen_range(1..70);
+            let under: Vec<f32> = (0..width).map(|_| rng.gen_range(0.0..0.004)).collect();
+            let (mut rowwise, mut pixelwise) = (under.clone(), under);
+            field.raise_row(&mut rowwise, start, step);
+            field.raise_pixels(&mut pixelwise, start, step, 0..width);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&rowwise), bits(&pixelwise), "{start:?} {step:?}");
+        }
     }
 
     #[test]
