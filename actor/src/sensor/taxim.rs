@@ -206,6 +206,25 @@ fn scaled(rel: [f64; 2], h: usize, w: usize) -> (f64, f64) {
     (rel[0] * w as f64, rel[1] * h as f64)
 }
 
+/// How many pixels ahead the shading asks for its table entry.
+const SHADE_PREFETCH: usize = 16;
+
+/// Asks the CPU to bring `value`'s cache lines in (a hint: no effect on results).
+#[inline(always)]
+fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let at = (value as *const T).cast::<i8>();
+        // SAFETY: a prefetch reads nothing architecturally; `at` points into a live value,
+        // and an entry of 72 bytes spans at most two lines.
+        unsafe {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            _mm_prefetch::<_MM_HINT_T0>(at);
+            _mm_prefetch::<_MM_HINT_T0>(at.wrapping_add(std::mem::size_of::<T>() - 1));
+        }
+    }
+}
+
 /// The optical model prepared for one output size.
 #[derive(Clone, Debug)]
 pub struct Taxim {
@@ -439,16 +458,28 @@ impl Taxim {
         let per_mag_bin = (bins - 1) as f64 / (0.5 * PI);
         let per_dir_bin = (bins - 1) as f64 / (2.0 * PI);
         let mut img = Image::zeros(self.h, self.w, 3);
+        // Every pixel's bin first: the table (1.1 MB) is larger than a core's L2, so a
+        // contact pixel's lookup waits on memory unless it was asked for ahead of time.
+        let table: Vec<usize> = mag
+            .iter()
+            .zip(dir)
+            .map(|(&m, &d)| {
+                // Both products are >= 0, where truncation (`as`) is the reference's floor.
+                let im = ((f64::from(m) * per_mag_bin) as usize).min(bins - 1);
+                let id = ((f64::from(d) + PI) * per_dir_bin).max(0.0) as usize;
+                im * bins + id.min(bins - 1)
+            })
+            .collect();
         for (i, (f, px)) in self
             .features
             .iter()
             .zip(img.data.chunks_exact_mut(3))
             .enumerate()
         {
-            // Both products are >= 0, where truncation (`as`) is the reference's floor.
-            let im = ((f64::from(mag[i]) * per_mag_bin) as usize).min(bins - 1);
-            let id = (((f64::from(dir[i]) + PI) * per_dir_bin).max(0.0) as usize).min(bins - 1);
-            for (out, c) in px.iter_mut().zip(&self.poly[im * bins + id]) {
+            if let Some(&ahead) = table.get(i + SHADE_PREFETCH) {
+                prefetch(&self.poly[ahead]);
+            }
+            for (out, c) in px.iter_mut().zip(&self.poly[table[i]]) {
                 *out = f.iter().zip(c).map(|(a, b)| a * b).sum();
             }
         }
