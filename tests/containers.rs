@@ -728,13 +728,20 @@ async fn compose_deployment_survives_faults() {
     );
     // Each shard stores the episodes of the actors whose ids hash to it, and only those (it
     // lists every live actor, from their liveliness tokens). A shard busy with a batch may miss
-    // one stats query's 2 s: ask until both have answered together.
+    // one stats query's 2 s: ask until both have answered together. An episode lost on the way
+    // is sent again a second after a later one is acknowledged (`tap_actor::delivery`), so a
+    // gap may show for that long (once here, 8 episodes of one actor at start-up): ask until
+    // none is left, and fail on one that stays.
     let started = Instant::now();
     let shards = loop {
         let shards = observer.shards().await;
-        if shards.len() == 2 || started.elapsed() > Duration::from_secs(60) {
+        let whole = shards
+            .iter()
+            .all(|(_, s)| s.actors.values().all(|a| a.seq_gaps == 0));
+        if (shards.len() == 2 && whole) || started.elapsed() > Duration::from_secs(60) {
             break shards;
         }
+        tokio::time::sleep(Duration::from_millis(500)).await;
     };
     assert_eq!(shards.len(), 2, "{shards:#?}");
     // Three actors over two shards: unless all three hash to one, both shards store episodes.
@@ -754,7 +761,10 @@ async fn compose_deployment_survives_faults() {
             if tap_proto::keys::Shard::of_actor(id, 2) != shard {
                 assert_eq!(actor.episodes, 0, "{key} stores episodes of {id}");
             }
-            assert_eq!(actor.seq_gaps, 0, "{key}: gaps in {id}'s episodes");
+            assert_eq!(
+                actor.seq_gaps, 0,
+                "{key}: gaps in {id}'s episodes after 60 s: {actor:?}"
+            );
         }
         assert_eq!(
             shard_stats.rejected_total, 0,
