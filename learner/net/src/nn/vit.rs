@@ -2,12 +2,13 @@
 //! input, 8x8 patches (16 of them), width 32, 4 blocks of 8 heads with MLP 32, a CLS token and
 //! learned position embeddings; the CLS output is the image embedding, taken from the residual
 //! stream without a final LayerNorm (the official configuration's `add_final_layer_norm: false`).
+//! As in the official `ViTEmbeddings`, the embeddings start small ([`official_init`]) and are
+//! not dropped out; the blocks' dropout is the transformer's.
 //! The last block computes the CLS token's row alone ([`Block::forward_first`]): the other 16
 //! rows of its output are never read.
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
-use crate::nn::dropout::dropout;
 use crate::nn::transformer::Block;
 use tch::{nn, Kind, Tensor};
 
@@ -57,6 +58,18 @@ pub struct Vit {
     blocks: Vec<Block>,
 }
 
+/// The official ViT's initialisation of its patch embedding, CLS token and position
+/// embeddings: variance scaling by 0.02^2 over the fan-in (`fan_in` values feed each output),
+/// so a standard deviation of 0.02 / sqrt(fan_in); the official draws it truncated at two
+/// deviations, this the plain normal of the same deviation. The patch embedding's bias starts
+/// at 0, as a flax `Dense`'s does.
+fn official_init(fan_in: i64) -> nn::Init {
+    nn::Init::Randn {
+        mean: 0.0,
+        stdev: 0.02 / (fan_in as f64).sqrt(),
+    }
+}
+
 impl Vit {
     /// A ViT under `path`.
     pub fn new(path: &nn::Path, config: VitConfig) -> Self {
@@ -69,23 +82,17 @@ impl Vit {
                 path / "patch",
                 patch_values,
                 config.width,
-                Default::default(),
-            ),
-            cls: path.var(
-                "cls",
-                &[1, 1, config.width],
-                nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.02,
+                nn::LinearConfig {
+                    ws_init: official_init(patch_values),
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
                 },
             ),
+            cls: path.var("cls", &[1, 1, config.width], official_init(1)),
             position: path.var(
                 "position",
                 &[1, tokens, config.width],
-                nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.02,
-                },
+                official_init(tokens),
             ),
             blocks: (0..config.layers)
                 .map(|l| {
@@ -125,7 +132,9 @@ impl Vit {
             ],
             1,
         ) + &self.position;
-        let mut h = dropout(&tokens, c.dropout, train);
+        // No dropout on the embeddings: the official `ViTEmbeddings` has a `dropout_prob` of 0
+        // (its default; the image encoder's config does not set it).
+        let mut h = tokens;
         let Some((last, rest)) = self.blocks.split_last() else {
             return h.select(1, 0);
         };
@@ -141,6 +150,31 @@ impl Vit {
 mod tests {
     use super::*;
     use tch::Device;
+
+    /// The official scales: 0.02 / sqrt(fan-in) for the patch kernel (192), the position
+    /// embeddings (17) and the CLS token (1); the patch bias at 0.
+    #[test]
+    fn the_embeddings_start_at_the_official_scale() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let vit = Vit::new(&vs.root(), VitConfig::default());
+        let std = |t: &Tensor| t.std(true).double_value(&[]);
+        let near = |got: f64, want: f64, within: f64| (got / want - 1.0).abs() < within;
+        let patch = std(&vit.patch_embed.ws);
+        assert!(
+            near(patch, 0.02 / 192f64.sqrt(), 0.05),
+            "patch kernel {patch}"
+        );
+        let position = std(&vit.position);
+        assert!(
+            near(position, 0.02 / 17f64.sqrt(), 0.1),
+            "position {position}"
+        );
+        let cls = std(&vit.cls);
+        assert!(near(cls, 0.02, 0.4), "cls {cls}");
+        let bias = vit.patch_embed.bs.as_ref().expect("a bias");
+        assert_eq!(bias.abs().max().double_value(&[]), 0.0);
+    }
 
     #[test]
     fn embeds_images_and_sees_every_patch() {
