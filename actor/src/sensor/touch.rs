@@ -385,17 +385,21 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_interior_path_samples_as_the_bounds_tested_lookup_does() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        let (nx, ny) = (90, 70);
-        let field = HeightField {
+    /// An `nx x ny` field of heights uniform in 0-5 mm on a 0.3 mm grid.
+    fn random_field(rng: &mut impl rand::Rng, nx: usize, ny: usize) -> HeightField {
+        HeightField {
             nx,
             ny,
             spacing: 0.000_3,
             heights: (0..nx * ny).map(|_| rng.gen_range(0.0..0.005)).collect(),
-        };
+        }
+    }
+
+    #[test]
+    fn the_interior_path_samples_as_the_bounds_tested_lookup_does() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let field = random_field(&mut rng, 90, 70);
         let fp = Footprint::new(64, 64);
         let mut interior = 0;
         for _ in 0..200 {
@@ -442,13 +446,7 @@ mod tests {
     fn a_row_at_a_time_equals_pixel_by_pixel() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_pcg::Pcg64::seed_from_u64(12);
-        let (nx, ny) = (61, 47);
-        let field = HeightField {
-            nx,
-            ny,
-            spacing: 0.000_3,
-            heights: (0..nx * ny).map(|_| rng.gen_range(0.0..0.005)).collect(),
-        };
+        let field = random_field(&mut rng, 61, 47);
         for _ in 0..2_000 {
             let start = [rng.gen_range(-20.0..80.0), rng.gen_range(-20.0..70.0)];
             let step = [rng.gen_range(-1.5..1.5), rng.gen_range(-1.5..1.5)];

@@ -64,21 +64,24 @@ pub fn total(gemms: &[Gemm]) -> f64 {
 }
 
 /// The products of one pre-LayerNorm transformer block of `width` with `heads` heads and an
-/// MLP of `mlp`, over `b` sequences of `t` tokens.
-fn block(b: i64, t: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
-    let rows = b * t;
+/// MLP of `mlp`, over `b` sequences of `t` tokens of which the first `queries` are computed:
+/// `t` for a whole block, 1 for `Block::forward_first` (the ViT's last block, whose keys and
+/// values still cover every token).
+fn block(b: i64, t: i64, queries: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
+    let rows = b * queries;
     let dh = width / heads;
     [
-        Gemm::dense(rows, width, 3 * width),
+        // One projection gives q, k and v for every token.
+        Gemm::dense(b * t, width, 3 * width),
         // q k^T and att v, one product per sequence and head.
         Gemm {
-            rows: t,
+            rows: queries,
             inner: dh,
             cols: t,
             count: b * heads,
         },
         Gemm {
-            rows: t,
+            rows: queries,
             inner: t,
             cols: dh,
             count: b * heads,
@@ -86,31 +89,6 @@ fn block(b: i64, t: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
         Gemm::dense(rows, width, width),
         Gemm::dense(rows, width, mlp),
         Gemm::dense(rows, mlp, width),
-    ]
-}
-
-/// The products of [`block`]'s first token alone (`Block::forward_first`, the ViT's last
-/// block): the key-value projection still covers every token, the rest one row per sequence.
-fn first_token_block(b: i64, t: i64, width: i64, heads: i64, mlp: i64) -> [Gemm; 6] {
-    let dh = width / heads;
-    [
-        // One projection gives q, k and v for every token; only the first token's q is read.
-        Gemm::dense(b * t, width, 3 * width),
-        Gemm {
-            rows: 1,
-            inner: dh,
-            cols: t,
-            count: b * heads,
-        },
-        Gemm {
-            rows: 1,
-            inner: t,
-            cols: dh,
-            count: b * heads,
-        },
-        Gemm::dense(b, width, width),
-        Gemm::dense(b, width, mlp),
-        Gemm::dense(b, mlp, width),
     ]
 }
 
@@ -137,12 +115,14 @@ impl ForwardGemms {
                 vit.patch * vit.patch * vit.channels,
                 vit.width,
             ));
+            let tokens = patches + 1;
             for layer in 0..vit.layers {
-                let last = layer + 1 == vit.layers;
-                let per_block = if last { first_token_block } else { block };
-                encoder.extend(per_block(
+                // The last block computes the CLS token's row alone.
+                let queries = if layer + 1 == vit.layers { 1 } else { tokens };
+                encoder.extend(block(
                     rows,
-                    patches + 1,
+                    tokens,
+                    queries,
                     vit.width,
                     vit.heads,
                     vit.mlp_width,
@@ -152,7 +132,7 @@ impl ForwardGemms {
         let tr = spec.transformer;
         encoder.push(Gemm::dense(rows, embedding, tr.width));
         let backbone = (0..tr.layers)
-            .flat_map(|_| block(b, t, tr.width, tr.heads, tr.mlp_width))
+            .flat_map(|_| block(b, t, t, tr.width, tr.heads, tr.mlp_width))
             .collect();
         let d = tr.width;
         let critic_one = [
