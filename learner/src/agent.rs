@@ -132,8 +132,19 @@ pub struct AgentConfig {
     pub policy_updates: u64,
     /// Target-network Polyak rate (SAC).
     pub tau: f64,
-    /// The critics' normalisation: batch_norm or batch_renorm.
+    /// The critics' normalisation: batch_norm, batch_renorm, layer_norm or none. It is the
+    /// dense backbone's (its input and hidden layers; the official `critic_norm`).
     pub critic_norm: CriticNorm,
+    /// The normalisation of the critics' state and action inputs (the official
+    /// `critic_state_norm` and `critic_action_hint_norm`); unset: as `critic_norm`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_input_norm: Option<CriticNorm>,
+    /// Each optimiser (actor, critic, temperature) scales its gradients down to this global L2
+    /// norm before its step, as optax's `clip_by_global_norm` in the official optimiser chain
+    /// (`max_grad_norm`); unset: no clipping, the official default (`inf`). PPO clips with
+    /// `ppo.max_grad_norm` instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_grad_norm: Option<f64>,
     /// BatchRenorm warm-up steps.
     #[serde(default = "default_renorm_warmup")]
     pub renorm_warmup: u64,
@@ -193,6 +204,25 @@ impl AgentConfig {
             start: self.utd_start,
             end: self.utd_end,
             ramp: self.utd_ramp,
+        }
+    }
+
+    /// The off-policy optimisers' settings: the official AdamW constants and `max_grad_norm`.
+    pub fn optimiser(&self) -> AdamWConfig {
+        AdamWConfig {
+            max_grad_norm: self.max_grad_norm,
+            ..self.adamw
+        }
+    }
+
+    /// The critics' normalisations, with `renorm_warmup` for Batch Renormalization.
+    pub fn critic_norms(&self) -> tap_net::nn::norm::CriticNormConfig {
+        tap_net::nn::norm::CriticNormConfig {
+            inputs: self
+                .critic_input_norm
+                .unwrap_or(self.critic_norm)
+                .layer_config(self.renorm_warmup),
+            hidden: self.critic_norm.layer_config(self.renorm_warmup),
         }
     }
 

@@ -8,6 +8,10 @@
 //! m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2
 //! p <- p - lr * ( (m / (1 - b1^k)) / (sqrt(v / (1 - b2^k)) + eps) + wd * p )
 //! ```
+//! With `max_grad_norm` set, the gradient is first clipped as optax's `clip_by_global_norm`,
+//! which the official optimiser chain puts before AdamW:
+//! `g <- g * max_grad_norm / ||g||` where `||g|| > max_grad_norm`, `||g||` the L2 norm of the
+//! optimiser's whole gradient slice.
 
 use tap_net::host::{is_host_f32, values_mut};
 use tch::Tensor;
@@ -23,6 +27,8 @@ pub struct AdamWConfig {
     pub eps: f64,
     /// Decoupled weight decay.
     pub weight_decay: f64,
+    /// The global gradient norm a step clips to (`None`: no clipping).
+    pub max_grad_norm: Option<f64>,
 }
 
 impl Default for AdamWConfig {
@@ -32,6 +38,7 @@ impl Default for AdamWConfig {
             beta2: 0.999,
             eps: 1e-8,
             weight_decay: 1e-4,
+            max_grad_norm: None,
         }
     }
 }
@@ -86,6 +93,9 @@ impl AdamW {
 
     /// One update with learning rate `lr` from the gradients now in the gradient slice.
     pub fn step(&mut self, lr: f64) {
+        if let Some(max) = self.config.max_grad_norm {
+            clip_by_global_norm(&self.grads, max);
+        }
         let scalars = self.next_step(lr);
         if !self.apply_on_host(&scalars) {
             self.apply_with_tensor_ops(&scalars);
@@ -198,6 +208,18 @@ impl AdamW {
         self.steps = steps;
         Ok(())
     }
+}
+
+/// optax's `clip_by_global_norm(max)` on one gradient slice, in place: scaled by
+/// `max / ||g||` when its L2 norm is above `max`; returns the norm before clipping.
+pub fn clip_by_global_norm(grads: &Tensor, max: f64) -> f64 {
+    let norm = tch::no_grad(|| grads.norm().double_value(&[]));
+    if norm > max {
+        tch::no_grad(|| {
+            let _ = grads.shallow_clone().g_mul_scalar_(max / norm);
+        });
+    }
+    norm
 }
 
 /// The per-step scalars of AdamW: the learning rate and both bias corrections.
@@ -377,6 +399,48 @@ mod tests {
             assert!((*g as f64 - e).abs() < 1e-6, "{got:?} vs {expected:?}");
         }
         assert_eq!(opt.steps(), 1);
+    }
+
+    #[test]
+    fn a_clipped_step_sees_the_gradient_scaled_to_the_global_norm() {
+        // ||(3, 4)|| = 5. Clipped to 1: g = (0.6, 0.8). Adam's first step is sign(g) up to
+        // eps whatever the scale, so the second step shows the clipping: m and v keep the
+        // clipped gradients.
+        let clip = AdamWConfig {
+            max_grad_norm: Some(1.0),
+            ..AdamWConfig::default()
+        };
+        let run = |config: AdamWConfig, grads: [[f64; 2]; 2]| {
+            let (p, g) = param(&[0.0, 0.0]);
+            let mut opt = AdamW::new(p.shallow_clone(), g.shallow_clone(), config);
+            for grad in grads {
+                g.shallow_clone()
+                    .copy_(&Tensor::from_slice(&grad).to_kind(Kind::Float));
+                opt.step(0.1);
+            }
+            (
+                Vec::<f32>::try_from(&p).unwrap(),
+                Vec::<f32>::try_from(&g).unwrap(),
+            )
+        };
+        let (clipped, last_grad) = run(clip, [[3.0, 4.0], [0.3, 0.4]]);
+        let (by_hand, _) = run(AdamWConfig::default(), [[0.6, 0.8], [0.3, 0.4]]);
+        for (a, b) in clipped.iter().zip(&by_hand) {
+            assert!((a - b).abs() < 1e-7, "{clipped:?} vs {by_hand:?}");
+        }
+        // Under the bound nothing is scaled; above, the slice holds the clipped gradient.
+        assert_eq!(last_grad, [0.3, 0.4]);
+        let (unclipped, _) = run(AdamWConfig::default(), [[3.0, 4.0], [0.3, 0.4]]);
+        let apart = clipped.iter().zip(&unclipped).map(|(a, b)| (a - b).abs());
+        assert!(
+            apart.fold(0.0, f32::max) > 1e-3,
+            "{clipped:?} vs {unclipped:?}"
+        );
+        let (g, norm) = (Tensor::from_slice(&[3f32, 4.0]), 5.0);
+        assert!((clip_by_global_norm(&g, 10.0) - norm).abs() < 1e-6);
+        assert_eq!(Vec::<f32>::try_from(&g).unwrap(), [3.0, 4.0]);
+        clip_by_global_norm(&g, 2.5);
+        assert_eq!(Vec::<f32>::try_from(&g).unwrap(), [1.5, 2.0]);
     }
 
     #[test]

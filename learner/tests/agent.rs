@@ -9,7 +9,7 @@ use tap_net::nn::critic::TwinCritic;
 use tap_net::nn::glimpse::GlimpseConfig;
 use tap_net::nn::lstm::LstmConfig;
 use tap_net::nn::network::{NetworkSpec, ObsField};
-use tap_net::nn::norm::RenormConfig;
+use tap_net::nn::norm::{CriticNormConfig, NormConfig, RenormConfig};
 use tap_net::nn::policy_head::PolicyKind;
 use tap_net::nn::transformer::TransformerConfig;
 use tap_net::nn::vit::VitConfig;
@@ -25,6 +25,13 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn spec(norm: RenormConfig) -> NetworkSpec {
+    spec_with(CriticNormConfig {
+        inputs: NormConfig::Batch(norm),
+        hidden: NormConfig::Batch(norm),
+    })
+}
+
+fn spec_with(critic_norm: CriticNormConfig) -> NetworkSpec {
     NetworkSpec {
         fields: vec![
             ObsField {
@@ -50,7 +57,7 @@ fn spec(norm: RenormConfig) -> NetworkSpec {
             max_steps: 9,
         },
         vit: VitConfig::default(),
-        critic_norm: norm,
+        critic_norm,
         lstm: None,
         glimpse: None,
         policy: PolicyKind::TanhGaussian,
@@ -72,6 +79,8 @@ fn config(algorithm: Algorithm) -> AgentConfig {
             Algorithm::Sac => CriticNorm::BatchRenorm,
             _ => CriticNorm::BatchNorm,
         },
+        critic_input_norm: None,
+        max_grad_norm: None,
         renorm_warmup: 100_000,
         prediction_loss_weight: 1.0,
         policy_gradient_to_backbone: true,
@@ -178,7 +187,7 @@ fn crossq_joint_pass_shares_batch_statistics() {
     let _serial = serial();
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
-    let mut critic = TwinCritic::new(&vs.root(), 4, 2, RenormConfig::batch_norm());
+    let mut critic = TwinCritic::new(&vs.root(), 4, 2, CriticNormConfig::batch_norm());
     let opts = (Kind::Float, Device::Cpu);
     let (s, a) = (Tensor::randn([6, 4], opts), Tensor::randn([6, 2], opts));
     let (s2, a2) = (
@@ -189,7 +198,7 @@ fn crossq_joint_pass_shares_batch_statistics() {
     // concatenation, one for two separate passes.
     let copy_of = |vs: &nn::VarStore| {
         let mut other = nn::VarStore::new(Device::Cpu);
-        let critic = TwinCritic::new(&other.root(), 4, 2, RenormConfig::batch_norm());
+        let critic = TwinCritic::new(&other.root(), 4, 2, CriticNormConfig::batch_norm());
         other.copy(vs).expect("same layout");
         (other, critic)
     };
@@ -453,6 +462,62 @@ fn rnd_trains_perception_alone() {
         "the prediction loss falls: {start} -> {end}"
     );
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
+}
+
+/// The official LSTM experiments' critics: CrossQ with batch-normalised inputs and a LayerNorm
+/// backbone, SAC with no normalisation, both with their optimisers clipping the gradient.
+#[test]
+fn critics_with_layer_norm_or_none_train_with_clipped_gradients() {
+    let _serial = serial();
+    for (algorithm, inputs, hidden, max_grad_norm) in [
+        (
+            Algorithm::CrossQ,
+            CriticNorm::BatchNorm,
+            CriticNorm::LayerNorm,
+            0.1,
+        ),
+        (Algorithm::Sac, CriticNorm::None, CriticNorm::None, 41.0),
+    ] {
+        let mut cfg = config(algorithm);
+        cfg.critic_norm = hidden;
+        cfg.critic_input_norm = Some(inputs);
+        cfg.max_grad_norm = Some(max_grad_norm);
+        let norms = cfg.critic_norms();
+        assert_eq!(norms.inputs, inputs.layer_config(cfg.renorm_warmup));
+        assert_eq!(norms.hidden, hidden.layer_config(cfg.renorm_warmup));
+        let mut agent = Agent::new(spec_with(norms), cfg, Device::Cpu, 6);
+        let names: Vec<String> = agent.vs.variables().into_keys().collect();
+        let has = |part: &str| {
+            names
+                .iter()
+                .any(|n| n.starts_with("critic.q0.") && n.contains(part))
+        };
+        assert_eq!(
+            has("norm1.running_mean"),
+            hidden == CriticNorm::BatchNorm,
+            "{names:?}"
+        );
+        assert_eq!(
+            has("norm_state.running_mean"),
+            inputs == CriticNorm::BatchNorm
+        );
+        assert_eq!(has("norm1.weight"), hidden == CriticNorm::LayerNorm);
+        let critic = snapshot(&agent.vs, "critic");
+        let first = agent.update(&batch(0), 0.0);
+        let mut last = BTreeMap::new();
+        for i in 0..150 {
+            last = agent.update(&batch(i % 10), 0.0);
+        }
+        assert!(
+            changed(&critic, &agent.vs),
+            "{algorithm:?}: the critic trains"
+        );
+        for (name, value) in &last {
+            assert!(value.is_finite(), "{algorithm:?}: {name} = {value}");
+        }
+        let (start, end) = (first["losses/prediction"], last["losses/prediction"]);
+        assert!(end < start - 0.1, "{algorithm:?}: {start} -> {end}");
+    }
 }
 
 #[test]

@@ -208,7 +208,9 @@ mod tests {
                 "sac/train_final",
                 "sac/train_avg",
                 "rand_act/train_final",
-                "rand_act/train_avg"
+                "rand_act/train_avg",
+                "crossq_lstm/train_avg",
+                "sac_lstm/train_avg"
             ]
         );
         // The paper's table: CrossQ 0.96-0.97, SAC 0.97 (0.95 in the code release), random
@@ -220,6 +222,14 @@ mod tests {
         assert!((last("crossq/train_final") - 0.967).abs() < 1e-3);
         assert!((last("sac/train_final") - 0.947).abs() < 1e-3);
         assert!(last("rand_act/train_final") < 0.6);
+        // The LSTM baselines run to 1M env steps and are still near chance at 250k (Fig. 4).
+        let lstm = |name: &str, at: f64| {
+            let c = curves.iter().find(|c| c.name == name).unwrap();
+            c.at(at).unwrap().0
+        };
+        assert!((lstm("crossq_lstm/train_avg", 999_996.0) - 0.702).abs() < 1e-3);
+        assert!((lstm("sac_lstm/train_avg", 999_996.0) - 0.722).abs() < 1e-3);
+        assert!(lstm("crossq_lstm/train_avg", 250_000.0) < 0.55);
         let only = load(&path, &["sac/train_final".into()]).unwrap();
         assert_eq!(only.len(), 1);
         let missing = load(&path, &["sac/final".into()]).unwrap_err();

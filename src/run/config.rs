@@ -367,7 +367,7 @@ impl TrainConfig {
             .task
             .stop_at_env_steps
             .is_none_or(|s| (1..=self.task.total_env_steps).contains(&s));
-        let checks: [(&str, bool); 17] = [
+        let checks: [(&str, bool); 18] = [
             (
                 "replay.shards",
                 (1..=tap_proto::keys::MAX_SHARDS).contains(&self.replay.shards),
@@ -386,6 +386,10 @@ impl TrainConfig {
                 a.lr_alpha >= 0.0 && a.lr_alpha.is_finite(),
             ),
             ("agent.tau", (0.0..=1.0).contains(&a.tau)),
+            (
+                "agent.max_grad_norm",
+                a.max_grad_norm.is_none_or(|m| m > 0.0 && m.is_finite()),
+            ),
             ("agent.batch_episodes", a.batch_episodes >= 1),
             ("agent.utd_end", a.utd_end > 0.0 && a.utd_start > 0.0),
             ("agent.utd_ramp", (0.0..=1.0).contains(&a.utd_ramp)),
@@ -456,6 +460,8 @@ impl TrainConfig {
 mod tests {
     use super::*;
 
+    use tap_learner::agent::CriticNorm;
+
     const CROSSQ: &str = include_str!("../../configs/circle_square_crossq.toml");
 
     #[test]
@@ -486,6 +492,26 @@ mod tests {
     fn assert_refused(set: &str, field: &str) {
         let err = TrainConfig::parse(CROSSQ, &[set.to_owned()]).unwrap_err();
         assert!(format!("{err:#}").contains(field), "{set}: {err:#}");
+    }
+
+    #[test]
+    fn the_official_lstm_critics_and_clipping_are_fields() {
+        let tuned = include_str!("../../configs/circle_square_crossq_lstm_tuned.toml");
+        let c = TrainConfig::parse(tuned, &[]).unwrap();
+        assert_eq!(c.agent.critic_norm, CriticNorm::LayerNorm);
+        assert_eq!(c.agent.critic_input_norm, Some(CriticNorm::BatchNorm));
+        assert_eq!(c.agent.max_grad_norm, Some(0.10003437013029032));
+        let plain = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(
+            (plain.agent.critic_input_norm, plain.agent.max_grad_norm),
+            (None, None)
+        );
+        let set = TrainConfig::parse(CROSSQ, &["agent.critic_norm=none".into()]).unwrap();
+        assert_eq!(set.agent.critic_norm, CriticNorm::None);
+        assert_refused("agent.max_grad_norm=0", "agent.max_grad_norm");
+        assert_refused("agent.max_grad_norm=-1", "agent.max_grad_norm");
+        assert_refused("agent.max_grad_norm=inf", "agent.max_grad_norm");
+        assert_refused("agent.critic_input_norm=group_norm", "group_norm");
     }
 
     #[test]

@@ -44,10 +44,7 @@ pub fn network_spec(config: &TrainConfig, env: &EnvSpec) -> NetworkSpec {
         },
         glimpse: n.glimpse.clone(),
         policy: n.policy,
-        critic_norm: config
-            .agent
-            .critic_norm
-            .layer_config(config.agent.renorm_warmup),
+        critic_norm: config.agent.critic_norms(),
     }
 }
 

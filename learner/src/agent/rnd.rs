@@ -27,7 +27,7 @@ impl Rnd {
     pub(super) fn new(flat: &FlatParams, config: &AgentConfig) -> Self {
         let (values, grads) = flat.span(1, 2);
         Self {
-            actor_opt: AdamW::new(values, grads, config.adamw),
+            actor_opt: AdamW::new(values, grads, config.optimiser()),
             actor_updates: 0,
         }
     }

@@ -141,15 +141,15 @@ impl SoftActorCritic {
             .set_requires_grad(true);
         (log_alpha.shallow_clone() * 0.0).backward(); // defines its gradient tensor
         let (critic_values, critic_grads) = flat.span(0, 1);
-        let critic_opt = AdamW::new(critic_values, critic_grads, config.adamw);
+        let critic_opt = AdamW::new(critic_values, critic_grads, config.optimiser());
         let (actor_values, actor_grads) = flat.span(1, 2);
-        let actor_opt = AdamW::new(actor_values, actor_grads, config.adamw);
+        let actor_opt = AdamW::new(actor_values, actor_grads, config.optimiser());
         let alpha_opt = AdamW::new(
             log_alpha.shallow_clone(),
             log_alpha.grad(),
             AdamWConfig {
                 weight_decay: 0.0,
-                ..config.adamw
+                ..config.optimiser()
             },
         );
         let critic_params = vs

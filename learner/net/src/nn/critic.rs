@@ -13,10 +13,12 @@
 //! `Norm` is [`BatchRenorm`]: plain batch normalisation for CrossQ, Batch Renormalization for SAC.
 //! `Norm_1` and `Norm_2` always run on batch statistics, in evaluation too: the official backbone
 //! calls them without its `evaluation_mode` flag, so they are in train mode on every call, and
-//! the published numbers were made that way. Inputs are `[N, features]` (the caller flattens
+//! the published numbers were made that way. `Norm_s` and `Norm_a` can be made otherwise than
+//! `Norm_in`, `Norm_1` and `Norm_2`, and either set can be LayerNorm or nothing
+//! ([`CriticNormConfig`]), as in the official LSTM experiments. Inputs are `[N, features]` (the caller flattens
 //! batch and time); the output is `[N]`.
 
-use crate::nn::norm::{BatchRenorm, RenormConfig};
+use crate::nn::norm::{CriticNormConfig, Normalization};
 use tch::{nn, Tensor};
 
 /// Hidden width of each critic.
@@ -25,32 +27,33 @@ pub const HIDDEN: i64 = 256;
 /// One Q-function.
 #[derive(Debug)]
 pub struct Critic {
-    norm_state: BatchRenorm,
-    norm_action: BatchRenorm,
-    norm_in: BatchRenorm,
+    norm_state: Normalization,
+    norm_action: Normalization,
+    norm_in: Normalization,
     fc1: nn::Linear,
-    norm1: BatchRenorm,
+    norm1: Normalization,
     fc2: nn::Linear,
-    norm2: BatchRenorm,
+    norm2: Normalization,
     out: nn::Linear,
 }
 
 impl Critic {
     /// A critic of `state_dim` features and `action_dim` actions under `path`.
-    pub fn new(path: &nn::Path, state_dim: i64, action_dim: i64, norm: RenormConfig) -> Self {
+    pub fn new(path: &nn::Path, state_dim: i64, action_dim: i64, norm: CriticNormConfig) -> Self {
+        let (inputs, hidden) = (norm.inputs, norm.hidden);
         Self {
-            norm_state: BatchRenorm::new(path / "norm_state", state_dim, norm),
-            norm_action: BatchRenorm::new(path / "norm_action", action_dim, norm),
-            norm_in: BatchRenorm::new(path / "norm_in", state_dim + action_dim, norm),
+            norm_state: Normalization::new(path / "norm_state", state_dim, inputs),
+            norm_action: Normalization::new(path / "norm_action", action_dim, inputs),
+            norm_in: Normalization::new(path / "norm_in", state_dim + action_dim, hidden),
             fc1: nn::linear(
                 path / "fc1",
                 state_dim + action_dim,
                 HIDDEN,
                 Default::default(),
             ),
-            norm1: BatchRenorm::new(path / "norm1", HIDDEN, norm),
+            norm1: Normalization::new(path / "norm1", HIDDEN, hidden),
             fc2: nn::linear(path / "fc2", HIDDEN, HIDDEN, Default::default()),
-            norm2: BatchRenorm::new(path / "norm2", HIDDEN, norm),
+            norm2: Normalization::new(path / "norm2", HIDDEN, hidden),
             out: nn::linear(path / "out", HIDDEN, 1, Default::default()),
         }
     }
@@ -112,7 +115,7 @@ impl TwinCritic {
     }
 
     /// Two critics under `path/q0` and `path/q1`.
-    pub fn new(path: &nn::Path, state_dim: i64, action_dim: i64, norm: RenormConfig) -> Self {
+    pub fn new(path: &nn::Path, state_dim: i64, action_dim: i64, norm: CriticNormConfig) -> Self {
         Self {
             critics: [
                 Critic::new(&(path / "q0"), state_dim, action_dim, norm),
@@ -143,7 +146,7 @@ mod tests {
     fn twin_critics_are_independent_and_shaped() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let mut twin = TwinCritic::new(&vs.root(), 6, 2, RenormConfig::batch_norm());
+        let mut twin = TwinCritic::new(&vs.root(), 6, 2, CriticNormConfig::batch_norm());
         let s = Tensor::randn([10, 6], (Kind::Float, Device::Cpu));
         let a = Tensor::randn([10, 2], (Kind::Float, Device::Cpu));
         let q = twin.forward(&s, &a, true);

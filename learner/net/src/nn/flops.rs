@@ -180,7 +180,7 @@ mod tests {
             transformer: Default::default(),
             lstm: None,
             vit: Default::default(),
-            critic_norm: crate::nn::norm::RenormConfig::batch_norm(),
+            critic_norm: crate::nn::norm::CriticNormConfig::batch_norm(),
             glimpse: None,
             policy: Default::default(),
         }

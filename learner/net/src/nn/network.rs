@@ -16,7 +16,7 @@
 use crate::nn::critic::TwinCritic;
 use crate::nn::glimpse::{GlimpseConfig, GlimpseNet};
 use crate::nn::lstm::{Lstm, LstmCache, LstmConfig};
-use crate::nn::norm::RenormConfig;
+use crate::nn::norm::CriticNormConfig;
 use crate::nn::policy_head::PolicyKind;
 use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
 use crate::nn::vit::{Vit, VitConfig};
@@ -81,8 +81,8 @@ pub struct NetworkSpec {
     pub lstm: Option<LstmConfig>,
     /// The image encoder.
     pub vit: VitConfig,
-    /// The critics' normalisation.
-    pub critic_norm: RenormConfig,
+    /// The critics' normalisations.
+    pub critic_norm: CriticNormConfig,
     /// `Some`: HAM's glimpse network between the field embeddings and the backbone.
     pub glimpse: Option<GlimpseConfig>,
     /// The actor head's distribution.
@@ -133,6 +133,9 @@ impl NetworkSpec {
         }
         if self.policy != PolicyKind::TanhGaussian {
             extras += &format!("/{}", self.policy.tag());
+        }
+        if let Some(tag) = self.critic_norm.tag() {
+            extras += &format!("/{tag}");
         }
         format!(
             "tap3/{}/{backbone}/a{}p{}{extras}",
@@ -549,7 +552,7 @@ mod tests {
                 ..TransformerConfig::default()
             },
             vit: VitConfig::default(),
-            critic_norm: RenormConfig::batch_norm(),
+            critic_norm: CriticNormConfig::batch_norm(),
             lstm: None,
             glimpse: None,
             policy: PolicyKind::TanhGaussian,

@@ -13,6 +13,10 @@
 //! normalisation (CrossQ's critics) is the same layer that never leaves its warm-up.
 //! The running statistics and the step counter live in the `VarStore` (not trainable), so a
 //! checkpoint holds them and a restored layer computes exactly what the saved one did.
+//!
+//! The critics can also use LayerNorm or no normalisation ([`Normalization`]), as the official
+//! LSTM experiments do: `critic_norm: LAYER_NORM` for CrossQ-LSTM, `NONE` for SAC-LSTM
+//! (`docs/reference/official-implementation.md`, "The LSTM experiments").
 
 use tch::{nn, Kind, Tensor};
 
@@ -53,7 +57,7 @@ impl RenormConfig {
     }
 }
 
-/// Which normalisation the critics use (`agent.critic_norm`).
+/// Which normalisation the critics use (`agent.critic_norm`, `agent.critic_input_norm`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CriticNorm {
@@ -61,17 +65,116 @@ pub enum CriticNorm {
     BatchNorm,
     /// Batch Renormalization (SAC), its corrections on after `warmup_steps` train steps.
     BatchRenorm,
+    /// LayerNorm over the features (flax's `nn.LayerNorm`: eps 1e-6, scale and bias).
+    LayerNorm,
+    /// No normalisation.
+    None,
 }
 
 impl CriticNorm {
     /// The layers' settings, with `warmup_steps` for Batch Renormalization.
-    pub fn layer_config(self, warmup_steps: u64) -> RenormConfig {
+    pub fn layer_config(self, warmup_steps: u64) -> NormConfig {
         match self {
-            Self::BatchNorm => RenormConfig::batch_norm(),
-            Self::BatchRenorm => RenormConfig {
+            Self::BatchNorm => NormConfig::Batch(RenormConfig::batch_norm()),
+            Self::BatchRenorm => NormConfig::Batch(RenormConfig {
                 warmup_steps: Some(warmup_steps),
                 ..RenormConfig::batch_renorm()
-            },
+            }),
+            Self::LayerNorm => NormConfig::Layer,
+            Self::None => NormConfig::Identity,
+        }
+    }
+}
+
+/// How one normalisation layer is made.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NormConfig {
+    /// Batch normalisation or Batch Renormalization.
+    Batch(RenormConfig),
+    /// LayerNorm, eps [`LAYER_NORM_EPS`].
+    Layer,
+    /// The identity.
+    Identity,
+}
+
+/// flax's `nn.LayerNorm` default, which the official critics' LayerNorm uses.
+pub const LAYER_NORM_EPS: f64 = 1e-6;
+
+/// The critics' normalisations: of the state and action inputs (`Norm_s`, `Norm_a`), and of the
+/// dense backbone (its input and each hidden layer).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CriticNormConfig {
+    /// `Norm_s` and `Norm_a` (the official `critic_state_norm`, `critic_action_hint_norm`).
+    pub inputs: NormConfig,
+    /// The backbone's (the official `critic_norm`).
+    pub hidden: NormConfig,
+}
+
+impl CriticNormConfig {
+    /// Plain batch normalisation everywhere (TAP-CrossQ).
+    pub fn batch_norm() -> Self {
+        let bn = NormConfig::Batch(RenormConfig::batch_norm());
+        Self {
+            inputs: bn,
+            hidden: bn,
+        }
+    }
+
+    /// A short tag for the network's architecture name when the layers' variables differ from
+    /// batch normalisation's (`None` for batch normalisation and Batch Renormalization, whose
+    /// variables are the same).
+    pub fn tag(&self) -> Option<String> {
+        let code = |n: NormConfig| match n {
+            NormConfig::Batch(_) => "b",
+            NormConfig::Layer => "l",
+            NormConfig::Identity => "n",
+        };
+        let tag = format!("{}{}", code(self.inputs), code(self.hidden));
+        (tag != "bb").then(|| format!("q{tag}"))
+    }
+}
+
+/// One of the critics' normalisation layers over the last dimension of `[N, C]` inputs.
+#[derive(Debug)]
+pub enum Normalization {
+    /// Batch normalisation or Batch Renormalization.
+    Batch(BatchRenorm),
+    /// LayerNorm (no statistics: train and eval mode compute the same).
+    Layer(nn::LayerNorm),
+    /// The identity.
+    Identity,
+}
+
+impl Normalization {
+    /// A layer of `channels` channels under `path`.
+    pub fn new(path: nn::Path, channels: i64, config: NormConfig) -> Self {
+        match config {
+            NormConfig::Batch(c) => Self::Batch(BatchRenorm::new(path, channels, c)),
+            NormConfig::Layer => Self::Layer(nn::layer_norm(
+                path,
+                vec![channels],
+                nn::LayerNormConfig {
+                    eps: LAYER_NORM_EPS,
+                    ..Default::default()
+                },
+            )),
+            NormConfig::Identity => Self::Identity,
+        }
+    }
+
+    /// Normalises `x: [N, C]`; train mode matters to batch normalisation only.
+    pub fn forward(&mut self, x: &Tensor, train: bool) -> Tensor {
+        match self {
+            Self::Batch(bn) => bn.forward(x, train),
+            Self::Layer(ln) => x.apply(ln),
+            Self::Identity => x.shallow_clone(),
+        }
+    }
+
+    /// A batch normalisation keeps its running statistics in train mode from now on.
+    pub fn freeze_statistics(&mut self) {
+        if let Self::Batch(bn) = self {
+            bn.freeze_statistics();
         }
     }
 }
@@ -337,6 +440,60 @@ mod tests {
         let explicit =
             (&x - &bn.running_mean) / (&bn.running_var + 1e-3).sqrt() * &bn.gamma + &bn.beta;
         close(&values(&bn.forward(&x, false)), &values(&explicit), 1e-5);
+    }
+
+    #[test]
+    fn layer_norm_and_identity_by_hand() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut ln = Normalization::new(vs.root() / "ln", 4, CriticNorm::LayerNorm.layer_config(0));
+        // One row [1, 2, 3, 6]: mean 3, biased variance 3.5; eps 1e-6, in both modes.
+        let row = batch().view([1, 4]);
+        let s = (3.5f64 + 1e-6).sqrt();
+        for train in [true, false] {
+            close(
+                &values(&ln.forward(&row, train)),
+                &[-2.0 / s, -1.0 / s, 0.0, 3.0 / s],
+                1e-6,
+            );
+        }
+        // Each row alone: a row's output does not depend on the rows beside it.
+        let two = Tensor::cat(&[&row, &(&row * 10.0 + 1.0)], 0);
+        close(
+            &values(&ln.forward(&two, true).get(0)),
+            &values(&ln.forward(&row, true)),
+            1e-6,
+        );
+        let mut id = Normalization::new(vs.root() / "id", 4, CriticNorm::None.layer_config(0));
+        close(&values(&id.forward(&row, true)), &values(&row), 1e-12);
+        let names: Vec<String> = vs.variables().into_keys().collect();
+        assert_eq!(
+            names.len(),
+            2,
+            "LayerNorm's scale and bias, nothing for the identity: {names:?}"
+        );
+    }
+
+    #[test]
+    fn only_layer_norm_and_identity_name_the_architecture() {
+        let config = |inputs: CriticNorm, hidden: CriticNorm| CriticNormConfig {
+            inputs: inputs.layer_config(10),
+            hidden: hidden.layer_config(10),
+        };
+        assert_eq!(CriticNormConfig::batch_norm().tag(), None);
+        assert_eq!(
+            config(CriticNorm::BatchRenorm, CriticNorm::BatchRenorm).tag(),
+            None
+        );
+        assert_eq!(
+            config(CriticNorm::BatchNorm, CriticNorm::LayerNorm)
+                .tag()
+                .as_deref(),
+            Some("qbl")
+        );
+        assert_eq!(
+            config(CriticNorm::None, CriticNorm::None).tag().as_deref(),
+            Some("qnn")
+        );
     }
 
     #[test]
