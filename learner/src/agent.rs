@@ -56,6 +56,7 @@ use crate::utd::UtdSchedule;
 use std::collections::{BTreeMap, HashMap};
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
 pub use tap_net::nn::norm::CriticNorm;
+use tap_net::nn::norm::CriticNormConfig;
 use tap_net::nn::policy_head::PolicyKind;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -216,8 +217,8 @@ impl AgentConfig {
     }
 
     /// The critics' normalisations, with `renorm_warmup` for Batch Renormalization.
-    pub fn critic_norms(&self) -> tap_net::nn::norm::CriticNormConfig {
-        tap_net::nn::norm::CriticNormConfig {
+    pub fn critic_norms(&self) -> CriticNormConfig {
+        CriticNormConfig {
             inputs: self
                 .critic_input_norm
                 .unwrap_or(self.critic_norm)

@@ -114,14 +114,10 @@ impl FlatParams {
     /// Scales every gradient down so their global L2 norm is at most `max`; returns the norm
     /// before clipping.
     pub fn clip_grad_norm(&self, max: f64) -> f64 {
-        let Some(grads) = &self.grads else {
-            return 0.0;
-        };
-        let norm = grads.norm().double_value(&[]);
-        if norm > max && norm.is_finite() {
-            let _ = grads.shallow_clone().g_mul_scalar_(max / (norm + 1e-6));
+        match &self.grads {
+            Some(grads) => crate::optim::scale_to_norm(grads, max, 1e-6),
+            None => 0.0,
         }
-        norm
     }
 
     /// Clears every gradient (one op).

@@ -213,10 +213,16 @@ impl AdamW {
 /// optax's `clip_by_global_norm(max)` on one gradient slice, in place: scaled by
 /// `max / ||g||` when its L2 norm is above `max`; returns the norm before clipping.
 pub fn clip_by_global_norm(grads: &Tensor, max: f64) -> f64 {
+    scale_to_norm(grads, max, 0.0)
+}
+
+/// Scales `grads` in place by `max / (||g|| + eps)` when their L2 norm `||g||` is finite and
+/// above `max`; returns `||g||`. `eps` 0 is optax's clipping, 1e-6 torch's `clip_grad_norm_`.
+pub fn scale_to_norm(grads: &Tensor, max: f64, eps: f64) -> f64 {
     let norm = tch::no_grad(|| grads.norm().double_value(&[]));
-    if norm > max {
+    if norm > max && norm.is_finite() {
         tch::no_grad(|| {
-            let _ = grads.shallow_clone().g_mul_scalar_(max / norm);
+            let _ = grads.shallow_clone().g_mul_scalar_(max / (norm + eps));
         });
     }
     norm

@@ -13,10 +13,10 @@
 //! `Norm` is [`BatchRenorm`]: plain batch normalisation for CrossQ, Batch Renormalization for SAC.
 //! `Norm_1` and `Norm_2` always run on batch statistics, in evaluation too: the official backbone
 //! calls them without its `evaluation_mode` flag, so they are in train mode on every call, and
-//! the published numbers were made that way. `Norm_s` and `Norm_a` can be made otherwise than
-//! `Norm_in`, `Norm_1` and `Norm_2`, and either set can be LayerNorm or nothing
-//! ([`CriticNormConfig`]), as in the official LSTM experiments. Inputs are `[N, features]` (the caller flattens
-//! batch and time); the output is `[N]`.
+//! the published numbers were made that way. `Norm_s` and `Norm_a` can differ from `Norm_in`,
+//! `Norm_1` and `Norm_2`, and either set can be LayerNorm or nothing ([`CriticNormConfig`]), as
+//! in the official LSTM experiments. Inputs are `[N, features]` (the caller flattens batch and
+//! time); the output is `[N]`.
 
 use crate::nn::norm::{CriticNormConfig, Normalization};
 use tch::{nn, Tensor};

@@ -125,12 +125,12 @@ impl CriticNormConfig {
     /// variables are the same).
     pub fn tag(&self) -> Option<String> {
         let code = |n: NormConfig| match n {
-            NormConfig::Batch(_) => "b",
-            NormConfig::Layer => "l",
-            NormConfig::Identity => "n",
+            NormConfig::Batch(_) => 'b',
+            NormConfig::Layer => 'l',
+            NormConfig::Identity => 'n',
         };
-        let tag = format!("{}{}", code(self.inputs), code(self.hidden));
-        (tag != "bb").then(|| format!("q{tag}"))
+        let (inputs, hidden) = (code(self.inputs), code(self.hidden));
+        ((inputs, hidden) != ('b', 'b')).then(|| format!("q{inputs}{hidden}"))
     }
 }
 
