@@ -386,8 +386,8 @@ fn report_flops(lc: &tap_learner::process::LearnerConfig, steps: i64, per_update
     );
     let total = flops.per_update();
     let achieved = total / per_update;
-    let at_shapes = crate::matmul_rate::at_shapes(&gemms.all(), lc.device);
-    let peak = crate::matmul_rate::peak(1024, lc.device);
+    let at_shapes = crate::matmul_rate::at_shapes(&gemms.all(), lc.device, tch::Kind::Float);
+    let peak = crate::matmul_rate::peak(1024, lc.device, tch::Kind::Float);
     let in_products = total / at_shapes;
     println!(
         "  {:.3} GFLOP per update (matrix products only): {:.1} GFLOP/s achieved",
@@ -406,5 +406,21 @@ fn report_flops(lc: &tap_learner::process::LearnerConfig, steps: i64, per_update
         in_products * 1e3,
         per_update * 1e3,
         (per_update - in_products) * 1e3
+    );
+    // The limit of removing every other cost: an update that is nothing but its products.
+    println!(
+        "  an update of its products alone would run {:.1} updates/s, {:.2}x this rate",
+        1.0 / in_products,
+        per_update / in_products
+    );
+    // What lower precision would give the products themselves (the update stays f32).
+    let bf16 = crate::matmul_rate::at_shapes(&gemms.all(), lc.device, tch::Kind::BFloat16);
+    let bf16_peak = crate::matmul_rate::peak(1024, lc.device, tch::Kind::BFloat16);
+    println!(
+        "  the same products in bf16: {:.1} GFLOP/s at the update's shapes (1024^3: {:.1}), {:.2} ms per update; of its products alone, in bf16: {:.2}x this rate",
+        g(bf16),
+        g(bf16_peak),
+        total / bf16 * 1e3,
+        per_update / (total / bf16)
     );
 }

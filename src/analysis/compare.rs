@@ -181,7 +181,13 @@ pub fn run(args: CompareArgs) -> Result<()> {
             metrics.insert(0, "train/accuracy".into());
         }
         let curves = crate::plot::run_curves(&args.runs, &metrics, args.smooth)?;
-        crate::plot::draw(&curves, &references, None, (900, 520), out)?;
+        crate::plot::draw(
+            &curves,
+            &references,
+            crate::plot::Axes::default(),
+            (900, 520),
+            out,
+        )?;
     }
     Ok(())
 }

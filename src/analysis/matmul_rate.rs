@@ -3,7 +3,9 @@
 //! its model-FLOP utilisation.
 //!
 //! Each product is timed in the three orientations an update runs it in: the forward
-//! `A[r, i] B[i, c]`, the input gradient `G[r, c] B^T` and the weight gradient `A^T G`.
+//! `A[r, i] B[i, c]`, the input gradient `G[r, c] B^T` and the weight gradient `A^T G`, in
+//! f32 (what the update computes in) or another kind (bf16: what lower precision would give
+//! the products, on a CPU whose libtorch has fast kernels for it).
 
 use std::time::Instant;
 use tap_net::nn::flops::Gemm;
@@ -34,9 +36,9 @@ fn seconds_per_call(device: Device, mut f: impl FnMut() -> Tensor) -> f64 {
     start.elapsed().as_secs_f64() / f64::from(calls)
 }
 
-/// Seconds for one product of `g` in each of its three orientations, summed.
-fn seconds(g: &Gemm, device: Device) -> f64 {
-    let opts = (Kind::Float, device);
+/// Seconds for one product of `g` in each of its three orientations, summed, in `kind`.
+fn seconds(g: &Gemm, device: Device, kind: Kind) -> f64 {
+    let opts = (kind, device);
     let (r, i, c) = (g.rows, g.inner, g.cols);
     let shape = |a: i64, b: i64| {
         if g.count == 1 {
@@ -54,8 +56,9 @@ fn seconds(g: &Gemm, device: Device) -> f64 {
         + seconds_per_call(device, || t(&a).matmul(&grad))
 }
 
-/// FLOP/s over `gemms`: their FLOPs in all three orientations over the time they take.
-pub fn at_shapes(gemms: &[Gemm], device: Device) -> f64 {
+/// FLOP/s over `gemms` in `kind`: their FLOPs in all three orientations over the time they
+/// take.
+pub fn at_shapes(gemms: &[Gemm], device: Device, kind: Kind) -> f64 {
     let _guard = tch::no_grad_guard();
     let mut distinct: Vec<(Gemm, usize)> = Vec::new();
     for g in gemms {
@@ -67,16 +70,16 @@ pub fn at_shapes(gemms: &[Gemm], device: Device) -> f64 {
     let (mut flops, mut secs) = (0.0, 0.0);
     for (g, n) in &distinct {
         flops += 3.0 * g.flops() * *n as f64;
-        secs += seconds(g, device) * *n as f64;
+        secs += seconds(g, device, kind) * *n as f64;
     }
     flops / secs
 }
 
-/// FLOP/s of one large square product (`side` cubed), the rate the CPU reaches when a product
-/// is big enough to hide every overhead.
-pub fn peak(side: i64, device: Device) -> f64 {
+/// FLOP/s of one large square product (`side` cubed) in `kind`, the rate the CPU reaches when
+/// a product is big enough to hide every overhead.
+pub fn peak(side: i64, device: Device, kind: Kind) -> f64 {
     let _guard = tch::no_grad_guard();
-    let a = Tensor::randn([side, side], (Kind::Float, device));
-    let b = Tensor::randn([side, side], (Kind::Float, device));
+    let a = Tensor::randn([side, side], (kind, device));
+    let b = Tensor::randn([side, side], (kind, device));
     2.0 * (side as f64).powi(3) / seconds_per_call(device, || a.matmul(&b))
 }

@@ -31,6 +31,11 @@ pub struct PlotArgs {
     /// Fixed y range (e.g. `0.4 1.0`), so plots of different runs compare.
     #[arg(long, num_args = 2)]
     y_range: Option<Vec<f64>>,
+    /// Fixed x range in env steps (e.g. `0 200000`): every line is cut at its edges
+    /// (interpolated there) and, without `--y-range`, the y axis fits what lies inside, so a
+    /// short run is readable beside a reference that goes on to millions of steps.
+    #[arg(long, num_args = 2)]
+    x_range: Option<Vec<f64>>,
     /// Image width and height in pixels.
     #[arg(long, default_values_t = [900, 520], num_args = 2)]
     size: Vec<usize>,
@@ -144,14 +149,85 @@ fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 
 /// `tap plot`: the runs' curves (and the references) as one PNG.
 pub fn run(args: PlotArgs) -> Result<()> {
-    let curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
-    let references = args.reference.load()?;
+    let mut curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
+    let mut references = args.reference.load()?;
+    let x_range = match args.x_range.as_deref() {
+        None => None,
+        Some(&[lo, hi]) if lo.is_finite() && hi.is_finite() && lo < hi => Some((lo, hi)),
+        Some(other) => {
+            return Err(AnalysisError::Usage(format!(
+                "--x-range takes two finite env-step counts, the lower first (got {other:?})"
+            )))
+        }
+    };
+    if let Some(range) = x_range {
+        for curve in &mut curves {
+            curve.points = clip_x(&curve.points, |p| p.0, lerp2, range);
+        }
+        curves.retain(|c| !c.points.is_empty());
+        for reference in &mut references {
+            reference.points = clip_x(&reference.points, |p| p.0, lerp3, range);
+        }
+        references.retain(|r| !r.points.is_empty());
+    }
     draw(
         &curves,
         &references,
-        args.y_range.as_deref(),
+        Axes {
+            x: x_range,
+            y: args.y_range.as_deref().and_then(|r| match r {
+                &[lo, hi] => Some((lo, hi)),
+                _ => None,
+            }),
+        },
         (args.size[0], args.size[1]),
         &args.out,
+    )
+}
+
+/// Fixed axis ranges of a plot; `None` fits the axis to what is drawn.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Axes {
+    /// Env steps.
+    pub x: Option<(f64, f64)>,
+    /// The metric.
+    pub y: Option<(f64, f64)>,
+}
+
+/// The part of a line (points in increasing `x`) inside `[lo, hi]`, with a point interpolated
+/// by `lerp(p, q, s)` wherever a segment crosses an edge, so the line runs to the edge.
+fn clip_x<P: Copy>(
+    points: &[P],
+    x: impl Fn(&P) -> f64,
+    lerp: impl Fn(&P, &P, f64) -> P,
+    (lo, hi): (f64, f64),
+) -> Vec<P> {
+    let mut inside = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        if let Some(prev) = i.checked_sub(1).map(|j| &points[j]) {
+            let (x0, x1) = (x(prev), x(p));
+            for edge in [lo, hi] {
+                if x0 < edge && edge < x1 {
+                    inside.push(lerp(prev, p, (edge - x0) / (x1 - x0)));
+                }
+            }
+        }
+        if (lo..=hi).contains(&x(p)) {
+            inside.push(*p);
+        }
+    }
+    inside
+}
+
+fn lerp2(p: &(f64, f64), q: &(f64, f64), s: f64) -> (f64, f64) {
+    (p.0 + s * (q.0 - p.0), p.1 + s * (q.1 - p.1))
+}
+
+fn lerp3(p: &(f64, f64, f64), q: &(f64, f64, f64), s: f64) -> (f64, f64, f64) {
+    (
+        p.0 + s * (q.0 - p.0),
+        p.1 + s * (q.1 - p.1),
+        p.2 + s * (q.2 - p.2),
     )
 }
 
@@ -179,11 +255,11 @@ pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result
 }
 
 /// Draws `curves` and, dashed over their bands, `references` into the PNG `out` (see the
-/// module doc); the x axis spans both.
+/// module doc); an axis that `axes` leaves free spans both (the x axis from 0 at most).
 pub fn draw(
     curves: &[Curve],
     references: &[ReferenceCurve],
-    y_range: Option<&[f64]>,
+    axes: Axes,
     size: (usize, usize),
     out: &Path,
 ) -> Result<()> {
@@ -208,10 +284,11 @@ pub fn draw(
         y1 = y1.max(y);
     }
     x0 = x0.min(0.0);
-    if let Some(r) = y_range {
-        if r.len() == 2 {
-            (y0, y1) = (r[0], r[1]);
-        }
+    if let Some(range) = axes.x {
+        (x0, x1) = range;
+    }
+    if let Some(range) = axes.y {
+        (y0, y1) = range;
     }
     if y1 - y0 < 1e-9 {
         y1 = y0 + 1.0;
@@ -443,18 +520,63 @@ mod tests {
         draw(
             std::slice::from_ref(&curve),
             std::slice::from_ref(&reference),
-            None,
+            Axes::default(),
             (300, 200),
             &out,
         )
         .unwrap();
         let with_reference = std::fs::read(&out).unwrap();
-        draw(&[curve], &[], None, (300, 200), &out).unwrap();
+        draw(&[curve], &[], Axes::default(), (300, 200), &out).unwrap();
         let without = std::fs::read(&out).unwrap();
         assert!(with_reference.starts_with(b"\x89PNG"));
         assert_ne!(with_reference, without, "the reference changes the picture");
-        draw(&[], &[reference], None, (300, 200), &out).unwrap();
-        assert!(draw(&[], &[], None, (300, 200), &out).is_err());
+        draw(&[], &[reference], Axes::default(), (300, 200), &out).unwrap();
+        assert!(draw(&[], &[], Axes::default(), (300, 200), &out).is_err());
+    }
+
+    #[test]
+    fn lines_are_cut_at_the_x_range_and_run_to_its_edges() {
+        let line = [(0.0, 0.0), (100.0, 1.0), (200.0, 2.0), (400.0, 4.0)];
+        assert_eq!(
+            clip_x(&line, |p| p.0, lerp2, (50.0, 300.0)),
+            [(50.0, 0.5), (100.0, 1.0), (200.0, 2.0), (300.0, 3.0)]
+        );
+        // One segment across both edges; a range beside the line.
+        assert_eq!(
+            clip_x(&line[2..], |p| p.0, lerp2, (250.0, 350.0)),
+            [(250.0, 2.5), (350.0, 3.5)]
+        );
+        assert!(clip_x(&line, |p| p.0, lerp2, (500.0, 600.0)).is_empty());
+        let band = [(0.0, 0.5, 0.1), (200.0, 0.9, 0.3)];
+        assert_eq!(
+            clip_x(&band, |p| p.0, lerp3, (0.0, 100.0)),
+            [(0.0, 0.5, 0.1), (100.0, 0.7, 0.2)]
+        );
+    }
+
+    #[test]
+    fn a_fixed_x_range_changes_the_picture() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("plot.png");
+        let curve = Curve {
+            label: "run".into(),
+            points: vec![(0.0, 0.5), (100.0, 0.7)],
+        };
+        draw(
+            std::slice::from_ref(&curve),
+            &[],
+            Axes::default(),
+            (300, 200),
+            &out,
+        )
+        .unwrap();
+        let free = std::fs::read(&out).unwrap();
+        let wide = Axes {
+            x: Some((0.0, 1000.0)),
+            y: None,
+        };
+        draw(&[curve], &[], wide, (300, 200), &out).unwrap();
+        assert_ne!(free, std::fs::read(&out).unwrap());
     }
 
     #[test]
