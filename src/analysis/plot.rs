@@ -526,10 +526,23 @@ mod tests {
         )
         .unwrap();
         let with_reference = std::fs::read(&out).unwrap();
-        draw(&[curve], &[], Axes::default(), (300, 200), &out).unwrap();
+        draw(
+            std::slice::from_ref(&curve),
+            &[],
+            Axes::default(),
+            (300, 200),
+            &out,
+        )
+        .unwrap();
         let without = std::fs::read(&out).unwrap();
         assert!(with_reference.starts_with(b"\x89PNG"));
         assert_ne!(with_reference, without, "the reference changes the picture");
+        let wide = Axes {
+            x: Some((0.0, 1000.0)),
+            y: None,
+        };
+        draw(&[curve], &[], wide, (300, 200), &out).unwrap();
+        assert_ne!(without, std::fs::read(&out).unwrap(), "a fixed x range");
         draw(&[], &[reference], Axes::default(), (300, 200), &out).unwrap();
         assert!(draw(&[], &[], Axes::default(), (300, 200), &out).is_err());
     }
@@ -552,31 +565,6 @@ mod tests {
             clip_x(&band, |p| p.0, lerp3, (0.0, 100.0)),
             [(0.0, 0.5, 0.1), (100.0, 0.7, 0.2)]
         );
-    }
-
-    #[test]
-    fn a_fixed_x_range_changes_the_picture() {
-        let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("plot.png");
-        let curve = Curve {
-            label: "run".into(),
-            points: vec![(0.0, 0.5), (100.0, 0.7)],
-        };
-        draw(
-            std::slice::from_ref(&curve),
-            &[],
-            Axes::default(),
-            (300, 200),
-            &out,
-        )
-        .unwrap();
-        let free = std::fs::read(&out).unwrap();
-        let wide = Axes {
-            x: Some((0.0, 1000.0)),
-            y: None,
-        };
-        draw(&[curve], &[], wide, (300, 200), &out).unwrap();
-        assert_ne!(free, std::fs::read(&out).unwrap());
     }
 
     #[test]
