@@ -133,7 +133,12 @@ fn by_actor(episodes: &[Episode]) -> BTreeMap<String, Vec<u64>> {
 async fn replay_and_actors_survive_kills_and_restarts() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let replay = start_replay(dir.path(), &endpoint, RUN, &[]);
+    // Nothing may be evicted, or no actor's ids are a prefix: two unpaced actors of an optimised
+    // build on a fast CPU pass the default million transitions within the test.
+    let capacity: u64 = 1_000_000_000;
+    let capacity_flag = capacity.to_string();
+    let keep_all = ["--capacity", capacity_flag.as_str()];
+    let replay = start_replay(dir.path(), &endpoint, RUN, &keep_all);
     let a1 = start_actor(
         dir.path(),
         &endpoint,
@@ -222,7 +227,7 @@ async fn replay_and_actors_survive_kills_and_restarts() {
     );
 
     // On disk: every episode whole, each actor's ids a gap-free prefix (nothing partial).
-    let stored = tap_replay::server::read_stored(&dir.path().join("replay"), 1_000_000).unwrap();
+    let stored = tap_replay::server::read_stored(&dir.path().join("replay"), capacity).unwrap();
     assert_eq!(stored.len() as u64, settled.episodes_stored);
     for (actor, mut ids) in by_actor(&stored) {
         ids.sort_unstable();
@@ -232,7 +237,7 @@ async fn replay_and_actors_survive_kills_and_restarts() {
     assert!(stored.iter().all(|e| e.steps == 16 && e.terminated[15]));
 
     // Restart from the checkpoint: everything is back.
-    let replay = start_replay(dir.path(), &endpoint, RUN, &[]);
+    let replay = start_replay(dir.path(), &endpoint, RUN, &keep_all);
     let back = wait_stats(
         &endpoint,
         RUN,
