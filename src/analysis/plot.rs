@@ -149,8 +149,8 @@ fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
 
 /// `tap plot`: the runs' curves (and the references) as one PNG.
 pub fn run(args: PlotArgs) -> Result<()> {
-    let mut curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
-    let mut references = args.reference.load()?;
+    let curves = run_curves(&args.runs, &args.metrics, args.smooth)?;
+    let references = args.reference.load()?;
     let x_range = match args.x_range.as_deref() {
         None => None,
         Some(&[lo, hi]) if lo.is_finite() && hi.is_finite() && lo < hi => Some((lo, hi)),
@@ -160,16 +160,6 @@ pub fn run(args: PlotArgs) -> Result<()> {
             )))
         }
     };
-    if let Some(range) = x_range {
-        for curve in &mut curves {
-            curve.points = clip_x(&curve.points, |p| p.0, lerp2, range);
-        }
-        curves.retain(|c| !c.points.is_empty());
-        for reference in &mut references {
-            reference.points = clip_x(&reference.points, |p| p.0, lerp3, range);
-        }
-        references.retain(|r| !r.points.is_empty());
-    }
     draw(
         &curves,
         &references,
@@ -255,7 +245,8 @@ pub fn run_curves(runs: &[PathBuf], metrics: &[String], window: usize) -> Result
 }
 
 /// Draws `curves` and, dashed over their bands, `references` into the PNG `out` (see the
-/// module doc); an axis that `axes` leaves free spans both (the x axis from 0 at most).
+/// module doc); a fixed x range cuts the lines at its edges, and an axis that `axes` leaves
+/// free spans what is drawn (the x axis from 0 at most).
 pub fn draw(
     curves: &[Curve],
     references: &[ReferenceCurve],
@@ -264,6 +255,29 @@ pub fn draw(
     out: &Path,
 ) -> Result<()> {
     use plotters::prelude::*;
+    // A fixed x range cuts every line at its edges, so the free y axis fits what is inside.
+    let (curves, references) = match axes.x {
+        None => (curves.to_vec(), references.to_vec()),
+        Some(range) => (
+            curves
+                .iter()
+                .map(|c| Curve {
+                    label: c.label.clone(),
+                    points: clip_x(&c.points, |p| p.0, lerp2, range),
+                })
+                .filter(|c| !c.points.is_empty())
+                .collect(),
+            references
+                .iter()
+                .map(|r| ReferenceCurve {
+                    name: r.name.clone(),
+                    points: clip_x(&r.points, |p| p.0, lerp3, range),
+                })
+                .filter(|r| !r.points.is_empty())
+                .collect(),
+        ),
+    };
+    let (curves, references) = (curves.as_slice(), references.as_slice());
     if curves.is_empty() && references.is_empty() {
         return Err(AnalysisError::Usage(
             "nothing to plot: no run has the metrics asked for, and no reference is given".into(),
