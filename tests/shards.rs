@@ -28,11 +28,12 @@ fn shard_behind(dir: &Path, endpoint: &str, run: &str, shard: Shard, extra: &[&s
         storage.to_str().expect("utf-8 path"),
         "--shard",
         &spec,
-        "--stats-secs",
-        "0.2",
         "--checkpoint-secs",
         "0.5",
     ];
+    if !extra.contains(&"--stats-secs") {
+        args.extend_from_slice(&["--stats-secs", "0.2"]);
+    }
     args.extend_from_slice(extra);
     Proc::spawn(&format!("replay-{}", shard.index()), dir, &args)
 }
@@ -202,6 +203,8 @@ async fn the_rate_limiter_counts_the_sum_of_the_shards() {
     let dir = tempfile::tempdir().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
+    // Stats every 20 ms: a shard's view of its peers is that old, and what fast actors insert
+    // in that time is what the sum can overshoot by.
     let limiter = [
         "--samples-per-insert",
         "1",
@@ -209,6 +212,8 @@ async fn the_rate_limiter_counts_the_sum_of_the_shards() {
         "150",
         "--error-buffer",
         "30",
+        "--stats-secs",
+        "0.02",
     ];
     let shards = Shard::all(3).unwrap();
     let _replays: Vec<Proc> = shards
@@ -239,8 +244,8 @@ async fn the_rate_limiter_counts_the_sum_of_the_shards() {
     };
     let s = settled("inserts to stop");
     // Each shard may grant, beyond the sum, what its peers inserted since their last stats
-    // (a tenth of a second of full-speed actors); shards that limited only themselves would
-    // let three times the window in.
+    // (20 ms of full-speed actors); shards that limited only themselves would let three times
+    // the window in.
     let single = 150 + 30;
     assert!(
         (single..2 * single).contains(&s.episodes_inserted),

@@ -311,6 +311,8 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
                 "agent.ppo.epochs=2",
                 "eval.episodes=16",
                 "eval.every_s=2.0",
+                // No row falls due during the run: its metrics are the closing row's.
+                "run.metrics_every_s=1e6",
             ],
         ]
         .concat(),
@@ -318,7 +320,8 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
     );
     let log = &t.log;
     let csv = t.csv();
-    // PPO's own numbers, finite, from several iterations.
+    // PPO's own numbers, finite, averaged over the run's iterations in the row written when
+    // it stopped.
     for name in ["losses/value", "charts/approx_kl", "charts/clip_fraction"] {
         let values = metric(&csv, name);
         assert!(!values.is_empty(), "no {name}:\n{log}");
@@ -343,25 +346,43 @@ fn a_ppo_run_trains_on_policy_through_the_loop() {
 /// episodes per wait to hear from the replay again, not for the whole iteration.
 #[test]
 fn actors_wait_out_long_on_policy_iterations() {
-    let t = TrainRun::new(
-        "circle_square_ppo",
-        "it-ppo-slow",
-        &[
-            &SMALL_TRANSFORMER[..],
+    // Epochs enough for iterations past the wait on this machine and build: a run whose
+    // iterations were quicker goes again with proportionally more.
+    let mut epochs = 400.0_f64;
+    let (t, update_ms) = loop {
+        let epochs_set = format!("agent.ppo.epochs={epochs}");
+        let t = TrainRun::new(
+            "circle_square_ppo",
+            "it-ppo-slow",
             &[
-                "task.id=\"circle-square-easy\"",
-                "task.total_env_steps=1536",
-                "task.envs_per_actor=4",
-                "agent.batch_episodes=16",
-                "agent.ppo.minibatch_episodes=16",
-                "agent.ppo.epochs=400",
-                "eval.episodes=8",
-                "eval.every_s=600.0",
-            ],
-        ]
-        .concat(),
-        Duration::from_secs(600),
-    );
+                &SMALL_TRANSFORMER[..],
+                &[
+                    "task.id=\"circle-square-easy\"",
+                    "task.total_env_steps=1536",
+                    "task.envs_per_actor=4",
+                    "agent.batch_episodes=16",
+                    "agent.ppo.minibatch_episodes=16",
+                    &epochs_set,
+                    "eval.episodes=8",
+                    "eval.every_s=600.0",
+                    // One row per iteration, so the row's time is the iteration's.
+                    "run.metrics_every_s=0",
+                ],
+            ]
+            .concat(),
+            Duration::from_secs(600),
+        );
+        let update_ms = metric(&t.csv(), "timing/update_ms");
+        let longest = update_ms.iter().copied().fold(0.0, f64::max);
+        if longest > 2000.0 {
+            break (t, update_ms);
+        }
+        assert!(
+            epochs < 400.0 * 100.0 && longest > 0.0,
+            "the iterations were too quick to test the wait at {epochs} epochs: {update_ms:?}"
+        );
+        epochs = (epochs * 3000.0 / longest).ceil();
+    };
     let log = &t.log;
     let stopped = log
         .lines()
@@ -377,15 +398,9 @@ fn actors_wait_out_long_on_policy_iterations() {
     let acted = field("env_steps");
     let progress = t.json("checkpoint/progress.json");
     let counted = progress["env_steps"].as_u64().unwrap();
-    let csv = t.csv();
-    let update_ms = metric(&csv, "timing/update_ms");
-    assert!(
-        update_ms.iter().any(|&ms| ms > 2000.0),
-        "the iterations were too quick to test the wait: {update_ms:?}"
-    );
     assert!(
         acted <= 3 * counted,
-        "the actor acted {acted} env steps for a budget of {counted}:\n{log}"
+        "the actor acted {acted} env steps for a budget of {counted} (iterations of {update_ms:?} ms):\n{log}"
     );
 }
 
@@ -401,14 +416,15 @@ fn a_ham_run_trains_on_policy_through_the_loop() {
             "network.lstm_width=64",
             "eval.episodes=16",
             "eval.every_s=2.0",
+            // A row per HAM step, however fast this machine runs them.
+            "run.metrics_every_s=0",
         ],
         Duration::from_secs(600),
     );
     let log = &t.log;
     let csv = t.csv();
-    // HAM's own numbers: the baseline's loss, the share of right final predictions. The
-    // metrics are averaged over each second of training, so how many rows a run writes depends
-    // on the machine; how many HAM steps it took is in the weights version (one per step).
+    // HAM's own numbers: the baseline's loss, the share of right final predictions, one row
+    // per step; how many steps it took is also in the weights version (one per step).
     for name in ["losses/value", "losses/actor", "train/final_correct"] {
         let values = metric(&csv, name);
         assert!(!values.is_empty(), "no {name}:\n{log}");
@@ -428,11 +444,12 @@ fn a_ham_run_trains_on_policy_through_the_loop() {
         (0.25..=0.8).contains(&mean) && correct.windows(2).any(|w| w[0] != w[1]),
         "{correct:?}"
     );
-    // The learning rate decays from 8e-4 towards 3.7358e-4 with the run's progress: below its
-    // start from the first step on (the first batch already moved the progress), never rising.
+    // The learning rate decays from 8e-4 to 3.7358e-4 with the run's progress: below its
+    // start from the first step on (the first batch already moved the progress), never rising,
+    // and at its end once the budget is spent.
     let lr = metric(&csv, "charts/lr_actor");
     assert!(
-        lr.iter().all(|&r| r < 8e-4 && r > 3.7358e-4) && lr.windows(2).all(|w| w[1] <= w[0]),
+        lr.iter().all(|r| (3.7358e-4..8e-4).contains(r)) && lr.windows(2).all(|w| w[1] <= w[0]),
         "{lr:?}"
     );
     let lag = metric(&csv, "charts/batch_policy_lag");

@@ -123,6 +123,9 @@ pub struct LearnerConfig {
     /// Shards of the replay (1: unsharded); batches are drawn across them in proportion to
     /// their sizes.
     pub replay_shards: u32,
+    /// How often the update metrics, averaged since the last row, go to `metrics.csv` and
+    /// TensorBoard, and the status goes out (zero: after every update).
+    pub metrics_every: Duration,
 }
 
 /// What the learner did.
@@ -156,6 +159,28 @@ impl Averages {
             .into_iter()
             .map(|(k, (s, n))| (k.to_owned(), s / n.max(1) as f64))
             .collect()
+    }
+
+    fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// Takes the averages, with the update rate, into one row of the log at `updates`, and
+    /// returns them for the status.
+    fn write(
+        &mut self,
+        log: &mut MetricsLog,
+        progress: &Progress,
+        updates: u64,
+        updates_per_s: f64,
+    ) -> Result<BTreeMap<String, f64>> {
+        let mut metrics = self.take();
+        metrics.insert("charts/updates_per_s".into(), updates_per_s);
+        for (k, v) in &metrics {
+            log.write(progress.env_steps, updates, k, *v)?;
+        }
+        log.flush()?;
+        Ok(metrics)
     }
 }
 
@@ -343,17 +368,12 @@ pub async fn run(
                 }
             }
         }
-        if status_at.elapsed() >= Duration::from_secs(1) {
+        if status_at.elapsed() >= config.metrics_every {
             updates_per_s =
                 (updates - updates_at_status) as f64 / status_at.elapsed().as_secs_f64();
             status_at = Instant::now();
             updates_at_status = updates;
-            let mut metrics = averages.take();
-            metrics.insert("charts/updates_per_s".into(), updates_per_s);
-            for (k, v) in &metrics {
-                log.write(progress.env_steps, updates, k, *v)?;
-            }
-            log.flush()?;
+            let metrics = averages.write(&mut log, &progress, updates, updates_per_s)?;
             let status = LearnerStatus {
                 updates,
                 env_steps: progress.env_steps,
@@ -369,18 +389,29 @@ pub async fn run(
             }
         }
     }
+    // The rate of the last row is over the updates alone, not the closing checkpoints.
+    let last_window_s = status_at.elapsed().as_secs_f64();
     save_checkpoint(&config.dir, &agent, &progress)?;
     // Final weights, so evaluation sees the last update.
     let weights = next_weights(&agent, &config, &mut progress)?;
     last_broadcast.put(weights).await?;
     save_checkpoint(&config.dir, &agent, &progress)?;
     let finished = progress.env_steps >= config.total_env_steps;
+    // The updates since the last row get theirs too: a run shorter than one period would
+    // otherwise leave no metrics at all.
+    let updates = agent.updates();
+    let metrics = if averages.is_empty() {
+        BTreeMap::new()
+    } else {
+        updates_per_s = (updates - updates_at_status) as f64 / last_window_s.max(1e-9);
+        averages.write(&mut log, &progress, updates, updates_per_s)?
+    };
     let status = LearnerStatus {
-        updates: agent.updates(),
+        updates,
         env_steps: progress.env_steps,
         updates_per_s,
         weights_version: progress.weights_version,
-        metrics: averages.take(),
+        metrics,
         finished,
         rejected,
     };

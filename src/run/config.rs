@@ -108,6 +108,11 @@ pub struct RunSection {
     /// evaluators) and libtorch's default (every core) for `tap learner`.
     #[serde(default)]
     pub torch_threads: usize,
+    /// Seconds between the learner's rows of update metrics (each the average since the row
+    /// before) in `metrics.csv` and TensorBoard, and between its status messages; 0 writes a
+    /// row after every update. The run's last updates get a row when it stops.
+    #[serde(default = "default_metrics_every_s")]
+    pub metrics_every_s: f64,
 }
 
 /// `[task]`
@@ -274,6 +279,9 @@ impl Default for EvalSection {
     }
 }
 
+fn default_metrics_every_s() -> f64 {
+    1.0
+}
 fn default_dir() -> PathBuf {
     PathBuf::from("runs")
 }
@@ -367,7 +375,15 @@ impl TrainConfig {
             .task
             .stop_at_env_steps
             .is_none_or(|s| (1..=self.task.total_env_steps).contains(&s));
-        let checks: [(&str, bool); 18] = [
+        let checks: [(&str, bool); 20] = [
+            (
+                "run.metrics_every_s",
+                std::time::Duration::try_from_secs_f64(self.run.metrics_every_s).is_ok(),
+            ),
+            (
+                "eval.every_s",
+                std::time::Duration::try_from_secs_f64(self.eval.every_s).is_ok(),
+            ),
             (
                 "replay.shards",
                 (1..=tap_proto::keys::MAX_SHARDS).contains(&self.replay.shards),
@@ -492,6 +508,18 @@ mod tests {
     fn assert_refused(set: &str, field: &str) {
         let err = TrainConfig::parse(CROSSQ, &[set.to_owned()]).unwrap_err();
         assert!(format!("{err:#}").contains(field), "{set}: {err:#}");
+    }
+
+    #[test]
+    fn periods_are_durations() {
+        let c = TrainConfig::parse(CROSSQ, &[]).unwrap();
+        assert_eq!(c.run.metrics_every_s, 1.0);
+        let c = TrainConfig::parse(CROSSQ, &["run.metrics_every_s=0".into()]).unwrap();
+        assert_eq!(c.run.metrics_every_s, 0.0);
+        for bad in ["-1", "nan", "inf", "1e300"] {
+            assert_refused(&format!("run.metrics_every_s={bad}"), "run.metrics_every_s");
+            assert_refused(&format!("eval.every_s={bad}"), "eval.every_s");
+        }
     }
 
     #[test]
