@@ -141,46 +141,61 @@ pub struct LearnerReport {
     pub last_eval: Option<EvalReport>,
 }
 
-/// Averages of metrics since the last flush.
-#[derive(Default)]
-struct Averages(BTreeMap<&'static str, (f64, u64)>);
+/// The update metrics since the last row of the log: their sums, and when and at which update
+/// the window opened, for the row's averages and update rate.
+struct MetricsWindow {
+    sums: BTreeMap<&'static str, (f64, u64)>,
+    since: Instant,
+    updates_at_start: u64,
+}
 
-impl Averages {
+impl MetricsWindow {
+    fn new(updates: u64) -> Self {
+        Self {
+            sums: BTreeMap::new(),
+            since: Instant::now(),
+            updates_at_start: updates,
+        }
+    }
+
     fn add(&mut self, m: &crate::agent::Metrics) {
         for (k, v) in m {
-            let e = self.0.entry(k).or_default();
+            let e = self.sums.entry(k).or_default();
             e.0 += v;
             e.1 += 1;
         }
     }
 
-    fn take(&mut self) -> BTreeMap<String, f64> {
-        std::mem::take(&mut self.0)
-            .into_iter()
-            .map(|(k, (s, n))| (k.to_owned(), s / n.max(1) as f64))
-            .collect()
+    fn elapsed(&self) -> Duration {
+        self.since.elapsed()
     }
 
     fn is_empty(&self) -> bool {
-        self.0.is_empty()
+        self.sums.is_empty()
     }
 
-    /// Takes the averages, with the update rate, into one row of the log at `updates`, and
-    /// returns them for the status.
-    fn write(
+    /// Writes the window's averages and its update rate over `length` as one row of the log at
+    /// `updates`, opens the next window, and returns the row and the rate for the status.
+    fn write_row(
         &mut self,
         log: &mut MetricsLog,
-        progress: &Progress,
+        env_steps: u64,
         updates: u64,
-        updates_per_s: f64,
-    ) -> Result<BTreeMap<String, f64>> {
-        let mut metrics = self.take();
+        length: Duration,
+    ) -> Result<(BTreeMap<String, f64>, f64)> {
+        let updates_per_s =
+            (updates - self.updates_at_start) as f64 / length.as_secs_f64().max(1e-9);
+        let mut metrics: BTreeMap<String, f64> = std::mem::take(&mut self.sums)
+            .into_iter()
+            .map(|(k, (s, n))| (k.to_owned(), s / n.max(1) as f64))
+            .collect();
         metrics.insert("charts/updates_per_s".into(), updates_per_s);
         for (k, v) in &metrics {
-            log.write(progress.env_steps, updates, k, *v)?;
+            log.write(env_steps, updates, k, *v)?;
         }
         log.flush()?;
-        Ok(metrics)
+        *self = Self::new(updates);
+        Ok((metrics, updates_per_s))
     }
 }
 
@@ -266,9 +281,7 @@ pub async fn run(
     };
     let mut sampler = client::ShardedSampler::new(&keys, config.replay_shards, config.seed)
         .map_err(|e| LearnerError::Config(format!("replay_shards: {e}")))?;
-    let mut averages = Averages::default();
-    let mut status_at = Instant::now();
-    let mut updates_at_status = agent.updates();
+    let mut window = MetricsWindow::new(agent.updates());
     let mut updates_per_s = 0.0;
     tokio::pin!(shutdown);
     let on_policy = config.agent.algorithm.is_on_policy();
@@ -338,7 +351,7 @@ pub async fn run(
             "charts/batch_policy_lag",
             progress.weights_version.saturating_sub(oldest) as f64,
         );
-        averages.add(&metrics);
+        window.add(&metrics);
         let updates = agent.updates();
         if progress.weights_version == 0
             || on_policy
@@ -368,12 +381,10 @@ pub async fn run(
                 }
             }
         }
-        if status_at.elapsed() >= config.metrics_every {
-            updates_per_s =
-                (updates - updates_at_status) as f64 / status_at.elapsed().as_secs_f64();
-            status_at = Instant::now();
-            updates_at_status = updates;
-            let metrics = averages.write(&mut log, &progress, updates, updates_per_s)?;
+        if window.elapsed() >= config.metrics_every {
+            let metrics;
+            (metrics, updates_per_s) =
+                window.write_row(&mut log, progress.env_steps, updates, window.elapsed())?;
             let status = LearnerStatus {
                 updates,
                 env_steps: progress.env_steps,
@@ -390,7 +401,7 @@ pub async fn run(
         }
     }
     // The rate of the last row is over the updates alone, not the closing checkpoints.
-    let last_window_s = status_at.elapsed().as_secs_f64();
+    let last_window = window.elapsed();
     save_checkpoint(&config.dir, &agent, &progress)?;
     // Final weights, so evaluation sees the last update.
     let weights = next_weights(&agent, &config, &mut progress)?;
@@ -400,11 +411,13 @@ pub async fn run(
     // The updates since the last row get theirs too: a run shorter than one period would
     // otherwise leave no metrics at all.
     let updates = agent.updates();
-    let metrics = if averages.is_empty() {
+    let metrics = if window.is_empty() {
         BTreeMap::new()
     } else {
-        updates_per_s = (updates - updates_at_status) as f64 / last_window_s.max(1e-9);
-        averages.write(&mut log, &progress, updates, updates_per_s)?
+        let metrics;
+        (metrics, updates_per_s) =
+            window.write_row(&mut log, progress.env_steps, updates, last_window)?;
+        metrics
     };
     let status = LearnerStatus {
         updates,
