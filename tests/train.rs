@@ -169,6 +169,9 @@ fn a_short_training_run_learns_and_evaluates() {
         "the evaluation beats chance (0.5) clearly: {final_accuracy}"
     );
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
+    // Two classes: a correct-class probability above 1/2 is the argmax.
+    assert_eq!(eval["final_above_chance"].as_f64(), Some(final_accuracy));
+    assert_eq!(eval["per_step_above_chance"], eval["per_step_accuracy"]);
     let evals = metric(&csv, "eval/avg_accuracy");
     assert!(
         !evals.is_empty(),
@@ -193,7 +196,9 @@ fn a_short_training_run_learns_and_evaluates() {
     );
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
-        text.contains("average accuracy") && text.contains("p(correct)"),
+        text.contains("average accuracy")
+            && text.contains("p(correct)")
+            && text.contains("above chance"),
         "{text}"
     );
     let again = t.json("eval.json");
@@ -236,6 +241,21 @@ fn a_tactile_mnist_smoke_run_goes_through_the_loop() {
     let eval = t.json("eval.json");
     assert_eq!(eval["episodes"], 8);
     assert_eq!(eval["per_step_accuracy"].as_array().unwrap().len(), 16);
+    // Ten classes: the argmax class has a probability of at least 1/10, so the official
+    // curves' accuracy is never below the argmax one.
+    let per_step = |k: &str| -> Vec<f64> {
+        let v = eval[k].as_array().unwrap_or_else(|| panic!("{k} missing"));
+        v.iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let (argmax, above) = (
+        per_step("per_step_accuracy"),
+        per_step("per_step_above_chance"),
+    );
+    assert_eq!(above.len(), 16);
+    assert!(
+        argmax.iter().zip(&above).all(|(a, b)| b >= a),
+        "{argmax:?} {above:?}"
+    );
 }
 
 #[test]

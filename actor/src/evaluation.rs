@@ -1,6 +1,7 @@
 //! Evaluation: run a policy on a task's evaluation split and score its predictions step by
 //! step (average and final accuracy, per-step accuracy and correct-label probability as in the
-//! paper's Fig. 5; MSE for regression tasks).
+//! paper's Fig. 5, and the share of correct-label probabilities above chance that the official
+//! curves call accuracy; MSE for regression tasks).
 
 use crate::env::{registry, EnvEvent, Split, VectorEnv};
 use crate::error::{ActorError, Result};
@@ -85,6 +86,7 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
     let mut count = vec![0f64; steps];
     let mut correct = vec![0f64; steps];
     let mut prob = vec![0f64; steps];
+    let mut above_chance = vec![0f64; steps];
     let mut sq = vec![0f64; steps];
     let mut position_err = vec![0f64; steps];
     let mut angle_err = vec![0f64; steps];
@@ -105,7 +107,10 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
                         .max_by(|&i, &j| pred[i].total_cmp(&pred[j]))
                         .unwrap_or(0);
                     correct[t] += f64::from(u8::from(best == label));
-                    prob[t] += lp[label].exp();
+                    let p_label = lp[label].exp();
+                    prob[t] += p_label;
+                    // ap-gym 0.5.0's `accuracy`: `softmax(prediction)[target] > 1 / K`.
+                    above_chance[t] += f64::from(u8::from(p_label > 1.0 / p as f64));
                     loss_sum -= lp[label];
                 }
                 Targets::Regression { dim, values } => {
@@ -139,6 +144,9 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
             let n = report.per_step_accuracy.len().max(1) as f64;
             report.avg_accuracy = Some(report.per_step_accuracy.iter().sum::<f64>() / n);
             report.final_accuracy = report.per_step_accuracy.last().copied();
+            report.per_step_above_chance = per_step(&above_chance);
+            report.avg_above_chance = Some(report.per_step_above_chance.iter().sum::<f64>() / n);
+            report.final_above_chance = report.per_step_above_chance.last().copied();
         }
         Some(Targets::Regression { .. }) => {
             report.per_step_mse = per_step(&sq);
@@ -199,5 +207,34 @@ mod tests {
         assert!((r.per_step_correct_prob[0] - (p_wrong + p_e2) / 2.0).abs() < 1e-6);
         assert!((r.per_step_correct_prob[1] - (0.75 + p_e2) / 2.0).abs() < 1e-6);
         assert!((r.avg_base_return + 1.0).abs() < 1e-9);
+        // Two classes: above chance is the argmax accuracy.
+        assert_eq!(r.per_step_above_chance, r.per_step_accuracy);
+    }
+
+    /// Three classes: a correct label's probability can beat 1/3 without being the largest,
+    /// and the official curves count that as correct.
+    #[test]
+    fn above_chance_counts_what_argmax_does_not() {
+        let three = |preds: Vec<f32>, label: u32| {
+            let mut e = episode(preds, label);
+            e.prediction_dim = 3;
+            e.targets = Targets::Class {
+                num_classes: 3,
+                labels: vec![label; 2],
+            };
+            e
+        };
+        // Label 0. Step 0: p = e / (e + e^2 + 1) = 0.24, below 1/3, and not the largest.
+        // Step 1: p = e / (e + e^1.2 + e^-3) = 0.45, above 1/3, and still not the largest.
+        let e1 = three(vec![1.0, 2.0, 0.0, 1.0, 1.2, -3.0], 0);
+        // Label 2. Step 0: the largest. Step 1: p = 1 / (e^3 + 2) = 0.045.
+        let e2 = three(vec![0.0, 0.0, 5.0, 3.0, 0.0, 0.0], 2);
+        let r = score("t", 1, &[e1, e2]);
+        assert_eq!(r.per_step_accuracy, [0.5, 0.0]);
+        assert_eq!(r.per_step_above_chance, [0.5, 0.5]);
+        assert_eq!(r.final_accuracy, Some(0.0));
+        assert_eq!(r.final_above_chance, Some(0.5));
+        assert_eq!(r.avg_above_chance, Some(0.5));
+        assert_eq!(r.avg_accuracy, Some(0.25));
     }
 }

@@ -501,6 +501,13 @@ pub fn write_eval(
     if let Some(v) = r.final_accuracy {
         log.write(env_steps, updates, "eval/final_accuracy", v)?;
     }
+    // The official curves' accuracy (a correct-label probability above 1/K).
+    if let Some(v) = r.avg_above_chance {
+        log.write(env_steps, updates, "eval/avg_above_chance", v)?;
+    }
+    if let Some(v) = r.final_above_chance {
+        log.write(env_steps, updates, "eval/final_above_chance", v)?;
+    }
     log.write(env_steps, updates, "eval/avg_loss", r.avg_loss)?;
     // Pose tasks: the errors the official Toolbox curves report (`eval_{final,avg}_{lin,ang}`).
     let pose_errors = [
@@ -541,6 +548,8 @@ mod tests {
         let digits = EvalReport {
             avg_accuracy: Some(0.75),
             final_accuracy: Some(0.875),
+            avg_above_chance: Some(0.8),
+            final_above_chance: Some(0.9375),
             ..EvalReport::default()
         };
         write_eval(&mut log, 1280, 9, &digits).unwrap();
@@ -562,5 +571,7 @@ mod tests {
         assert!((value("eval/avg_angle_error_rad")[0].1 - 0.75).abs() < 1e-12);
         assert_eq!(value("eval/final_accuracy"), [(1280, 0.875)]);
         assert!(value("eval/final_accuracy").iter().all(|p| p.0 != 640));
+        assert_eq!(value("eval/avg_above_chance"), [(1280, 0.8)]);
+        assert_eq!(value("eval/final_above_chance"), [(1280, 0.9375)]);
     }
 }

@@ -506,6 +506,19 @@ pub struct EvalReport {
     pub per_step_accuracy: Vec<f64>,
     /// Classification: mean probability of the correct label per step (the paper's Fig. 5).
     pub per_step_correct_prob: Vec<f64>,
+    /// Classification: the share of episodes whose correct label has a probability above 1/K,
+    /// averaged over all steps. This is what ap-gym 0.5.0, the version the official
+    /// implementation pins, logs as `accuracy`, and so what the official curves plot
+    /// (`docs/reference/official-implementation.md`, "Accuracy in the official curves"). For
+    /// K = 2 it equals the argmax accuracy, and for K > 2 it is at least that.
+    #[serde(default)]
+    pub avg_above_chance: Option<f64>,
+    /// Classification: [`EvalReport::avg_above_chance`] at the last step.
+    #[serde(default)]
+    pub final_above_chance: Option<f64>,
+    /// Classification: [`EvalReport::avg_above_chance`] per step (the official `eval_acc_vec`).
+    #[serde(default)]
+    pub per_step_above_chance: Vec<f64>,
     /// Mean prediction loss (cross-entropy or MSE) over all steps.
     pub avg_loss: f64,
     /// Regression: mean squared error per step.

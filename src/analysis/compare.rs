@@ -47,6 +47,9 @@ struct Row {
     wall_s: f64,
     eval_avg: Option<f64>,
     eval_final: Option<f64>,
+    /// The final evaluation's share of correct-class probabilities above 1/K: the official
+    /// curves' accuracy (`docs/reference/official-implementation.md`).
+    eval_final_above_chance: Option<f64>,
     best: Option<f64>,
     last: Option<f64>,
 }
@@ -74,6 +77,7 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         updates,
         eval_avg: eval.as_ref().and_then(|e| e.avg_accuracy),
         eval_final: eval.as_ref().and_then(|e| e.final_accuracy),
+        eval_final_above_chance: eval.as_ref().and_then(|e| e.final_above_chance),
         best: curve.iter().map(|p| p.1).reduce(f64::max),
         last: curve.last().map(|p| p.1),
     })
@@ -114,7 +118,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
     let references = args.reference.load()?;
     let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
     println!(
-        "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+        "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10} {:>10}  {:>8} {:>8}",
         "run",
         "task",
         "system",
@@ -123,12 +127,13 @@ pub fn run(args: CompareArgs) -> Result<()> {
         "wall",
         "eval avg",
         "eval final",
+        "final >1/K",
         "best",
         "last"
     );
     for r in &rows {
         println!(
-            "{:<width$}  {:<14} {:<15} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10}  {:>8} {:>8}",
+            "{:<width$}  {:<14} {:<15} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10} {:>10}  {:>8} {:>8}",
             r.run,
             r.task,
             r.system,
@@ -137,13 +142,15 @@ pub fn run(args: CompareArgs) -> Result<()> {
             wall(r.wall_s),
             cell(r.eval_avg),
             cell(r.eval_final),
+            cell(r.eval_final_above_chance),
             cell(r.best),
             cell(r.last)
         );
     }
     println!(
-        "(eval avg / final: the run's final evaluation, eval.json; best / last: `{}` during \
-         training)",
+        "(eval avg / final: the run's final evaluation, eval.json, argmax accuracy; final >1/K: \
+         its share of correct-class probabilities above 1/K, the official curves' accuracy; \
+         best / last: `{}` during training)",
         args.metric
     );
     for line in seed_lines(&rows) {
@@ -154,12 +161,12 @@ pub fn run(args: CompareArgs) -> Result<()> {
     }
     if let Some(path) = &args.csv {
         let mut out = String::from(
-            "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,best,last\n",
+            "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,eval_final_above_chance,best,last\n",
         );
         let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
         for r in &rows {
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{}\n",
                 r.run,
                 r.task,
                 r.system,
@@ -168,6 +175,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
                 r.wall_s,
                 opt(r.eval_avg),
                 opt(r.eval_final),
+                opt(r.eval_final_above_chance),
                 opt(r.best),
                 opt(r.last)
             ));
@@ -281,6 +289,7 @@ mod tests {
         let report = tap_proto::EvalReport {
             avg_accuracy: Some(0.55),
             final_accuracy: Some(0.6),
+            final_above_chance: Some(0.7),
             ..Default::default()
         };
         std::fs::write(dir.join("eval.json"), serde_json::to_vec(&report).unwrap()).unwrap();
@@ -295,6 +304,7 @@ mod tests {
         );
         assert_eq!((row.best, row.last), (Some(0.75), Some(0.625)));
         assert_eq!((row.eval_avg, row.eval_final), (Some(0.55), Some(0.6)));
+        assert_eq!(row.eval_final_above_chance, Some(0.7));
         assert_eq!(wall(3.0 * 3600.0 + 5.0 * 60.0), "3h05");
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(

@@ -51,14 +51,24 @@ pub fn evaluate_run(run: &RunDir, config: &TrainConfig, episodes: usize) -> Resu
             "  average accuracy {avg:.4}   final accuracy {fin:.4}   mean loss {:.4}",
             report.avg_loss
         );
-        println!("  {:>4}  {:>9}  {:>12}", "step", "accuracy", "p(correct)");
+        if let (Some(avg), Some(fin)) = (report.avg_above_chance, report.final_above_chance) {
+            println!(
+                "  above chance, the official curves' accuracy: average {avg:.4}   final {fin:.4}"
+            );
+        }
+        println!(
+            "  {:>4}  {:>9}  {:>12}  {:>12}",
+            "step", "accuracy", "p(correct)", "above chance"
+        );
         for (t, (a, p)) in report
             .per_step_accuracy
             .iter()
             .zip(&report.per_step_correct_prob)
             .enumerate()
         {
-            println!("  {:>4}  {:>9.4}  {:>12.4}", t + 1, a, p);
+            let above = report.per_step_above_chance.get(t).copied();
+            let above = above.map_or("-".to_owned(), |v| format!("{v:.4}"));
+            println!("  {:>4}  {:>9.4}  {:>12.4}  {:>12}", t + 1, a, p, above);
         }
     } else {
         println!("  mean squared error {:.5}", report.avg_loss);
