@@ -74,6 +74,15 @@ fn log_softmax(logits: &[f32]) -> Vec<f64> {
     logits.iter().map(|&x| x as f64 - max - sum.ln()).collect()
 }
 
+/// The mean over the steps of a per-step score, and its value at the last step.
+fn avg_and_final(per_step: &[f64]) -> (Option<f64>, Option<f64>) {
+    let n = per_step.len().max(1) as f64;
+    (
+        Some(per_step.iter().sum::<f64>() / n),
+        per_step.last().copied(),
+    )
+}
+
 /// Scores episodes whose predictions the actor recorded.
 pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalReport {
     let steps = episodes.iter().map(|e| e.steps as usize).max().unwrap_or(0);
@@ -141,12 +150,10 @@ pub fn score(task: &str, policy_version: u64, episodes: &[Episode]) -> EvalRepor
         Some(Targets::Class { .. }) => {
             report.per_step_accuracy = per_step(&correct);
             report.per_step_correct_prob = per_step(&prob);
-            let n = report.per_step_accuracy.len().max(1) as f64;
-            report.avg_accuracy = Some(report.per_step_accuracy.iter().sum::<f64>() / n);
-            report.final_accuracy = report.per_step_accuracy.last().copied();
             report.per_step_above_chance = per_step(&above_chance);
-            report.avg_above_chance = Some(report.per_step_above_chance.iter().sum::<f64>() / n);
-            report.final_above_chance = report.per_step_above_chance.last().copied();
+            (report.avg_accuracy, report.final_accuracy) = avg_and_final(&report.per_step_accuracy);
+            (report.avg_above_chance, report.final_above_chance) =
+                avg_and_final(&report.per_step_above_chance);
         }
         Some(Targets::Regression { .. }) => {
             report.per_step_mse = per_step(&sq);

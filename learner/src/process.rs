@@ -495,18 +495,18 @@ pub fn write_eval(
     updates: u64,
     r: &EvalReport,
 ) -> Result<()> {
-    if let Some(v) = r.avg_accuracy {
-        log.write(env_steps, updates, "eval/avg_accuracy", v)?;
-    }
-    if let Some(v) = r.final_accuracy {
-        log.write(env_steps, updates, "eval/final_accuracy", v)?;
-    }
-    // The official curves' accuracy (a correct-label probability above 1/K).
-    if let Some(v) = r.avg_above_chance {
-        log.write(env_steps, updates, "eval/avg_above_chance", v)?;
-    }
-    if let Some(v) = r.final_above_chance {
-        log.write(env_steps, updates, "eval/final_above_chance", v)?;
+    // Classification: the argmax accuracy, and the official curves' (a correct-label
+    // probability above 1/K).
+    let accuracies = [
+        ("eval/avg_accuracy", r.avg_accuracy),
+        ("eval/final_accuracy", r.final_accuracy),
+        ("eval/avg_above_chance", r.avg_above_chance),
+        ("eval/final_above_chance", r.final_above_chance),
+    ];
+    for (name, value) in accuracies {
+        if let Some(v) = value {
+            log.write(env_steps, updates, name, v)?;
+        }
     }
     log.write(env_steps, updates, "eval/avg_loss", r.avg_loss)?;
     // Pose tasks: the errors the official Toolbox curves report (`eval_{final,avg}_{lin,ang}`).
