@@ -560,6 +560,94 @@ fn a_dataset_in_the_reference_schema_loads_by_split() {
     assert!(m.contains("train-00000-of-00001.parquet"), "{m}");
 }
 
+/// `good` damaged every way a short test can: each truncation, and 3,000 copies with one byte
+/// overwritten at a random place (headers, counts, lengths and payload each get hit).
+fn damaged_copies(good: &[u8]) -> Vec<(String, Vec<u8>)> {
+    use rand::{Rng, SeedableRng};
+    let mut copies: Vec<(String, Vec<u8>)> = (0..good.len())
+        .map(|n| (format!("cut to {n} bytes"), good[..n].to_vec()))
+        .collect();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+    for _ in 0..3000 {
+        let mut bytes = good.to_vec();
+        let at = rng.gen_range(0..bytes.len());
+        let value: u8 = rng.gen();
+        bytes[at] = value;
+        copies.push((format!("byte {at} set to {value}"), bytes));
+    }
+    copies
+}
+
+/// Writes each damaged copy of `file`'s good bytes to `file` and loads it: each is refused with
+/// an error naming the file, or loads (a changed coordinate can still make a good mesh), and
+/// none panics.
+fn damage_is_refused<T>(file: &Path, load: impl Fn() -> Result<T, ObjectError>) {
+    let good = std::fs::read(file).unwrap();
+    assert!(load().is_ok(), "the undamaged file loads");
+    let name = file.file_name().unwrap().to_string_lossy().into_owned();
+    let mut refused = 0;
+    for (what, bytes) in damaged_copies(&good) {
+        std::fs::write(file, &bytes).unwrap();
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(&load)) {
+            Err(_) => panic!("{name}, {what}: the reader panicked"),
+            Ok(Err(e)) => {
+                let m = e.to_string();
+                assert!(m.contains(&name), "{name}, {what}: {m}");
+                refused += 1;
+            }
+            Ok(Ok(_)) => {}
+        }
+    }
+    // At least every truncation short of the whole file.
+    assert!(refused >= good.len() / 2, "{name}: only {refused} refused");
+}
+
+#[test]
+fn a_damaged_dataset_file_is_an_error_naming_it_never_a_crash() {
+    let dir = temp();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let file = data.join("train-00000-of-00001.parquet");
+    let bar = |len: f64| cuboid([-len / 2.0, -0.003, 0.0], [len / 2.0, 0.003, 0.005]);
+    write_dataset(&file, &[("a", 3, bar(0.02)), ("b", 8, bar(0.05))]);
+    damage_is_refused(&file, || objects::load(dir.path(), "train", limits()));
+}
+
+/// A binary STL (80-byte header, triangle count, 50 bytes a triangle), the form most tools
+/// write.
+fn write_binary_stl(path: &Path, (v, t): &Mesh) {
+    let mut bytes = vec![0u8; 80];
+    bytes.extend_from_slice(&(t.len() as u32).to_le_bytes());
+    for f in t {
+        bytes.extend_from_slice(&[0u8; 12]);
+        for &k in f {
+            for c in v[k] {
+                bytes.extend_from_slice(&(c as f32).to_le_bytes());
+            }
+        }
+        bytes.extend_from_slice(&[0u8; 2]);
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_damaged_mesh_file_is_an_error_naming_it_never_a_crash() {
+    let dir = temp();
+    let mesh = cuboid([-0.01, -0.01, 0.0], [0.01, 0.01, 0.005]);
+    type Writer = fn(&Path, &Mesh);
+    let writers: [(&str, Writer); 4] = [
+        ("box.obj", write_obj),
+        ("box.stl", write_stl),
+        ("binary.stl", write_binary_stl),
+        ("box.ply", write_ply),
+    ];
+    for (name, write) in writers {
+        let file = dir.path().join(name);
+        write(&file, &mesh);
+        damage_is_refused(&file, || mesh_file::read(&file));
+    }
+}
+
 #[test]
 fn starstruck_scenes_from_a_dataset_stand_where_their_meshes_put_them() {
     use rand_pcg::Pcg64;

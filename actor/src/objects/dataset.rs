@@ -56,7 +56,29 @@ pub fn holds_split(file: &Path, split: &str) -> bool {
 }
 
 /// Every row of `file`, checked; the first bad row is an error naming the file and the row.
+///
+/// The parquet crate's decoders trust lengths and run counts read from the file, and some
+/// damaged files make them panic instead of failing (parquet 57.3.3's RLE decoder indexes past
+/// its buffer; `tests/objects.rs`, `a_damaged_dataset_file_is_an_error_naming_it_never_a_crash`).
+/// Such a panic is this file's error like any other: nothing read from it is kept.
 pub fn read(file: &Path) -> Result<Vec<DatasetObject>, ObjectError> {
+    // Unwind-safe in effect: a panic leaves nothing behind but the reader it drops.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_rows(file))).unwrap_or_else(
+        |panic| {
+            let reason = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "no message".into());
+            Err(ObjectError::Read {
+                path: file.to_owned(),
+                message: format!("damaged parquet file: the reader failed ({reason})"),
+            })
+        },
+    )
+}
+
+fn read_rows(file: &Path) -> Result<Vec<DatasetObject>, ObjectError> {
     let read_error = |message: String| ObjectError::Read {
         path: file.to_owned(),
         message,
