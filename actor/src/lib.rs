@@ -25,6 +25,7 @@
 
 pub mod acting;
 pub mod data;
+mod decoder_panic;
 pub mod delivery;
 pub mod env;
 pub mod error;

@@ -62,18 +62,11 @@ pub fn holds_split(file: &Path, split: &str) -> bool {
 /// its buffer; `tests/objects.rs`, `a_damaged_dataset_file_is_an_error_naming_it_never_a_crash`).
 /// Such a panic is this file's error like any other: nothing read from it is kept.
 pub fn read(file: &Path) -> Result<Vec<DatasetObject>, ObjectError> {
-    // Unwind-safe in effect: a panic leaves nothing behind but the reader it drops.
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_rows(file))).unwrap_or_else(
-        |panic| {
-            let reason = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "no message".into());
-            Err(ObjectError::Read {
-                path: file.to_owned(),
-                message: format!("damaged parquet file: the reader failed ({reason})"),
-            })
+    crate::decoder_panic::refuse_panics(
+        || read_rows(file),
+        |reason| ObjectError::Read {
+            path: file.to_owned(),
+            message: format!("damaged parquet file: the reader failed ({reason})"),
         },
     )
 }

@@ -47,6 +47,14 @@ impl NpyArray {
 
     /// Parses the bytes of a `.npy` file: little-endian f8, f4, i8, i4 or u1 values in C order.
     pub fn parse(bytes: &[u8]) -> Result<Self, NpyError> {
+        // npyz multiplies a header's dimensions unchecked, a panic on a damaged header.
+        crate::decoder_panic::refuse_panics(
+            || Self::parse_unguarded(bytes),
+            |reason| NpyError(format!("not a readable .npy array: {reason}")),
+        )
+    }
+
+    fn parse_unguarded(bytes: &[u8]) -> Result<Self, NpyError> {
         let err = |e: &dyn fmt::Display| NpyError(format!("not a readable .npy array: {e}"));
         let file = npyz::NpyFile::new(bytes).map_err(|e| err(&e))?;
         if file.order() != npyz::Order::C {
@@ -58,7 +66,13 @@ impl NpyArray {
             .map(|&d| usize::try_from(d).map_err(|_| NpyError(format!("dimension {d}"))))
             .collect::<Result<Vec<_>, _>>()?;
         let descr = file.dtype().descr();
-        let count: usize = shape.iter().product();
+        // A damaged header can promise more values than any file holds: checked, and against
+        // the bytes there are, before anything is allocated for them.
+        let count = shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .filter(|&n| n <= bytes.len())
+            .ok_or_else(|| NpyError(format!("shape {shape:?} is larger than the file")))?;
         fn widen<T: npyz::Deserialize>(
             file: npyz::NpyFile<&[u8]>,
             f: fn(T) -> f64,
@@ -144,6 +158,35 @@ mod tests {
         let a = NpyArray::parse(&bytes).unwrap();
         assert_eq!(a.shape, [3]);
         assert_eq!(a.values, [0.0, 1.0, 2.0]);
+    }
+
+    #[test]
+    fn a_damaged_file_is_an_error_not_a_crash() {
+        let good = encode_f32(&[3, 4], &[0.5; 12]);
+        let mut copies: Vec<Vec<u8>> = (0..good.len()).map(|n| good[..n].to_vec()).collect();
+        for at in 0..good.len() {
+            for value in [0u8, b'9', b'(', b',', 0xff] {
+                let mut bytes = good.clone();
+                bytes[at] = value;
+                copies.push(bytes);
+            }
+        }
+        for bytes in &copies {
+            let _ = std::panic::catch_unwind(|| NpyArray::parse(bytes))
+                .unwrap_or_else(|_| panic!("panicked on {:?}", String::from_utf8_lossy(bytes)));
+        }
+        // A header that promises far more values than the file holds, and a shape whose
+        // product overflows.
+        for shape in ["(1000000000000,)", "(4294967296, 4294967296, 4294967296)"] {
+            let header = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape}, }}");
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            let padded = format!("{header:<117}\n");
+            bytes.extend_from_slice(&(padded.len() as u16).to_le_bytes());
+            bytes.extend_from_slice(padded.as_bytes());
+            bytes.extend_from_slice(&[0u8; 64]);
+            let parsed = std::panic::catch_unwind(|| NpyArray::parse(&bytes));
+            assert!(matches!(parsed, Ok(Err(_))), "shape {shape}");
+        }
     }
 
     #[test]
