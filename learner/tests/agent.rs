@@ -429,6 +429,82 @@ fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
 }
 
 #[test]
+fn a_damaged_checkpoint_is_refused_never_loaded_with_other_values() {
+    use tap_learner::checkpoint::{load_checkpoint, save_checkpoint, Progress};
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let run = tap_proto::RunDir::new(dir.path());
+    let new_agent = || {
+        Agent::new(
+            spec(RenormConfig::batch_renorm()),
+            config(Algorithm::Sac),
+            Device::Cpu,
+            3,
+        )
+    };
+    let mut a = new_agent();
+    a.update(&batch(0), 0.1);
+    let progress = Progress {
+        env_steps: 100,
+        weights_version: 1,
+    };
+    save_checkpoint(&run, &a, &progress).unwrap();
+    let good = std::fs::read(run.checkpoint_tensors()).unwrap();
+    let saved: BTreeMap<String, Tensor> = a.state().into_iter().collect();
+    // 40 cuts, and 260 copies with one byte overwritten (an LCG picks where and what).
+    let mut copies: Vec<(String, Vec<u8>)> = (0..40)
+        .map(|k| {
+            (
+                format!("cut at {k}/40"),
+                good[..good.len() * k / 40].to_vec(),
+            )
+        })
+        .collect();
+    let mut state = 12_345u64;
+    for _ in 0..260 {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        let (at, value) = ((state >> 33) as usize % good.len(), (state >> 20) as u8);
+        let mut bytes = good.clone();
+        if bytes[at] == value {
+            continue;
+        }
+        bytes[at] = value;
+        copies.push((format!("byte {at} set to {value}"), bytes));
+    }
+    let mut refused = 0;
+    for (what, bytes) in &copies {
+        std::fs::write(run.checkpoint_tensors(), bytes).unwrap();
+        let mut b = new_agent();
+        match load_checkpoint(&run, &mut b) {
+            Err(e) => {
+                assert!(e.to_string().contains("agent.ot"), "{what}: {e}");
+                refused += 1;
+            }
+            Ok(_) => {
+                // What loads is the checkpoint as saved: a byte the tensors never read.
+                for (name, tensor) in b.state() {
+                    assert!(tensor.equal(&saved[&name]), "{what}: {name} loaded changed");
+                }
+            }
+        }
+    }
+    assert!(
+        refused > copies.len() / 2,
+        "{refused} of {} refused",
+        copies.len()
+    );
+    // The undamaged file loads whole.
+    std::fs::write(run.checkpoint_tensors(), &good).unwrap();
+    let mut b = new_agent();
+    load_checkpoint(&run, &mut b)
+        .unwrap()
+        .expect("the undamaged checkpoint");
+    assert_eq!(b.updates(), a.updates());
+}
+
+#[test]
 fn rnd_trains_perception_alone() {
     // The official `random_act`: no critic update, actor-loss coefficient 0, so only the
     // prediction loss trains (encoder, backbone, predictor), through the actor optimiser.
