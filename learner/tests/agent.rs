@@ -369,21 +369,23 @@ fn checkpoints_restore_identical_outputs_and_updates() {
     assert_eq!((fa - fb).abs().max().double_value(&[]), 0.0);
 }
 
+/// A fresh SAC agent for the checkpoint tests, the same one each call.
+fn checkpointed_agent() -> Agent {
+    Agent::new(
+        spec(RenormConfig::batch_renorm()),
+        config(Algorithm::Sac),
+        Device::Cpu,
+        3,
+    )
+}
+
 #[test]
 fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
     use tap_learner::checkpoint::{load_checkpoint, save_checkpoint, Progress};
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run = tap_proto::RunDir::new(dir.path());
-    let new_agent = || {
-        Agent::new(
-            spec(RenormConfig::batch_renorm()),
-            config(Algorithm::Sac),
-            Device::Cpu,
-            3,
-        )
-    };
-    let mut a = new_agent();
+    let mut a = checkpointed_agent();
     a.update(&batch(0), 0.1);
     a.update(&batch(1), 0.1);
     let first = Progress {
@@ -413,7 +415,7 @@ fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
             tmp.display()
         );
         assert_eq!(std::fs::read(run.checkpoint_tensors()).unwrap(), saved);
-        let mut b = new_agent();
+        let mut b = checkpointed_agent();
         let progress = load_checkpoint(&run, &mut b)
             .unwrap()
             .expect("a checkpoint");
@@ -421,7 +423,7 @@ fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
         assert_eq!(b.updates(), 2, "the previous checkpoint, whole");
     }
     save_checkpoint(&run, &a, &later).unwrap();
-    let mut b = new_agent();
+    let mut b = checkpointed_agent();
     let progress = load_checkpoint(&run, &mut b)
         .unwrap()
         .expect("a checkpoint");
@@ -434,15 +436,7 @@ fn a_damaged_checkpoint_is_refused_never_loaded_with_other_values() {
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run = tap_proto::RunDir::new(dir.path());
-    let new_agent = || {
-        Agent::new(
-            spec(RenormConfig::batch_renorm()),
-            config(Algorithm::Sac),
-            Device::Cpu,
-            3,
-        )
-    };
-    let mut a = new_agent();
+    let mut a = checkpointed_agent();
     a.update(&batch(0), 0.1);
     let progress = Progress {
         env_steps: 100,
@@ -476,7 +470,7 @@ fn a_damaged_checkpoint_is_refused_never_loaded_with_other_values() {
     let mut refused = 0;
     for (what, bytes) in &copies {
         std::fs::write(run.checkpoint_tensors(), bytes).unwrap();
-        let mut b = new_agent();
+        let mut b = checkpointed_agent();
         match load_checkpoint(&run, &mut b) {
             Err(e) => {
                 assert!(e.to_string().contains("agent.ot"), "{what}: {e}");
@@ -497,7 +491,7 @@ fn a_damaged_checkpoint_is_refused_never_loaded_with_other_values() {
     );
     // The undamaged file loads whole.
     std::fs::write(run.checkpoint_tensors(), &good).unwrap();
-    let mut b = new_agent();
+    let mut b = checkpointed_agent();
     load_checkpoint(&run, &mut b)
         .unwrap()
         .expect("the undamaged checkpoint");
