@@ -130,7 +130,7 @@ mod tests {
         std::fs::write(path, gz.finish().unwrap()).unwrap();
     }
 
-    /// A split of `n` digits with `labels`, its image file's dimensions `dims`.
+    /// A test split: its image file of dimensions `dims` (pixels capped at 1 MiB) and `labels`.
     fn split(dir: &Path, dims: &[u32], labels: &[u8]) {
         let pixels = dims
             .iter()

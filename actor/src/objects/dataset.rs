@@ -59,7 +59,7 @@ pub fn holds_split(file: &Path, split: &str) -> bool {
 ///
 /// The parquet crate's decoders trust lengths and run counts read from the file, and some
 /// damaged files make them panic instead of failing (parquet 57.3.3's RLE decoder indexes past
-/// its buffer; `tests/objects.rs`, `a_damaged_dataset_file_is_an_error_naming_it_never_a_crash`).
+/// its buffer; `actor/tests/objects.rs`, `a_damaged_dataset_file_is_an_error_naming_it_never_a_crash`).
 /// Such a panic is this file's error like any other: nothing read from it is kept.
 pub fn read(file: &Path) -> Result<Vec<DatasetObject>, ObjectError> {
     crate::decoder_panic::refuse_panics(
