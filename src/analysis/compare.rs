@@ -1,6 +1,7 @@
 //! `tap compare`: runs side by side — one table of what each trained (task, system, env
-//! steps, updates, wall time) and how well (its final evaluation, and the best and last
-//! evaluations during training), optionally as CSV, and their learning curves in one PNG.
+//! steps, updates, wall time) and how well (its final evaluation, in accuracy or, on a pose
+//! task, in cm and degrees; and the best and last values of each chosen metric during
+//! training), optionally as CSV, and their learning curves in one PNG.
 //! Runs of one task and system (seeds) also get their evaluations' mean and spread.
 //!
 //! Everything is read from the run folders `tap train` / `tap learner` write: `config.toml`,
@@ -19,10 +20,11 @@ pub struct CompareArgs {
     /// Run folders.
     #[arg(required = true)]
     runs: Vec<PathBuf>,
-    /// The learning-curve metric of the table's best/last columns and of the plot.
-    #[arg(long, default_value = "eval/final_accuracy")]
-    metric: String,
-    /// Also draw the learning curves of `--metric` (and `train/accuracy`) into this PNG.
+    /// A learning-curve metric of the table's best/last columns and of the plot; repeat it for
+    /// several (each gets its own pair of columns).
+    #[arg(long = "metric", default_value = "eval/final_accuracy")]
+    metrics: Vec<String>,
+    /// Also draw the learning curves of each `--metric` (and `train/accuracy`) into this PNG.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Also write the table as CSV here.
@@ -50,11 +52,51 @@ struct Row {
     /// The final evaluation's share of correct-class probabilities above 1/K: the official
     /// curves' accuracy (`docs/reference/official-implementation.md`).
     eval_final_above_chance: Option<f64>,
+    /// Pose tasks: the final evaluation's position error in m, averaged over its steps and at
+    /// its last step (the official curves' `eval_avg_lin` / `eval_final_lin`).
+    eval_position_error_m: Option<(f64, f64)>,
+    /// Pose tasks: the final evaluation's yaw error in rad, averaged over its steps and at its
+    /// last step (`eval_avg_ang` / `eval_final_ang`).
+    eval_angle_error_rad: Option<(f64, f64)>,
+    /// Each `--metric`'s best and last value during training.
+    curves: Vec<BestLast>,
+}
+
+/// A metric's best value during training (the lowest for an error or a loss, else the highest)
+/// and its last.
+#[derive(Debug, Default, PartialEq, Clone, Copy)]
+struct BestLast {
     best: Option<f64>,
     last: Option<f64>,
 }
 
-fn read_row(run: &Path, metric: &str) -> Result<Row> {
+/// Errors and losses improve downwards, accuracies and returns upwards.
+fn lower_is_better(metric: &str) -> bool {
+    ["error", "loss", "mse"]
+        .iter()
+        .any(|word| metric.contains(word))
+}
+
+fn best_last(csv: &str, metric: &str) -> BestLast {
+    let curve = crate::plot::series(csv, metric);
+    let values = curve.iter().map(|p| p.1);
+    BestLast {
+        best: if lower_is_better(metric) {
+            values.reduce(f64::min)
+        } else {
+            values.reduce(f64::max)
+        },
+        last: curve.last().map(|p| p.1),
+    }
+}
+
+/// A per-step curve's mean over the steps and its last value.
+fn avg_and_last(per_step: &[f64]) -> Option<(f64, f64)> {
+    let last = *per_step.last()?;
+    Some((per_step.iter().sum::<f64>() / per_step.len() as f64, last))
+}
+
+fn read_row(run: &Path, metrics: &[String]) -> Result<Row> {
     let folder = tap_proto::RunDir::new(run);
     let config = tap_run::config::TrainConfig::load(&folder.config(), &[])?;
     let metrics_path = folder.metrics_csv();
@@ -64,7 +106,6 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
     let (wall_s, env_steps, updates) = crate::plot::rows(&csv)
         .last()
         .map_or((0.0, 0.0, 0.0), |r| (r.wall_s, r.env_steps, r.updates));
-    let curve = crate::plot::series(&csv, metric);
     let eval: Option<tap_proto::EvalReport> = std::fs::read_to_string(folder.eval_json())
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
@@ -78,8 +119,13 @@ fn read_row(run: &Path, metric: &str) -> Result<Row> {
         eval_avg: eval.as_ref().and_then(|e| e.avg_accuracy),
         eval_final: eval.as_ref().and_then(|e| e.final_accuracy),
         eval_final_above_chance: eval.as_ref().and_then(|e| e.final_above_chance),
-        best: curve.iter().map(|p| p.1).reduce(f64::max),
-        last: curve.last().map(|p| p.1),
+        eval_position_error_m: eval
+            .as_ref()
+            .and_then(|e| avg_and_last(&e.per_step_position_error_m)),
+        eval_angle_error_rad: eval
+            .as_ref()
+            .and_then(|e| avg_and_last(&e.per_step_angle_error_rad)),
+        curves: metrics.iter().map(|m| best_last(&csv, m)).collect(),
     })
 }
 
@@ -108,51 +154,30 @@ fn wall(seconds: f64) -> String {
     format!("{}h{:02}", minutes / 60, minutes % 60)
 }
 
-/// `tap compare`: the runs side by side as a table (and CSV, and a PNG of a curve).
+/// `tap compare`: the runs side by side as a table (and CSV, and a PNG of the curves).
 pub fn run(args: CompareArgs) -> Result<()> {
     let rows = args
         .runs
         .iter()
-        .map(|r| read_row(r, &args.metric))
+        .map(|r| read_row(r, &args.metrics))
         .collect::<Result<Vec<_>>>()?;
     let references = args.reference.load()?;
-    let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
-    println!(
-        "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10} {:>10}  {:>8} {:>8}",
-        "run",
-        "task",
-        "system",
-        "env steps",
-        "updates",
-        "wall",
-        "eval avg",
-        "eval final",
-        "final >1/K",
-        "best",
-        "last"
-    );
-    for r in &rows {
-        println!(
-            "{:<width$}  {:<14} {:<15} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10} {:>10}  {:>8} {:>8}",
-            r.run,
-            r.task,
-            r.system,
-            r.env_steps,
-            r.updates,
-            wall(r.wall_s),
-            cell(r.eval_avg),
-            cell(r.eval_final),
-            cell(r.eval_final_above_chance),
-            cell(r.best),
-            cell(r.last)
-        );
+    for line in table(&rows) {
+        println!("{line}");
     }
     println!(
         "(eval avg / final: the run's final evaluation, eval.json, argmax accuracy; final >1/K: \
          its share of correct-class probabilities above 1/K, the official curves' accuracy; \
-         best / last: `{}` during training)",
-        args.metric
+         best / last: {} during training, best the lowest for errors and losses)",
+        args.metrics
+            .iter()
+            .map(|m| format!("`{m}`"))
+            .collect::<Vec<_>>()
+            .join(", then ")
     );
+    for line in pose_lines(&rows) {
+        println!("{line}");
+    }
     for line in seed_lines(&rows) {
         println!("{line}");
     }
@@ -160,32 +185,13 @@ pub fn run(args: CompareArgs) -> Result<()> {
         println!("{line}");
     }
     if let Some(path) = &args.csv {
-        let mut out = String::from(
-            "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,eval_final_above_chance,best,last\n",
-        );
-        let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
-        for r in &rows {
-            out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{}\n",
-                r.run,
-                r.task,
-                r.system,
-                r.env_steps,
-                r.updates,
-                r.wall_s,
-                opt(r.eval_avg),
-                opt(r.eval_final),
-                opt(r.eval_final_above_chance),
-                opt(r.best),
-                opt(r.last)
-            ));
-        }
-        std::fs::write(path, out).map_err(|e| AnalysisError::file("writing", path, e))?;
+        std::fs::write(path, csv(&rows, &args.metrics))
+            .map_err(|e| AnalysisError::file("writing", path, e))?;
         println!("wrote {}", path.display());
     }
     if let Some(out) = &args.out {
-        let mut metrics = vec![args.metric.clone()];
-        if args.metric != "train/accuracy" {
+        let mut metrics = args.metrics.clone();
+        if !metrics.iter().any(|m| m == "train/accuracy") {
             metrics.insert(0, "train/accuracy".into());
         }
         let curves = crate::plot::run_curves(&args.runs, &metrics, args.smooth)?;
@@ -198,6 +204,108 @@ pub fn run(args: CompareArgs) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The table's lines: a header, then a row per run, with a best/last pair for each metric.
+fn table(rows: &[Row]) -> Vec<String> {
+    let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
+    let pairs = rows.iter().map(|r| r.curves.len()).max().unwrap_or(0);
+    let mut header = format!(
+        "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10} {:>10}",
+        "run",
+        "task",
+        "system",
+        "env steps",
+        "updates",
+        "wall",
+        "eval avg",
+        "eval final",
+        "final >1/K"
+    );
+    for _ in 0..pairs {
+        header.push_str(&format!("  {:>8} {:>8}", "best", "last"));
+    }
+    let mut lines = vec![header];
+    for r in rows {
+        let mut line = format!(
+            "{:<width$}  {:<14} {:<15} {:>9.0} {:>9.0} {:>6}  {:>8} {:>10} {:>10}",
+            r.run,
+            r.task,
+            r.system,
+            r.env_steps,
+            r.updates,
+            wall(r.wall_s),
+            cell(r.eval_avg),
+            cell(r.eval_final),
+            cell(r.eval_final_above_chance)
+        );
+        for c in &r.curves {
+            line.push_str(&format!("  {:>8} {:>8}", cell(c.best), cell(c.last)));
+        }
+        lines.push(line);
+    }
+    lines
+}
+
+/// For each run of a pose task, its final evaluation's errors in the units the paper reports.
+fn pose_lines(rows: &[Row]) -> Vec<String> {
+    rows.iter()
+        .filter_map(|r| {
+            let (position_avg, position_final) = r.eval_position_error_m?;
+            let (angle_avg, angle_final) = r.eval_angle_error_rad?;
+            Some(format!(
+                "{}: final evaluation, position error avg {:.2} cm / final {:.2} cm, yaw error \
+                 avg {:.1} / final {:.1} degrees",
+                r.run,
+                position_avg * 100.0,
+                position_final * 100.0,
+                angle_avg.to_degrees(),
+                angle_final.to_degrees()
+            ))
+        })
+        .collect()
+}
+
+/// The table as CSV: the first metric's pair is `best,last`, each further one's
+/// `best:<metric>,last:<metric>`.
+fn csv(rows: &[Row], metrics: &[String]) -> String {
+    let mut out = String::from(
+        "run,task,system,env_steps,updates,wall_s,eval_avg_accuracy,eval_final_accuracy,\
+         eval_final_above_chance,eval_avg_position_error_m,eval_final_position_error_m,\
+         eval_avg_angle_error_rad,eval_final_angle_error_rad",
+    );
+    for (i, metric) in metrics.iter().enumerate() {
+        if i == 0 {
+            out.push_str(",best,last");
+        } else {
+            out.push_str(&format!(",best:{metric},last:{metric}"));
+        }
+    }
+    out.push('\n');
+    let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
+    for r in rows {
+        let fields = [
+            r.run.clone(),
+            r.task.clone(),
+            r.system.clone(),
+            r.env_steps.to_string(),
+            r.updates.to_string(),
+            r.wall_s.to_string(),
+            opt(r.eval_avg),
+            opt(r.eval_final),
+            opt(r.eval_final_above_chance),
+            opt(r.eval_position_error_m.map(|p| p.0)),
+            opt(r.eval_position_error_m.map(|p| p.1)),
+            opt(r.eval_angle_error_rad.map(|p| p.0)),
+            opt(r.eval_angle_error_rad.map(|p| p.1)),
+        ];
+        out.push_str(&fields.join(","));
+        for c in &r.curves {
+            out.push_str(&format!(",{},{}", opt(c.best), opt(c.last)));
+        }
+        out.push('\n');
+    }
+    out
 }
 
 /// Runs of one task and system taken together, as seeds of one configuration: how many, the env
@@ -267,33 +375,42 @@ fn reference_lines(rows: &[Row], references: &[ReferenceCurve]) -> Vec<String> {
 mod tests {
     use super::*;
 
+    /// A run folder as `tap train` and `tap eval` leave it, in `temp`.
+    fn run_folder(
+        temp: &tempfile::TempDir,
+        config: &str,
+        metrics_csv: &str,
+        report: &tap_proto::EvalReport,
+    ) -> PathBuf {
+        let dir = temp.path().join("run");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("config.toml"), config).unwrap();
+        std::fs::write(dir.join("metrics.csv"), metrics_csv).unwrap();
+        std::fs::write(dir.join("eval.json"), serde_json::to_vec(report).unwrap()).unwrap();
+        dir
+    }
+
     #[test]
     fn a_row_from_a_run_folder() {
         let temp = tempfile::tempdir().unwrap();
-        let dir = temp.path().join("run");
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(
-            dir.join("config.toml"),
-            include_str!("../../configs/circle_square_sac.toml"),
-        )
-        .unwrap();
-        std::fs::write(
-            dir.join("metrics.csv"),
-            "wall_s,env_steps,updates,name,value\n\
-             10,100,5,eval/final_accuracy,0.5\n\
-             20,200,9,eval/final_accuracy,0.75\n\
-             30,300,14,train/accuracy,0.6\n\
-             40,400,20,eval/final_accuracy,0.625\n",
-        )
-        .unwrap();
         let report = tap_proto::EvalReport {
             avg_accuracy: Some(0.55),
             final_accuracy: Some(0.6),
             final_above_chance: Some(0.7),
             ..Default::default()
         };
-        std::fs::write(dir.join("eval.json"), serde_json::to_vec(&report).unwrap()).unwrap();
-        let row = read_row(&dir, "eval/final_accuracy").unwrap();
+        let metrics_csv = "wall_s,env_steps,updates,name,value\n\
+             10,100,5,eval/final_accuracy,0.5\n\
+             10,100,5,eval/avg_loss,0.9\n\
+             20,200,9,eval/final_accuracy,0.75\n\
+             20,200,9,eval/avg_loss,0.4\n\
+             30,300,14,train/accuracy,0.6\n\
+             40,400,20,eval/final_accuracy,0.625\n\
+             40,400,20,eval/avg_loss,0.5\n";
+        let config = include_str!("../../configs/circle_square_sac.toml");
+        let dir = run_folder(&temp, config, metrics_csv, &report);
+        let metrics = ["eval/final_accuracy".to_string(), "eval/avg_loss".into()];
+        let row = read_row(&dir, &metrics).unwrap();
         assert_eq!(
             (row.task.as_str(), row.system.as_str()),
             ("circle-square", "TAP-SAC")
@@ -302,15 +419,87 @@ mod tests {
             (row.wall_s, row.env_steps, row.updates),
             (40.0, 400.0, 20.0)
         );
-        assert_eq!((row.best, row.last), (Some(0.75), Some(0.625)));
+        assert_eq!(
+            row.curves,
+            [
+                BestLast {
+                    best: Some(0.75),
+                    last: Some(0.625)
+                },
+                BestLast {
+                    best: Some(0.4),
+                    last: Some(0.5)
+                }
+            ],
+            "an accuracy's best is its highest, a loss's its lowest"
+        );
         assert_eq!((row.eval_avg, row.eval_final), (Some(0.55), Some(0.6)));
         assert_eq!(row.eval_final_above_chance, Some(0.7));
+        assert_eq!(
+            (row.eval_position_error_m, row.eval_angle_error_rad),
+            (None, None),
+            "a classification run has no pose errors"
+        );
         assert_eq!(wall(3.0 * 3600.0 + 5.0 * 60.0), "3h05");
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(
-            read_row(&dir, "eval/final_accuracy").is_err(),
+            read_row(&dir, &metrics).is_err(),
             "a missing run is an error"
         );
+    }
+
+    #[test]
+    fn a_pose_run_reports_its_errors_in_cm_and_degrees_and_each_metric_gets_columns() {
+        let temp = tempfile::tempdir().unwrap();
+        let metrics_csv = "wall_s,env_steps,updates,name,value\n\
+             10,100,5,eval/final_position_error_m,0.06\n\
+             10,100,5,eval/final_angle_error_rad,1.5\n\
+             20,200,9,eval/final_position_error_m,0.045\n\
+             20,200,9,eval/final_angle_error_rad,1.6\n";
+        let report = tap_proto::EvalReport {
+            per_step_position_error_m: vec![0.06, 0.04, 0.05],
+            per_step_angle_error_rad: vec![1.0, 2.0, std::f64::consts::FRAC_PI_2],
+            ..Default::default()
+        };
+        let config = include_str!("../../configs/toolbox_crossq.toml");
+        let dir = run_folder(&temp, config, metrics_csv, &report);
+        let metrics = [
+            "eval/final_position_error_m".to_string(),
+            "eval/final_angle_error_rad".into(),
+        ];
+        let row = read_row(&dir, &metrics).unwrap();
+        assert_eq!(row.system, "TAP-CrossQ");
+        let (position_avg, position_final) = row.eval_position_error_m.unwrap();
+        assert!((position_avg - 0.05).abs() < 1e-12 && position_final == 0.05);
+        let rows = [row];
+        assert_eq!(
+            pose_lines(&rows),
+            [format!(
+                "{}: final evaluation, position error avg 5.00 cm / final 5.00 cm, yaw error \
+                 avg {:.1} / final 90.0 degrees",
+                dir.display(),
+                ((3.0 + std::f64::consts::FRAC_PI_2) / 3.0).to_degrees()
+            )]
+        );
+        let table = table(&rows);
+        assert_eq!(table.len(), 2);
+        assert_eq!(table[0].matches("best").count(), 2, "{}", table[0]);
+        let cells: Vec<&str> = table[1].split_whitespace().collect();
+        assert_eq!(
+            cells[cells.len() - 4..],
+            ["0.045", "0.045", "1.500", "1.600"],
+            "the lowest position error is its best, the lowest yaw error too: {}",
+            table[1]
+        );
+        let csv = csv(&rows, &metrics);
+        let mut lines = csv.lines();
+        assert!(lines.next().unwrap().ends_with(
+            "eval_final_angle_error_rad,best,last,best:eval/final_angle_error_rad,last:eval/final_angle_error_rad"
+        ));
+        let fields: Vec<&str> = lines.next().unwrap().split(',').collect();
+        assert_eq!(fields.len(), 17);
+        assert_eq!(&fields[13..], ["0.045", "0.045", "1.5", "1.6"]);
+        assert_eq!(fields[10], "0.05");
     }
 
     #[test]

@@ -143,18 +143,32 @@ pub async fn run(args: TrainArgs) -> Result<()> {
 }
 
 /// One line on the run's state, short enough for the progress bar on an 80-column terminal
-/// (`{wide_msg}` cuts it to the width that is left).
+/// (`{wide_msg}` cuts it to the width that is left). The latest evaluation is its average and
+/// final accuracy or, on a pose task, its final position and yaw errors.
 fn summary(status: &LearnerStatus, stats: &ReplayStats, eval: &tap_proto::EvalReport) -> String {
     let m = |k: &str| status.metrics.get(k).copied();
     let value = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
+    let evaluation = match (
+        eval.per_step_position_error_m.last(),
+        eval.per_step_angle_error_rad.last(),
+    ) {
+        (Some(position_m), Some(angle_rad)) => format!(
+            "eval {:.1} cm/{:.0} deg",
+            position_m * 100.0,
+            angle_rad.to_degrees()
+        ),
+        _ => format!(
+            "eval {}/{} | train acc {}",
+            value(eval.avg_accuracy),
+            value(eval.final_accuracy),
+            value(m("train/accuracy"))
+        ),
+    };
     format!(
-        "| {:.1} upd/s | {:.0} steps/s | v{} | eval {}/{} | train acc {} | loss {}",
+        "| {:.1} upd/s | {:.0} steps/s | v{} | {evaluation} | loss {}",
         status.updates_per_s,
         stats.transitions_per_s,
         status.weights_version,
-        value(eval.avg_accuracy),
-        value(eval.final_accuracy),
-        value(m("train/accuracy")),
         value(m("losses/prediction")),
     )
 }
@@ -190,5 +204,15 @@ mod tests {
         );
         // With the bar's elapsed time, bar and counts, an 80-column terminal holds the rest.
         assert!(line.len() <= 90, "{} columns", line.len());
+        let pose = tap_proto::EvalReport {
+            per_step_position_error_m: vec![0.061, 0.044_9],
+            per_step_angle_error_rad: vec![1.2, 1.522],
+            ..tap_proto::EvalReport::default()
+        };
+        assert_eq!(
+            summary(&status, &stats, &pose),
+            "| 37.6 upd/s | 1235 steps/s | v12345 | eval 4.5 cm/87 deg | loss 0.51",
+            "a pose task shows its final errors, not accuracies it has not"
+        );
     }
 }
