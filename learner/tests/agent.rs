@@ -379,20 +379,31 @@ fn checkpointed_agent() -> Agent {
     )
 }
 
+/// [`checkpointed_agent`] after `updates` updates, its checkpoint saved with `progress` in a
+/// fresh run folder (kept alive by the returned directory).
+fn saved_checkpoint(
+    updates: u64,
+    progress: &tap_learner::checkpoint::Progress,
+) -> (tempfile::TempDir, tap_proto::RunDir, Agent) {
+    let dir = tempfile::tempdir().unwrap();
+    let run = tap_proto::RunDir::new(dir.path());
+    let mut agent = checkpointed_agent();
+    for i in 0..updates {
+        agent.update(&batch(i), 0.1);
+    }
+    tap_learner::checkpoint::save_checkpoint(&run, &agent, progress).unwrap();
+    (dir, run, agent)
+}
+
 #[test]
 fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
     use tap_learner::checkpoint::{load_checkpoint, save_checkpoint, Progress};
     let _serial = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let run = tap_proto::RunDir::new(dir.path());
-    let mut a = checkpointed_agent();
-    a.update(&batch(0), 0.1);
-    a.update(&batch(1), 0.1);
     let first = Progress {
         env_steps: 100,
         weights_version: 3,
     };
-    save_checkpoint(&run, &a, &first).unwrap();
+    let (_dir, run, mut a) = saved_checkpoint(2, &first);
     let saved = std::fs::read(run.checkpoint_tensors()).unwrap();
     a.update(&batch(2), 0.1);
     let later = Progress {
@@ -432,17 +443,13 @@ fn a_checkpoint_write_that_fails_leaves_the_previous_one_loadable() {
 
 #[test]
 fn a_damaged_checkpoint_is_refused_never_loaded_with_other_values() {
-    use tap_learner::checkpoint::{load_checkpoint, save_checkpoint, Progress};
+    use tap_learner::checkpoint::{load_checkpoint, Progress};
     let _serial = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let run = tap_proto::RunDir::new(dir.path());
-    let mut a = checkpointed_agent();
-    a.update(&batch(0), 0.1);
     let progress = Progress {
         env_steps: 100,
         weights_version: 1,
     };
-    save_checkpoint(&run, &a, &progress).unwrap();
+    let (_dir, run, a) = saved_checkpoint(1, &progress);
     let good = std::fs::read(run.checkpoint_tensors()).unwrap();
     let saved: BTreeMap<String, Tensor> = a.state().into_iter().collect();
     // 40 cuts, and 260 copies with one byte overwritten (an LCG picks where and what).

@@ -162,7 +162,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
         .map(|r| read_row(r, &args.metrics))
         .collect::<Result<Vec<_>>>()?;
     let references = args.reference.load()?;
-    for line in table(&rows) {
+    for line in table(&rows, args.metrics.len()) {
         println!("{line}");
     }
     println!(
@@ -206,10 +206,10 @@ pub fn run(args: CompareArgs) -> Result<()> {
     Ok(())
 }
 
-/// The table's lines: a header, then a row per run, with a best/last pair for each metric.
-fn table(rows: &[Row]) -> Vec<String> {
+/// The table's lines: a header, then a row per run, with a best/last pair for each of the
+/// `pairs` metrics.
+fn table(rows: &[Row], pairs: usize) -> Vec<String> {
     let width = rows.iter().map(|r| r.run.len()).max().unwrap_or(3).max(3);
-    let pairs = rows.iter().map(|r| r.curves.len()).max().unwrap_or(0);
     let mut header = format!(
         "{:<width$}  {:<14} {:<15} {:>9} {:>9} {:>6}  {:>8} {:>10} {:>10}",
         "run",
@@ -481,7 +481,7 @@ mod tests {
                 ((3.0 + std::f64::consts::FRAC_PI_2) / 3.0).to_degrees()
             )]
         );
-        let table = table(&rows);
+        let table = table(&rows, metrics.len());
         assert_eq!(table.len(), 2);
         assert_eq!(table[0].matches("best").count(), 2, "{}", table[0]);
         let cells: Vec<&str> = table[1].split_whitespace().collect();
