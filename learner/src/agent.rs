@@ -369,16 +369,33 @@ pub fn recompute_rewards(base_rewards: &Tensor, prediction_loss: &Tensor) -> Ten
     base_rewards - prediction_loss.detach()
 }
 
-/// The fraction of valid steps whose predicted class is the label (classification only).
-fn accuracy(pred: &Tensor, targets: &BatchTargets, valid: &Tensor) -> Option<f64> {
+/// Inserts the training batch's two accuracies over its valid steps (classification only):
+/// `train/accuracy`, the share whose most probable class is the label, and
+/// `train/above_chance`, the share whose label has a probability above 1/K, the accuracy the
+/// official curves plot (`docs/reference/official-implementation.md`, "Accuracy in the official
+/// curves"; tap's evaluations report both as `eval/*_accuracy` and `eval/*_above_chance`).
+fn insert_accuracies(m: &mut Metrics, pred: &Tensor, targets: &BatchTargets, valid: &Tensor) {
     let BatchTargets::Class(labels) = targets else {
-        return None;
+        return;
     };
-    let correct = pred
+    let argmax_correct = pred
         .argmax(-1, false)
         .eq_tensor(labels)
         .to_kind(Kind::Float);
-    Some(masked_mean(&correct, valid).double_value(&[]))
+    let classes = pred.size().last().copied().unwrap_or(1).max(1);
+    let label_prob = pred
+        .softmax(-1, Kind::Float)
+        .gather(-1, &labels.unsqueeze(-1), false)
+        .squeeze_dim(-1);
+    let above_chance = label_prob.gt(1.0 / classes as f64).to_kind(Kind::Float);
+    m.insert(
+        "train/accuracy",
+        masked_mean(&argmax_correct, valid).double_value(&[]),
+    );
+    m.insert(
+        "train/above_chance",
+        masked_mean(&above_chance, valid).double_value(&[]),
+    );
 }
 
 fn masked_mean(x: &Tensor, valid: &Tensor) -> Tensor {
@@ -541,5 +558,32 @@ fn raw_actions(net: &TapNetwork, batch: &EpisodeBatch) -> Tensor {
         (Some(raw), _) => raw.shallow_clone(),
         (None, PolicyKind::TanhGaussian) => batch.actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh(),
         (None, PolicyKind::ClippedGaussian) => batch.actions.shallow_clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_training_accuracies_count_argmax_and_above_chance_over_valid_steps() {
+        // Three classes, so chance is 1/3. Step 0: argmax right and p = 0.79. Step 1: argmax
+        // wrong, yet p(label) = 0.47 is above chance. Step 2: both wrong. Step 3 would be
+        // right in both, but it is padding.
+        let pred = Tensor::from_slice(&[
+            2.0f32, 0.0, 0.0, 1.0, 0.9, -5.0, 0.0, 0.0, 3.0, 5.0, 0.0, 0.0,
+        ])
+        .view([1, 4, 3]);
+        let labels = BatchTargets::Class(Tensor::from_slice(&[0i64, 1, 0, 0]).view([1, 4]));
+        let valid = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0]).view([1, 4]);
+        let mut m = Metrics::new();
+        insert_accuracies(&mut m, &pred, &labels, &valid);
+        assert!((m["train/accuracy"] - 1.0 / 3.0).abs() < 1e-6, "{m:?}");
+        assert!((m["train/above_chance"] - 2.0 / 3.0).abs() < 1e-6, "{m:?}");
+
+        let values = BatchTargets::Values(Tensor::zeros([1, 4, 3], (Kind::Float, Device::Cpu)));
+        let mut m = Metrics::new();
+        insert_accuracies(&mut m, &pred, &values, &valid);
+        assert!(m.is_empty(), "regression has no accuracy: {m:?}");
     }
 }

@@ -539,6 +539,7 @@ fn rnd_trains_perception_alone() {
         "the prediction loss falls: {start} -> {end}"
     );
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
+    assert!(last["train/above_chance"] > 0.7, "{last:?}");
 }
 
 /// The official LSTM experiments' critics: CrossQ with batch-normalised inputs and a LayerNorm
@@ -617,6 +618,7 @@ fn perception_learns_on_an_easy_task() {
     assert!(end < first - 0.1, "the loss falls: {first} -> {end}");
     assert!(end < 0.3, "{first} -> {:?}", last);
     assert!(last["train/accuracy"] > 0.7, "{last:?}");
+    assert!(last["train/above_chance"] > 0.7, "{last:?}");
 }
 
 /// A batch whose actions a fresh policy could have taken (PPO's data is its own policy's).

@@ -19,7 +19,8 @@
 //! actors' predictions (always, from `tap actor`), else the current classifier's.
 
 use super::{
-    accuracy, masked_mean, prediction_loss, raw_actions, AgentConfig, Metrics, Model, Update,
+    insert_accuracies, masked_mean, prediction_loss, raw_actions, AgentConfig, Metrics, Model,
+    Update,
 };
 use crate::batch::{BatchTargets, EpisodeBatch};
 use crate::flat::FlatParams;
@@ -147,9 +148,7 @@ impl Update for Ham {
             "train/final_correct",
             correct.mean(Kind::Float).double_value(&[]),
         );
-        if let Some(accuracy) = accuracy(&pred, &batch.targets, valid) {
-            m.insert("train/accuracy", accuracy);
-        }
+        insert_accuracies(&mut m, &pred, &batch.targets, valid);
         m
     }
 

@@ -2,8 +2,8 @@
 //! episodes, the prediction loss trained jointly (the paper's Appendix A.1 comparison system).
 
 use super::{
-    accuracy, masked_mean, prediction_loss, raw_actions, recompute_rewards, AgentConfig, Metrics,
-    Model, Update,
+    insert_accuracies, masked_mean, prediction_loss, raw_actions, recompute_rewards, AgentConfig,
+    Metrics, Model, Update,
 };
 use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
@@ -214,9 +214,7 @@ impl Ppo {
             masked_mean(&clipped, valid).double_value(&[]),
         );
         m.insert("charts/grad_norm", grad_norm);
-        if let Some(accuracy) = accuracy(&pred, &batch.targets, valid) {
-            m.insert("train/accuracy", accuracy);
-        }
+        insert_accuracies(&mut m, &pred, &batch.targets, valid);
         m
     }
 }

@@ -8,7 +8,8 @@
 //! term and no temperature.
 
 use super::{
-    accuracy, actor_schedule, masked_mean, prediction_loss, AgentConfig, Metrics, Model, Update,
+    actor_schedule, insert_accuracies, masked_mean, prediction_loss, AgentConfig, Metrics, Model,
+    Update,
 };
 use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
@@ -55,9 +56,7 @@ impl Rnd {
         let mut m = Metrics::new();
         m.insert("losses/prediction", pred_term.double_value(&[]));
         m.insert("charts/lr_actor", lr);
-        if let Some(accuracy) = accuracy(&pred, &batch.targets, &batch.valid) {
-            m.insert("train/accuracy", accuracy);
-        }
+        insert_accuracies(&mut m, &pred, &batch.targets, &batch.valid);
         m
     }
 }

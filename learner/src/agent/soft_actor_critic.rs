@@ -3,8 +3,8 @@
 //! `crossq` runs the critic step without a target network, `sac` with one.
 
 use super::{
-    accuracy, actor_schedule, masked_mean, prediction_loss, recompute_rewards, AgentConfig,
-    Metrics, Model, Update,
+    actor_schedule, insert_accuracies, masked_mean, prediction_loss, recompute_rewards,
+    AgentConfig, Metrics, Model, Update,
 };
 use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
@@ -351,9 +351,7 @@ impl SoftActorCritic {
         m.insert("charts/alpha", self.alpha());
         m.insert("charts/entropy", entropy.double_value(&[]));
         m.insert("charts/lr_actor", lr);
-        if let Some(accuracy) = accuracy(&pred, &batch.targets, &batch.valid) {
-            m.insert("train/accuracy", accuracy);
-        }
+        insert_accuracies(&mut m, &pred, &batch.targets, &batch.valid);
         m
     }
 
