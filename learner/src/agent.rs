@@ -374,28 +374,40 @@ pub fn recompute_rewards(base_rewards: &Tensor, prediction_loss: &Tensor) -> Ten
 /// `train/above_chance`, the share whose label has a probability above 1/K, the accuracy the
 /// official curves plot (`docs/reference/official-implementation.md`, "Accuracy in the official
 /// curves"; tap's evaluations report both as `eval/*_accuracy` and `eval/*_above_chance`).
-fn insert_accuracies(m: &mut Metrics, pred: &Tensor, targets: &BatchTargets, valid: &Tensor) {
+///
+/// The second is read off the update's own per-step loss `l_t = -log p_t(y) / divisor`
+/// ([`prediction_loss`]) rather than a second softmax: `p_t(y) > 1/K  <=>  l_t divisor < ln K`.
+fn insert_accuracies(
+    m: &mut Metrics,
+    pred: &Tensor,
+    step_loss: &Tensor,
+    divisor: f64,
+    targets: &BatchTargets,
+    valid: &Tensor,
+) {
     let BatchTargets::Class(labels) = targets else {
         return;
     };
+    let classes = pred.size().last().copied().unwrap_or(1).max(1);
     let argmax_correct = pred
         .argmax(-1, false)
         .eq_tensor(labels)
         .to_kind(Kind::Float);
-    let classes = pred.size().last().copied().unwrap_or(1).max(1);
-    let label_prob = pred
-        .softmax(-1, Kind::Float)
-        .gather(-1, &labels.unsqueeze(-1), false)
-        .squeeze_dim(-1);
-    let above_chance = label_prob.gt(1.0 / classes as f64).to_kind(Kind::Float);
-    m.insert(
-        "train/accuracy",
-        masked_mean(&argmax_correct, valid).double_value(&[]),
+    let above_chance = (step_loss.detach() * divisor)
+        .lt((classes as f64).ln())
+        .to_kind(Kind::Float);
+    let shares = Tensor::stack(
+        &[
+            masked_mean(&argmax_correct, valid),
+            masked_mean(&above_chance, valid),
+        ],
+        0,
     );
-    m.insert(
-        "train/above_chance",
-        masked_mean(&above_chance, valid).double_value(&[]),
-    );
+    let shares = Vec::<f64>::try_from(&shares).unwrap_or_default();
+    if let [accuracy, above] = shares[..] {
+        m.insert("train/accuracy", accuracy);
+        m.insert("train/above_chance", above);
+    }
 }
 
 fn masked_mean(x: &Tensor, valid: &Tensor) -> Tensor {
@@ -576,14 +588,17 @@ mod tests {
         .view([1, 4, 3]);
         let labels = BatchTargets::Class(Tensor::from_slice(&[0i64, 1, 0, 0]).view([1, 4]));
         let valid = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0]).view([1, 4]);
+        let divisor = 3f64.ln();
+        let step_loss = prediction_loss(&pred, &labels, divisor);
         let mut m = Metrics::new();
-        insert_accuracies(&mut m, &pred, &labels, &valid);
+        insert_accuracies(&mut m, &pred, &step_loss, divisor, &labels, &valid);
         assert!((m["train/accuracy"] - 1.0 / 3.0).abs() < 1e-6, "{m:?}");
         assert!((m["train/above_chance"] - 2.0 / 3.0).abs() < 1e-6, "{m:?}");
 
         let values = BatchTargets::Values(Tensor::zeros([1, 4, 3], (Kind::Float, Device::Cpu)));
+        let step_loss = prediction_loss(&pred, &values, 1.0);
         let mut m = Metrics::new();
-        insert_accuracies(&mut m, &pred, &values, &valid);
+        insert_accuracies(&mut m, &pred, &step_loss, 1.0, &values, &valid);
         assert!(m.is_empty(), "regression has no accuracy: {m:?}");
     }
 }

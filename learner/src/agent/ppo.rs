@@ -185,10 +185,8 @@ impl Ppo {
         let gaussian_entropy = masked_mean(&base_entropy(&log_std), valid);
         let entropy = -masked_mean(&log_prob, valid).detach();
         let pred = model.net.predict(&h_now);
-        let pred_loss = masked_mean(
-            &prediction_loss(&pred, &batch.targets, config.loss_divisor()),
-            valid,
-        );
+        let step_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
+        let pred_loss = masked_mean(&step_loss, valid);
         let loss = cfg.policy_coef * &policy_loss + cfg.value_coef * &value_loss
             - cfg.entropy_coef * &gaussian_entropy
             + config.prediction_loss_weight * &pred_loss;
@@ -214,7 +212,14 @@ impl Ppo {
             masked_mean(&clipped, valid).double_value(&[]),
         );
         m.insert("charts/grad_norm", grad_norm);
-        insert_accuracies(&mut m, &pred, &batch.targets, valid);
+        insert_accuracies(
+            &mut m,
+            &pred,
+            &step_loss,
+            config.loss_divisor(),
+            &batch.targets,
+            valid,
+        );
         m
     }
 }

@@ -56,7 +56,14 @@ impl Rnd {
         let mut m = Metrics::new();
         m.insert("losses/prediction", pred_term.double_value(&[]));
         m.insert("charts/lr_actor", lr);
-        insert_accuracies(&mut m, &pred, &batch.targets, &batch.valid);
+        insert_accuracies(
+            &mut m,
+            &pred,
+            &pred_loss,
+            config.loss_divisor(),
+            &batch.targets,
+            &batch.valid,
+        );
         m
     }
 }

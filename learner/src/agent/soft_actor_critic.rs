@@ -351,7 +351,14 @@ impl SoftActorCritic {
         m.insert("charts/alpha", self.alpha());
         m.insert("charts/entropy", entropy.double_value(&[]));
         m.insert("charts/lr_actor", lr);
-        insert_accuracies(&mut m, &pred, &batch.targets, &batch.valid);
+        insert_accuracies(
+            &mut m,
+            &pred,
+            &pred_loss,
+            config.loss_divisor(),
+            &batch.targets,
+            &batch.valid,
+        );
         m
     }
 
