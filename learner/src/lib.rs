@@ -14,4 +14,5 @@ pub mod metrics;
 pub mod on_policy;
 pub mod optim;
 pub mod process;
+pub mod update_thread;
 pub mod utd;

@@ -16,6 +16,7 @@ use crate::checkpoint::{
     load_checkpoint, read_published_version, save_checkpoint, write_published_version, Progress,
 };
 use crate::metrics::MetricsLog;
+use crate::update_thread::UpdateThread;
 use std::collections::BTreeMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
@@ -126,6 +127,9 @@ pub struct LearnerConfig {
     /// How often the update metrics, averaged since the last row, go to `metrics.csv` and
     /// TensorBoard, and the status goes out (zero: after every update).
     pub metrics_every: Duration,
+    /// libtorch intra-op threads of the update thread (zero: the process's count;
+    /// [`UpdateThread::spawn`]).
+    pub update_threads: usize,
 }
 
 /// What the learner did.
@@ -206,16 +210,26 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<LearnerReport> {
     let keys = RunKeys::new(&config.run).map_err(LearnerError::RunName)?;
-    let mut agent = Agent::new(
-        config.spec.clone(),
-        config.agent.clone(),
-        config.device,
-        config.seed as i64,
-    );
-    let mut progress = match load_checkpoint(&config.dir, &mut agent)? {
+    let agent = {
+        let (spec, agent_config, device, seed) = (
+            config.spec.clone(),
+            config.agent.clone(),
+            config.device,
+            config.seed as i64,
+        );
+        UpdateThread::spawn(config.update_threads, move || {
+            Agent::new(spec, agent_config, device, seed)
+        })
+        .map_err(|e| LearnerError::Config(format!("starting the update thread: {e}")))?
+    };
+    let dir = config.dir.clone();
+    let (restored, updates_at_start) = agent
+        .run(move |agent| load_checkpoint(&dir, agent).map(|p| (p, agent.updates())))
+        .await?;
+    let mut progress = match restored {
         Some(p) => {
             tracing::info!(
-                updates = agent.updates(),
+                updates = updates_at_start,
                 env_steps = p.env_steps,
                 "resumed from checkpoint"
             );
@@ -281,14 +295,15 @@ pub async fn run(
     };
     let mut sampler = client::ShardedSampler::new(&keys, config.replay_shards, config.seed)
         .map_err(|e| LearnerError::Config(format!("replay_shards: {e}")))?;
-    let mut window = MetricsWindow::new(agent.updates());
+    let mut window = MetricsWindow::new(updates_at_start);
+    let mut updates = updates_at_start;
     let mut updates_per_s = 0.0;
     tokio::pin!(shutdown);
     let on_policy = config.agent.algorithm.is_on_policy();
     if progress.weights_version > 0 || on_policy {
         // After a restart actors may hold older weights: send the restored ones at once. An
         // on-policy learner also starts by publishing, so its first batch is its own policy's.
-        let weights = next_weights(&agent, &config, &mut progress)?;
+        let weights = next_weights(&agent, &config, &mut progress).await?;
         last_broadcast.put(weights).await?;
     }
     let stop_at = config.stop_at_env_steps.min(config.total_env_steps);
@@ -327,45 +342,52 @@ pub async fn run(
         if progress.env_steps < config.learning_starts {
             continue;
         }
-        let batch = match EpisodeBatch::from_episodes(&episodes, config.device)
-            .and_then(|b| b.check_fits(&config.spec).map(|()| b))
-        {
-            Ok(b) => b,
+        let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
+        // Batching and the update both run on the update thread, whose libtorch team they
+        // share (a batch of 512 episodes is copied with parallel operators too).
+        let (device, spec) = (config.device, config.spec.clone());
+        let started = Instant::now();
+        let updated = agent
+            .run(move |agent| {
+                let batch = EpisodeBatch::from_episodes(&episodes, device)
+                    .and_then(|b| b.check_fits(&spec).map(|()| b))?;
+                let metrics = agent.update(&batch, p);
+                let oldest = batch.policy_versions.iter().copied().min().unwrap_or(0);
+                Ok::<_, crate::batch::BatchError>((metrics, agent.updates(), oldest))
+            })
+            .await;
+        let (mut metrics, oldest) = match updated {
+            Ok((metrics, n, oldest)) => {
+                updates = n;
+                (metrics, oldest)
+            }
             Err(e) => {
                 tracing::warn!("skipping a batch the network cannot take: {e}");
                 continue;
             }
         };
-        let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
-        // Updates run on this thread: libtorch uses its own thread pool inside each call.
-        let started = Instant::now();
-        let mut metrics = tokio::task::block_in_place(|| agent.update(&batch, p));
         // Where the learner's time goes: waiting for the replay (the rate limiter's pace, or
-        // the round trip) and computing the update.
+        // the round trip) and batching and computing the update.
         metrics.insert("timing/update_ms", started.elapsed().as_secs_f64() * 1e3);
         metrics.insert("timing/sample_ms", sample_ms);
         // How many weight versions the batch's oldest episode lags behind what the learner
         // had published when it asked (0 throughout for an on-policy learner).
-        let oldest = batch.policy_versions.iter().copied().min().unwrap_or(0);
         metrics.insert(
             "charts/batch_policy_lag",
             progress.weights_version.saturating_sub(oldest) as f64,
         );
         window.add(&metrics);
-        let updates = agent.updates();
         if progress.weights_version == 0
             || on_policy
             || updates.is_multiple_of(config.agent.weights_every)
         {
-            let weights = next_weights(&agent, &config, &mut progress)?;
+            let weights = next_weights(&agent, &config, &mut progress).await?;
             last_broadcast.put(weights).await?;
         }
         if updates.is_multiple_of(config.agent.checkpoint_every) {
             // A checkpoint the disk refuses leaves the previous one; training goes on and the
             // next period tries again (the closing checkpoint's failure ends the run in error).
-            if let Err(e) =
-                tokio::task::block_in_place(|| save_checkpoint(&config.dir, &agent, &progress))
-            {
+            if let Err(e) = checkpoint(&agent, &config, &progress).await {
                 tracing::error!(updates, "checkpoint failed, the previous one stays: {e}");
             }
         }
@@ -402,15 +424,14 @@ pub async fn run(
     }
     // The rate of the last row is over the updates alone, not the closing checkpoints.
     let last_window = window.elapsed();
-    save_checkpoint(&config.dir, &agent, &progress)?;
+    checkpoint(&agent, &config, &progress).await?;
     // Final weights, so evaluation sees the last update.
-    let weights = next_weights(&agent, &config, &mut progress)?;
+    let weights = next_weights(&agent, &config, &mut progress).await?;
     last_broadcast.put(weights).await?;
-    save_checkpoint(&config.dir, &agent, &progress)?;
+    checkpoint(&agent, &config, &progress).await?;
     let finished = progress.env_steps >= config.total_env_steps;
     // The updates since the last row get theirs too: a run shorter than one period would
     // otherwise leave no metrics at all.
-    let updates = agent.updates();
     let metrics = if window.is_empty() {
         BTreeMap::new()
     } else {
@@ -433,7 +454,7 @@ pub async fn run(
     }
     log.flush()?;
     Ok(LearnerReport {
-        updates: agent.updates(),
+        updates,
         env_steps: progress.env_steps,
         weights_version: progress.weights_version,
         last_eval,
@@ -441,15 +462,30 @@ pub async fn run(
 }
 
 /// The next weights version, recorded ([`write_published_version`]) and encoded for the
-/// broadcast (synchronous: the agent is not `Sync`, so it must not be held across an await).
-fn next_weights(agent: &Agent, config: &LearnerConfig, progress: &mut Progress) -> Result<Vec<u8>> {
+/// broadcast on the update thread.
+async fn next_weights(
+    agent: &UpdateThread,
+    config: &LearnerConfig,
+    progress: &mut Progress,
+) -> Result<Vec<u8>> {
     progress.weights_version += 1;
     write_published_version(&config.dir, progress.weights_version)?;
-    Ok(encode(&TapNetwork::export_weights(
-        &agent.vs,
-        &config.spec,
-        progress.weights_version,
-    )))
+    let (spec, version) = (config.spec.clone(), progress.weights_version);
+    Ok(agent
+        .run(move |agent| encode(&TapNetwork::export_weights(&agent.vs, &spec, version)))
+        .await)
+}
+
+/// Saves a checkpoint of the agent and `progress`, on the update thread.
+async fn checkpoint(
+    agent: &UpdateThread,
+    config: &LearnerConfig,
+    progress: &Progress,
+) -> Result<()> {
+    let (dir, progress) = (config.dir.clone(), progress.clone());
+    agent
+        .run(move |agent| save_checkpoint(&dir, agent, &progress))
+        .await
 }
 
 /// The weights publisher and what it sent last (a cheap, shared copy), for actors that join.

@@ -1,5 +1,6 @@
 //! The update math on tiny batches: rewards, the CrossQ joint pass, where gradients go,
-//! checkpoints (and a failed checkpoint write), and that perception learns.
+//! checkpoints (and a failed checkpoint write), that perception learns, and the update thread
+//! that runs them in a learner.
 
 use std::collections::BTreeMap;
 use tap_learner::agent::*;
@@ -838,4 +839,66 @@ fn each_flop_phase_counts_the_passes_its_step_makes() {
     let sac_critic = sac.critic.expect("SAC has a critic step");
     assert!(sac_critic.forward > critic.forward + g.features() - q_row * rows);
     assert!(UpdateFlops::of(&s, &with_delay(Algorithm::Ppo), b, t).is_none());
+}
+
+/// The learner's update thread: every job on one OS thread, which keeps the libtorch thread
+/// count it was given while every other thread keeps the process's; an update through it
+/// trains.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_update_thread_runs_every_job_on_one_thread_with_its_own_libtorch_threads() {
+    use tap_learner::update_thread::UpdateThread;
+    // The process's count, as a thread that has not run an operator yet takes it.
+    let process = std::thread::spawn(tch::get_num_threads).join().unwrap();
+    let own = process as usize + 1;
+    let updates = UpdateThread::spawn(own, || {
+        Agent::new(
+            spec(RenormConfig::batch_renorm()),
+            config(Algorithm::CrossQ),
+            Device::Cpu,
+            3,
+        )
+    })
+    .unwrap();
+    let on_thread = || (std::thread::current().id(), tch::get_num_threads());
+    let (first, threads) = updates.run(move |_| on_thread()).await;
+    assert_eq!(threads as usize, own);
+    assert_ne!(first, std::thread::current().id());
+    assert_eq!(
+        std::thread::spawn(tch::get_num_threads).join().unwrap(),
+        process,
+        "a thread started after the update thread keeps the process's count"
+    );
+    let b = batch(1);
+    let (metrics, n, second) = updates
+        .run(move |agent| {
+            let m = agent.update(&b, 0.5);
+            (m, agent.updates(), std::thread::current().id())
+        })
+        .await;
+    assert_eq!(second, first);
+    assert_eq!(n, 1);
+    assert!(metrics.values().all(|v| v.is_finite()), "{metrics:?}");
+}
+
+/// A job that panics raises its panic in the caller, and the thread goes on with the next job.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_on_the_update_thread_reaches_the_caller_and_the_thread_goes_on() {
+    use tap_learner::update_thread::UpdateThread;
+    let updates = std::sync::Arc::new(
+        UpdateThread::spawn(0, || {
+            Agent::new(
+                spec(RenormConfig::batch_renorm()),
+                config(Algorithm::Rnd),
+                Device::Cpu,
+                4,
+            )
+        })
+        .unwrap(),
+    );
+    let u = updates.clone();
+    let failed =
+        tokio::spawn(async move { u.run(|_| -> u64 { panic!("a job's panic") }).await }).await;
+    let panic = failed.expect_err("the job panicked").into_panic();
+    assert_eq!(panic.downcast_ref::<&str>(), Some(&"a job's panic"));
+    assert_eq!(updates.run(|agent| agent.updates()).await, 0);
 }

@@ -41,9 +41,12 @@ pub struct LearnerBenchArgs {
     /// Override a configuration field.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
-    /// Updates to time (after 20 warm-up updates).
+    /// Updates to time, after the warm-up ones. For PPO an update is a whole iteration.
     #[arg(long, default_value_t = 200)]
     updates: u64,
+    /// Untimed updates first, so that allocations and libtorch's caches are warm.
+    #[arg(long, default_value_t = 20)]
+    warmup: u64,
     /// libtorch intra-op threads (default: libtorch's choice).
     #[arg(long)]
     threads: Option<i32>,
@@ -279,15 +282,28 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
         tch::set_num_threads(t);
     }
     let lc = tap_run::parts::learner_config(&config)?;
-    // Real episodes of the task with random actions.
-    let (spec, episodes) = crate::random_episodes::collect(&config.task.id, Split::Train, 64, 3)?;
+    if args.updates == 0 {
+        return Err(AnalysisError::Measurement(
+            "--updates must be at least 1".into(),
+        ));
+    }
+    // Real episodes of the task with random actions: at least two batches of them, so that
+    // consecutive updates do not see the same batch (PPO's iteration takes 512 episodes).
+    let per_batch = lc.agent.batch_episodes as usize;
+    let (spec, episodes) =
+        crate::random_episodes::collect(&config.task.id, Split::Train, (2 * per_batch).max(64), 3)?;
     let batches: Vec<_> = episodes
-        .chunks(lc.agent.batch_episodes as usize)
-        .filter(|c| c.len() == lc.agent.batch_episodes as usize)
+        .chunks(per_batch)
+        .filter(|c| c.len() == per_batch)
         .map(|c| tap_learner::batch::EpisodeBatch::from_episodes(c, lc.device))
         .collect::<Result<_, _>>()?;
+    if batches.is_empty() {
+        return Err(AnalysisError::Measurement(format!(
+            "agent.batch_episodes = {per_batch}: no batch of that many episodes to time"
+        )));
+    }
     let mut agent = tap_learner::agent::Agent::new(lc.spec.clone(), lc.agent.clone(), lc.device, 0);
-    for i in 0..20 {
+    for i in 0..args.warmup as usize {
         agent.update(&batches[i % batches.len()], 0.5);
     }
     let started = Instant::now();
@@ -311,7 +327,7 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
     );
     report_flops(&lc, spec.step_limit as i64, per_update);
     // A separate pass with libtorch's operator observer on (it slows what it observes).
-    let observed = 10u64;
+    let observed = args.updates.min(10);
     let started = Instant::now();
     let counts = crate::op_count::count(|| {
         for i in 0..observed {

@@ -108,6 +108,11 @@ pub struct RunSection {
     /// evaluators) and libtorch's default (every core) for `tap learner`.
     #[serde(default)]
     pub torch_threads: usize,
+    /// libtorch's intra-op threads for the learner's updates alone, on the learner's own
+    /// thread; 0 takes `torch_threads`' choice. In `tap train` this gives the updates the cores
+    /// that the actors leave idle without giving the actors' inference more threads.
+    #[serde(default)]
+    pub learner_threads: usize,
     /// Seconds between the learner's rows of update metrics (each the average since the row
     /// before) in `metrics.csv` and TensorBoard, and between its status messages; 0 writes a
     /// row after every update. The run's last updates get a row when it stops.

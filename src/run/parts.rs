@@ -189,6 +189,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         stop_at_env_steps: config.task.stop_at(),
         replay_shards: config.replay.shards,
         metrics_every: std::time::Duration::from_secs_f64(config.run.metrics_every_s),
+        update_threads: config.run.learner_threads,
     })
 }
 
