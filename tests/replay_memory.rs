@@ -173,8 +173,14 @@ async fn the_fifo_mode_hands_out_each_episode_once_from_the_log() {
     stored(&endpoint, RUN, 40);
     let seen = sample_checked(&session, &keys, 5, 8, true).await;
     assert_eq!(seen, (0..40).collect::<Vec<_>>(), "oldest first, each once");
-    let s = stats_once(&endpoint, RUN).expect("stats");
-    assert_eq!(s.episodes_stored, 0);
+    // The stats go out on a period, so the first snapshot may predate the last batch.
+    let s = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(30),
+        "every episode handed out",
+        |s| s.episodes_stored == 0,
+    );
     assert_eq!(s.storage.memory.cache_misses, 40);
 }
 
