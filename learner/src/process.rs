@@ -64,6 +64,9 @@ pub enum LearnerError {
     /// The metrics files could not be written.
     #[error("writing the metrics: {0}")]
     Metrics(std::io::Error),
+    /// The OS refused the update thread.
+    #[error("starting the update thread: {0}")]
+    UpdateThread(std::io::Error),
 }
 
 impl From<std::io::Error> for LearnerError {
@@ -220,7 +223,7 @@ pub async fn run(
         UpdateThread::spawn(config.update_threads, move || {
             Agent::new(spec, agent_config, device, seed)
         })
-        .map_err(|e| LearnerError::Config(format!("starting the update thread: {e}")))?
+        .map_err(LearnerError::UpdateThread)?
     };
     let dir = config.dir.clone();
     let (restored, updates_at_start) = agent
@@ -345,12 +348,11 @@ pub async fn run(
         let p = (progress.env_steps as f64 / config.total_env_steps as f64).min(1.0);
         // Batching and the update both run on the update thread, whose libtorch team they
         // share (a batch of 512 episodes is copied with parallel operators too).
-        let (device, spec) = (config.device, config.spec.clone());
         let started = Instant::now();
         let updated = agent
             .run(move |agent| {
-                let batch = EpisodeBatch::from_episodes(&episodes, device)
-                    .and_then(|b| b.check_fits(&spec).map(|()| b))?;
+                let batch = EpisodeBatch::from_episodes(&episodes, agent.vs.device())
+                    .and_then(|b| b.check_fits(agent.net.spec()).map(|()| b))?;
                 let metrics = agent.update(&batch, p);
                 let oldest = batch.policy_versions.iter().copied().min().unwrap_or(0);
                 Ok::<_, crate::batch::BatchError>((metrics, agent.updates(), oldest))
@@ -470,9 +472,15 @@ async fn next_weights(
 ) -> Result<Vec<u8>> {
     progress.weights_version += 1;
     write_published_version(&config.dir, progress.weights_version)?;
-    let (spec, version) = (config.spec.clone(), progress.weights_version);
+    let version = progress.weights_version;
     Ok(agent
-        .run(move |agent| encode(&TapNetwork::export_weights(&agent.vs, &spec, version)))
+        .run(move |agent| {
+            encode(&TapNetwork::export_weights(
+                &agent.vs,
+                agent.net.spec(),
+                version,
+            ))
+        })
         .await)
 }
 

@@ -123,7 +123,8 @@ impl Update for Ham {
         let baseline = h.detach().apply(&self.value_head).squeeze_dim(-1);
         let (policy_loss, baseline_loss) =
             reinforce_with_baseline(&log_prob, &returns, &baseline, valid);
-        let step_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
+        let divisor = config.loss_divisor();
+        let step_loss = prediction_loss(&pred, &batch.targets, divisor);
         let pred_loss = masked_mean(&step_loss, valid);
         let loss = config.prediction_loss_weight * &pred_loss
             + cfg.beta * &policy_loss
@@ -146,14 +147,7 @@ impl Update for Ham {
             "train/final_correct",
             correct.mean(Kind::Float).double_value(&[]),
         );
-        insert_accuracies(
-            &mut m,
-            &pred,
-            &step_loss,
-            config.loss_divisor(),
-            &batch.targets,
-            valid,
-        );
+        insert_accuracies(&mut m, &pred, &step_loss, divisor, &batch.targets, valid);
         m
     }
 

@@ -185,7 +185,8 @@ impl Ppo {
         let gaussian_entropy = masked_mean(&base_entropy(&log_std), valid);
         let entropy = -masked_mean(&log_prob, valid).detach();
         let pred = model.net.predict(&h_now);
-        let step_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
+        let divisor = config.loss_divisor();
+        let step_loss = prediction_loss(&pred, &batch.targets, divisor);
         let pred_loss = masked_mean(&step_loss, valid);
         let loss = cfg.policy_coef * &policy_loss + cfg.value_coef * &value_loss
             - cfg.entropy_coef * &gaussian_entropy
@@ -212,14 +213,7 @@ impl Ppo {
             masked_mean(&clipped, valid).double_value(&[]),
         );
         m.insert("charts/grad_norm", grad_norm);
-        insert_accuracies(
-            &mut m,
-            &pred,
-            &step_loss,
-            config.loss_divisor(),
-            &batch.targets,
-            valid,
-        );
+        insert_accuracies(&mut m, &pred, &step_loss, divisor, &batch.targets, valid);
         m
     }
 }

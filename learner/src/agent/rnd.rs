@@ -46,7 +46,8 @@ impl Rnd {
         let config = model.config;
         let h = model.net.features(&batch.fields, true);
         let pred = model.net.predict(&h.narrow(1, 0, batch.steps()));
-        let pred_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
+        let divisor = config.loss_divisor();
+        let pred_loss = prediction_loss(&pred, &batch.targets, divisor);
         let pred_term = masked_mean(&pred_loss, &batch.valid);
         let loss = &pred_term * config.prediction_loss_weight;
         model.flat.zero_grad();
@@ -60,7 +61,7 @@ impl Rnd {
             &mut m,
             &pred,
             &pred_loss,
-            config.loss_divisor(),
+            divisor,
             &batch.targets,
             &batch.valid,
         );

@@ -330,7 +330,8 @@ impl SoftActorCritic {
         let log_pi = log_pi.narrow(1, 0, t);
         let alpha = self.log_alpha.exp().detach();
         let pred = model.net.predict(&h_now);
-        let pred_loss = prediction_loss(&pred, &batch.targets, config.loss_divisor());
+        let divisor = config.loss_divisor();
+        let pred_loss = prediction_loss(&pred, &batch.targets, divisor);
         let policy_loss = masked_mean(&(&alpha * &log_pi - min_q), &batch.valid);
         let pred_term = masked_mean(&pred_loss, &batch.valid);
         let actor_loss = &policy_loss + &pred_term * config.prediction_loss_weight;
@@ -355,7 +356,7 @@ impl SoftActorCritic {
             &mut m,
             &pred,
             &pred_loss,
-            config.loss_divisor(),
+            divisor,
             &batch.targets,
             &batch.valid,
         );
