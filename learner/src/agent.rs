@@ -38,6 +38,7 @@
 //! comparison systems `ppo` (PPO-TAP, PPO-LSTM) and `ham` (HAM). [`Agent`] holds the shared
 //! network and the one algorithm its configuration names.
 
+mod critic_pair;
 mod crossq;
 mod ham;
 mod ppo;
@@ -45,9 +46,10 @@ mod rnd;
 mod sac;
 mod soft_actor_critic;
 
+pub use critic_pair::{CriticPair, CriticPass};
 pub use ham::{final_correct_rewards, HamConfig};
 pub use ppo::PpoConfig;
-pub use soft_actor_critic::joint_q;
+pub use soft_actor_critic::{joint_q, JointQ};
 
 use crate::batch::{BatchTargets, EpisodeBatch};
 use crate::flat::FlatParams;
@@ -157,6 +159,12 @@ pub struct AgentConfig {
     /// is stop-gradient); off, only the critic and prediction losses train the backbone.
     #[serde(default = "yes")]
     pub policy_gradient_to_backbone: bool,
+    /// Run the twin critics' passes on two threads of their own, one critic each, with one
+    /// libtorch thread each (`agent::critic_pair`). The numbers are the same either way; it
+    /// pays where a core is idle while the learner updates (`tap train` with the actors held
+    /// by the rate limiter, or `tap learner` on a host of its own).
+    #[serde(default)]
+    pub parallel_critics: bool,
     /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind
     /// guess's expected loss ([`AgentConfig::blind_guess_loss`]), as APPLE does with the
     /// package versions it pins (`docs/reference/official-implementation.md`, "Loss

@@ -86,6 +86,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         prediction_loss_weight: 1.0,
         policy_gradient_to_backbone: true,
         normalize_loss: false,
+        parallel_critics: false,
         blind_guess_loss: 1.0,
         batch_episodes: 8,
         utd_start: 1.0,
@@ -205,9 +206,11 @@ fn crossq_joint_pass_shares_batch_statistics() {
     };
     let (_vs_joint, mut one_pass) = copy_of(&vs);
     let (_vs_separate, mut two_passes) = copy_of(&vs);
-    let (q_now, q_next) = joint_q(&mut critic, (&s, &a), (&s2, &a2));
+    let joint = joint_q(&CriticPair::new(false), &mut critic, (&s, &a), (&s2, &a2));
+    let q = Tensor::stack(&joint.passes.each_ref().map(|p| p.q.shallow_clone()), 0);
+    let (q_now, q_next) = (q.narrow(1, 0, 6), q.narrow(1, 6, 6));
     assert_eq!((q_now.size(), q_next.size()), (vec![2, 6], vec![2, 6]));
-    assert!(!q_next.requires_grad() && q_now.requires_grad());
+    assert!(q_now.requires_grad());
     let max_diff = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
     // Exactly one train-mode pass over the concatenation of (s, a) and (s', a') ...
     let joint = one_pass.forward(
@@ -292,6 +295,48 @@ fn gradients_reach_the_backbone_from_both_losses() {
             .map(|(_, t)| t.grad().abs().sum(Kind::Float).double_value(&[]))
             .sum();
         assert!(actor_grad > 0.0, "{algorithm:?}: the actor head's gradient");
+    }
+}
+
+#[test]
+fn critics_on_two_threads_give_the_same_updates() {
+    let _serial = serial();
+    // One libtorch thread here, as the pool's threads run and as `tap train`'s update thread.
+    tch::set_num_threads(1);
+    for algorithm in [Algorithm::CrossQ, Algorithm::Sac] {
+        let norm = match algorithm {
+            Algorithm::CrossQ => RenormConfig::batch_norm(),
+            _ => RenormConfig::batch_renorm(),
+        };
+        let agent_with = |parallel_critics| {
+            let cfg = AgentConfig {
+                parallel_critics,
+                ..config(algorithm)
+            };
+            Agent::new(spec(norm), cfg, Device::Cpu, 5)
+        };
+        let (mut here, mut threads) = (agent_with(false), agent_with(true));
+        let before = snapshot(&here.vs, "");
+        for update in 0..4 {
+            let b = batch(update);
+            for agent in [&mut here, &mut threads] {
+                tch::manual_seed(100 + update as i64);
+                agent.update(&b, 0.0);
+            }
+        }
+        assert!(
+            changed(&before, &here.vs),
+            "{algorithm:?}: the updates move"
+        );
+        // Bit for bit: each critic's pass is the same sequence of one-thread kernels on either
+        // thread (a gap as small as a reduction's order would show: AdamW turns a sign flip
+        // of a near-zero gradient into a whole step).
+        let (a, b) = (here.vs.variables(), threads.vs.variables());
+        assert_eq!(a.len(), b.len());
+        for (name, value) in &a {
+            let gap = (value - &b[name]).abs().max().double_value(&[]);
+            assert_eq!(gap, 0.0, "{algorithm:?} {name}");
+        }
     }
 }
 

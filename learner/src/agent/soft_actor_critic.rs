@@ -2,6 +2,7 @@
 //! and actor optimisers, and the two losses of the module doc of `agent`, written once.
 //! `crossq` runs the critic step without a target network, `sac` with one.
 
+use super::critic_pair::{CriticPair, CriticPass};
 use super::{
     actor_schedule, insert_accuracies, masked_mean, prediction_loss, recompute_rewards,
     AgentConfig, Metrics, Model, Update,
@@ -10,8 +11,9 @@ use crate::batch::EpisodeBatch;
 use crate::flat::FlatParams;
 use crate::optim::{AdamW, AdamWConfig};
 use std::collections::HashMap;
+use tap_net::nn::critic::TwinCritic;
 use tap_net::nn::network::{NetworkSpec, TapNetwork};
-use tch::{nn, Tensor};
+use tch::{nn, Kind, Tensor};
 
 /// SAC's target network: its own parameters in the same flat layout, so Polyak averaging is one
 /// op over the trainable values, plus the running statistics.
@@ -129,6 +131,8 @@ pub(super) struct SoftActorCritic {
     /// The critics' trainable parameters, taken out of autograd for the actor loss's critic
     /// pass (see [`SoftActorCritic::actor_step`]).
     critic_params: Vec<Tensor>,
+    /// Where the two critics' passes run (`agent.parallel_critics`).
+    critics: CriticPair,
     target_entropy: f64,
     actor_updates: u64,
 }
@@ -164,6 +168,7 @@ impl SoftActorCritic {
             critic_opt,
             alpha_opt,
             critic_params,
+            critics: CriticPair::new(config.parallel_critics),
             target_entropy: -(spec.action_dim as f64),
             actor_updates: 0,
         }
@@ -213,27 +218,35 @@ impl SoftActorCritic {
             let (_, a, log_pi) = model.net.policy_kind().sample_raw(&mean, &log_std);
             (a, log_pi)
         });
-        // Critic passes over every observation come back `[2, B * (T + 1)]`; `by_step` keeps
-        // steps `from..from + T` of each episode as `[2, B * T]`.
+        // Steps `from..from + T` of each episode of a value over every observation, `[B * (T +
+        // 1)]`, as `[B * T]`.
         let rows = b * (t + 1);
-        let by_step =
-            |q: Tensor, from: i64| q.view([2, b, t + 1]).narrow(2, from, t).reshape([2, n]);
+        let by_step = |q: &Tensor, from: i64| q.view([b, t + 1]).narrow(1, from, t).reshape([n]);
         let h_rows = h.reshape([rows, d]);
         let next_rows = next_action.reshape([rows, a]);
         let mut target = target;
-        let (q_now, q_next) = match &mut target {
+        // The critics' passes; the losses are built on leaf copies of their values (`values`),
+        // and `states` is the feature input the critics' gradient goes back into.
+        let (states, passes, values, q_now, min_q_next) = match &mut target {
             None => {
                 // CrossQ (the official `combined_q_evaluation`): one train-mode pass over
                 // (o_t, a_t) and (o_t, a'_t) for every observation t = 0..T of the episode,
                 // so the batch statistics see each state twice, as the official code's do; o_T's
                 // stored action is the policy's sample there (the episode records none).
                 let stored = Tensor::cat(&[&batch.actions, &next_action.narrow(1, t, 1)], 1);
-                let (q_all, q_all_next) = joint_q(
+                let joint = joint_q(
+                    &self.critics,
                     &mut model.net.critic,
                     (&h_rows, &stored.reshape([rows, a])),
                     (&h_rows, &next_rows),
                 );
-                (by_step(q_all, 0), by_step(q_all_next, 1))
+                let values = joint.passes.each_ref().map(CriticPass::value_leaf);
+                let q_now = values.each_ref().map(|q| by_step(&q.narrow(0, 0, rows), 0));
+                let [next0, next1] = values
+                    .each_ref()
+                    .map(|q| by_step(&q.narrow(0, rows, rows).detach(), 1));
+                let min_q_next = next0.minimum(&next1);
+                (joint.states, joint.passes, values, q_now, min_q_next)
             }
             Some(Target {
                 net: target_net, ..
@@ -242,27 +255,37 @@ impl SoftActorCritic {
                 // network in train mode (dropout, batch statistics it does not keep) over every
                 // observation o_0..o_T with the online policy's next actions; the online critic
                 // over o_0..o_{T-1} with the stored ones.
-                let q_next = tch::no_grad(|| {
+                let min_q_next = tch::no_grad(|| {
                     let h_target = target_net.features(&batch.fields, true).reshape([rows, d]);
-                    by_step(target_net.critic.forward(&h_target, &next_rows, true), 1)
+                    let q_next = target_net.critic.forward(&h_target, &next_rows, true);
+                    by_step(&q_next.min_dim(0, false).0, 1)
                 });
-                let q_now = model.net.critic.forward(
-                    &h_now.reshape([n, d]),
+                let states = h_now.reshape([n, d]);
+                let passes = self.critics.forward(
+                    &mut model.net.critic,
+                    &states,
                     &batch.actions.reshape([n, a]),
                     true,
                 );
-                (q_now, q_next)
+                let values = passes.each_ref().map(CriticPass::value_leaf);
+                let q_now = values.each_ref().map(Tensor::shallow_clone);
+                (states, passes, values, q_now, min_q_next)
             }
         };
         let next_log_pi = next_log_pi.narrow(1, 1, t).reshape([n]);
         let not_done = (-&batch.terminated + 1.0).view([n]);
-        let soft_next = q_next.min_dim(0, false).0 - &alpha * next_log_pi;
+        let soft_next = min_q_next - &alpha * next_log_pi;
         let td_target = (&rewards + not_done * config.gamma * soft_next).detach();
         let valid = batch.valid.view([n]);
-        let critic_loss = masked_mean(&(q_now.get(0) - &td_target).square(), &valid)
-            + masked_mean(&(q_now.get(1) - &td_target).square(), &valid);
+        let critic_loss = masked_mean(&(&q_now[0] - &td_target).square(), &valid)
+            + masked_mean(&(&q_now[1] - &td_target).square(), &valid);
         self.zero_all_grads(model.flat);
-        critic_loss.backward();
+        let (d_states, _) =
+            self.critics
+                .backward(&mut model.net.critic, passes, &values, &critic_loss, false);
+        if let Some(d_states) = d_states {
+            (states * d_states).sum(Kind::Float).backward();
+        }
         let lr = config.lr(config.lr_critic, progress);
         self.critic_opt.step(lr);
         if let Some(target) = target {
@@ -276,7 +299,7 @@ impl SoftActorCritic {
         );
         m.insert(
             "values/q",
-            masked_mean(&q_now.get(0).detach(), &valid).double_value(&[]),
+            masked_mean(&q_now[0].detach(), &valid).double_value(&[]),
         );
         m.insert(
             "values/reward",
@@ -320,13 +343,19 @@ impl SoftActorCritic {
         // autograd for this pass, backward skips their weight gradients (a third of the pass's
         // backward arithmetic), which the actor optimiser would not use anyway.
         set_requires_grad(&self.critic_params, false);
-        let q = model.net.critic.forward(
+        let action_rows = action.reshape([rows, a]);
+        let passes = self.critics.forward(
+            &mut model.net.critic,
             &critic_features.reshape([rows, d]),
-            &action.reshape([rows, a]),
+            &action_rows,
             false,
         );
         set_requires_grad(&self.critic_params, true);
-        let min_q = q.min_dim(0, false).0.view([b, t + 1]).narrow(1, 0, t);
+        let values = passes.each_ref().map(CriticPass::value_leaf);
+        let min_q = values[0]
+            .minimum(&values[1])
+            .view([b, t + 1])
+            .narrow(1, 0, t);
         let log_pi = log_pi.narrow(1, 0, t);
         let alpha = self.log_alpha.exp().detach();
         let pred = model.net.predict(&h_now);
@@ -336,7 +365,15 @@ impl SoftActorCritic {
         let pred_term = masked_mean(&pred_loss, &batch.valid);
         let actor_loss = &policy_loss + &pred_term * config.prediction_loss_weight;
         self.zero_all_grads(model.flat);
-        actor_loss.backward();
+        // -Q's gradient dL/da through the critics (on their threads), then one backward
+        // through the policy and the backbone that carries it with the rest of the loss.
+        let (_, d_action) =
+            self.critics
+                .backward(&mut model.net.critic, passes, &values, &actor_loss, true);
+        match d_action {
+            Some(d_action) => (actor_loss + (action_rows * d_action).sum(Kind::Float)).backward(),
+            None => actor_loss.backward(),
+        }
         let lr = config.lr(config.lr_actor, progress);
         self.actor_opt.step(lr);
         // The official code's temperature loss: alpha * (H - target), H the batch's mean
@@ -394,17 +431,26 @@ fn set_requires_grad(params: &[Tensor], on: bool) {
 
 /// CrossQ's critic pass: one train-mode forward over the concatenation of the current pairs
 /// `(s, a)` and the next pairs `(s', a')`, so batch normalisation normalises both with the same
-/// statistics; returns `(Q(s, a), sg(Q(s', a')))`, each `[2, N]`.
+/// statistics. Each pass's value is `[2N]`: `Q_k(s, a)` in rows `0..N`, `Q_k(s', a')` in
+/// `N..2N`.
 pub fn joint_q(
-    critic: &mut tap_net::nn::critic::TwinCritic,
+    pair: &CriticPair,
+    critic: &mut TwinCritic,
     now: (&Tensor, &Tensor),
     next: (&Tensor, &Tensor),
-) -> (Tensor, Tensor) {
-    let n = now.0.size()[0];
+) -> JointQ {
     let states = Tensor::cat(&[now.0, next.0], 0);
     let actions = Tensor::cat(&[now.1, next.1], 0);
-    let q = critic.forward(&states, &actions, true);
-    (q.narrow(1, 0, n), q.narrow(1, n, n).detach())
+    let passes = pair.forward(critic, &states, &actions, true);
+    JointQ { states, passes }
+}
+
+/// [`joint_q`]'s passes and the concatenated states they saw.
+pub struct JointQ {
+    /// `[s; s']`, `[2N, S]`.
+    pub states: Tensor,
+    /// Each critic's pass.
+    pub passes: [CriticPass; 2],
 }
 
 /// `target <- tau * online + (1 - tau) * target`, every variable: the trainable ones in one op
