@@ -189,7 +189,10 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         stop_at_env_steps: config.task.stop_at(),
         replay_shards: config.replay.shards,
         metrics_every: std::time::Duration::from_secs_f64(config.run.metrics_every_s),
-        update_threads: config.run.learner_threads,
+        update_threads: match config.run.learner_threads {
+            0 if config.agent.parallel_critics => 1,
+            threads => threads,
+        },
     })
 }
 
@@ -479,6 +482,24 @@ mod tests {
             }
             other => panic!("no reference loss for {other}"),
         }
+    }
+
+    #[test]
+    fn parallel_critics_give_the_update_thread_one_libtorch_thread_unless_set() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs/circle_square_crossq.toml");
+        let threads = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            let config = crate::config::TrainConfig::load(&path, &sets).unwrap();
+            super::learner_config(&config).unwrap().update_threads
+        };
+        assert_eq!(
+            threads(&[]),
+            1,
+            "the shipped config runs its critics on two threads"
+        );
+        assert_eq!(threads(&["agent.parallel_critics=false"]), 0);
+        assert_eq!(threads(&["run.learner_threads=2"]), 2);
     }
 
     #[test]
