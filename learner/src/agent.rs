@@ -159,10 +159,10 @@ pub struct AgentConfig {
     /// is stop-gradient); off, only the critic and prediction losses train the backbone.
     #[serde(default = "yes")]
     pub policy_gradient_to_backbone: bool,
-    /// Run the twin critics' passes on two threads of their own, one critic each, with one
-    /// libtorch thread each (`agent::critic_pair`). The numbers are the same either way; it
-    /// pays where a core is idle while the learner updates (`tap train` with the actors held
-    /// by the rate limiter, or `tap learner` on a host of its own).
+    /// Run the twin critics' passes at the same time, critic 0 on the update thread and critic
+    /// 1 on a thread of its own, one libtorch thread each (`agent::critic_pair`). The numbers
+    /// are the same either way; it pays where a core is idle while the learner updates (`tap
+    /// train` with the actors held by the rate limiter, or `tap learner` on a host of its own).
     #[serde(default)]
     pub parallel_critics: bool,
     /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind

@@ -1,16 +1,18 @@
-//! The twin critics' passes, one critic a thread: with `agent.parallel_critics` each critic's
-//! forward and backward run on a thread of a two-thread pool of their own, each with one
-//! libtorch thread; without it, one after the other on the calling thread. Where that
-//! thread runs one libtorch thread too (`tap train`), both give the same numbers: the critics
-//! carry no dropout, and each pass is the same sequence of one-thread kernels wherever it runs.
+//! The twin critics' passes, one critic a thread: with `agent.parallel_critics` critic 0's
+//! forward and backward run on the calling thread (the learner's update thread) and critic 1's
+//! at the same time on a one-thread pool of its own, with one libtorch thread; without it, both
+//! one after the other on the calling thread. Where that thread runs one libtorch thread too
+//! (`tap train`), both give the same numbers: the critics carry no dropout, and each pass is the
+//! same sequence of one-thread kernels wherever it runs.
 //!
 //! Why a pool and not libtorch's threads: at a critic's shapes (272 x 130 into two 256-wide
 //! layers) an operator is too small to split across an OpenMP team (two libtorch threads do not
 //! pay even in `tap bench learner`, `docs/design-decisions.md`), but the two critics are two
-//! independent operator sequences. Measured on EPYC, one critic's forward and backward over 272
-//! rows: 3.1-3.3 ms alone, both critics 6.2-6.7 ms one after the other and 3.1-3.4 ms on the
-//! pool. A thread spawned for each pass gave nothing (6.1-7.4 ms): a fresh thread pays
-//! libtorch's and the allocator's per-thread start-up on every call.
+//! independent operator sequences. Measured on EPYC-Z5, one critic's forward and backward over
+//! 272 rows: 3.1-3.3 ms alone, both critics 6.2-6.7 ms one after the other and 3.1-3.4 ms on two
+//! threads that are kept. A thread spawned for each pass gave nothing (6.1-7.4 ms): a fresh
+//! thread pays libtorch's and the allocator's per-thread start-up on every call. The calling
+//! thread runs critic 0 itself rather than waiting on the pool, which saves a wake-up a pass.
 //!
 //! Each critic gets its own leaf copy of whichever input needs a gradient (the features in the
 //! critic step, the sampled action in the actor step), so its backward stops at that leaf and
@@ -44,10 +46,10 @@ pub struct CriticPair {
 }
 
 impl CriticPair {
-    /// Two threads of their own when `parallel`, else none. A pool the OS refuses falls back to
-    /// the calling thread with a warning.
+    /// A thread for critic 1 when `parallel`, else none. A thread the OS refuses leaves both
+    /// critics on the calling thread, with a warning.
     ///
-    /// Each pool thread takes one libtorch thread. libtorch applies its process-wide count to a
+    /// The pool's thread takes one libtorch thread. libtorch applies its process-wide count to a
     /// thread at the thread's first operator, and setting a thread's count sets the process's
     /// too, so where the process's count is not one (a `tap learner` on its own host) it becomes
     /// one with this pool.
@@ -132,8 +134,8 @@ impl CriticPair {
         (sum(g0.0, g1.0), sum(g0.1, g1.1))
     }
 
-    /// `f(critic_k, inputs_k)` for k = 0, 1: on the pool's two threads when there is one, else
-    /// here, critic 0 first.
+    /// `f(critic_k, inputs_k)` for k = 0, 1: critic 0 here and critic 1 on the pool's thread at
+    /// the same time when there is one, else both here, critic 0 first.
     fn each<I: Send, R: Send>(
         &self,
         twin: &mut TwinCritic,
