@@ -17,8 +17,8 @@ use tap_net::nn::vit::VitConfig;
 use tap_proto::{Episode, ObsColumn, ObsData, Targets};
 use tch::{nn, Device, Kind, Tensor};
 
-/// libtorch's random generator is global to the process: tests that seed it and compare
-/// random draws must not interleave with each other.
+/// libtorch's random generator and its thread count are global to the process: tests that
+/// seed it and compare random draws, or set or read the count, must not interleave.
 static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
@@ -889,9 +889,13 @@ fn each_flop_phase_counts_the_passes_its_step_makes() {
 /// The learner's update thread: every job on one OS thread, which keeps the libtorch thread
 /// count it was given while every other thread keeps the process's; an update through it
 /// trains.
+// The guard serialises this test against the other tests of the binary, not against tasks of
+// its own runtime, which never take it.
+#[allow(clippy::await_holding_lock)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_update_thread_runs_every_job_on_one_thread_with_its_own_libtorch_threads() {
     use tap_learner::update_thread::UpdateThread;
+    let _serial = serial();
     // The process's count, as a thread that has not run an operator yet takes it.
     let process = std::thread::spawn(tch::get_num_threads).join().unwrap();
     let own = process as usize + 1;
