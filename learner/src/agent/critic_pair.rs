@@ -22,10 +22,14 @@
 use tap_net::nn::critic::{Critic, TwinCritic};
 use tch::{Kind, Tensor};
 
-/// One critic's pass: its value and the leaf copies of the inputs it saw.
+/// One critic's pass: its value, a leaf copy of it for the loss, and the leaf copies of the
+/// inputs it saw.
 pub struct CriticPass {
     /// `Q_k(s, a)`, `[N]`, attached to the critic's graph down to the leaves.
     pub q: Tensor,
+    /// A leaf copy of `q`: a loss built on it gives `dL/dq` without running the critic's
+    /// backward ([`CriticPair::backward`] runs that).
+    value: Tensor,
     /// The leaf copy of the state input, when the input needed a gradient.
     state: Option<Tensor>,
     /// The leaf copy of the action input, when the input needed a gradient.
@@ -33,10 +37,9 @@ pub struct CriticPass {
 }
 
 impl CriticPass {
-    /// A leaf copy of the value: a loss built on it gives `dL/dq` without running the critic's
-    /// backward ([`CriticPair::backward`] runs that).
-    pub fn value_leaf(&self) -> Tensor {
-        self.q.detach().set_requires_grad(true)
+    /// The value to build a loss on: the leaf copy of `q`.
+    pub fn value(&self) -> Tensor {
+        self.value.shallow_clone()
     }
 }
 
@@ -94,6 +97,7 @@ impl CriticPair {
                 train,
             );
             CriticPass {
+                value: q.detach().set_requires_grad(true),
                 q,
                 state: state_leaf,
                 action: action_leaf,
@@ -101,23 +105,23 @@ impl CriticPair {
         })
     }
 
-    /// Runs both critics' backward passes for a loss built on their values' leaf copies
-    /// ([`CriticPass::value_leaf`], `values`), and returns the gradients that reached the
+    /// Runs both critics' backward passes for a loss built on their values
+    /// ([`CriticPass::value`]), and returns the gradients that reached the
     /// input leaves, summed over the critics: `(dL/ds, dL/da)`, each `None` where the input
     /// needed none. The caller sends those on into whatever made the inputs.
     ///
-    /// `dL/dq_k` comes first, from the loss's own small graph down to `values` (kept for a
+    /// `dL/dq_k` comes first, from the loss's own small graph down to the values (kept for a
     /// later backward when `keep_graph`); then critic k runs its backward from
     /// `sum_n dL/dq_k[n] q_k[n]`, the chain rule's product, on its own thread.
     pub fn backward(
         &self,
         twin: &mut TwinCritic,
         passes: [CriticPass; 2],
-        values: &[Tensor; 2],
         loss: &Tensor,
         keep_graph: bool,
     ) -> (Option<Tensor>, Option<Tensor>) {
-        let upstream = Tensor::run_backward(&[loss], &[&values[0], &values[1]], keep_graph, false);
+        let values = [&passes[0].value, &passes[1].value];
+        let upstream = Tensor::run_backward(&[loss], &values, keep_graph, false);
         let jobs = {
             let [p0, p1] = passes;
             let mut upstream = upstream.into_iter();
@@ -212,18 +216,6 @@ mod tests {
                     });
                     out.iter().map(|g| g.copy()).collect::<Vec<_>>()
                 };
-                let zero = |vs: &nn::VarStore| {
-                    for (_, t) in vs.variables() {
-                        if t.grad().defined() {
-                            let _ = t.grad().zero_();
-                        }
-                    }
-                    for t in [&source, &action_source] {
-                        if t.grad().defined() {
-                            let _ = t.grad().zero_();
-                        }
-                    }
-                };
                 // Plain autograd, a copy of the critics at the same weights and statistics.
                 let mut plain_vs = nn::VarStore::new(Device::Cpu);
                 let mut plain =
@@ -233,14 +225,18 @@ mod tests {
                 let q = plain.forward(&state, &action, true);
                 loss_of(&q.get(0), &q.get(1)).backward();
                 let expected = grads(&plain_vs);
-                zero(&plain_vs);
+                // The sources are shared: their gradients start again from zero for the pair.
+                for t in [&source, &action_source] {
+                    if t.grad().defined() {
+                        let _ = t.grad().zero_();
+                    }
+                }
                 // Through the pair.
                 let pair = CriticPair::new(parallel);
                 let (state, action) = inputs();
                 let passes = pair.forward(&mut twin, &state, &action, true);
-                let values = passes.each_ref().map(CriticPass::value_leaf);
-                let loss = loss_of(&values[0], &values[1]);
-                let (d_state, d_action) = pair.backward(&mut twin, passes, &values, &loss, false);
+                let loss = loss_of(&passes[0].value(), &passes[1].value());
+                let (d_state, d_action) = pair.backward(&mut twin, passes, &loss, false);
                 assert_eq!(d_state.is_some(), state_needs_grad);
                 assert_eq!(d_action.is_some(), !state_needs_grad);
                 let (input, d_input) = if state_needs_grad {

@@ -225,9 +225,9 @@ impl SoftActorCritic {
         let h_rows = h.reshape([rows, d]);
         let next_rows = next_action.reshape([rows, a]);
         let mut target = target;
-        // The critics' passes; the losses are built on leaf copies of their values (`values`),
-        // and `states` is the feature input the critics' gradient goes back into.
-        let (states, passes, values, q_now, min_q_next) = match &mut target {
+        // The critics' passes, whose values the losses are built on, and `states`, the feature
+        // input the critics' gradient goes back into.
+        let (states, passes, q_now, min_q_next) = match &mut target {
             None => {
                 // CrossQ (the official `combined_q_evaluation`): one train-mode pass over
                 // (o_t, a_t) and (o_t, a'_t) for every observation t = 0..T of the episode,
@@ -240,13 +240,13 @@ impl SoftActorCritic {
                     (&h_rows, &stored.reshape([rows, a])),
                     (&h_rows, &next_rows),
                 );
-                let values = joint.passes.each_ref().map(CriticPass::value_leaf);
+                let values = joint.passes.each_ref().map(CriticPass::value);
                 let q_now = values.each_ref().map(|q| by_step(&q.narrow(0, 0, rows), 0));
                 let [next0, next1] = values
                     .each_ref()
                     .map(|q| by_step(&q.narrow(0, rows, rows).detach(), 1));
                 let min_q_next = next0.minimum(&next1);
-                (joint.states, joint.passes, values, q_now, min_q_next)
+                (joint.states, joint.passes, q_now, min_q_next)
             }
             Some(Target {
                 net: target_net, ..
@@ -267,9 +267,8 @@ impl SoftActorCritic {
                     &batch.actions.reshape([n, a]),
                     true,
                 );
-                let values = passes.each_ref().map(CriticPass::value_leaf);
-                let q_now = values.each_ref().map(Tensor::shallow_clone);
-                (states, passes, values, q_now, min_q_next)
+                let q_now = passes.each_ref().map(CriticPass::value);
+                (states, passes, q_now, min_q_next)
             }
         };
         let next_log_pi = next_log_pi.narrow(1, 1, t).reshape([n]);
@@ -282,7 +281,7 @@ impl SoftActorCritic {
         self.zero_all_grads(model.flat);
         let (d_states, _) =
             self.critics
-                .backward(&mut model.net.critic, passes, &values, &critic_loss, false);
+                .backward(&mut model.net.critic, passes, &critic_loss, false);
         if let Some(d_states) = d_states {
             (states * d_states).sum(Kind::Float).backward();
         }
@@ -351,9 +350,9 @@ impl SoftActorCritic {
             false,
         );
         set_requires_grad(&self.critic_params, true);
-        let values = passes.each_ref().map(CriticPass::value_leaf);
-        let min_q = values[0]
-            .minimum(&values[1])
+        let min_q = passes[0]
+            .value()
+            .minimum(&passes[1].value())
             .view([b, t + 1])
             .narrow(1, 0, t);
         let log_pi = log_pi.narrow(1, 0, t);
@@ -367,9 +366,9 @@ impl SoftActorCritic {
         self.zero_all_grads(model.flat);
         // -Q's gradient dL/da through the critics (on their threads), then one backward
         // through the policy and the backbone that carries it with the rest of the loss.
-        let (_, d_action) =
-            self.critics
-                .backward(&mut model.net.critic, passes, &values, &actor_loss, true);
+        let (_, d_action) = self
+            .critics
+            .backward(&mut model.net.critic, passes, &actor_loss, true);
         match d_action {
             Some(d_action) => (actor_loss + (action_rows * d_action).sum(Kind::Float)).backward(),
             None => actor_loss.backward(),
