@@ -38,17 +38,21 @@
 //! comparison systems `ppo` (PPO-TAP, PPO-LSTM) and `ham` (HAM). [`Agent`] holds the shared
 //! network and the one algorithm its configuration names.
 
+mod backbone_halves;
 mod critic_pair;
 mod crossq;
 mod ham;
 mod ppo;
 mod rnd;
 mod sac;
+mod second_thread;
 mod soft_actor_critic;
 
+pub use backbone_halves::{BackboneHalves, Features};
 pub use critic_pair::{CriticPair, CriticPass};
 pub use ham::{final_correct_rewards, HamConfig};
 pub use ppo::PpoConfig;
+pub use second_thread::SecondThread;
 pub use soft_actor_critic::{joint_q, JointQ};
 
 use crate::batch::{BatchTargets, EpisodeBatch};
@@ -165,6 +169,13 @@ pub struct AgentConfig {
     /// train` with the actors held by the rate limiter, or `tap learner` on a host of its own).
     #[serde(default)]
     pub parallel_critics: bool,
+    /// Run the backbone's forward and backward passes in two halves of the batch's episodes at
+    /// the same time, the first on the update thread and the second on the same thread as
+    /// critic 1 (`agent::backbone_halves`). The features are the same; the weight gradients
+    /// are summed in two parts and the dropout masks drawn from two seed streams, so the
+    /// numbers differ from one pass in the last bits and in which units are dropped.
+    #[serde(default)]
+    pub parallel_backbone: bool,
     /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind
     /// guess's expected loss ([`AgentConfig::blind_guess_loss`]), as APPLE does with the
     /// package versions it pins (`docs/reference/official-implementation.md`, "Loss

@@ -87,6 +87,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         policy_gradient_to_backbone: true,
         normalize_loss: false,
         parallel_critics: false,
+        parallel_backbone: false,
         blind_guess_loss: 1.0,
         batch_episodes: 8,
         utd_start: 1.0,
@@ -336,6 +337,131 @@ fn critics_on_two_threads_give_the_same_updates() {
         for (name, value) in &a {
             let gap = (value - &b[name]).abs().max().double_value(&[]);
             assert_eq!(gap, 0.0, "{algorithm:?} {name}");
+        }
+    }
+}
+
+/// Every trainable backbone and encoder gradient of `vs`, by name.
+fn backbone_grads(vs: &nn::VarStore) -> BTreeMap<String, Tensor> {
+    vs.variables()
+        .into_iter()
+        .filter(|(k, t)| {
+            (k.starts_with("backbone") || k.starts_with("encoder")) && t.requires_grad()
+        })
+        .map(|(k, t)| (k, t.grad().copy()))
+        .collect()
+}
+
+/// Features and backbone gradients of `halves` for the loss `sum(h * w)`.
+fn halves_pass(
+    halves: &BackboneHalves,
+    net: &tap_net::nn::network::TapNetwork,
+    vs: &nn::VarStore,
+    fields: &[Tensor],
+    train: bool,
+) -> (Tensor, BTreeMap<String, Tensor>) {
+    for (_, t) in vs.variables() {
+        if t.requires_grad() && t.grad().defined() {
+            let _ = t.grad().zero_();
+        }
+    }
+    let features = halves.features(net, fields, train);
+    let h = features.joint();
+    let w = Tensor::linspace(-1.0, 1.0, h.numel() as i64, (Kind::Float, Device::Cpu))
+        .view(h.size().as_slice());
+    (&h * w).sum(Kind::Float).backward();
+    halves.backward(features);
+    (h.detach().copy(), backbone_grads(vs))
+}
+
+#[test]
+fn the_backbone_in_halves_gives_the_whole_batchs_features_and_gradients() {
+    let _serial = serial();
+    tch::set_num_threads(1);
+    let mut with_dropout = spec(RenormConfig::batch_norm());
+    with_dropout.transformer.dropout = 0.2;
+    tch::manual_seed(2);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = tap_net::nn::network::TapNetwork::new(&vs, with_dropout);
+    let fields = batch(0).fields;
+    let whole = BackboneHalves::new(SecondThread::new(false), false);
+    let here = BackboneHalves::new(SecondThread::new(false), true);
+    let threads = BackboneHalves::new(SecondThread::new(true), true);
+    // Without dropout (eval mode) the halves give one pass's numbers, up to the order of the
+    // weight gradients' sums.
+    let (h, grads) = halves_pass(&whole, &net, &vs, &fields, false);
+    for halves in [&here, &threads] {
+        let (h2, grads2) = halves_pass(halves, &net, &vs, &fields, false);
+        assert_eq!(h.size(), h2.size());
+        assert!((&h - &h2).abs().max().double_value(&[]) < 1e-5);
+        assert_eq!(grads.len(), grads2.len());
+        for (name, g) in &grads {
+            let scale = 1.0 + g.abs().max().double_value(&[]);
+            let gap = (g - &grads2[name]).abs().max().double_value(&[]);
+            assert!(gap < 1e-4 * scale, "{name}: {gap}");
+        }
+        assert!(grads2
+            .values()
+            .any(|g| g.abs().sum(Kind::Float).double_value(&[]) > 0.0));
+    }
+    // With dropout, the halves on two threads give what both halves on this thread give, bit
+    // for bit: the masks come from the seeds drawn here, not from whichever half asks first.
+    for _ in 0..3 {
+        tch::manual_seed(9);
+        let (h_here, grads_here) = halves_pass(&here, &net, &vs, &fields, true);
+        tch::manual_seed(9);
+        let (h_threads, grads_threads) = halves_pass(&threads, &net, &vs, &fields, true);
+        assert_eq!((&h_here - &h_threads).abs().max().double_value(&[]), 0.0);
+        for (name, g) in &grads_here {
+            let gap = (g - &grads_threads[name]).abs().max().double_value(&[]);
+            assert_eq!(gap, 0.0, "{name}");
+        }
+        // And the masks are dropout's: they differ from eval mode's features.
+        assert!((&h_here - &h).abs().max().double_value(&[]) > 1e-3);
+    }
+}
+
+#[test]
+fn the_backbone_in_halves_updates_the_same_from_run_to_run() {
+    let _serial = serial();
+    tch::set_num_threads(1);
+    for algorithm in [Algorithm::CrossQ, Algorithm::Sac, Algorithm::Rnd] {
+        let norm = match algorithm {
+            Algorithm::Sac => RenormConfig::batch_renorm(),
+            _ => RenormConfig::batch_norm(),
+        };
+        let mut with_dropout = spec(norm);
+        with_dropout.transformer.dropout = 0.2;
+        let agent_with = |parallel_critics| {
+            let cfg = AgentConfig {
+                parallel_critics,
+                parallel_backbone: true,
+                ..config(algorithm)
+            };
+            Agent::new(with_dropout.clone(), cfg, Device::Cpu, 5)
+        };
+        // The halves on the second thread with the critics one after the other, and twice with
+        // critic 1 on that thread too: whichever thread finishes first, the same numbers.
+        let (mut one, mut two, mut three) = (agent_with(false), agent_with(true), agent_with(true));
+        let before = snapshot(&one.vs, "backbone");
+        for update in 0..3 {
+            let b = batch(update);
+            for agent in [&mut one, &mut two, &mut three] {
+                tch::manual_seed(100 + update as i64);
+                agent.update(&b, 0.0);
+            }
+        }
+        assert!(
+            changed(&before, &one.vs),
+            "{algorithm:?}: the backbone learns through its halves"
+        );
+        let a = one.vs.variables();
+        for other in [&two, &three] {
+            let b = other.vs.variables();
+            for (name, value) in &a {
+                let gap = (value - &b[name]).abs().max().double_value(&[]);
+                assert_eq!(gap, 0.0, "{algorithm:?} {name}");
+            }
         }
     }
 }

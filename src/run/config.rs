@@ -109,8 +109,8 @@ pub struct RunSection {
     #[serde(default)]
     pub torch_threads: usize,
     /// libtorch's intra-op threads for the learner's updates alone, on the learner's own
-    /// thread; 0 takes `torch_threads`' choice, or one with `agent.parallel_critics` (whose
-    /// second critic then has a core of its own). In `tap train` this gives the updates the
+    /// thread; 0 takes `torch_threads`' choice, or one with `agent.parallel_critics` or
+    /// `agent.parallel_backbone` (whose second thread then has a core of its own). In `tap train` this gives the updates the
     /// cores that the actors leave idle without giving the actors' inference more threads.
     #[serde(default)]
     pub learner_threads: usize,

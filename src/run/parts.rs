@@ -190,7 +190,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         replay_shards: config.replay.shards,
         metrics_every: std::time::Duration::from_secs_f64(config.run.metrics_every_s),
         update_threads: match config.run.learner_threads {
-            0 if config.agent.parallel_critics => 1,
+            0 if config.agent.parallel_critics || config.agent.parallel_backbone => 1,
             threads => threads,
         },
     })
@@ -485,7 +485,7 @@ mod tests {
     }
 
     #[test]
-    fn parallel_critics_give_the_update_thread_one_libtorch_thread_unless_set() {
+    fn a_second_learner_thread_gives_the_update_thread_one_libtorch_thread_unless_set() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../configs/circle_square_crossq.toml");
         let threads = |sets: &[&str]| {
@@ -496,9 +496,15 @@ mod tests {
         assert_eq!(
             threads(&[]),
             1,
-            "the shipped config runs its critics on two threads"
+            "the shipped config runs its critics and backbone on two threads"
         );
-        assert_eq!(threads(&["agent.parallel_critics=false"]), 0);
+        let off = [
+            "agent.parallel_critics=false",
+            "agent.parallel_backbone=false",
+        ];
+        assert_eq!(threads(&off), 0);
+        assert_eq!(threads(&off[..1]), 1, "the backbone's halves alone");
+        assert_eq!(threads(&off[1..]), 1, "the critics alone");
         assert_eq!(threads(&["run.learner_threads=2"]), 2);
     }
 

@@ -1,24 +1,21 @@
 //! The twin critics' passes, one critic a thread: with `agent.parallel_critics` critic 0's
 //! forward and backward run on the calling thread (the learner's update thread) and critic 1's
-//! at the same time on a one-thread pool of its own, with one libtorch thread; without it, both
-//! one after the other on the calling thread. Where that thread runs one libtorch thread too
-//! (`tap train`), both give the same numbers: the critics carry no dropout, and each pass is the
-//! same sequence of one-thread kernels wherever it runs.
+//! at the same time on the learner's second thread (`second_thread`), with one libtorch thread;
+//! without it, both one after the other on the calling thread. Where that thread runs one
+//! libtorch thread too (`tap train`), both give the same numbers: the critics carry no dropout,
+//! and each pass is the same sequence of one-thread kernels wherever it runs.
 //!
-//! Why a pool and not libtorch's threads: at a critic's shapes (272 x 130 into two 256-wide
-//! layers) an operator is too small to split across an OpenMP team (two libtorch threads do not
-//! pay even in `tap bench learner`, `docs/design-decisions.md`), but the two critics are two
-//! independent operator sequences. Measured on EPYC-Z5, one critic's forward and backward over
-//! 272 rows: 3.1-3.3 ms alone, both critics 6.2-6.7 ms one after the other and 3.1-3.4 ms on two
-//! threads that are kept. A thread spawned for each pass gave nothing (6.1-7.4 ms): a fresh
-//! thread pays libtorch's and the allocator's per-thread start-up on every call. The calling
-//! thread runs critic 0 itself rather than waiting on the pool, which saves a wake-up a pass.
+//! Measured on EPYC-Z5, one critic's forward and backward over 272 rows (272 x 130 into two
+//! 256-wide layers): 3.1-3.3 ms alone, both critics 6.2-6.7 ms one after the other and 3.1-3.4
+//! ms on two kept threads.
 //!
 //! Each critic gets its own leaf copy of whichever input needs a gradient (the features in the
 //! critic step, the sampled action in the actor step), so its backward stops at that leaf and
 //! the two backward passes never write the same tensor; the caller sends the summed leaf
 //! gradients on into the backbone ([`CriticPair::backward`]).
 
+use super::second_thread::SecondThread;
+use std::sync::Arc;
 use tap_net::nn::critic::{Critic, TwinCritic};
 use tch::{Kind, Tensor};
 
@@ -45,37 +42,18 @@ impl CriticPass {
 
 /// Where the two critics' passes run.
 pub struct CriticPair {
-    pool: Option<rayon::ThreadPool>,
+    thread: Arc<SecondThread>,
 }
 
 impl CriticPair {
-    /// A thread for critic 1 when `parallel`, else none. A thread the OS refuses leaves both
-    /// critics on the calling thread, with a warning.
-    ///
-    /// The pool's thread takes one libtorch thread. libtorch applies its process-wide count to a
-    /// thread at the thread's first operator, and setting a thread's count sets the process's
-    /// too, so where the process's count is not one (a `tap learner` on its own host) it becomes
-    /// one with this pool.
+    /// A thread of its own for critic 1 when `parallel`, else none.
     pub fn new(parallel: bool) -> Self {
-        if !parallel {
-            return Self { pool: None };
-        }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .thread_name(|i| format!("tap-critic-{i}"))
-            .start_handler(|_| {
-                if tch::get_num_threads() != 1 {
-                    tch::set_num_threads(1);
-                }
-            })
-            .build();
-        match pool {
-            Ok(pool) => Self { pool: Some(pool) },
-            Err(e) => {
-                tracing::warn!("the critics run one after the other: no thread pool ({e})");
-                Self { pool: None }
-            }
-        }
+        Self::on(SecondThread::new(parallel))
+    }
+
+    /// Critic 1 on `thread` (on the calling thread where `thread` has none).
+    pub fn on(thread: Arc<SecondThread>) -> Self {
+        Self { thread }
     }
 
     /// Both critics' values for `state: [N, S]`, `action: [N, A]` (`train` as
@@ -138,8 +116,8 @@ impl CriticPair {
         (sum(g0.0, g1.0), sum(g0.1, g1.1))
     }
 
-    /// `f(critic_k, inputs_k)` for k = 0, 1: critic 0 here and critic 1 on the pool's thread at
-    /// the same time when there is one, else both here, critic 0 first.
+    /// `f(critic_k, inputs_k)` for k = 0, 1: critic 0 here and critic 1 on the second thread
+    /// at the same time when there is one, else both here, critic 0 first.
     fn each<I: Send, R: Send>(
         &self,
         twin: &mut TwinCritic,
@@ -148,18 +126,9 @@ impl CriticPair {
     ) -> [R; 2] {
         let [c0, c1] = &mut twin.critics;
         let [i0, i1] = inputs;
-        match &self.pool {
-            Some(pool) => {
-                let f = &f;
-                let mut r1 = None;
-                let r0 = pool.in_place_scope(|scope| {
-                    scope.spawn(|_| r1 = Some(f(c1, i1)));
-                    f(c0, i0)
-                });
-                [r0, r1.expect("the scope returns after its job")]
-            }
-            None => [f(c0, i0), f(c1, i1)],
-        }
+        let f = &f;
+        let (r0, r1) = self.thread.join(|| f(c0, i0), || f(c1, i1));
+        [r0, r1]
     }
 }
 

@@ -7,6 +7,8 @@
 //! through the actor optimiser, on the actor updates' schedule. There is no critic, no policy
 //! term and no temperature.
 
+use super::backbone_halves::BackboneHalves;
+use super::second_thread::SecondThread;
 use super::{
     actor_schedule, insert_accuracies, masked_mean, prediction_loss, AgentConfig, Metrics, Model,
     Update,
@@ -20,6 +22,8 @@ use tch::Tensor;
 /// TAP-RND's state: the actor optimiser over encoder, backbone, actor head and predictor.
 pub(super) struct Rnd {
     actor_opt: AdamW,
+    /// Where the backbone's passes run (`agent.parallel_backbone`).
+    backbone: BackboneHalves,
     actor_updates: u64,
 }
 
@@ -29,6 +33,10 @@ impl Rnd {
         let (values, grads) = flat.span(1, 2);
         Self {
             actor_opt: AdamW::new(values, grads, config.optimiser()),
+            backbone: BackboneHalves::new(
+                SecondThread::new(config.parallel_backbone),
+                config.parallel_backbone,
+            ),
             actor_updates: 0,
         }
     }
@@ -44,7 +52,8 @@ impl Rnd {
         progress: f64,
     ) -> Metrics {
         let config = model.config;
-        let h = model.net.features(&batch.fields, true);
+        let features = self.backbone.features(model.net, &batch.fields, true);
+        let h = features.joint();
         let pred = model.net.predict(&h.narrow(1, 0, batch.steps()));
         let divisor = config.loss_divisor();
         let pred_loss = prediction_loss(&pred, &batch.targets, divisor);
@@ -52,6 +61,7 @@ impl Rnd {
         let loss = &pred_term * config.prediction_loss_weight;
         model.flat.zero_grad();
         loss.backward();
+        self.backbone.backward(features);
         let lr = config.lr(config.lr_actor, progress);
         self.actor_opt.step(lr);
         let mut m = Metrics::new();

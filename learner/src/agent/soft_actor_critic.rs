@@ -2,7 +2,9 @@
 //! and actor optimisers, and the two losses of the module doc of `agent`, written once.
 //! `crossq` runs the critic step without a target network, `sac` with one.
 
+use super::backbone_halves::BackboneHalves;
 use super::critic_pair::{CriticPair, CriticPass};
+use super::second_thread::SecondThread;
 use super::{
     actor_schedule, insert_accuracies, masked_mean, prediction_loss, recompute_rewards,
     AgentConfig, Metrics, Model, Update,
@@ -133,6 +135,8 @@ pub(super) struct SoftActorCritic {
     critic_params: Vec<Tensor>,
     /// Where the two critics' passes run (`agent.parallel_critics`).
     critics: CriticPair,
+    /// Where the backbone's passes run (`agent.parallel_backbone`).
+    backbone: BackboneHalves,
     target_entropy: f64,
     actor_updates: u64,
 }
@@ -156,6 +160,7 @@ impl SoftActorCritic {
                 ..config.optimiser()
             },
         );
+        let thread = SecondThread::new(config.parallel_critics || config.parallel_backbone);
         let critic_params = vs
             .variables()
             .into_iter()
@@ -168,7 +173,12 @@ impl SoftActorCritic {
             critic_opt,
             alpha_opt,
             critic_params,
-            critics: CriticPair::new(config.parallel_critics),
+            critics: CriticPair::on(if config.parallel_critics {
+                thread.clone()
+            } else {
+                SecondThread::new(false)
+            }),
+            backbone: BackboneHalves::new(thread, config.parallel_backbone),
             target_entropy: -(spec.action_dim as f64),
             actor_updates: 0,
         }
@@ -201,7 +211,8 @@ impl SoftActorCritic {
         let t = batch.steps();
         let (b, a) = (batch.len(), batch.actions.size()[2]);
         let n = b * t;
-        let h = model.net.features(&batch.fields, true);
+        let features = self.backbone.features(model.net, &batch.fields, true);
+        let h = features.joint();
         let d = h.size()[2];
         let h_now = h.narrow(1, 0, t);
         let pred_loss = prediction_loss(
@@ -255,8 +266,11 @@ impl SoftActorCritic {
                 // network in train mode (dropout, batch statistics it does not keep) over every
                 // observation o_0..o_T with the online policy's next actions; the online critic
                 // over o_0..o_{T-1} with the stored ones.
+                let h_target = self
+                    .backbone
+                    .features_no_grad(target_net, &batch.fields, true)
+                    .reshape([rows, d]);
                 let min_q_next = tch::no_grad(|| {
-                    let h_target = target_net.features(&batch.fields, true).reshape([rows, d]);
                     let q_next = target_net.critic.forward(&h_target, &next_rows, true);
                     by_step(&q_next.min_dim(0, false).0, 1)
                 });
@@ -285,6 +299,7 @@ impl SoftActorCritic {
         if let Some(d_states) = d_states {
             (states * d_states).sum(Kind::Float).backward();
         }
+        self.backbone.backward(features);
         let lr = config.lr(config.lr_critic, progress);
         self.critic_opt.step(lr);
         if let Some(target) = target {
@@ -319,7 +334,8 @@ impl SoftActorCritic {
         let t = batch.steps();
         let (b, a) = (batch.len(), batch.actions.size()[2]);
         let d = model.net.feature_width();
-        let h = model.net.features(&batch.fields, true);
+        let features = self.backbone.features(model.net, &batch.fields, true);
+        let h = features.joint();
         let h_now = h.narrow(1, 0, t);
         // The official actor loss runs over every observation o_0..o_T and masks o_T out of
         // the mean; o_T still enters the critic's hidden batch statistics.
@@ -373,6 +389,7 @@ impl SoftActorCritic {
             Some(d_action) => (actor_loss + (action_rows * d_action).sum(Kind::Float)).backward(),
             None => actor_loss.backward(),
         }
+        self.backbone.backward(features);
         let lr = config.lr(config.lr_actor, progress);
         self.actor_opt.step(lr);
         // The official code's temperature loss: alpha * (H - target), H the batch's mean

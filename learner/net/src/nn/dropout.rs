@@ -7,9 +7,48 @@
 //! two 32-bit draws per 64-bit word, seeded for each mask by one draw from libtorch's default
 //! generator, so `tch::manual_seed` still fixes every mask. On other devices libtorch's own
 //! dropout runs (its GPU generator is fast, and a host-made mask would cost a copy).
+//!
+//! A thread that runs part of a pass beside another (the learner's two halves of a batch) takes
+//! its masks' seeds from a stream of its own instead ([`with_seed_stream`]): two threads drawing
+//! from libtorch's one generator would get their seeds in whichever order they ask.
 
 use crate::host::values_mut;
+use std::cell::Cell;
 use tch::{Device, Kind, Tensor};
+
+thread_local! {
+    /// This thread's seed stream's SplitMix64 state, while [`with_seed_stream`] runs.
+    static SEED_STREAM: Cell<Option<u64>> = const { Cell::new(None) };
+}
+
+/// Runs `f` with this thread's CPU dropout masks seeded, one after another, from a SplitMix64
+/// stream that starts at `seed`, rather than from libtorch's generator.
+pub fn with_seed_stream<R>(seed: u64, f: impl FnOnce() -> R) -> R {
+    /// Puts back the stream that was there before, also when `f` panics.
+    struct Restore(Option<u64>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SEED_STREAM.with(|s| s.set(self.0));
+        }
+    }
+    let _restore = Restore(SEED_STREAM.with(|s| s.replace(Some(seed))));
+    f()
+}
+
+/// The next mask's seed: from this thread's stream when there is one, else one draw from
+/// libtorch's default generator.
+fn next_seed() -> u64 {
+    let from_stream = SEED_STREAM.with(|s| {
+        s.get().map(|mut state| {
+            let seed = splitmix64(&mut state);
+            s.set(Some(state));
+            seed
+        })
+    });
+    from_stream.unwrap_or_else(|| {
+        Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]) as u64
+    })
+}
 
 /// Dropout of probability `p` in train mode, the identity otherwise.
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
@@ -19,11 +58,11 @@ pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
     if x.device() != Device::Cpu || x.kind() != Kind::Float || p >= 1.0 {
         return x.dropout(p, train);
     }
-    let seed = Tensor::randint(i64::MAX, [1], (Kind::Int64, Device::Cpu)).int64_value(&[0]);
+    let seed = next_seed();
     let mut mask = Tensor::empty(x.size(), (Kind::Float, Device::Cpu));
     // SAFETY: `mask` is fresh, contiguous and owned here; nothing else sees it yet.
     match unsafe { values_mut(&mut mask) } {
-        Some(values) => fill_keep_mask(values, p, seed as u64),
+        Some(values) => fill_keep_mask(values, p, seed),
         None => return x.dropout(p, train),
     }
     x * mask
@@ -129,6 +168,18 @@ mod tests {
         let a2 = dropout(&x, 0.3, true);
         assert_eq!((&a - &a2).abs().max().double_value(&[]), 0.0);
         assert!((&a - &b).abs().max().double_value(&[]) > 0.0, "fresh masks");
+    }
+
+    #[test]
+    fn a_seed_stream_fixes_its_masks_and_ends_with_its_closure() {
+        let x = Tensor::ones([40, 7], (Kind::Float, Device::Cpu));
+        let masks = |seed| with_seed_stream(seed, || [0, 1].map(|_| dropout(&x, 0.3, true)));
+        let (a, b) = (masks(11), masks(11));
+        let gap = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
+        assert_eq!(gap(&a[0], &b[0]) + gap(&a[1], &b[1]), 0.0);
+        assert!(gap(&a[0], &a[1]) > 0.0, "each mask draws its own seed");
+        assert!(gap(&a[0], &masks(12)[0]) > 0.0, "another stream");
+        assert_eq!(SEED_STREAM.with(|s| s.get()), None);
     }
 
     #[test]

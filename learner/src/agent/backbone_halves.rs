@@ -1,0 +1,151 @@
+//! The backbone's forward and backward over a batch of episodes in two halves, one a thread
+//! (`agent.parallel_backbone`): the first half of the episodes on the update thread, the second
+//! at the same time on the learner's second thread (`second_thread`).
+//!
+//! The encoders and the transformer see each episode on its own (attention runs within an
+//! episode, LayerNorm within a token, the ViT within an image; no batch statistics), so the
+//! halves' features are the whole batch's, row for row. The halves differ from one pass in two
+//! ways only: the weight gradients are summed over the episodes in two parts (a float sum in
+//! another order), and the dropout masks come from two seed streams drawn on the update thread
+//! (`tap_net::nn::dropout::with_seed_stream`), so that a seed still fixes every mask whichever
+//! half finishes first.
+//!
+//! Each half's features get a leaf copy, and the losses are built on the two leaves joined
+//! ([`Features::joint`]); once the losses' backward has filled the leaves' gradients,
+//! [`BackboneHalves::backward`] runs each half's backward from its leaf's gradient on its own
+//! thread. Both halves' backward passes add into the same parameters' gradients; libtorch's
+//! gradient accumulation holds a lock per parameter, and as every backbone gradient of a step
+//! comes from the halves alone and starts at zero, the sum `0 + a + b` is the same in either
+//! order.
+
+use super::second_thread::SecondThread;
+use std::sync::Arc;
+use tap_net::nn::dropout::with_seed_stream;
+use tap_net::nn::network::TapNetwork;
+use tch::{Device, Kind, Tensor};
+
+/// Where the backbone's passes run.
+pub struct BackboneHalves {
+    thread: Arc<SecondThread>,
+    split: bool,
+}
+
+/// Backbone features of a batch, `[B, T, d]`, and what the backward of its halves needs.
+pub struct Features {
+    joint: Tensor,
+    /// Each half's features (attached to the backbone's graph) and the leaf copy of it that
+    /// `joint` is made of; none where the batch was not split.
+    halves: Option<[(Tensor, Tensor); 2]>,
+}
+
+impl Features {
+    /// The features to build losses on.
+    pub fn joint(&self) -> Tensor {
+        self.joint.shallow_clone()
+    }
+}
+
+/// A shared borrow of the network for the second half's forward pass.
+struct Shared<'a>(&'a TapNetwork);
+
+// SAFETY: tch's `Tensor` is `Send` but not `Sync`, so `&TapNetwork` cannot cross threads on its
+// own. The second half's forward pass only reads the network's tensors (its parameters and
+// constant buffers) while the update thread's half reads the same ones; libtorch allows
+// concurrent reads of a tensor, and the autograd bookkeeping they share (each parameter's
+// gradient accumulator) is created and run under libtorch's own per-tensor locks. Nothing
+// writes a parameter while both halves run: `BackboneHalves::features` and `backward` return
+// only after both have finished.
+unsafe impl Send for Shared<'_> {}
+
+impl BackboneHalves {
+    /// Split on `thread` when `split` (both halves on the calling thread where `thread` has
+    /// none, the same numbers as with it); one pass over the whole batch otherwise.
+    pub fn new(thread: Arc<SecondThread>, split: bool) -> Self {
+        Self { thread, split }
+    }
+
+    /// Features of whole episodes `fields[k]: [B, T, ...]`, keeping the graph for
+    /// [`BackboneHalves::backward`].
+    pub fn features(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Features {
+        let Some(halves) = self.halves_of(fields) else {
+            return Features {
+                joint: net.features(fields, train),
+                halves: None,
+            };
+        };
+        let [h0, h1] = self.run_halves(net, halves, train, false);
+        let leaves = [&h0, &h1].map(|h| h.detach().set_requires_grad(true));
+        Features {
+            joint: Tensor::cat(&leaves, 0),
+            halves: Some([
+                (h0, leaves[0].shallow_clone()),
+                (h1, leaves[1].shallow_clone()),
+            ]),
+        }
+    }
+
+    /// Features of whole episodes without a graph (a target network's pass).
+    pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
+        match self.halves_of(fields) {
+            None => tch::no_grad(|| net.features(fields, train)),
+            Some(halves) => Tensor::cat(&self.run_halves(net, halves, train, true), 0),
+        }
+    }
+
+    /// Sends the gradient that the losses' backward left on the features' leaves on into the
+    /// backbone, each half on its thread. Where the batch was not split the losses' backward
+    /// has already gone through the backbone, and this does nothing.
+    pub fn backward(&self, features: Features) {
+        let Some([half0, half1]) = features.halves else {
+            return;
+        };
+        let backward = |(h, leaf): (Tensor, Tensor)| {
+            let grad = leaf.grad();
+            if grad.defined() {
+                (h * grad).sum(Kind::Float).backward();
+            }
+        };
+        self.thread.join(|| backward(half0), || backward(half1));
+    }
+
+    /// The two halves of every field, by episodes, or none where the batch stays whole.
+    fn halves_of(&self, fields: &[Tensor]) -> Option<[Vec<Tensor>; 2]> {
+        let b = fields.first()?.size().first().copied()?;
+        let on_cpu = fields.iter().all(|f| f.device() == Device::Cpu);
+        if !self.split || b < 2 || !on_cpu {
+            return None;
+        }
+        let first = (b + 1) / 2;
+        let part = |from: i64, len: i64| fields.iter().map(|f| f.narrow(0, from, len)).collect();
+        Some([part(0, first), part(first, b - first)])
+    }
+
+    /// Both halves' features, the second on the second thread, each half's dropout masks from
+    /// a seed stream of its own drawn here.
+    fn run_halves(
+        &self,
+        net: &TapNetwork,
+        [fields0, fields1]: [Vec<Tensor>; 2],
+        train: bool,
+        no_grad: bool,
+    ) -> [Tensor; 2] {
+        let seeds = Tensor::randint(i64::MAX, [2], (Kind::Int64, Device::Cpu));
+        let seed = |k: i64| seeds.int64_value(&[k]) as u64;
+        let (seed0, seed1) = (seed(0), seed(1));
+        let shared = Shared(net);
+        let pass = move |shared: &Shared, fields: Vec<Tensor>, seed: u64| {
+            with_seed_stream(seed, || {
+                if no_grad {
+                    tch::no_grad(|| shared.0.features(&fields, train))
+                } else {
+                    shared.0.features(&fields, train)
+                }
+            })
+        };
+        let (h0, h1) = self.thread.join(
+            || pass(&Shared(net), fields0, seed0),
+            move || pass(&shared, fields1, seed1),
+        );
+        [h0, h1]
+    }
+}
