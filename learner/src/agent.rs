@@ -227,6 +227,12 @@ impl AgentConfig {
         }
     }
 
+    /// Whether an update runs part of its work on the learner's second thread
+    /// (`agent::second_thread`): the twin critics or the backbone's halves.
+    pub fn second_thread(&self) -> bool {
+        self.parallel_critics || self.parallel_backbone
+    }
+
     /// The off-policy optimisers' settings: the official AdamW constants and `max_grad_norm`.
     pub fn optimiser(&self) -> AdamWConfig {
         AdamWConfig {

@@ -190,7 +190,7 @@ pub fn learner_config(config: &TrainConfig) -> Result<LearnerConfig> {
         replay_shards: config.replay.shards,
         metrics_every: std::time::Duration::from_secs_f64(config.run.metrics_every_s),
         update_threads: match config.run.learner_threads {
-            0 if config.agent.parallel_critics || config.agent.parallel_backbone => 1,
+            0 if config.agent.second_thread() => 1,
             threads => threads,
         },
     })

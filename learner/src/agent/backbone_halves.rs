@@ -20,7 +20,7 @@
 
 use super::second_thread::SecondThread;
 use std::sync::Arc;
-use tap_net::nn::dropout::with_seed_stream;
+use tap_net::nn::dropout::{next_seed, with_seed_stream};
 use tap_net::nn::network::TapNetwork;
 use tch::{Device, Kind, Tensor};
 
@@ -47,6 +47,14 @@ impl Features {
 
 /// A shared borrow of the network for the second half's forward pass.
 struct Shared<'a>(&'a TapNetwork);
+
+impl<'a> Shared<'a> {
+    /// The network. A method, so that a closure calling it captures the whole `Shared` (which
+    /// is `Send`) and not its field.
+    fn net(&self) -> &'a TapNetwork {
+        self.0
+    }
+}
 
 // SAFETY: tch's `Tensor` is `Send` but not `Sync`, so `&TapNetwork` cannot cross threads on its
 // own. The second half's forward pass only reads the network's tensors (its parameters and
@@ -129,22 +137,20 @@ impl BackboneHalves {
         train: bool,
         no_grad: bool,
     ) -> [Tensor; 2] {
-        let seeds = Tensor::randint(i64::MAX, [2], (Kind::Int64, Device::Cpu));
-        let seed = |k: i64| seeds.int64_value(&[k]) as u64;
-        let (seed0, seed1) = (seed(0), seed(1));
-        let shared = Shared(net);
-        let pass = move |shared: &Shared, fields: Vec<Tensor>, seed: u64| {
+        let (seed0, seed1) = (next_seed(), next_seed());
+        let pass = move |net: &TapNetwork, fields: Vec<Tensor>, seed: u64| {
             with_seed_stream(seed, || {
                 if no_grad {
-                    tch::no_grad(|| shared.0.features(&fields, train))
+                    tch::no_grad(|| net.features(&fields, train))
                 } else {
-                    shared.0.features(&fields, train)
+                    net.features(&fields, train)
                 }
             })
         };
+        let shared = Shared(net);
         let (h0, h1) = self.thread.join(
-            || pass(&Shared(net), fields0, seed0),
-            move || pass(&shared, fields1, seed1),
+            || pass(net, fields0, seed0),
+            move || pass(shared.net(), fields1, seed1),
         );
         [h0, h1]
     }

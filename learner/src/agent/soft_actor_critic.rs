@@ -160,7 +160,7 @@ impl SoftActorCritic {
                 ..config.optimiser()
             },
         );
-        let thread = SecondThread::new(config.parallel_critics || config.parallel_backbone);
+        let thread = SecondThread::new(config.second_thread());
         let critic_params = vs
             .variables()
             .into_iter()

@@ -37,7 +37,7 @@ pub fn with_seed_stream<R>(seed: u64, f: impl FnOnce() -> R) -> R {
 
 /// The next mask's seed: from this thread's stream when there is one, else one draw from
 /// libtorch's default generator.
-fn next_seed() -> u64 {
+pub fn next_seed() -> u64 {
     let from_stream = SEED_STREAM.with(|s| {
         s.get().map(|mut state| {
             let seed = splitmix64(&mut state);
