@@ -361,3 +361,82 @@ async fn a_dead_shard_stops_only_its_share_and_restores() {
         assert_eq!(stats.actors[&name].seq_gaps, 0, "{name} on shard {shard}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_actor_gets_its_share_of_the_inserts_whichever_shard_it_sends_to() {
+    const RUN: &str = "it-shards-fair";
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
+    // A narrow window (8 episodes past the ratio), so that the room a batch's samples open is
+    // a few episodes, and every actor is always waiting for some.
+    let limiter = [
+        "--samples-per-insert",
+        "1",
+        "--min-size",
+        "24",
+        "--error-buffer",
+        "8",
+    ];
+    let shards = Shard::all(2).unwrap();
+    let _replays: Vec<Proc> = shards
+        .iter()
+        .map(|&s| shard_behind(dir.path(), &endpoint, RUN, s, &limiter))
+        .collect();
+    // Two actors send to shard 0 and one to shard 1. The shard a batch is drawn from sees the
+    // room it opens at once and the other one a stats message later; each must get a third.
+    let ids = ids_for("fair-a", &[2, 1]);
+    let _actors: Vec<Proc> = ids
+        .iter()
+        .map(|id| start_actor(dir.path(), &endpoint, RUN, id, &["--replay-shards", "2"]))
+        .collect();
+    let session = test_session(&endpoint).await;
+    let keys = RunKeys::new(RUN).unwrap();
+    let at_start = wait_stats(
+        &endpoint,
+        RUN,
+        Duration::from_secs(60),
+        "every actor alive, the minimum size stored and inserts held",
+        |s| {
+            ids.iter()
+                .all(|id| s.actors.get(id).is_some_and(|a| a.alive))
+                && s.episodes_stored >= 24
+                && !s.rate_limiter.can_insert
+        },
+    );
+    let mut sampler = ShardedSampler::new(&keys, 2, 5).unwrap();
+    let mut sampled = 0;
+    let started = Instant::now();
+    while sampled < 600 {
+        assert!(
+            started.elapsed() < Duration::from_secs(90),
+            "{sampled} episodes sampled in 90 s"
+        );
+        if let SampleReply::Batch { episodes, .. } = sampler
+            .sample(&session, &request(4), Duration::from_secs(5))
+            .await
+            .unwrap()
+        {
+            sampled += episodes.len() as u64;
+        }
+    }
+    let at_end = stats_once(&endpoint, RUN).expect("stats");
+    let gained: BTreeMap<&str, u64> = ids
+        .iter()
+        .map(|id| {
+            let episodes = |s: &ReplayStats| s.actors.get(id).map_or(0, |a| a.episodes);
+            (id.as_str(), episodes(&at_end) - episodes(&at_start))
+        })
+        .collect();
+    let total: u64 = gained.values().sum();
+    assert!(total >= 500, "{total} inserts for {sampled} samples");
+    // An equal share is a third each. Given to whoever asked first, the room went to the lone
+    // actor of shard 1 at twice the others' rate (half of it), or to shard 0's.
+    for (id, &n) in &gained {
+        assert!(
+            4 * n >= total && 12 * n <= 5 * total,
+            "{id} (shard {}) inserted {n} of {total}: {gained:?}",
+            Shard::of_actor(id, 2)
+        );
+    }
+}

@@ -259,6 +259,7 @@ impl ReplayStats {
                 reserved_inserts: 0,
                 inserts_without_grant: 0,
                 waiting_samplers: 0,
+                asking_actors: 0,
                 ..latest.rate_limiter.clone()
             },
             ..ReplayStats::default()
@@ -310,6 +311,7 @@ impl ReplayStats {
             t.reserved_inserts += l.reserved_inserts;
             t.inserts_without_grant += l.inserts_without_grant;
             t.waiting_samplers += l.waiting_samplers;
+            t.asking_actors += l.asking_actors;
         }
         total
     }
@@ -370,6 +372,11 @@ pub struct RateLimiterState {
     pub inserts_without_grant: u64,
     /// Sample requests currently waiting on the limiter.
     pub waiting_samplers: u64,
+    /// Actors that asked this replay for insert grants in the last few seconds: the replay
+    /// shares the window's room equally among them and the other shards' (summed over the
+    /// shards of a sharded replay).
+    #[serde(default)]
+    pub asking_actors: u64,
 }
 
 /// The replay's durable storage.

@@ -7,6 +7,8 @@
 //! - [`cache`]: the frames held in memory, a least-recently-used cache bounded in bytes
 //!   (`--memory-mb`).
 //! - [`rate_limiter`]: Reverb's `SampleToInsertRatio` / `MinSize` semantics.
+//! - [`fair_share`]: the limiter's room split equally among the actors asking for it, over all
+//!   shards.
 //! - [`sequences`]: which numbered episodes of each actor process have arrived (acknowledgements,
 //!   resends stored once, gaps).
 //! - [`storage`]: the append-only episode log and state file that survive restarts and crashes.
@@ -22,6 +24,7 @@
 #![deny(missing_docs)]
 
 pub mod cache;
+pub mod fair_share;
 pub mod rate_limiter;
 pub mod sequences;
 pub mod server;

@@ -81,6 +81,8 @@ pub struct Peers {
     pub stored: u64,
     /// Inserts they granted that have not arrived.
     pub reserved: u64,
+    /// Actors asking them for grants.
+    pub asking_actors: u64,
 }
 
 /// The limiter: its configuration and the counters it compares.
@@ -180,6 +182,11 @@ impl RateLimiter {
         self.peers = peers;
     }
 
+    /// The other shards' counters, as their latest stats gave them.
+    pub fn peers(&self) -> &Peers {
+        &self.peers
+    }
+
     /// This shard's own counters, as its peers add them (`credit`, `samples`).
     pub fn own(&self) -> (f64, u64) {
         (self.credit, self.samples)
@@ -276,6 +283,7 @@ impl RateLimiter {
         waiting_samplers: u64,
         reserved_inserts: u64,
         inserts_without_grant: u64,
+        asking_actors: u64,
     ) -> RateLimiterState {
         RateLimiterState {
             samples_per_insert: self.config.samples_per_insert,
@@ -289,6 +297,7 @@ impl RateLimiter {
             waiting_samplers,
             reserved_inserts,
             inserts_without_grant,
+            asking_actors,
         }
     }
 }
@@ -347,7 +356,7 @@ mod tests {
         assert!(l.can_sample(2, 5));
         assert_eq!(l.totals(), (5, 8));
         // Reverb's diff 2 * 5 - 8 = 2, relative to the window centre 2 * 2 = 4.
-        assert_eq!(l.state(5, 0, 0, 0).diff, -2.0);
+        assert_eq!(l.state(5, 0, 0, 0, 0).diff, -2.0);
     }
 
     #[test]
@@ -364,6 +373,7 @@ mod tests {
                     samples,
                     stored,
                     reserved: 0,
+                    asking_actors: 0,
                 }
             };
             let (pa, pb) = (peer(a, stored.0), peer(b, stored.1));
@@ -394,7 +404,7 @@ mod tests {
             !a.can_sample(2, 4),
             "one sample left in the window, counted on b"
         );
-        assert_eq!(a.state(4, 0, 0, 0).diff, b.state(2, 0, 0, 0).diff);
+        assert_eq!(a.state(4, 0, 0, 0, 0).diff, b.state(2, 0, 0, 0, 0).diff);
     }
 
     #[test]

@@ -20,6 +20,7 @@
 //! [`crate::rate_limiter`]).
 
 use crate::cache::FrameCache;
+use crate::fair_share::FairShares;
 use crate::rate_limiter::{Peers, RateLimiter, RateLimiterConfig};
 use crate::sequences::Sequences;
 use crate::storage::{ActorCounts, EpisodeLog, LogHeader, ReplayState, StorageError};
@@ -223,6 +224,8 @@ struct Core {
     waiting_samplers: u64,
     /// Inserts granted per actor and not yet used, with the time of the latest grant.
     reservations: BTreeMap<String, (u64, Instant)>,
+    /// The asking actors' shares of the limiter's room.
+    shares: FairShares,
     inserts_without_grant: u64,
     restored_episodes: u64,
     last_checkpoint_ms: u64,
@@ -314,6 +317,7 @@ impl Core {
             rng: Pcg64::new(0x007e_91a7_u128 ^ u128::from(config.seed), 0x5a3),
             waiting_samplers: 0,
             reservations: BTreeMap::new(),
+            shares: FairShares::new(Instant::now()),
             inserts_without_grant: 0,
             restored_episodes: table_len_restored,
             last_checkpoint_ms: 0,
@@ -363,17 +367,33 @@ impl Core {
             self.waiting_samplers,
             self.reserved(),
             self.inserts_without_grant,
+            self.shares.asking(Instant::now()),
         )
     }
 
-    /// Grants up to `want` inserts to `actor` (None: no ratio, inserts are free).
+    /// Grants `actor` up to `want` inserts, at most its share of the room among the actors
+    /// asking on every shard (None: no ratio, inserts are free).
     fn grant(&mut self, actor: &str, want: u64) -> Option<u64> {
         // A grant unused for this long belongs to an actor that is gone or stuck.
         self.reservations
             .retain(|_, (_, since)| since.elapsed() < RESERVATION_TIMEOUT);
-        let granted = self
-            .limiter
-            .grantable(self.table.len(), self.reserved(), want)?;
+        let now = Instant::now();
+        self.shares.ask(actor, now);
+        let config = *self.limiter.config();
+        let samples_per_insert = config.samples_per_insert?;
+        let peers = *self.limiter.peers();
+        let others = peers.asking_actors;
+        let samples = self.limiter.totals().1 + peers.samples;
+        let window = (2.0 * config.error_buffer / samples_per_insert).ceil() + 1.0;
+        self.shares
+            .open(samples, samples_per_insert, others, window);
+        let actors = self.shares.asking(now) + others;
+        let free = self.limiter.grantable(
+            self.table.len(),
+            self.reserved(),
+            want.saturating_mul(actors.max(1)),
+        )?;
+        let granted = self.shares.grant(actor, free, want, others, now);
         if granted > 0 {
             let entry = self
                 .reservations
@@ -635,6 +655,7 @@ impl Shared {
             samples: peer.rate_limiter.samples,
             stored: peer.episodes_stored,
             reserved: peer.rate_limiter.reserved_inserts,
+            asking_actors: peer.rate_limiter.asking_actors,
         };
         let mut core = self.core();
         core.peers.insert(from.to_owned(), counters);
@@ -643,6 +664,7 @@ impl Shared {
             samples: a.samples + p.samples,
             stored: a.stored + p.stored,
             reserved: a.reserved + p.reserved,
+            asking_actors: a.asking_actors + p.asking_actors,
         });
         core.limiter.set_peers(sum);
         drop(core);
@@ -912,7 +934,12 @@ impl Shared {
 
     /// Drops an actor's unused grants (it left) and lets waiting actors have the room.
     fn release(&self, actor: &str) {
-        if self.core().reservations.remove(actor).is_some() {
+        let mut core = self.core();
+        let asked = core.shares.leave(actor);
+        let held = core.reservations.remove(actor).is_some();
+        drop(core);
+        // Fewer actors share the room, and its grants are free again.
+        if asked || held {
             self.room.notify_waiters();
         }
     }
