@@ -20,10 +20,12 @@
 //!   actors.
 //! - A credit holds at most the window's room, so an actor the room never reaches (the others
 //!   took more than their parts before a shard heard of them) is owed a bounded amount.
-//! - Room nobody holds credit for (left by an actor on another shard that stopped asking, or
-//!   counted for askers a stale stats message still reported) would otherwise stay unused: when
-//!   a shard has granted nothing for [`STARVED_AFTER`], an asking actor gets an equal part of
-//!   the free room whatever its credit.
+//! - Room nobody is credited with (the window's first fill cut short by the first sample, room
+//!   left by the last asking actor of a shard, parts counted for actors a stale stats message
+//!   still reported) would otherwise stay unused. Where no other shard's actor asks, this shard
+//!   knows it is nobody's and hands it out in equal parts with the credits; where one does, it
+//!   may be that actor's part on its way, so only a shard that has granted nothing for
+//!   [`STARVED_AFTER`] hands it out.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -128,23 +130,35 @@ impl FairShares {
 
     /// How many of `want` inserts `actor` (which has asked) gets at `now`, when the limiter has
     /// room for `free` more (counted up to at least `want` times the asking actors) and `others`
-    /// actors ask on the other shards. What it gets is taken from its credit.
+    /// actors ask on the other shards. What it gets is taken from its credit, and, with no
+    /// actor asking elsewhere, from an equal part of the room nobody is credited with.
     pub fn grant(&mut self, actor: &str, free: u64, want: u64, others: u64, now: Instant) -> u64 {
         let starved = now - self.last_grant >= STARVED_AFTER;
-        let actors = self.askers.len() as u64 + others;
+        let local = self.askers.len() as u64;
+        let credited: f64 = self.askers.values().map(|a| a.credit.max(0.0)).sum();
         let Some(asker) = self.askers.get_mut(actor) else {
             return 0;
         };
         let granted = if self.seen_samples.is_none() {
             free.min(want)
-        } else if asker.credit > 0.0 {
-            let granted = (asker.credit.ceil() as u64).min(free).min(want);
-            asker.credit -= granted as f64;
-            granted
-        } else if starved {
-            free.div_ceil(actors.max(1)).min(want)
         } else {
-            0
+            let from_credit = if asker.credit > 0.0 {
+                (asker.credit.ceil() as u64).min(free).min(want)
+            } else {
+                0
+            };
+            asker.credit -= from_credit as f64;
+            // Room nobody is credited with (the window's first fill cut short by the first
+            // sample, or what the last asking actor of a shard left): where no other shard's
+            // actor asks, it is nobody's; where one does, it may be that actor's part on its way
+            // to its shard, so only a starved shard hands it out.
+            let unclaimed = if others == 0 || starved {
+                free.saturating_sub(credited.ceil() as u64)
+            } else {
+                0
+            };
+            let more = unclaimed.div_ceil((local + others).max(1));
+            from_credit + more.min(free - from_credit).min(want - from_credit)
         };
         if granted > 0 {
             self.last_grant = now;
@@ -202,15 +216,17 @@ mod tests {
         let now = Instant::now();
         let mut shares = FairShares::new(now);
         shares.ask("a", now);
-        shares.open(4, 1.0, 0, CAP);
-        // Another shard's 40 samples reach this one in two stats messages.
-        shares.open(24, 1.0, 0, CAP);
-        shares.open(44, 1.0, 0, CAP);
-        assert_eq!(shares.grant("a", 64, 64, 0, now), 44);
+        // One actor asks on the other shard, whose 40 samples reach this one in two stats
+        // messages: a's half of each.
+        shares.open(4, 1.0, 1, CAP);
+        shares.open(24, 1.0, 1, CAP);
+        shares.open(44, 1.0, 1, CAP);
+        assert_eq!(shares.grant("a", 64, 64, 1, now), 22);
         // A shard that restarted with older counters is counted from where it is.
-        shares.open(10, 1.0, 0, CAP);
-        shares.open(13, 1.0, 0, 2.0);
-        assert_eq!(shares.grant("a", 64, 64, 0, now), 2, "capped at 2");
+        shares.open(10, 1.0, 1, CAP);
+        shares.open(13, 1.0, 1, 2.0);
+        shares.open(19, 1.0, 1, 2.0);
+        assert_eq!(shares.grant("a", 64, 64, 1, now), 2, "capped at 2, not 4.5");
     }
 
     #[test]
@@ -228,10 +244,33 @@ mod tests {
         let now = start + ASKING_WINDOW;
         shares.ask("a", now);
         assert_eq!(shares.asking(now), 2);
-        assert_eq!(shares.grant("a", 64, 64, 0, now), 3);
+        assert_eq!(shares.grant("a", 6, 64, 0, now), 3);
         assert!(shares.leave("b") && !shares.leave("b"));
         assert_eq!(shares.asking(now), 1);
         assert_eq!(shares.grant("b", 64, 64, 0, now), 0, "b left");
+    }
+
+    #[test]
+    fn room_nobody_is_credited_with_is_shared_where_no_other_shard_asks() {
+        let now = Instant::now();
+        let mut shares = FairShares::new(now);
+        shares.ask("a", now);
+        shares.ask("b", now);
+        shares.open(4, 1.0, 0, CAP);
+        // 10 free, 4 credited (2 each): a gets its 2 and half of the other 6.
+        assert_eq!(shares.grant("a", 10, 64, 0, now), 5);
+        assert_eq!(
+            shares.grant("b", 5, 64, 0, now),
+            4,
+            "its 2 and half of 3, rounded up"
+        );
+        // With an actor asking on another shard, the uncredited room may be its own.
+        shares.open(8, 1.0, 1, CAP);
+        assert_eq!(
+            shares.grant("a", 10, 64, 1, now),
+            2,
+            "4 opened, a third of it"
+        );
     }
 
     #[test]
@@ -240,20 +279,21 @@ mod tests {
         let mut shares = FairShares::new(start);
         shares.ask("a", start);
         shares.ask("b", start);
-        shares.open(4, 1.0, 0, CAP);
-        assert_eq!(shares.grant("a", 4, 64, 0, start), 2);
-        assert_eq!(shares.grant("b", 4, 64, 0, start), 2);
-        // Room that nobody holds credit for: nothing until the shard has starved.
+        // A third of 4 each, with one actor asking on another shard; each gets 2, rounded up.
+        shares.open(4, 1.0, 1, CAP);
+        assert_eq!(shares.grant("a", 4, 64, 1, start), 2);
+        assert_eq!(shares.grant("b", 2, 64, 1, start), 2);
+        // Room that nobody here is credited with: nothing until the shard has starved.
         let soon = start + STARVED_AFTER / 2;
-        assert_eq!(shares.grant("a", 6, 64, 0, soon), 0);
+        assert_eq!(shares.grant("a", 6, 64, 1, soon), 0);
         let starved = start + STARVED_AFTER;
         assert_eq!(
-            shares.grant("a", 6, 64, 0, starved),
-            3,
-            "its half of the free room"
+            shares.grant("a", 6, 64, 1, starved),
+            2,
+            "a third of the free room"
         );
         assert_eq!(
-            shares.grant("b", 3, 64, 0, starved),
+            shares.grant("b", 4, 64, 1, starved),
             0,
             "a grant ended the starving"
         );
