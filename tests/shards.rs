@@ -83,17 +83,43 @@ fn request(n: u32) -> SampleRequest {
     }
 }
 
+/// A router on a free loopback port and `count` shards of `run` behind it, each with `extra`'s
+/// flags: the endpoint, and the processes (the router first).
+fn router_and_shards(dir: &Path, run: &str, count: u32, extra: &[&str]) -> (String, Vec<Proc>) {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut procs = vec![Proc::spawn(
+        "router",
+        dir,
+        &["router", "--listen", &endpoint],
+    )];
+    let shards = Shard::all(count).expect("a valid shard count");
+    procs.extend(
+        shards
+            .iter()
+            .map(|&s| shard_behind(dir, &endpoint, run, s, extra)),
+    );
+    (endpoint, procs)
+}
+
+/// An actor for each of `ids`, each sending to its own of `count` shards.
+fn actors_on_shards(
+    dir: &Path,
+    endpoint: &str,
+    run: &str,
+    ids: &[String],
+    count: u32,
+) -> Vec<Proc> {
+    let count = count.to_string();
+    ids.iter()
+        .map(|id| start_actor(dir, endpoint, run, id, &["--replay-shards", &count]))
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shards_store_their_actors_and_batches_are_uniform_over_all() {
     const RUN: &str = "it-shards";
     let dir = tempfile::tempdir().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
-    let shards = Shard::all(3).unwrap();
-    let _replays: Vec<Proc> = shards
-        .iter()
-        .map(|&s| shard_behind(dir.path(), &endpoint, RUN, s, &[]))
-        .collect();
+    let (endpoint, _servers) = router_and_shards(dir.path(), RUN, 3, &[]);
     // 1, 2 and 3 actors: a uniform batch is 1/6, 2/6 and 3/6 from the shards, not a third each.
     let ids = ids_for("sh-a", &[1, 2, 3]);
     let budget = 300u64;
@@ -145,7 +171,7 @@ async fn shards_store_their_actors_and_batches_are_uniform_over_all() {
     // Each shard holds exactly its actors' episodes.
     let session = test_session(&endpoint).await;
     let keys = RunKeys::new(RUN).unwrap();
-    for &shard in &shards {
+    for shard in Shard::all(3).unwrap() {
         let s = shard_stats(&session, &keys, shard).await;
         let holding: Vec<&String> = s
             .actors
@@ -201,8 +227,6 @@ async fn shards_store_their_actors_and_batches_are_uniform_over_all() {
 async fn the_rate_limiter_counts_the_sum_of_the_shards() {
     const RUN: &str = "it-shards-limit";
     let dir = tempfile::tempdir().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
     // Stats every 20 ms: a shard's view of its peers is that old, and what fast actors insert
     // in that time is what the sum can overshoot by.
     let limiter = [
@@ -215,15 +239,9 @@ async fn the_rate_limiter_counts_the_sum_of_the_shards() {
         "--stats-secs",
         "0.02",
     ];
-    let shards = Shard::all(3).unwrap();
-    let _replays: Vec<Proc> = shards
-        .iter()
-        .map(|&s| shard_behind(dir.path(), &endpoint, RUN, s, &limiter))
-        .collect();
-    let _actors: Vec<Proc> = ids_for("lim-a", &[1, 1, 1])
-        .iter()
-        .map(|id| start_actor(dir.path(), &endpoint, RUN, id, &["--replay-shards", "3"]))
-        .collect();
+    let (endpoint, _servers) = router_and_shards(dir.path(), RUN, 3, &limiter);
+    let ids = ids_for("lim-a", &[1, 1, 1]);
+    let _actors = actors_on_shards(dir.path(), &endpoint, RUN, &ids, 3);
     // Inserts stop where one replay would stop them: the minimum size plus the error buffer
     // over all shards, not per shard (which would be three times that).
     let settled = |what: &str| -> ReplayStats {
@@ -366,8 +384,6 @@ async fn a_dead_shard_stops_only_its_share_and_restores() {
 async fn every_actor_gets_its_share_of_the_inserts_whichever_shard_it_sends_to() {
     const RUN: &str = "it-shards-fair";
     let dir = tempfile::tempdir().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = Proc::spawn("router", dir.path(), &["router", "--listen", &endpoint]);
     // A narrow window (8 episodes past the ratio), so that the room a batch's samples open is
     // a few episodes, and every actor is always waiting for some.
     let limiter = [
@@ -378,18 +394,11 @@ async fn every_actor_gets_its_share_of_the_inserts_whichever_shard_it_sends_to()
         "--error-buffer",
         "8",
     ];
-    let shards = Shard::all(2).unwrap();
-    let _replays: Vec<Proc> = shards
-        .iter()
-        .map(|&s| shard_behind(dir.path(), &endpoint, RUN, s, &limiter))
-        .collect();
+    let (endpoint, _servers) = router_and_shards(dir.path(), RUN, 2, &limiter);
     // Two actors send to shard 0 and one to shard 1. The shard a batch is drawn from sees the
     // room it opens at once and the other one a stats message later; each must get a third.
     let ids = ids_for("fair-a", &[2, 1]);
-    let _actors: Vec<Proc> = ids
-        .iter()
-        .map(|id| start_actor(dir.path(), &endpoint, RUN, id, &["--replay-shards", "2"]))
-        .collect();
+    let _actors = actors_on_shards(dir.path(), &endpoint, RUN, &ids, 2);
     let session = test_session(&endpoint).await;
     let keys = RunKeys::new(RUN).unwrap();
     let at_start = wait_stats(
