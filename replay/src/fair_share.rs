@@ -74,22 +74,25 @@ impl FairShares {
 
     /// Notes that `actor` asks at `now`, and drops the actors that stopped asking.
     pub fn ask(&mut self, actor: &str, now: Instant) {
-        self.askers
-            .entry(actor.to_owned())
-            .or_insert(Asker {
-                credit: 0.0,
-                asked: now,
-            })
-            .asked = now;
-        let gone: Vec<String> = self
-            .askers
-            .iter()
-            .filter(|(_, a)| now - a.asked >= ASKING_WINDOW)
-            .map(|(id, _)| id.clone())
-            .collect();
-        for id in gone {
-            self.leave(&id);
+        match self.askers.get_mut(actor) {
+            Some(asker) => asker.asked = now,
+            None => {
+                let asker = Asker {
+                    credit: 0.0,
+                    asked: now,
+                };
+                self.askers.insert(actor.to_owned(), asker);
+            }
         }
+        let mut left = 0.0;
+        self.askers.retain(|_, a| {
+            let asking = now - a.asked < ASKING_WINDOW;
+            if !asking {
+                left += a.credit.max(0.0);
+            }
+            asking
+        });
+        self.hand_on(left);
     }
 
     /// Drops `actor` (false: it was not asking); its credit goes to this shard's other asking
@@ -98,13 +101,18 @@ impl FairShares {
         let Some(left) = self.askers.remove(actor) else {
             return false;
         };
-        if left.credit > 0.0 && !self.askers.is_empty() {
-            let part = left.credit / self.askers.len() as f64;
+        self.hand_on(left.credit.max(0.0));
+        true
+    }
+
+    /// Shares `credit`, left by actors that stopped asking, equally among the others.
+    fn hand_on(&mut self, credit: f64) {
+        if credit > 0.0 && !self.askers.is_empty() {
+            let part = credit / self.askers.len() as f64;
             for a in self.askers.values_mut() {
                 a.credit += part;
             }
         }
-        true
     }
 
     /// Credits the inserts opened by the episodes sampled since the last call: `samples` over

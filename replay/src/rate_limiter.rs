@@ -197,12 +197,24 @@ impl RateLimiter {
         self.credit + self.peers.credit
     }
 
+    /// Episodes sampled from every shard.
+    pub fn all_samples(&self) -> u64 {
+        self.samples + self.peers.samples
+    }
+
+    /// The inserts the window spans at the present ratio, `2 * error_buffer / samples_per_insert`
+    /// rounded up, plus one (`None`: no ratio).
+    pub fn window_inserts(&self) -> Option<f64> {
+        let s = self.config.samples_per_insert?;
+        Some((2.0 * self.config.error_buffer / s).ceil() + 1.0)
+    }
+
     /// Position in the window: `credit - centre - samples` over all shards, in
     /// [-error_buffer, error_buffer] when the limiter holds (0 before the minimum size is
     /// reached and nothing was sampled).
     fn relative(&self) -> f64 {
         let credit = self.all_credit();
-        credit - self.centre.unwrap_or(credit) - (self.samples + self.peers.samples) as f64
+        credit - self.centre.unwrap_or(credit) - self.all_samples() as f64
     }
 
     /// Whether `n` episodes may be sampled from a table holding `stored` episodes.
@@ -234,7 +246,7 @@ impl RateLimiter {
         let stored = stored + self.peers.stored;
         let reserved = reserved + self.peers.reserved;
         let credit = self.all_credit();
-        let samples = (self.samples + self.peers.samples) as f64;
+        let samples = self.all_samples() as f64;
         // The centre, or where it will be once the pending inserts reach the minimum size.
         let centre = self
             .centre

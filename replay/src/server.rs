@@ -379,12 +379,10 @@ impl Core {
             .retain(|_, (_, since)| since.elapsed() < RESERVATION_TIMEOUT);
         let now = Instant::now();
         self.shares.ask(actor, now);
-        let config = *self.limiter.config();
-        let samples_per_insert = config.samples_per_insert?;
-        let peers = *self.limiter.peers();
-        let others = peers.asking_actors;
-        let samples = self.limiter.totals().1 + peers.samples;
-        let window = (2.0 * config.error_buffer / samples_per_insert).ceil() + 1.0;
+        let samples_per_insert = self.limiter.config().samples_per_insert?;
+        let window = self.limiter.window_inserts()?;
+        let others = self.limiter.peers().asking_actors;
+        let samples = self.limiter.all_samples();
         self.shares
             .open(samples, samples_per_insert, others, window);
         let actors = self.shares.asking(now) + others;
