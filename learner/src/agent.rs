@@ -176,6 +176,12 @@ pub struct AgentConfig {
     /// numbers differ from one pass in the last bits and in which units are dropped.
     #[serde(default)]
     pub parallel_backbone: bool,
+    /// Run the image encoders' training passes (the ViT's forward and backward) as loops
+    /// written out over host memory (`tap_net::nn::vit`'s `forward_taped`) instead of through
+    /// autograd, on the CPU. The same equations and dropout masks: the numbers differ from
+    /// autograd's in the last bits only (tested). Off, or off the CPU: autograd.
+    #[serde(default = "yes")]
+    pub vit_by_hand: bool,
     /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind
     /// guess's expected loss ([`AgentConfig::blind_guess_loss`]), as APPLE does with the
     /// package versions it pins (`docs/reference/official-implementation.md`, "Loss

@@ -88,6 +88,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         normalize_loss: false,
         parallel_critics: false,
         parallel_backbone: false,
+        vit_by_hand: true,
         blind_guess_loss: 1.0,
         batch_episodes: 8,
         utd_start: 1.0,
@@ -370,7 +371,7 @@ fn halves_pass(
     let w = Tensor::linspace(-1.0, 1.0, h.numel() as i64, (Kind::Float, Device::Cpu))
         .view(h.size().as_slice());
     (&h * w).sum(Kind::Float).backward();
-    halves.backward(features);
+    halves.backward(net, features);
     (h.detach().copy(), backbone_grads(vs))
 }
 
@@ -418,6 +419,62 @@ fn the_backbone_in_halves_gives_the_whole_batchs_features_and_gradients() {
         }
         // And the masks are dropout's: they differ from eval mode's features.
         assert!((&h_here - &h).abs().max().double_value(&[]) > 1e-3);
+    }
+}
+
+/// The ViT's training pass by hand (`agent.vit_by_hand`) gives autograd's features and
+/// encoder and backbone gradients, for the whole batch, its halves on one thread and on two,
+/// with dropout in the ViT and the transformer (the same masks, from the same seeds).
+#[test]
+fn the_vit_by_hand_gives_autograds_features_and_gradients() {
+    let _serial = serial();
+    tch::set_num_threads(1);
+    let mut tactile = spec(RenormConfig::batch_norm());
+    tactile.fields = vec![
+        ObsField {
+            name: "sensor_img".into(),
+            shape: vec![32, 32, 3],
+            is_u8: true,
+        },
+        ObsField {
+            name: "time_step".into(),
+            shape: vec![1],
+            is_u8: false,
+        },
+    ];
+    tactile.transformer.dropout = 0.2;
+    tch::manual_seed(4);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = tap_net::nn::network::TapNetwork::new(&vs, tactile);
+    let (b, t) = (4, 5);
+    let fields = [
+        Tensor::randint(256, [b, t, 32, 32, 3], (Kind::Uint8, Device::Cpu)),
+        Tensor::rand([b, t, 1], (Kind::Float, Device::Cpu)),
+    ];
+    let placements = [(false, false), (true, false), (true, true)];
+    for (split, two_threads) in placements {
+        let halves_with = |by_hand| {
+            BackboneHalves::new(SecondThread::new(two_threads), split).vit_by_hand(by_hand)
+        };
+        let (autograd, by_hand) = (halves_with(false), halves_with(true));
+        for train in [false, true] {
+            tch::manual_seed(9);
+            let (h, grads) = halves_pass(&autograd, &net, &vs, &fields, train);
+            tch::manual_seed(9);
+            let (h2, grads2) = halves_pass(&by_hand, &net, &vs, &fields, train);
+            let at = format!("split {split}, two threads {two_threads}, train {train}");
+            let gap = (&h - &h2).abs().max().double_value(&[]);
+            assert!(gap < 1e-5, "{at}: features differ by {gap}");
+            assert_eq!(grads.len(), grads2.len());
+            let encoder = grads.keys().filter(|k| k.starts_with("encoder")).count();
+            assert!(encoder > 40, "{at}: {encoder} encoder gradients");
+            for (name, g) in &grads {
+                let scale = g.abs().max().double_value(&[]);
+                assert!(scale > 0.0, "{at}: {name} got no gradient");
+                let gap = (g - &grads2[name]).abs().max().double_value(&[]);
+                assert!(gap < 1e-4 * scale, "{at}: {name} differs by {gap} of {scale}");
+            }
+        }
     }
 }
 

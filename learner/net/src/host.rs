@@ -30,3 +30,21 @@ pub unsafe fn values_mut(t: &mut Tensor) -> Option<&mut [f32]> {
     // offset included); exclusivity is the caller's promise.
     Some(unsafe { std::slice::from_raw_parts_mut(ptr, n) })
 }
+
+/// The values of `t` as a slice, or None when `t` is not [`is_host_f32`].
+///
+/// # Safety
+/// While the slice lives, nothing may write `t`'s memory (no [`values_mut`] of a tensor sharing
+/// its storage, no in-place libtorch op on one), and `t` must not be resized or freed.
+pub unsafe fn values(t: &Tensor) -> Option<&[f32]> {
+    if !is_host_f32(t) {
+        return None;
+    }
+    let n = t.numel();
+    if n == 0 {
+        return Some(&[]);
+    }
+    let ptr = t.data_ptr() as *const f32;
+    // SAFETY: as in `values_mut`; the caller promises no writer.
+    Some(unsafe { std::slice::from_raw_parts(ptr, n) })
+}

@@ -21,21 +21,26 @@
 use super::second_thread::SecondThread;
 use std::sync::Arc;
 use tap_net::nn::dropout::{next_seed, with_seed_stream};
-use tap_net::nn::network::TapNetwork;
+use tap_net::nn::network::{EncoderTape, TapNetwork};
+use tap_net::nn::vit::HostGrads;
 use tch::{Device, Kind, Tensor};
 
 /// Where the backbone's passes run.
 pub struct BackboneHalves {
     thread: Arc<SecondThread>,
     split: bool,
+    /// Image encoders by hand (`TapNetwork::features_taped`) rather than through autograd.
+    by_hand: bool,
 }
 
 /// Backbone features of a batch, `[B, T, d]`, and what the backward of its halves needs.
 pub struct Features {
     joint: Tensor,
     /// Each half's features (attached to the backbone's graph) and the leaf copy of it that
-    /// `joint` is made of; none where the batch was not split.
-    halves: Option<[(Tensor, Tensor); 2]>,
+    /// `joint` is made of, with its image encoders' tape; none where the batch was not split.
+    halves: Option<[(Tensor, Tensor, EncoderTape); 2]>,
+    /// The image encoders' tape of the unsplit batch's pass.
+    whole: Option<EncoderTape>,
 }
 
 impl Features {
@@ -68,27 +73,44 @@ unsafe impl Send for Shared<'_> {}
 impl BackboneHalves {
     /// Split on `thread` when `split` (both halves on the calling thread where `thread` has
     /// none, the same numbers as with it); one pass over the whole batch otherwise.
+    /// The image encoders run by hand where that applies (see [`BackboneHalves::vit_by_hand`]).
     pub fn new(thread: Arc<SecondThread>, split: bool) -> Self {
-        Self { thread, split }
+        Self {
+            thread,
+            split,
+            by_hand: true,
+        }
     }
+
+    /// With `on`, the image encoders' training passes run by hand (`agent.vit_by_hand`);
+    /// otherwise through autograd.
+    pub fn vit_by_hand(mut self, on: bool) -> Self {
+        self.by_hand = on;
+        self
+    }
+
+
 
     /// Features of whole episodes `fields[k]: [B, T, ...]`, keeping the graph for
     /// [`BackboneHalves::backward`].
     pub fn features(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Features {
         let Some(halves) = self.halves_of(fields) else {
+            let (joint, tape) = features_with_tape(self.by_hand, net, fields, train);
             return Features {
-                joint: net.features(fields, train),
+                joint,
                 halves: None,
+                whole: Some(tape),
             };
         };
-        let [h0, h1] = self.run_halves(net, halves, train, false);
+        let [(h0, tape0), (h1, tape1)] = self.run_halves(net, halves, train, false);
         let leaves = [&h0, &h1].map(|h| h.detach().set_requires_grad(true));
         Features {
             joint: Tensor::cat(&leaves, 0),
             halves: Some([
-                (h0, leaves[0].shallow_clone()),
-                (h1, leaves[1].shallow_clone()),
+                (h0, leaves[0].shallow_clone(), tape0),
+                (h1, leaves[1].shallow_clone(), tape1),
             ]),
+            whole: None,
         }
     }
 
@@ -96,24 +118,39 @@ impl BackboneHalves {
     pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
         match self.halves_of(fields) {
             None => tch::no_grad(|| net.features(fields, train)),
-            Some(halves) => Tensor::cat(&self.run_halves(net, halves, train, true), 0),
+            Some(halves) => {
+                let [(h0, _), (h1, _)] = self.run_halves(net, halves, train, true);
+                Tensor::cat(&[h0, h1], 0)
+            }
         }
     }
 
     /// Sends the gradient that the losses' backward left on the features' leaves on into the
-    /// backbone, each half on its thread. Where the batch was not split the losses' backward
-    /// has already gone through the backbone, and this does nothing.
-    pub fn backward(&self, features: Features) {
+    /// backbone, each half on its thread, and on through the image encoders run by hand
+    /// (`TapNetwork::features_taped`). Where the batch was not split the losses' backward has
+    /// already gone through the backbone, and only the encoders' backward is left.
+    pub fn backward(&self, net: &TapNetwork, features: Features) {
+        if let Some(tape) = features.whole {
+            tape.backward(net).into_iter().for_each(HostGrads::apply);
+        }
         let Some([half0, half1]) = features.halves else {
             return;
         };
-        let backward = |(h, leaf): (Tensor, Tensor)| {
+        let backward = |net: &TapNetwork, (h, leaf, tape): (Tensor, Tensor, EncoderTape)| {
             let grad = leaf.grad();
             if grad.defined() {
                 (h * grad).sum(Kind::Float).backward();
             }
+            tape.backward(net)
         };
-        self.thread.join(|| backward(half0), || backward(half1));
+        let shared = Shared(net);
+        let (grads0, grads1) = self.thread.join(
+            || backward(net, half0),
+            move || backward(shared.net(), half1),
+        );
+        // The halves' encoder gradients are added here, first half first, so the sum's order
+        // does not depend on which thread finished first.
+        grads0.into_iter().chain(grads1).for_each(HostGrads::apply);
     }
 
     /// The two halves of every field, by episodes, or none where the batch stays whole.
@@ -128,22 +165,24 @@ impl BackboneHalves {
         Some([part(0, first), part(first, b - first)])
     }
 
-    /// Both halves' features, the second on the second thread, each half's dropout masks from
-    /// a seed stream of its own drawn here.
+    /// Both halves' features and image encoders' tapes, the second on the second thread, each
+    /// half's dropout masks from a seed stream of its own drawn here; with `no_grad`, no
+    /// graph and empty tapes.
     fn run_halves(
         &self,
         net: &TapNetwork,
         [fields0, fields1]: [Vec<Tensor>; 2],
         train: bool,
         no_grad: bool,
-    ) -> [Tensor; 2] {
+    ) -> [(Tensor, EncoderTape); 2] {
         let (seed0, seed1) = (next_seed(), next_seed());
+        let by_hand = self.by_hand;
         let pass = move |net: &TapNetwork, fields: Vec<Tensor>, seed: u64| {
             with_seed_stream(seed, || {
                 if no_grad {
-                    tch::no_grad(|| net.features(&fields, train))
+                    tch::no_grad(|| (net.features(&fields, train), EncoderTape::default()))
                 } else {
-                    net.features(&fields, train)
+                    features_with_tape(by_hand, net, &fields, train)
                 }
             })
         };
@@ -153,5 +192,19 @@ impl BackboneHalves {
             move || pass(shared.net(), fields1, seed1),
         );
         [h0, h1]
+    }
+}
+
+/// A training pass's features and image encoders' tape: the encoders by hand where `by_hand`.
+fn features_with_tape(
+    by_hand: bool,
+    net: &TapNetwork,
+    fields: &[Tensor],
+    train: bool,
+) -> (Tensor, EncoderTape) {
+    if by_hand {
+        net.features_taped(fields, train)
+    } else {
+        (net.features(fields, train), EncoderTape::default())
     }
 }

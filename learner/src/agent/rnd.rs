@@ -36,7 +36,8 @@ impl Rnd {
             backbone: BackboneHalves::new(
                 SecondThread::new(config.parallel_backbone),
                 config.parallel_backbone,
-            ),
+            )
+            .vit_by_hand(config.vit_by_hand),
             actor_updates: 0,
         }
     }
@@ -61,7 +62,7 @@ impl Rnd {
         let loss = &pred_term * config.prediction_loss_weight;
         model.flat.zero_grad();
         loss.backward();
-        self.backbone.backward(features);
+        self.backbone.backward(model.net, features);
         let lr = config.lr(config.lr_actor, progress);
         self.actor_opt.step(lr);
         let mut m = Metrics::new();

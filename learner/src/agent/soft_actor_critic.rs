@@ -178,7 +178,8 @@ impl SoftActorCritic {
             } else {
                 SecondThread::new(false)
             }),
-            backbone: BackboneHalves::new(thread, config.parallel_backbone),
+            backbone: BackboneHalves::new(thread, config.parallel_backbone)
+                .vit_by_hand(config.vit_by_hand),
             target_entropy: -(spec.action_dim as f64),
             actor_updates: 0,
         }
@@ -299,7 +300,7 @@ impl SoftActorCritic {
         if let Some(d_states) = d_states {
             (states * d_states).sum(Kind::Float).backward();
         }
-        self.backbone.backward(features);
+        self.backbone.backward(model.net, features);
         let lr = config.lr(config.lr_critic, progress);
         self.critic_opt.step(lr);
         if let Some(target) = target {
@@ -389,7 +390,7 @@ impl SoftActorCritic {
             Some(d_action) => (actor_loss + (action_rows * d_action).sum(Kind::Float)).backward(),
             None => actor_loss.backward(),
         }
-        self.backbone.backward(features);
+        self.backbone.backward(model.net, features);
         let lr = config.lr(config.lr_actor, progress);
         self.actor_opt.step(lr);
         // The official code's temperature loss: alpha * (H - target), H the batch's mean

@@ -58,14 +58,20 @@ pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
     if x.device() != Device::Cpu || x.kind() != Kind::Float || p >= 1.0 {
         return x.dropout(p, train);
     }
+    x * keep_mask(&x.size(), p)
+}
+
+/// A CPU dropout mask of shape `size` for `0 < p < 1`: each value `1 / (1 - p)` with
+/// probability `1 - p` and 0 otherwise, seeded by [`next_seed`] (one draw per mask, as
+/// [`dropout`] draws it, so a pass that makes its masks here gets the same ones in the same order).
+pub fn keep_mask(size: &[i64], p: f64) -> Tensor {
     let seed = next_seed();
-    let mut mask = Tensor::empty(x.size(), (Kind::Float, Device::Cpu));
+    let mut mask = Tensor::empty(size, (Kind::Float, Device::Cpu));
     // SAFETY: `mask` is fresh, contiguous and owned here; nothing else sees it yet.
-    match unsafe { values_mut(&mut mask) } {
-        Some(values) => fill_keep_mask(values, p, seed),
-        None => return x.dropout(p, train),
+    if let Some(values) = unsafe { values_mut(&mut mask) } {
+        fill_keep_mask(values, p, seed);
     }
-    x * mask
+    mask
 }
 
 /// Fills `mask` with values each `1 / (1 - p)` with probability `1 - p` and 0 otherwise

@@ -19,7 +19,7 @@ use crate::nn::lstm::{Lstm, LstmCache, LstmConfig};
 use crate::nn::norm::CriticNormConfig;
 use crate::nn::policy_head::PolicyKind;
 use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
-use crate::nn::vit::{Vit, VitConfig};
+use crate::nn::vit::{HostGrads, Vit, VitConfig, VitTape};
 use tap_proto::{NamedTensor, Weights};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -237,6 +237,31 @@ impl Backbone {
     }
 }
 
+/// What the backward of the image encoders run by hand needs ([`TapNetwork::features_taped`]).
+#[derive(Default)]
+pub struct EncoderTape {
+    /// Per encoder run by hand: its index, its embeddings' leaf and its tape.
+    entries: Vec<(usize, Tensor, VitTape)>,
+}
+
+impl EncoderTape {
+    /// The encoders' parameter gradients from the gradients the losses' backward left on their
+    /// embeddings (none for an embedding no loss reached), for [`HostGrads::apply`]. Reads the
+    /// network only, so two halves of a batch can run it at once.
+    pub fn backward(self, net: &TapNetwork) -> Vec<HostGrads> {
+        self.entries
+            .into_iter()
+            .filter_map(|(index, leaf, tape)| {
+                let grad = leaf.grad();
+                match (&net.encoders[index], grad.defined()) {
+                    (FieldEncoder::Image(vit), true) => Some(vit.backward_taped(tape, &grad)),
+                    _ => None,
+                }
+            })
+            .collect()
+    }
+}
+
 #[derive(Debug)]
 enum FieldEncoder {
     Flatten,
@@ -344,13 +369,34 @@ impl TapNetwork {
 
     /// Per-step embeddings `[B, T, E]` of `fields[k]: [B, T, shape_k...]` (u8 or float).
     pub fn embed(&self, fields: &[Tensor], train: bool) -> Tensor {
+        self.embed_into(fields, train, None)
+    }
+
+    /// [`TapNetwork::features`] for a training pass whose image encoders run by hand on the
+    /// CPU (`vit::host`): their parameters get no gradient from the losses' backward, but from
+    /// [`EncoderTape::backward`] once it has run. Where an encoder's pass by hand does not
+    /// apply (off the CPU) it runs through autograd as in [`TapNetwork::features`].
+    pub fn features_taped(&self, fields: &[Tensor], train: bool) -> (Tensor, EncoderTape) {
+        let mut tape = EncoderTape::default();
+        let embedded = self.embed_into(fields, train, Some(&mut tape));
+        (self.backbone.forward(&embedded, train), tape)
+    }
+
+    /// [`TapNetwork::embed`], with the image encoders by hand where `tape` is given.
+    fn embed_into(
+        &self,
+        fields: &[Tensor],
+        train: bool,
+        mut tape: Option<&mut EncoderTape>,
+    ) -> Tensor {
         let parts: Vec<Tensor> = self
             .spec
             .fields
             .iter()
             .zip(&self.encoders)
             .zip(fields)
-            .map(|((field, encoder), x)| {
+            .enumerate()
+            .map(|(index, ((field, encoder), x))| {
                 let size = x.size();
                 let (b, t) = (size[0], size[1]);
                 let mut x = x.to_kind(Kind::Float);
@@ -362,8 +408,17 @@ impl TapNetwork {
                     FieldEncoder::Image(vit) => {
                         let mut shape = vec![b * t];
                         shape.extend_from_slice(&field.shape);
-                        vit.forward(&x.view(shape.as_slice()), train)
-                            .view([b, t, vit.width()])
+                        let images = x.view(shape.as_slice());
+                        let taped = tape.as_mut().and_then(|tape| {
+                            let (leaf, vit_tape) = vit.forward_taped(&images, train)?;
+                            tape.entries.push((index, leaf.shallow_clone(), vit_tape));
+                            Some(leaf)
+                        });
+                        taped.unwrap_or_else(|| vit.forward(&images, train)).view([
+                            b,
+                            t,
+                            vit.width(),
+                        ])
                     }
                 }
             })

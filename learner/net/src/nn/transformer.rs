@@ -75,6 +75,21 @@ pub fn causal_bias(t: i64, device: Device) -> Tensor {
     Tensor::zeros([t, t], (Kind::Float, device)).masked_fill(&future, f64::NEG_INFINITY)
 }
 
+/// A [`Block`]'s parameters, each `(weight, bias)`; a linear layer's weight is `[out, in]`.
+pub(crate) struct BlockWeights<'a> {
+    pub ln1: (&'a Tensor, &'a Tensor),
+    pub qkv: (&'a Tensor, &'a Tensor),
+    pub proj: (&'a Tensor, &'a Tensor),
+    pub ln2: (&'a Tensor, &'a Tensor),
+    pub fc1: (&'a Tensor, &'a Tensor),
+    pub fc2: (&'a Tensor, &'a Tensor),
+    pub heads: i64,
+    pub dropout: f64,
+}
+
+/// The epsilon of the blocks' LayerNorms (tch's default).
+pub(crate) const LAYER_NORM_EPS: f64 = 1e-5;
+
 /// One pre-LayerNorm block: multi-head self-attention and an MLP, each with a residual.
 #[derive(Debug)]
 pub struct Block {
@@ -104,6 +119,27 @@ impl Block {
             heads,
             dropout,
         }
+    }
+
+    /// The block's parameters and sizes, for a pass written over them by hand (the ViT's
+    /// CPU training pass, `vit::host`); None where a LayerNorm has no affine weights.
+    pub(crate) fn weights(&self) -> Option<BlockWeights<'_>> {
+        fn affine(ln: &nn::LayerNorm) -> Option<(&Tensor, &Tensor)> {
+            Some((ln.ws.as_ref()?, ln.bs.as_ref()?))
+        }
+        fn linear(l: &nn::Linear) -> Option<(&Tensor, &Tensor)> {
+            Some((&l.ws, l.bs.as_ref()?))
+        }
+        Some(BlockWeights {
+            ln1: affine(&self.ln1)?,
+            qkv: linear(&self.qkv)?,
+            proj: linear(&self.proj)?,
+            ln2: affine(&self.ln2)?,
+            fc1: linear(&self.fc1)?,
+            fc2: linear(&self.fc2)?,
+            heads: self.heads,
+            dropout: self.dropout,
+        })
     }
 
     fn merge_heads(&self, x: &Tensor) -> Tensor {

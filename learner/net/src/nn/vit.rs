@@ -9,6 +9,10 @@
 //!
 //! Shapes: `[N, 32, 32, 3]` images with values in [0, 1] to `[N, 32]` embeddings.
 
+mod host;
+
+pub use host::{HostGrads, VitTape};
+
 use crate::nn::transformer::Block;
 use tch::{nn, Kind, Tensor};
 
