@@ -472,7 +472,10 @@ fn the_vit_by_hand_gives_autograds_features_and_gradients() {
                 let scale = g.abs().max().double_value(&[]);
                 assert!(scale > 0.0, "{at}: {name} got no gradient");
                 let gap = (g - &grads2[name]).abs().max().double_value(&[]);
-                assert!(gap < 1e-4 * scale, "{at}: {name} differs by {gap} of {scale}");
+                assert!(
+                    gap < 1e-4 * scale,
+                    "{at}: {name} differs by {gap} of {scale}"
+                );
             }
         }
     }

@@ -89,8 +89,6 @@ impl BackboneHalves {
         self
     }
 
-
-
     /// Features of whole episodes `fields[k]: [B, T, ...]`, keeping the graph for
     /// [`BackboneHalves::backward`].
     pub fn features(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Features {
@@ -117,7 +115,7 @@ impl BackboneHalves {
     /// Features of whole episodes without a graph (a target network's pass).
     pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
         match self.halves_of(fields) {
-            None => tch::no_grad(|| net.features(fields, train)),
+            None => tch::no_grad(|| features_with_tape(self.by_hand, net, fields, train).0),
             Some(halves) => {
                 let [(h0, _), (h1, _)] = self.run_halves(net, halves, train, true);
                 Tensor::cat(&[h0, h1], 0)
@@ -180,7 +178,9 @@ impl BackboneHalves {
         let pass = move |net: &TapNetwork, fields: Vec<Tensor>, seed: u64| {
             with_seed_stream(seed, || {
                 if no_grad {
-                    tch::no_grad(|| (net.features(&fields, train), EncoderTape::default()))
+                    // The encoders by hand are faster without a graph too; the tape is dropped.
+                    let (h, _) = tch::no_grad(|| features_with_tape(by_hand, net, &fields, train));
+                    (h, EncoderTape::default())
                 } else {
                     features_with_tape(by_hand, net, &fields, train)
                 }

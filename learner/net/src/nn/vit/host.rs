@@ -3,12 +3,14 @@
 //! parameter gradients ([`HostGrads`]), each equation's gradient next to it.
 //!
 //! Why: the tactile ViT is 17 tokens of width 32 with 8 heads of width 4. Through autograd each
-//! of its ~600 operators per pass costs microseconds of dispatch and graph bookkeeping over a
-//! few kB of data, and the attention's 8 x 17 x 17 products per image run far below the CPU's
-//! rate (`docs/results.md`, "The learner": attention and reshapes were over a third of the
-//! TactileMNIST update's operator time). Here the dense products stay libtorch's (one `addmm`
-//! or `mm` each, forward and backward), and everything between them (LayerNorm, the attention
-//! with its softmax and dropout, ReLU, the residual adds) is one loop over host memory.
+//! of its operators costs microseconds of dispatch and graph bookkeeping over a few kB of data,
+//! and the attention's 8 x 17 x 17 products per image run far below the CPU's rate (attention
+//! and reshapes were over a third of the TactileMNIST update's operator time; measurements in
+//! `docs/design-decisions.md`, "The ViT's training pass written out by hand"). Here the dense
+//! products stay libtorch's (one `addmm` or `mm` each, forward and backward), and everything
+//! between them (LayerNorm, the attention with its softmax and dropout, ReLU, the residual
+//! adds) is one loop over host memory. The attention runs the eight heads at once, a head a
+//! vector lane ([`Lanes`]).
 //!
 //! The numbers are [`Vit::forward`]'s: the same equations, and the same dropout masks, drawn
 //! with [`keep_mask`] in the order the autograd pass draws them (attention weights, attention
@@ -214,7 +216,8 @@ fn gather<const DH: usize>(rows: &[f32], d: usize, j: usize, part: usize) -> [La
 /// softmax's arguments, which are at most 0).
 #[inline(always)]
 fn exp(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
+    let x = if x < -87.0 { -87.0 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
     // Round to nearest by the 1.5 * 2^23 trick: exact for |v| < 2^22.
     let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
@@ -258,41 +261,50 @@ fn attention<const DH: usize>(
             for (e, k) in e.iter_mut().zip(&keys) {
                 let mut score = [0f32; H];
                 for c in 0..DH {
-                    for h in 0..H {
-                        score[h] += q[c][h] * k[c][h];
-                    }
+                    mul_add(&mut score, &q[c], &k[c]);
                 }
                 for h in 0..H {
                     e[h] = score[h] * scale;
+                }
+                for h in 0..H {
                     max[h] = if e[h] > max[h] { e[h] } else { max[h] };
                 }
             }
-            let mut sum = [0f32; H];
             for e in e.iter_mut() {
                 for h in 0..H {
-                    e[h] = exp(e[h] - max[h]);
+                    e[h] -= max[h];
+                }
+            }
+            // One loop over all of the row's values, which the compiler vectorises whole.
+            for x in e.as_flattened_mut() {
+                *x = exp(*x);
+            }
+            let mut sum = [0f32; H];
+            for e in &e {
+                for h in 0..H {
                     sum[h] += e[h];
                 }
+            }
+            let mut inv_sum = [0f32; H];
+            for h in 0..H {
+                inv_sum[h] = 1.0 / sum[h];
             }
             let at = (img * tq + i) * t;
             let p_row = &mut probs[at..at + t];
             let keep_row = mask.map(|m| &m[at..at + t]);
             let mut o = [[0f32; H]; DH];
             for (j, ((e, v), p)) in e.iter().zip(&vals).zip(p_row.iter_mut()).enumerate() {
-                let mut w = [0f32; H];
                 for h in 0..H {
-                    p[h] = e[h] / sum[h];
-                    w[h] = p[h];
+                    p[h] = e[h] * inv_sum[h];
                 }
+                let mut w = *p;
                 if let Some(keep) = keep_row {
                     for h in 0..H {
                         w[h] *= keep[j][h];
                     }
                 }
                 for c in 0..DH {
-                    for h in 0..H {
-                        o[c][h] += w[h] * v[c][h];
-                    }
+                    mul_add(&mut o[c], &w, &v[c]);
                 }
             }
             let row = &mut out[(img * tq + i) * d..][..H * DH];
@@ -359,10 +371,8 @@ fn attention_backward<const DH: usize>(
                 }
                 let mut d_pd = [0f32; H];
                 for c in 0..DH {
-                    for h in 0..H {
-                        d_pd[h] += d_o[c][h] * v[c][h];
-                        dv[c][h] += w[h] * d_o[c][h];
-                    }
+                    mul_add(&mut d_pd, &d_o[c], &v[c]);
+                    mul_add(&mut dv[c], &w, &d_o[c]);
                 }
                 for h in 0..H {
                     dp[h] = d_pd[h] * keep[h];
@@ -378,10 +388,8 @@ fn attention_backward<const DH: usize>(
                     ds[h] = p[h] * (dp[h] - dot[h]) * scale;
                 }
                 for c in 0..DH {
-                    for h in 0..H {
-                        dq[c][h] += ds[h] * k[c][h];
-                        dk[c][h] += ds[h] * q[c][h];
-                    }
+                    mul_add(&mut dq[c], &ds, &k[c]);
+                    mul_add(&mut dk[c], &ds, &q[c]);
                 }
             }
             scatter(d_qkv, base + i * 3 * d, &dq);
@@ -410,6 +418,15 @@ fn mask_lanes(mask: &[f32], s: AttentionShape) -> Vec<Lanes> {
         }
     }
     out
+}
+
+/// `acc += a * b`, lane by lane: one loop a statement, which the compiler makes one vector
+/// operation (two statements in one loop over the lanes it left scalar).
+#[inline(always)]
+fn mul_add(acc: &mut Lanes, a: &Lanes, b: &Lanes) {
+    for h in 0..H {
+        acc[h] += a[h] * b[h];
+    }
 }
 
 /// The inverse of [`gather`]: `rows[at + h DH + c] = x[c][h]`.
@@ -889,6 +906,21 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The vectorising `exp` against the standard library's over the softmax's arguments.
+    #[test]
+    fn exp_is_within_two_ulp_of_the_standard_one() {
+        let mut worst = 0f64;
+        for k in 0..=200_000 {
+            let x = -87.0 + 87.0 * k as f32 / 200_000.0;
+            let (got, want) = (exp(x), x.exp());
+            let ulp = (want.to_bits() as i64 - got.to_bits() as i64).abs() as f64;
+            worst = worst.max(ulp);
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-1e30) >= 0.0 && exp(-1e30) < 1e-37);
     }
 
     /// Gradients add to what the parameters hold, as autograd's accumulation does.
