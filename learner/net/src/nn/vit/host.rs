@@ -159,14 +159,18 @@ fn layer_norm(x: &[f32], d: usize, gamma: &[f32], beta: &[f32]) -> (Tensor, Tens
 }
 
 /// LayerNorm's backward from `dy`: `dgamma += sum dy xhat`, `dbeta += sum dy`, and, with
-/// `g = dy gamma`, `dx += rstd (g - mean(g) - xhat mean(g xhat))` per row, added into `dx`.
+/// `g = dy gamma`, `dx += rstd (g - mean(g) - xhat mean(g xhat))` per row, added into `dx` (a
+/// tensor of this pass's own, holding what the residual already contributes).
 fn layer_norm_backward(
-    dy: &[f32],
-    xhat: &[f32],
+    dy: &Tensor,
+    xhat: &Tensor,
     rstd: &[f32],
-    gamma: &[f32],
-    dx: &mut [f32],
+    gamma: &Tensor,
+    dx: &mut Tensor,
 ) -> (Tensor, Tensor) {
+    let (dy, xhat, gamma) = (read(dy), read(xhat), read(gamma));
+    // SAFETY: `dx` is this pass's own fresh tensor; nothing else sees it.
+    let dx = unsafe { values_mut(dx) }.expect("a fresh host f32 tensor");
     let d = gamma.len();
     let mut dgamma = vec![0f32; d];
     let mut dbeta = vec![0f32; d];
@@ -666,15 +670,8 @@ impl Block {
         let (d_fc1_w, d_fc1_b) = linear_weight_grads(&d_pre, &tape.ln2);
         let d_ln2 = d_pre.mm(w.fc1.0);
         let mut d_x1 = d_x2.copy();
-        // SAFETY: `d_x1` is this pass's fresh copy; nothing else sees it.
-        let d_x1_values = unsafe { values_mut(&mut d_x1) }.expect("a fresh host f32 tensor");
-        let (d_ln2_w, d_ln2_b) = layer_norm_backward(
-            read(&d_ln2),
-            read(&tape.xhat2),
-            &tape.rstd2,
-            read(w.ln2.0),
-            d_x1_values,
-        );
+        let (d_ln2_w, d_ln2_b) =
+            layer_norm_backward(&d_ln2, &tape.xhat2, &tape.rstd2, w.ln2.0, &mut d_x1);
         // x1 = x + Drop(proj(Attn(LN1(x)))).
         let d_proj = masked(&d_x1, tape.proj_mask.as_ref());
         let (d_proj_w, d_proj_b) = linear_weight_grads(&d_proj, &tape.heads);
@@ -697,15 +694,8 @@ impl Block {
                 .copy_(&d_x1.view([n as i64, tq as i64, d as i64]));
             d_x.view([(n * t) as i64, d as i64])
         };
-        // SAFETY: `d_x` is this pass's fresh tensor; nothing else sees it.
-        let d_x_values = unsafe { values_mut(&mut d_x) }.expect("a fresh host f32 tensor");
-        let (d_ln1_w, d_ln1_b) = layer_norm_backward(
-            read(&d_ln1),
-            read(&tape.xhat1),
-            &tape.rstd1,
-            read(w.ln1.0),
-            d_x_values,
-        );
+        let (d_ln1_w, d_ln1_b) =
+            layer_norm_backward(&d_ln1, &tape.xhat1, &tape.rstd1, w.ln1.0, &mut d_x);
         grads.extend([
             d_ln1_w, d_ln1_b, d_qkv_w, d_qkv_b, d_proj_w, d_proj_b, d_ln2_w, d_ln2_b, d_fc1_w,
             d_fc1_b, d_fc2_w, d_fc2_b,
