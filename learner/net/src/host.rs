@@ -18,16 +18,8 @@ pub fn is_host_f32(t: &Tensor) -> bool {
 /// overlapping tensor, no libtorch op on a tensor sharing its storage, and `t` must not be
 /// resized or freed.
 pub unsafe fn values_mut(t: &mut Tensor) -> Option<&mut [f32]> {
-    if !is_host_f32(t) {
-        return None;
-    }
-    let n = t.numel();
-    if n == 0 {
-        return Some(&mut []);
-    }
-    let ptr = t.data_ptr() as *mut f32;
-    // SAFETY: a contiguous f32 CPU tensor of `n` elements starts at `data_ptr` (the storage
-    // offset included); exclusivity is the caller's promise.
+    let (ptr, n) = host_values(t)?;
+    // SAFETY: `host_values`' span; exclusivity is the caller's promise.
     Some(unsafe { std::slice::from_raw_parts_mut(ptr, n) })
 }
 
@@ -37,14 +29,20 @@ pub unsafe fn values_mut(t: &mut Tensor) -> Option<&mut [f32]> {
 /// While the slice lives, nothing may write `t`'s memory (no [`values_mut`] of a tensor sharing
 /// its storage, no in-place libtorch op on one), and `t` must not be resized or freed.
 pub unsafe fn values(t: &Tensor) -> Option<&[f32]> {
+    let (ptr, n) = host_values(t)?;
+    // SAFETY: `host_values`' span; the caller promises no writer.
+    Some(unsafe { std::slice::from_raw_parts(ptr, n) })
+}
+
+/// Where an [`is_host_f32`] tensor's values start and how many there are: a contiguous f32 CPU
+/// tensor of `n` elements starts at `data_ptr` (the storage offset included). An empty
+/// tensor's may be null, so it gets a dangling, aligned pointer, as an empty slice needs.
+fn host_values(t: &Tensor) -> Option<(*mut f32, usize)> {
     if !is_host_f32(t) {
         return None;
     }
-    let n = t.numel();
-    if n == 0 {
-        return Some(&[]);
+    match t.numel() {
+        0 => Some((std::ptr::NonNull::<f32>::dangling().as_ptr(), 0)),
+        n => Some((t.data_ptr() as *mut f32, n)),
     }
-    let ptr = t.data_ptr() as *const f32;
-    // SAFETY: as in `values_mut`; the caller promises no writer.
-    Some(unsafe { std::slice::from_raw_parts(ptr, n) })
 }

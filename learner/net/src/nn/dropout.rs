@@ -68,9 +68,8 @@ pub fn keep_mask(size: &[i64], p: f64) -> Tensor {
     let seed = next_seed();
     let mut mask = Tensor::empty(size, (Kind::Float, Device::Cpu));
     // SAFETY: `mask` is fresh, contiguous and owned here; nothing else sees it yet.
-    if let Some(values) = unsafe { values_mut(&mut mask) } {
-        fill_keep_mask(values, p, seed);
-    }
+    let values = unsafe { values_mut(&mut mask) }.expect("a fresh host f32 tensor");
+    fill_keep_mask(values, p, seed);
     mask
 }
 

@@ -87,8 +87,26 @@ pub(crate) struct BlockWeights<'a> {
     pub dropout: f64,
 }
 
-/// The epsilon of the blocks' LayerNorms (tch's default).
+impl<'a> BlockWeights<'a> {
+    /// The twelve parameters in one order (LayerNorm 1, qkv, projection, LayerNorm 2, fc1,
+    /// fc2; weight before bias), the order a pass by hand returns their gradients in.
+    pub fn params(&self) -> [&'a Tensor; 12] {
+        let [a, b, c, d, e, f] = [self.ln1, self.qkv, self.proj, self.ln2, self.fc1, self.fc2];
+        [a.0, a.1, b.0, b.1, c.0, c.1, d.0, d.1, e.0, e.1, f.0, f.1]
+    }
+}
+
+/// The epsilon of the blocks' LayerNorms (tch's default), shared with the ViT's pass by hand.
 pub(crate) const LAYER_NORM_EPS: f64 = 1e-5;
+
+/// A block's LayerNorm over `width` channels.
+fn block_layer_norm(path: nn::Path<'_>, width: i64) -> nn::LayerNorm {
+    let config = nn::LayerNormConfig {
+        eps: LAYER_NORM_EPS,
+        ..Default::default()
+    };
+    nn::layer_norm(path, vec![width], config)
+}
 
 /// One pre-LayerNorm block: multi-head self-attention and an MLP, each with a residual.
 #[derive(Debug)]
@@ -109,10 +127,10 @@ impl Block {
     pub fn new(path: &nn::Path, width: i64, heads: i64, mlp_width: i64, dropout: f64) -> Self {
         assert_eq!(width % heads, 0, "width must be a multiple of heads");
         Self {
-            ln1: nn::layer_norm(path / "ln1", vec![width], Default::default()),
+            ln1: block_layer_norm(path / "ln1", width),
             qkv: nn::linear(path / "qkv", width, 3 * width, Default::default()),
             proj: nn::linear(path / "proj", width, width, Default::default()),
-            ln2: nn::layer_norm(path / "ln2", vec![width], Default::default()),
+            ln2: block_layer_norm(path / "ln2", width),
             fc1: nn::linear(path / "fc1", width, mlp_width, Default::default()),
             fc2: nn::linear(path / "fc2", mlp_width, width, Default::default()),
             width,

@@ -447,6 +447,19 @@ fn scatter<const DH: usize>(rows: &mut [f32], at: usize, x: &[Lanes; DH]) {
 /// The head widths the attention is written for ([`attention`]); others run through autograd.
 const HEAD_WIDTHS: [usize; 4] = [4, 8, 16, 32];
 
+/// `$kernel::<DH>($args)` at the shape's head width `DH`, one of [`HEAD_WIDTHS`].
+macro_rules! at_head_width {
+    ($shape:expr, $kernel:ident($($arg:expr),*)) => {
+        match $shape.d / $shape.heads {
+            4 => $kernel::<4>($($arg),*),
+            8 => $kernel::<8>($($arg),*),
+            16 => $kernel::<16>($($arg),*),
+            32 => $kernel::<32>($($arg),*),
+            other => unreachable!("head width {other} is checked by `host_weights`"),
+        }
+    };
+}
+
 /// [`attention`] at the shape's head width, compiled for AVX2 where the CPU has it (the
 /// portable build's SSE2 vectors are half as wide as the eight heads).
 fn attention_any(
@@ -461,7 +474,7 @@ fn attention_any(
             // SAFETY: the CPU has AVX2 (checked just above).
             return unsafe { attention_avx2(qkv, s, mask, probs, out) };
         }
-        attention_by_width(qkv, s, mask, probs, out)
+        at_head_width!(s, attention(qkv, s, mask, probs, out))
     })
 }
 
@@ -474,24 +487,7 @@ unsafe fn attention_avx2(
     probs: &mut [Lanes],
     out: &mut [f32],
 ) {
-    attention_by_width(qkv, s, mask, probs, out)
-}
-
-#[inline(always)]
-fn attention_by_width(
-    qkv: &[f32],
-    s: AttentionShape,
-    mask: Option<&[Lanes]>,
-    probs: &mut [Lanes],
-    out: &mut [f32],
-) {
-    match s.d / s.heads {
-        4 => attention::<4>(qkv, s, mask, probs, out),
-        8 => attention::<8>(qkv, s, mask, probs, out),
-        16 => attention::<16>(qkv, s, mask, probs, out),
-        32 => attention::<32>(qkv, s, mask, probs, out),
-        other => unreachable!("head width {other} is checked by `host_weights`"),
-    }
+    at_head_width!(s, attention(qkv, s, mask, probs, out))
 }
 
 /// [`attention_backward`] at the shape's head width, compiled for AVX2 where the CPU has it.
@@ -508,7 +504,7 @@ fn attention_backward_any(
             // SAFETY: the CPU has AVX2 (checked just above).
             return unsafe { attention_backward_avx2(qkv, s, mask, probs, d_out, d_qkv) };
         }
-        attention_backward_by_width(qkv, s, mask, probs, d_out, d_qkv)
+        at_head_width!(s, attention_backward(qkv, s, mask, probs, d_out, d_qkv))
     })
 }
 
@@ -522,25 +518,7 @@ unsafe fn attention_backward_avx2(
     d_out: &[f32],
     d_qkv: &mut [f32],
 ) {
-    attention_backward_by_width(qkv, s, mask, probs, d_out, d_qkv)
-}
-
-#[inline(always)]
-fn attention_backward_by_width(
-    qkv: &[f32],
-    s: AttentionShape,
-    mask: Option<&[Lanes]>,
-    probs: &[Lanes],
-    d_out: &[f32],
-    d_qkv: &mut [f32],
-) {
-    match s.d / s.heads {
-        4 => attention_backward::<4>(qkv, s, mask, probs, d_out, d_qkv),
-        8 => attention_backward::<8>(qkv, s, mask, probs, d_out, d_qkv),
-        16 => attention_backward::<16>(qkv, s, mask, probs, d_out, d_qkv),
-        32 => attention_backward::<32>(qkv, s, mask, probs, d_out, d_qkv),
-        other => unreachable!("head width {other} is checked by `host_weights`"),
-    }
+    at_head_width!(s, attention_backward(qkv, s, mask, probs, d_out, d_qkv))
 }
 
 /// A dropout mask for `numel` values in train mode with `0 < p`, else none.
@@ -645,7 +623,7 @@ impl Block {
     }
 
     /// The block's backward from `d_x2: [n tq, d]`: its parameters' gradients into `grads`
-    /// (in [`Block::weights`]' order) and the input's gradient `[n t, d]`.
+    /// (in [`BlockWeights::params`]' order) and the input's gradient `[n t, d]`.
     fn backward_taped(
         w: &BlockWeights<'_>,
         tape: &BlockTape,
@@ -712,21 +690,17 @@ impl Vit {
             .iter()
             .map(Block::weights)
             .collect::<Option<_>>()?;
-        let params = weights.iter().flat_map(|w| {
-            [w.ln1, w.qkv, w.proj, w.ln2, w.fc1, w.fc2]
-                .into_iter()
-                .flat_map(|(a, b)| [a, b])
-        });
+        let params = weights.iter().flat_map(BlockWeights::params);
         let bias = self.patch_embed.bs.as_ref()?;
         let all_host = params
             .chain([&self.patch_embed.ws, bias, &self.cls, &self.position])
             .all(is_host_f32);
         let dropout_ok = weights.iter().all(|w| (0.0..1.0).contains(&w.dropout));
-        let heads_ok = weights.iter().all(|w| {
-            w.heads == H as i64
-                && self.config.width % w.heads == 0
-                && HEAD_WIDTHS.contains(&((self.config.width / w.heads) as usize))
-        });
+        // `Block::new` asserts that the heads divide the width.
+        let head_width = |w: &BlockWeights<'_>| (self.config.width / w.heads) as usize;
+        let heads_ok = weights
+            .iter()
+            .all(|w| w.heads == H as i64 && HEAD_WIDTHS.contains(&head_width(w)));
         (all_host && dropout_ok && heads_ok && !weights.is_empty()).then_some(weights)
     }
 
@@ -817,10 +791,7 @@ impl Vit {
             grads.push(&self.cls, d_cls);
             grads.push(&self.position, d_position);
             for (w, g) in weights.iter().zip(block_grads.into_iter().rev()) {
-                let params = [w.ln1, w.qkv, w.proj, w.ln2, w.fc1, w.fc2]
-                    .into_iter()
-                    .flat_map(|(a, b)| [a, b]);
-                for (param, g) in params.zip(g) {
+                for (param, g) in w.params().into_iter().zip(g) {
                     grads.push(param, g.view_as(param));
                 }
             }
