@@ -60,7 +60,7 @@ use crate::flat::FlatParams;
 use crate::optim::{exponential_decay, linear_ramp, warmup_cosine, AdamWConfig};
 use crate::utd::UtdSchedule;
 use std::collections::{BTreeMap, HashMap};
-use tap_net::nn::network::{NetworkSpec, TapNetwork};
+use tap_net::nn::network::{ByHand, NetworkSpec, TapNetwork};
 pub use tap_net::nn::norm::CriticNorm;
 use tap_net::nn::norm::CriticNormConfig;
 use tap_net::nn::policy_head::PolicyKind;
@@ -182,6 +182,13 @@ pub struct AgentConfig {
     /// autograd's in the last bits only (tested). Off, or off the CPU: autograd.
     #[serde(default = "yes")]
     pub vit_by_hand: bool,
+    /// Run the transformer backbone's blocks in the training passes as loops written out over
+    /// host memory (`tap_net::nn::transformer`'s `forward_taped`) instead of through autograd,
+    /// on the CPU; the input layer and the heads stay autograd's. The same equations and
+    /// dropout masks: the numbers differ from autograd's in the last bits only (tested). Off,
+    /// off the CPU, or with the LSTM backbone: autograd.
+    #[serde(default = "yes")]
+    pub backbone_by_hand: bool,
     /// Divide the prediction loss, in the reward and in the predictor's loss term, by a blind
     /// guess's expected loss ([`AgentConfig::blind_guess_loss`]), as APPLE does with the
     /// package versions it pins (`docs/reference/official-implementation.md`, "Loss
@@ -224,6 +231,14 @@ pub struct AgentConfig {
 }
 
 impl AgentConfig {
+    /// The training passes to run by hand (`vit_by_hand`, `backbone_by_hand`).
+    pub fn by_hand(&self) -> ByHand {
+        ByHand {
+            vit: self.vit_by_hand,
+            backbone: self.backbone_by_hand,
+        }
+    }
+
     /// The update-to-data schedule.
     pub fn utd(&self) -> UtdSchedule {
         UtdSchedule {

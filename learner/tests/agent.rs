@@ -9,7 +9,7 @@ use tap_learner::optim::AdamWConfig;
 use tap_net::nn::critic::TwinCritic;
 use tap_net::nn::glimpse::GlimpseConfig;
 use tap_net::nn::lstm::LstmConfig;
-use tap_net::nn::network::{NetworkSpec, ObsField};
+use tap_net::nn::network::{ByHand, NetworkSpec, ObsField};
 use tap_net::nn::norm::{CriticNormConfig, NormConfig, RenormConfig};
 use tap_net::nn::policy_head::PolicyKind;
 use tap_net::nn::transformer::TransformerConfig;
@@ -89,6 +89,7 @@ fn config(algorithm: Algorithm) -> AgentConfig {
         parallel_critics: false,
         parallel_backbone: false,
         vit_by_hand: true,
+        backbone_by_hand: true,
         blind_guess_loss: 1.0,
         batch_episodes: 8,
         utd_start: 1.0,
@@ -422,11 +423,12 @@ fn the_backbone_in_halves_gives_the_whole_batchs_features_and_gradients() {
     }
 }
 
-/// The ViT's training pass by hand (`agent.vit_by_hand`) gives autograd's features and
-/// encoder and backbone gradients, for the whole batch, its halves on one thread and on two,
-/// with dropout in the ViT and the transformer (the same masks, from the same seeds).
+/// The training passes by hand (`agent.vit_by_hand`, `agent.backbone_by_hand`), each alone and
+/// both, give autograd's features and encoder and backbone gradients, for the whole batch, its
+/// halves on one thread and on two, with dropout in the ViT and the transformer (the same
+/// masks, from the same seeds).
 #[test]
-fn the_vit_by_hand_gives_autograds_features_and_gradients() {
+fn the_passes_by_hand_give_autograds_features_and_gradients() {
     let _serial = serial();
     tch::set_num_threads(1);
     let mut tactile = spec(RenormConfig::batch_norm());
@@ -446,28 +448,32 @@ fn the_vit_by_hand_gives_autograds_features_and_gradients() {
     tch::manual_seed(4);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = tap_net::nn::network::TapNetwork::new(&vs, tactile);
-    let (b, t) = (4, 5);
+    let (b, t) = (4, 7);
     let fields = [
         Tensor::randint(256, [b, t, 32, 32, 3], (Kind::Uint8, Device::Cpu)),
         Tensor::rand([b, t, 1], (Kind::Float, Device::Cpu)),
     ];
     let placements = [(false, false), (true, false), (true, true)];
+    let passes = [(true, false), (false, true), (true, true)]
+        .map(|(vit, backbone)| ByHand { vit, backbone });
     for (split, two_threads) in placements {
-        let halves_with = |by_hand| {
-            BackboneHalves::new(SecondThread::new(two_threads), split).vit_by_hand(by_hand)
-        };
-        let (autograd, by_hand) = (halves_with(false), halves_with(true));
-        for train in [false, true] {
+        let halves_with =
+            |by_hand| BackboneHalves::new(SecondThread::new(two_threads), split).by_hand(by_hand);
+        let autograd = halves_with(ByHand::NONE);
+        for (pass, train) in passes.into_iter().flat_map(|p| [(p, false), (p, true)]) {
+            let by_hand = halves_with(pass);
             tch::manual_seed(9);
             let (h, grads) = halves_pass(&autograd, &net, &vs, &fields, train);
             tch::manual_seed(9);
             let (h2, grads2) = halves_pass(&by_hand, &net, &vs, &fields, train);
-            let at = format!("split {split}, two threads {two_threads}, train {train}");
+            let at = format!("{pass:?}, split {split}, two threads {two_threads}, train {train}");
             let gap = (&h - &h2).abs().max().double_value(&[]);
             assert!(gap < 1e-5, "{at}: features differ by {gap}");
             assert_eq!(grads.len(), grads2.len());
             let encoder = grads.keys().filter(|k| k.starts_with("encoder")).count();
             assert!(encoder > 40, "{at}: {encoder} encoder gradients");
+            let backbone = grads.keys().filter(|k| k.starts_with("backbone")).count();
+            assert!(backbone >= 14, "{at}: {backbone} backbone gradients");
             for (name, g) in &grads {
                 let scale = g.abs().max().double_value(&[]);
                 assert!(scale > 0.0, "{at}: {name} got no gradient");

@@ -21,26 +21,26 @@
 use super::second_thread::SecondThread;
 use std::sync::Arc;
 use tap_net::nn::dropout::{next_seed, with_seed_stream};
-use tap_net::nn::network::{EncoderTape, TapNetwork};
-use tap_net::nn::vit::HostGrads;
+use tap_net::nn::network::{ByHand, HandTape, TapNetwork};
+use tap_net::nn::transformer::HostGrads;
 use tch::{Device, Kind, Tensor};
 
 /// Where the backbone's passes run.
 pub struct BackboneHalves {
     thread: Arc<SecondThread>,
     split: bool,
-    /// Image encoders by hand (`TapNetwork::features_taped`) rather than through autograd.
-    by_hand: bool,
+    /// The passes written out by hand (`TapNetwork::features_taped`) rather than autograd's.
+    by_hand: ByHand,
 }
 
 /// Backbone features of a batch, `[B, T, d]`, and what the backward of its halves needs.
 pub struct Features {
     joint: Tensor,
     /// Each half's features (attached to the backbone's graph) and the leaf copy of it that
-    /// `joint` is made of, with its image encoders' tape; none where the batch was not split.
-    halves: Option<[(Tensor, Tensor, EncoderTape); 2]>,
-    /// The image encoders' tape of the unsplit batch's pass.
-    whole: Option<EncoderTape>,
+    /// `joint` is made of, with the tape of its passes by hand; none where the batch was not split.
+    halves: Option<[(Tensor, Tensor, HandTape); 2]>,
+    /// The tape of the passes by hand of the unsplit batch.
+    whole: Option<HandTape>,
 }
 
 impl Features {
@@ -73,19 +73,23 @@ unsafe impl Send for Shared<'_> {}
 impl BackboneHalves {
     /// Split on `thread` when `split` (both halves on the calling thread where `thread` has
     /// none, the same numbers as with it); one pass over the whole batch otherwise.
-    /// The image encoders run by hand where that applies (see [`BackboneHalves::vit_by_hand`]).
+    /// The ViT and the transformer run by hand where that applies (see
+    /// [`BackboneHalves::by_hand`]).
     pub fn new(thread: Arc<SecondThread>, split: bool) -> Self {
         Self {
             thread,
             split,
-            by_hand: true,
+            by_hand: ByHand {
+                vit: true,
+                backbone: true,
+            },
         }
     }
 
-    /// With `on`, the image encoders' training passes run by hand (`agent.vit_by_hand`);
-    /// otherwise through autograd.
-    pub fn vit_by_hand(mut self, on: bool) -> Self {
-        self.by_hand = on;
+    /// The training passes to run by hand (`agent.vit_by_hand`, `agent.backbone_by_hand`);
+    /// the others through autograd.
+    pub fn by_hand(mut self, by_hand: ByHand) -> Self {
+        self.by_hand = by_hand;
         self
     }
 
@@ -93,7 +97,7 @@ impl BackboneHalves {
     /// [`BackboneHalves::backward`].
     pub fn features(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Features {
         let Some(halves) = self.halves_of(fields) else {
-            let (joint, tape) = features_with_tape(self.by_hand, net, fields, train);
+            let (joint, tape) = net.features_taped(fields, train, self.by_hand);
             return Features {
                 joint,
                 halves: None,
@@ -115,7 +119,7 @@ impl BackboneHalves {
     /// Features of whole episodes without a graph (a target network's pass).
     pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
         match self.halves_of(fields) {
-            None => tch::no_grad(|| features_with_tape(self.by_hand, net, fields, train).0),
+            None => tch::no_grad(|| net.features_taped(fields, train, self.by_hand).0),
             Some(halves) => {
                 let [(h0, _), (h1, _)] = self.run_halves(net, halves, train, true);
                 Tensor::cat(&[h0, h1], 0)
@@ -124,9 +128,9 @@ impl BackboneHalves {
     }
 
     /// Sends the gradient that the losses' backward left on the features' leaves on into the
-    /// backbone, each half on its thread, and on through the image encoders run by hand
+    /// backbone, each half on its thread, and on through the passes run by hand
     /// (`TapNetwork::features_taped`). Where the batch was not split the losses' backward has
-    /// already gone through the backbone, and only the encoders' backward is left.
+    /// already gone as far as autograd's graph reaches, and only the passes by hand are left.
     pub fn backward(&self, net: &TapNetwork, features: Features) {
         if let Some(tape) = features.whole {
             tape.backward(net).into_iter().for_each(HostGrads::apply);
@@ -134,7 +138,7 @@ impl BackboneHalves {
         let Some([half0, half1]) = features.halves else {
             return;
         };
-        let backward = |net: &TapNetwork, (h, leaf, tape): (Tensor, Tensor, EncoderTape)| {
+        let backward = |net: &TapNetwork, (h, leaf, tape): (Tensor, Tensor, HandTape)| {
             let grad = leaf.grad();
             if grad.defined() {
                 (h * grad).sum(Kind::Float).backward();
@@ -146,7 +150,7 @@ impl BackboneHalves {
             || backward(net, half0),
             move || backward(shared.net(), half1),
         );
-        // The halves' encoder gradients are added here, first half first, so the sum's order
+        // The halves' gradients by hand are added here, first half first, so the sum's order
         // does not depend on which thread finished first.
         grads0.into_iter().chain(grads1).for_each(HostGrads::apply);
     }
@@ -163,7 +167,7 @@ impl BackboneHalves {
         Some([part(0, first), part(first, b - first)])
     }
 
-    /// Both halves' features and image encoders' tapes, the second on the second thread, each
+    /// Both halves' features and tapes of the passes by hand, the second on the second thread, each
     /// half's dropout masks from a seed stream of its own drawn here; with `no_grad`, no
     /// graph and empty tapes.
     fn run_halves(
@@ -172,17 +176,17 @@ impl BackboneHalves {
         [fields0, fields1]: [Vec<Tensor>; 2],
         train: bool,
         no_grad: bool,
-    ) -> [(Tensor, EncoderTape); 2] {
+    ) -> [(Tensor, HandTape); 2] {
         let (seed0, seed1) = (next_seed(), next_seed());
         let by_hand = self.by_hand;
         let pass = move |net: &TapNetwork, fields: Vec<Tensor>, seed: u64| {
             with_seed_stream(seed, || {
                 if no_grad {
-                    // The encoders by hand are faster without a graph too; the tape is dropped.
-                    let (h, _) = tch::no_grad(|| features_with_tape(by_hand, net, &fields, train));
-                    (h, EncoderTape::default())
+                    // The passes by hand are faster without a graph too; the tape is dropped.
+                    let (h, _) = tch::no_grad(|| net.features_taped(&fields, train, by_hand));
+                    (h, HandTape::default())
                 } else {
-                    features_with_tape(by_hand, net, &fields, train)
+                    net.features_taped(&fields, train, by_hand)
                 }
             })
         };
@@ -192,19 +196,5 @@ impl BackboneHalves {
             move || pass(shared.net(), fields1, seed1),
         );
         [h0, h1]
-    }
-}
-
-/// A training pass's features and image encoders' tape: the encoders by hand where `by_hand`.
-fn features_with_tape(
-    by_hand: bool,
-    net: &TapNetwork,
-    fields: &[Tensor],
-    train: bool,
-) -> (Tensor, EncoderTape) {
-    if by_hand {
-        net.features_taped(fields, train)
-    } else {
-        (net.features(fields, train), EncoderTape::default())
     }
 }

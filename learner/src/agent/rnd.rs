@@ -37,7 +37,7 @@ impl Rnd {
                 SecondThread::new(config.parallel_backbone),
                 config.parallel_backbone,
             )
-            .vit_by_hand(config.vit_by_hand),
+            .by_hand(config.by_hand()),
             actor_updates: 0,
         }
     }

@@ -179,7 +179,7 @@ impl SoftActorCritic {
                 SecondThread::new(false)
             }),
             backbone: BackboneHalves::new(thread, config.parallel_backbone)
-                .vit_by_hand(config.vit_by_hand),
+                .by_hand(config.by_hand()),
             target_entropy: -(spec.action_dim as f64),
             actor_updates: 0,
         }

@@ -75,27 +75,73 @@ pub fn keep_mask(size: &[i64], p: f64) -> Tensor {
 
 /// Fills `mask` with values each `1 / (1 - p)` with probability `1 - p` and 0 otherwise
 /// (written in place: a mask built in a `Vec` and copied into a tensor cost a second pass).
+/// Element `2k` takes the low half of the stream's `k`-th SplitMix64 word and `2k + 1` its high
+/// half; compiled for AVX-512 or AVX2 where the CPU has them (the same values everywhere).
 fn fill_keep_mask(mask: &mut [f32], p: f64, seed: u64) {
     // A 32-bit draw `u` drops its element when `u < p * 2^32`: p to within 2^-32.
     let threshold = (p * 4_294_967_296.0).round() as u64;
+    let Ok(threshold) = u32::try_from(threshold) else {
+        // p within 2^-33 of 1: no 32-bit draw is kept.
+        mask.fill(0.0);
+        return;
+    };
     let keep = (1.0 / (1.0 - p)) as f32;
-    let value = |u: u64| if u >= threshold { keep } else { 0.0 };
-    let mut state = seed;
-    let mut pairs = mask.chunks_exact_mut(2);
-    for pair in &mut pairs {
-        let word = splitmix64(&mut state);
-        pair[0] = value(word & 0xffff_ffff);
-        pair[1] = value(word >> 32);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512dq") {
+            // SAFETY: the CPU has AVX-512 F and DQ (checked just above).
+            return unsafe { fill_keep_mask_avx512(mask, threshold, keep, seed) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { fill_keep_mask_avx2(mask, threshold, keep, seed) };
+        }
     }
-    if let [last] = pairs.into_remainder() {
-        *last = value(splitmix64(&mut state) & 0xffff_ffff);
+    fill_keep_mask_from(mask, threshold, keep, seed)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq")]
+unsafe fn fill_keep_mask_avx512(mask: &mut [f32], threshold: u32, keep: f32, seed: u64) {
+    fill_keep_mask_from(mask, threshold, keep, seed)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fill_keep_mask_avx2(mask: &mut [f32], threshold: u32, keep: f32, seed: u64) {
+    fill_keep_mask_from(mask, threshold, keep, seed)
+}
+
+/// [`fill_keep_mask`]'s loop. SplitMix64's state only ever adds its increment, so word `k` is
+/// `mix(seed + (k + 1) * GAMMA)`: the words have no dependence on each other, and the loop
+/// vectorises (64-bit multiplies: native on AVX-512 DQ, emulated on AVX2).
+#[inline(always)]
+fn fill_keep_mask_from(mask: &mut [f32], threshold: u32, keep: f32, seed: u64) {
+    let value = |u: u32| if u >= threshold { keep } else { 0.0 };
+    let (pairs, last) = mask.as_chunks_mut::<2>();
+    for (k, pair) in pairs.iter_mut().enumerate() {
+        let word = splitmix64_mix(seed.wrapping_add((k as u64 + 1).wrapping_mul(GAMMA)));
+        pair[0] = value(word as u32);
+        pair[1] = value((word >> 32) as u32);
+    }
+    if let [last] = last {
+        let k = pairs.len() as u64;
+        *last = value(splitmix64_mix(seed.wrapping_add((k + 1).wrapping_mul(GAMMA))) as u32);
     }
 }
 
+/// SplitMix64's increment (the golden ratio's fraction in 64 bits).
+const GAMMA: u64 = 0x9e37_79b9_7f4a_7c15;
+
 /// SplitMix64 (Steele, Lea and Flood 2014): one 64-bit output per call.
 fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    let mut z = *state;
+    *state = state.wrapping_add(GAMMA);
+    splitmix64_mix(*state)
+}
+
+/// SplitMix64's output function of its state.
+#[inline(always)]
+fn splitmix64_mix(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -185,6 +231,32 @@ mod tests {
         assert!(gap(&a[0], &a[1]) > 0.0, "each mask draws its own seed");
         assert!(gap(&a[0], &masks(12)[0]) > 0.0, "another stream");
         assert_eq!(SEED_STREAM.with(|s| s.get()), None);
+    }
+
+    /// The blocked, vectorised fill gives the serial SplitMix64 stream's mask at every length
+    /// (whole blocks, a remainder of pairs, an odd last element) and at p near 1.
+    #[test]
+    fn the_mask_is_the_serial_streams() {
+        let serial = |n: usize, p: f64, seed: u64| {
+            let threshold = (p * 4_294_967_296.0).round() as u64;
+            let keep = (1.0 / (1.0 - p)) as f32;
+            let mut state = seed;
+            let draws: Vec<u64> = (0..n.div_ceil(2))
+                .flat_map(|_| {
+                    let word = splitmix64(&mut state);
+                    [word & 0xffff_ffff, word >> 32]
+                })
+                .collect();
+            let value = |u: &u64| if *u >= threshold { keep } else { 0.0 };
+            draws[..n].iter().map(value).collect::<Vec<f32>>()
+        };
+        for n in [0, 1, 2, 15, 16, 17, 33, 1000, 4099] {
+            for (p, seed) in [(0.1, 3), (0.5, u64::MAX - 5), (1.0 - 1e-12, 8)] {
+                let mut mask = vec![f32::NAN; n];
+                fill_keep_mask(&mut mask, p, seed);
+                assert_eq!(mask, serial(n, p, seed), "n {n}, p {p}");
+            }
+        }
     }
 
     #[test]

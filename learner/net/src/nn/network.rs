@@ -18,8 +18,8 @@ use crate::nn::glimpse::{GlimpseConfig, GlimpseNet};
 use crate::nn::lstm::{Lstm, LstmCache, LstmConfig};
 use crate::nn::norm::CriticNormConfig;
 use crate::nn::policy_head::PolicyKind;
-use crate::nn::transformer::{KvCache, Transformer, TransformerConfig};
-use crate::nn::vit::{HostGrads, Vit, VitConfig, VitTape};
+use crate::nn::transformer::{HostGrads, KvCache, Transformer, TransformerConfig, TransformerTape};
+use crate::nn::vit::{Vit, VitConfig, VitTape};
 use tap_proto::{NamedTensor, Weights};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -237,28 +237,53 @@ impl Backbone {
     }
 }
 
-/// What the backward of the image encoders run by hand needs ([`TapNetwork::features_taped`]).
-#[derive(Default)]
-pub struct EncoderTape {
-    /// Per encoder run by hand: its index, its embeddings' leaf and its tape.
-    entries: Vec<(usize, Tensor, VitTape)>,
+/// Which of the network's training passes run by hand on the CPU ([`TapNetwork::features_taped`]);
+/// each applies only where it is written for the network and device, and autograd runs the rest.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ByHand {
+    /// The image encoders (`vit::host`).
+    pub vit: bool,
+    /// The transformer backbone's blocks (`transformer::host`).
+    pub backbone: bool,
 }
 
-impl EncoderTape {
-    /// The encoders' parameter gradients from the gradients the losses' backward left on their
-    /// embeddings (none for an embedding no loss reached), for [`HostGrads::apply`]. Reads the
-    /// network only, so two halves of a batch can run it at once.
+impl ByHand {
+    /// Everything through autograd.
+    pub const NONE: Self = Self {
+        vit: false,
+        backbone: false,
+    };
+}
+
+/// What the backward of the passes run by hand needs ([`TapNetwork::features_taped`]).
+#[derive(Default)]
+pub struct HandTape {
+    /// The transformer's tape, where its blocks ran by hand.
+    backbone: Option<TransformerTape>,
+    /// Per encoder run by hand: its index, its embeddings' leaf and its tape.
+    encoders: Vec<(usize, Tensor, VitTape)>,
+}
+
+impl HandTape {
+    /// The parameter gradients of the passes run by hand, from the gradients the losses'
+    /// backward left on their outputs (none for an output no loss reached), for
+    /// [`HostGrads::apply`] in the order given. The backbone's comes first: its backward sends
+    /// the step embeddings' gradient on through autograd, down to the encoders' leaves. Reads
+    /// the network only (and adds to autograd's gradients), so two halves of a batch can run it
+    /// at once.
     pub fn backward(self, net: &TapNetwork) -> Vec<HostGrads> {
-        self.entries
-            .into_iter()
-            .filter_map(|(index, leaf, tape)| {
-                let grad = leaf.grad();
-                match (&net.encoders[index], grad.defined()) {
-                    (FieldEncoder::Image(vit), true) => Some(vit.backward_taped(tape, &grad)),
-                    _ => None,
-                }
-            })
-            .collect()
+        let mut grads = Vec::with_capacity(1 + self.encoders.len());
+        if let (Some(tape), Backbone::Transformer(transformer)) = (self.backbone, &net.backbone) {
+            grads.push(transformer.backward_taped(tape));
+        }
+        grads.extend(self.encoders.into_iter().filter_map(|(index, leaf, tape)| {
+            let grad = leaf.grad();
+            match (&net.encoders[index], grad.defined()) {
+                (FieldEncoder::Image(vit), true) => Some(vit.backward_taped(tape, &grad)),
+                _ => None,
+            }
+        }));
+        grads
     }
 }
 
@@ -372,14 +397,32 @@ impl TapNetwork {
         self.embed_into(fields, train, None)
     }
 
-    /// [`TapNetwork::features`] for a training pass whose image encoders run by hand on the
-    /// CPU (`vit::host`): their parameters get no gradient from the losses' backward, but from
-    /// [`EncoderTape::backward`] once it has run. Where an encoder's pass by hand does not
-    /// apply (off the CPU) it runs through autograd as in [`TapNetwork::features`].
-    pub fn features_taped(&self, fields: &[Tensor], train: bool) -> (Tensor, EncoderTape) {
-        let mut tape = EncoderTape::default();
-        let embedded = self.embed_into(fields, train, Some(&mut tape));
-        (self.backbone.forward(&embedded, train), tape)
+    /// [`TapNetwork::features`] for a training pass with the passes `by_hand` names written out
+    /// for the CPU (`vit::host`, `transformer::host`): their parameters get no gradient from the
+    /// losses' backward, but from [`HandTape::backward`] once it has run. Where a pass by hand
+    /// does not apply (off the CPU, an LSTM backbone) autograd runs it as in
+    /// [`TapNetwork::features`].
+    pub fn features_taped(
+        &self,
+        fields: &[Tensor],
+        train: bool,
+        by_hand: ByHand,
+    ) -> (Tensor, HandTape) {
+        let mut tape = HandTape::default();
+        let encoders = by_hand.vit.then_some(&mut tape.encoders);
+        let embedded = self.embed_into(fields, train, encoders);
+        let backbone = match (&self.backbone, by_hand.backbone) {
+            (Backbone::Transformer(t), true) => t.forward_taped(&embedded, train),
+            _ => None,
+        };
+        let features = match backbone {
+            Some((features, backbone)) => {
+                tape.backbone = Some(backbone);
+                features
+            }
+            None => self.backbone.forward(&embedded, train),
+        };
+        (features, tape)
     }
 
     /// [`TapNetwork::embed`], with the image encoders by hand where `tape` is given.
@@ -387,7 +430,7 @@ impl TapNetwork {
         &self,
         fields: &[Tensor],
         train: bool,
-        mut tape: Option<&mut EncoderTape>,
+        mut tape: Option<&mut Vec<(usize, Tensor, VitTape)>>,
     ) -> Tensor {
         let parts: Vec<Tensor> = self
             .spec
@@ -411,7 +454,7 @@ impl TapNetwork {
                         let images = x.view(shape.as_slice());
                         let taped = tape.as_mut().and_then(|tape| {
                             let (leaf, vit_tape) = vit.forward_taped(&images, train)?;
-                            tape.entries.push((index, leaf.shallow_clone(), vit_tape));
+                            tape.push((index, leaf.shallow_clone(), vit_tape));
                             Some(leaf)
                         });
                         taped.unwrap_or_else(|| vit.forward(&images, train)).view([

@@ -15,6 +15,10 @@
 //! step of every sequence from a key/value cache, so acting costs one step of compute per step;
 //! it equals the full forward pass in eval mode (tested).
 
+pub(crate) mod host;
+
+pub use host::{HostGrads, TransformerTape};
+
 use crate::nn::dropout::dropout;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
@@ -96,7 +100,7 @@ impl<'a> BlockWeights<'a> {
     }
 }
 
-/// The epsilon of the blocks' LayerNorms (tch's default), shared with the ViT's pass by hand.
+/// The epsilon of the blocks' LayerNorms (tch's default), shared with the pass by hand.
 pub(crate) const LAYER_NORM_EPS: f64 = 1e-5;
 
 /// A block's LayerNorm over `width` channels.
@@ -139,8 +143,8 @@ impl Block {
         }
     }
 
-    /// The block's parameters and sizes, for a pass written over them by hand (the ViT's
-    /// CPU training pass, `vit::host`); None where a LayerNorm has no affine weights.
+    /// The block's parameters and sizes, for a pass written over them by hand ([`host`]);
+    /// None where a LayerNorm has no affine weights.
     pub(crate) fn weights(&self) -> Option<BlockWeights<'_>> {
         fn affine(ln: &nn::LayerNorm) -> Option<(&Tensor, &Tensor)> {
             Some((ln.ws.as_ref()?, ln.bs.as_ref()?))

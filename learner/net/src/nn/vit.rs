@@ -11,7 +11,7 @@
 
 mod host;
 
-pub use host::{HostGrads, VitTape};
+pub use host::VitTape;
 
 use crate::nn::transformer::Block;
 use tch::{nn, Kind, Tensor};
