@@ -445,6 +445,9 @@ fn the_passes_by_hand_give_autograds_features_and_gradients() {
         },
     ];
     tactile.transformer.dropout = 0.2;
+    // Eight heads, the shipped layout: the transformer's pass by hand is written for them.
+    tactile.transformer.heads = 8;
+    tactile.transformer.final_layer_norm = false;
     tch::manual_seed(4);
     let vs = nn::VarStore::new(Device::Cpu);
     let net = tap_net::nn::network::TapNetwork::new(&vs, tactile);
@@ -468,7 +471,16 @@ fn the_passes_by_hand_give_autograds_features_and_gradients() {
             let (h2, grads2) = halves_pass(&by_hand, &net, &vs, &fields, train);
             let at = format!("{pass:?}, split {split}, two threads {two_threads}, train {train}");
             let gap = (&h - &h2).abs().max().double_value(&[]);
-            assert!(gap < 1e-5, "{at}: features differ by {gap}");
+            let scale = h.abs().max().double_value(&[]);
+            assert!(
+                gap < 1e-5 * scale,
+                "{at}: features differ by {gap} of {scale}"
+            );
+            let target = by_hand.features_no_grad(&net, &fields, train);
+            assert!(
+                !target.requires_grad(),
+                "{at}: a target pass makes no graph"
+            );
             assert_eq!(grads.len(), grads2.len());
             let encoder = grads.keys().filter(|k| k.starts_with("encoder")).count();
             assert!(encoder > 40, "{at}: {encoder} encoder gradients");

@@ -119,7 +119,8 @@ impl BackboneHalves {
     /// Features of whole episodes without a graph (a target network's pass).
     pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
         match self.halves_of(fields) {
-            None => tch::no_grad(|| net.features_taped(fields, train, self.by_hand).0),
+            // `detach`: a pass by hand hands out its output as a leaf that requires grad.
+            None => tch::no_grad(|| net.features_taped(fields, train, self.by_hand).0).detach(),
             Some(halves) => {
                 let [(h0, _), (h1, _)] = self.run_halves(net, halves, train, true);
                 Tensor::cat(&[h0, h1], 0)
@@ -184,7 +185,7 @@ impl BackboneHalves {
                 if no_grad {
                     // The passes by hand are faster without a graph too; the tape is dropped.
                     let (h, _) = tch::no_grad(|| net.features_taped(&fields, train, by_hand));
-                    (h, HandTape::default())
+                    (h.detach(), HandTape::default())
                 } else {
                     net.features_taped(&fields, train, by_hand)
                 }
