@@ -365,6 +365,25 @@ pub(crate) fn host_blocks(blocks: &[Block], width: i64) -> Option<Vec<BlockWeigh
     (all_host && dropout_ok && heads_ok && !weights.is_empty()).then_some(weights)
 }
 
+/// The backward of blocks run one after the other by [`Block::forward_taped`], from the last
+/// one's output gradient `d_h`: their parameters' gradients into `grads` and the first one's
+/// input gradient.
+pub(crate) fn blocks_backward(
+    weights: &[BlockWeights<'_>],
+    tapes: &[BlockTape],
+    mut d_h: Tensor,
+    grads: &mut HostGrads,
+) -> Tensor {
+    for (w, tape) in weights.iter().zip(tapes).rev() {
+        let mut g = Vec::with_capacity(12);
+        d_h = Block::backward_taped(w, tape, &d_h, &mut g);
+        for (param, g) in w.params().into_iter().zip(g) {
+            grads.push(param, g.view_as(param));
+        }
+    }
+    d_h
+}
+
 /// What [`Transformer::backward_taped`] needs of a [`Transformer::forward_taped`].
 pub struct TransformerTape {
     /// The embedded input `[B, T, d]`, attached to autograd's graph (the input layer, the
@@ -435,22 +454,11 @@ impl Transformer {
         }
         let size = tape.embedded.size();
         let d_embedded = tch::no_grad(|| {
-            let mut d_h = grad
+            let d_h = grad
                 .to_kind(Kind::Float)
                 .contiguous()
                 .view([-1, self.config.width]);
-            let mut block_grads: Vec<Vec<Tensor>> = Vec::with_capacity(weights.len());
-            for (w, block) in weights.iter().zip(&tape.blocks).rev() {
-                let mut g = Vec::with_capacity(12);
-                d_h = Block::backward_taped(w, block, &d_h, &mut g);
-                block_grads.push(g);
-            }
-            for (w, g) in weights.iter().zip(block_grads.into_iter().rev()) {
-                for (param, g) in w.params().into_iter().zip(g) {
-                    grads.push(param, g.view_as(param));
-                }
-            }
-            d_h.view(size.as_slice())
+            blocks_backward(&weights, &tape.blocks, d_h, &mut grads).view(size.as_slice())
         });
         // d/dx sum(x * g) = g: autograd carries the embedded input's gradient on.
         if tape.embedded.requires_grad() {
@@ -461,21 +469,21 @@ impl Transformer {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::nn::dropout::with_seed_stream;
     use crate::nn::transformer::TransformerConfig;
     use tch::nn;
 
     /// The largest difference between two tensors, over the larger of their scales.
-    fn relative_gap(a: &Tensor, b: &Tensor) -> f64 {
+    pub(crate) fn relative_gap(a: &Tensor, b: &Tensor) -> f64 {
         let gap = (a - b).abs().max().double_value(&[]);
         let scale = a.abs().max().double_value(&[]).max(1e-12);
         gap / scale
     }
 
     /// The parameters by name with their gradients.
-    fn grads_of(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    pub(crate) fn grads_of(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
         let mut grads: Vec<(String, Tensor)> = vs
             .variables()
             .into_iter()

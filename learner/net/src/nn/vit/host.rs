@@ -12,7 +12,7 @@
 use super::Vit;
 use crate::host::is_host_f32;
 use crate::nn::transformer::host::{
-    host_blocks, linear, linear_weight_grads, AttentionShape, BlockTape, HostGrads,
+    blocks_backward, host_blocks, linear, linear_weight_grads, AttentionShape, BlockTape, HostGrads,
 };
 use crate::nn::transformer::{Block, BlockWeights};
 use tch::{Device, Kind, Tensor};
@@ -101,13 +101,8 @@ impl Vit {
         let per_side = c.image / c.patch;
         let (patches_per_image, tokens) = (per_side * per_side, per_side * per_side + 1);
         tch::no_grad(|| {
-            let mut d_h = grad.to_kind(Kind::Float).contiguous();
-            let mut block_grads: Vec<Vec<Tensor>> = Vec::with_capacity(weights.len());
-            for (w, block) in weights.iter().zip(&tape.blocks).rev() {
-                let mut g = Vec::with_capacity(12);
-                d_h = Block::backward_taped(w, block, &d_h, &mut g);
-                block_grads.push(g);
-            }
+            let d_h = grad.to_kind(Kind::Float).contiguous();
+            let d_h = blocks_backward(&weights, &tape.blocks, d_h, &mut grads);
             // tokens = [cls; patches W^T + b] + position.
             let d_tokens = d_h.view([tape.images, tokens, c.width]);
             let d_position = d_tokens.sum_dim_intlist(0, true, Kind::Float);
@@ -124,11 +119,6 @@ impl Vit {
             }
             grads.push(&self.cls, d_cls);
             grads.push(&self.position, d_position);
-            for (w, g) in weights.iter().zip(block_grads.into_iter().rev()) {
-                for (param, g) in w.params().into_iter().zip(g) {
-                    grads.push(param, g.view_as(param));
-                }
-            }
         });
         grads
     }
@@ -138,26 +128,9 @@ impl Vit {
 mod tests {
     use super::*;
     use crate::nn::dropout::with_seed_stream;
+    use crate::nn::transformer::host::tests::{grads_of, relative_gap};
     use crate::nn::vit::VitConfig;
     use tch::nn;
-
-    /// The largest difference between two tensors, over the larger of their scales.
-    fn relative_gap(a: &Tensor, b: &Tensor) -> f64 {
-        let gap = (a - b).abs().max().double_value(&[]);
-        let scale = a.abs().max().double_value(&[]).max(1e-12);
-        gap / scale
-    }
-
-    /// The ViT's parameters by name with their gradients.
-    fn grads_of(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
-        let mut grads: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .map(|(name, t)| (name, t.grad().copy()))
-            .collect();
-        grads.sort_by(|a, b| a.0.cmp(&b.0));
-        grads
-    }
 
     /// The pass by hand against autograd's: the same embeddings and the same parameter
     /// gradients, with dropout on (so with the same masks) and off.
