@@ -398,7 +398,7 @@ impl Transformer {
     /// [`Transformer::forward`] with the blocks written out by hand, keeping their tape: the
     /// output (through the final LayerNorm, if any) is built on a fresh leaf that requires grad,
     /// for [`Transformer::backward_taped`] once the leaf's gradient is in. The input layer runs
-    /// through autograd, so the gradient reaches the step embeddings as before. None where the
+    /// through autograd, which carries the gradient on to the step embeddings. None where the
     /// pass does not apply ([`host_blocks`], or `x` off the CPU).
     pub fn forward_taped(&self, x: &Tensor, train: bool) -> Option<(Tensor, TransformerTape)> {
         let weights = host_blocks(&self.blocks, self.config.width)?;
@@ -408,7 +408,7 @@ impl Transformer {
         let (b, t, _) = x.size3().ok()?;
         let d = self.config.width;
         let embedded = self.embed(x, &self.position.narrow(0, 0, t), train);
-        let leaf = tch::no_grad(|| {
+        let (h, blocks) = tch::no_grad(|| {
             let mut h = embedded.to_kind(Kind::Float).contiguous().view([b * t, d]);
             let mut blocks = Vec::with_capacity(weights.len());
             for w in &weights {
@@ -426,7 +426,6 @@ impl Transformer {
             }
             (h.view([b, t, d]), blocks)
         });
-        let (h, blocks) = leaf;
         let leaf = h.set_requires_grad(true);
         let out = self.output(leaf.shallow_clone());
         Some((
