@@ -36,7 +36,8 @@ pub struct BackboneHalves {
 /// Backbone features of a batch, `[B, T, d]`, and what the backward of its halves needs.
 pub struct Features {
     joint: Tensor,
-    /// Each half's features (attached to the backbone's graph) and the leaf copy of it that
+    /// Each half's features (attached to the backbone's graph, or the leaf its blocks by hand
+    /// handed out) and the leaf copy of it that
     /// `joint` is made of, with the tape of its passes by hand; none where the batch was not split.
     halves: Option<[(Tensor, Tensor, HandTape); 2]>,
     /// The tape of the passes by hand of the unsplit batch.
@@ -79,10 +80,7 @@ impl BackboneHalves {
         Self {
             thread,
             split,
-            by_hand: ByHand {
-                vit: true,
-                backbone: true,
-            },
+            by_hand: ByHand::ALL,
         }
     }
 
@@ -119,8 +117,7 @@ impl BackboneHalves {
     /// Features of whole episodes without a graph (a target network's pass).
     pub fn features_no_grad(&self, net: &TapNetwork, fields: &[Tensor], train: bool) -> Tensor {
         match self.halves_of(fields) {
-            // `detach`: a pass by hand hands out its output as a leaf that requires grad.
-            None => tch::no_grad(|| net.features_taped(fields, train, self.by_hand).0).detach(),
+            None => tch::no_grad(|| net.features_taped(fields, train, self.by_hand).0),
             Some(halves) => {
                 let [(h0, _), (h1, _)] = self.run_halves(net, halves, train, true);
                 Tensor::cat(&[h0, h1], 0)
@@ -185,7 +182,7 @@ impl BackboneHalves {
                 if no_grad {
                     // The passes by hand are faster without a graph too; the tape is dropped.
                     let (h, _) = tch::no_grad(|| net.features_taped(&fields, train, by_hand));
-                    (h.detach(), HandTape::default())
+                    (h, HandTape::default())
                 } else {
                     net.features_taped(&fields, train, by_hand)
                 }

@@ -248,6 +248,12 @@ pub struct ByHand {
 }
 
 impl ByHand {
+    /// Every pass by hand that applies.
+    pub const ALL: Self = Self {
+        vit: true,
+        backbone: true,
+    };
+
     /// Everything through autograd.
     pub const NONE: Self = Self {
         vit: false,

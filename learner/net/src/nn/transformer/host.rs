@@ -365,18 +365,21 @@ pub(crate) fn host_blocks(blocks: &[Block], width: i64) -> Option<Vec<BlockWeigh
     (all_host && dropout_ok && heads_ok && !weights.is_empty()).then_some(weights)
 }
 
-/// The backward of blocks run one after the other by [`Block::forward_taped`], from the last
-/// one's output gradient `d_h`: their parameters' gradients into `grads` and the first one's
-/// input gradient.
+/// The backward of blocks run one after the other by [`Block::forward_taped`] (which
+/// [`host_blocks`] admitted, so not checked again), from the last one's output gradient `d_h`:
+/// their parameters' gradients into `grads` and the first one's input gradient.
 pub(crate) fn blocks_backward(
-    weights: &[BlockWeights<'_>],
+    blocks: &[Block],
     tapes: &[BlockTape],
     mut d_h: Tensor,
     grads: &mut HostGrads,
 ) -> Tensor {
-    for (w, tape) in weights.iter().zip(tapes).rev() {
+    for (block, tape) in blocks.iter().zip(tapes).rev() {
+        let w = block
+            .weights()
+            .expect("a block that ran by hand has its weights");
         let mut g = Vec::with_capacity(12);
-        d_h = Block::backward_taped(w, tape, &d_h, &mut g);
+        d_h = Block::backward_taped(&w, tape, &d_h, &mut g);
         for (param, g) in w.params().into_iter().zip(g) {
             grads.push(param, g.view_as(param));
         }
@@ -396,8 +399,8 @@ pub struct TransformerTape {
 
 impl Transformer {
     /// [`Transformer::forward`] with the blocks written out by hand, keeping their tape: the
-    /// output (through the final LayerNorm, if any) is built on a fresh leaf that requires grad,
-    /// for [`Transformer::backward_taped`] once the leaf's gradient is in. The input layer runs
+    /// output (through the final LayerNorm, if any) is built on a fresh leaf, which requires
+    /// grad where the input's graph does, for [`Transformer::backward_taped`] once the leaf's gradient is in. The input layer runs
     /// through autograd, which carries the gradient on to the step embeddings. None where the
     /// pass does not apply ([`host_blocks`], or `x` off the CPU).
     pub fn forward_taped(&self, x: &Tensor, train: bool) -> Option<(Tensor, TransformerTape)> {
@@ -426,7 +429,9 @@ impl Transformer {
             }
             (h.view([b, t, d]), blocks)
         });
-        let leaf = h.set_requires_grad(true);
+        // A leaf wants a gradient where autograd's graph (the input layer's) can carry it on:
+        // not in a pass without one (a target network's, under `no_grad`).
+        let leaf = h.set_requires_grad(embedded.requires_grad());
         let out = self.output(leaf.shallow_clone());
         Some((
             out,
@@ -445,9 +450,6 @@ impl Transformer {
     pub fn backward_taped(&self, tape: TransformerTape) -> HostGrads {
         let mut grads = HostGrads::default();
         let grad = tape.leaf.grad();
-        let Some(weights) = host_blocks(&self.blocks, self.config.width) else {
-            return grads;
-        };
         if !grad.defined() {
             return grads;
         }
@@ -457,7 +459,7 @@ impl Transformer {
                 .to_kind(Kind::Float)
                 .contiguous()
                 .view([-1, self.config.width]);
-            blocks_backward(&weights, &tape.blocks, d_h, &mut grads).view(size.as_slice())
+            blocks_backward(&self.blocks, &tape.blocks, d_h, &mut grads).view(size.as_slice())
         });
         // d/dx sum(x * g) = g: autograd carries the embedded input's gradient on.
         if tape.embedded.requires_grad() {

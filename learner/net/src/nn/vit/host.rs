@@ -94,15 +94,12 @@ impl Vit {
     /// every parameter's gradient, for [`HostGrads::apply`].
     pub fn backward_taped(&self, tape: VitTape, grad: &Tensor) -> HostGrads {
         let mut grads = HostGrads::default();
-        let Some(weights) = self.host_weights() else {
-            return grads;
-        };
         let c = self.config;
         let per_side = c.image / c.patch;
         let (patches_per_image, tokens) = (per_side * per_side, per_side * per_side + 1);
         tch::no_grad(|| {
             let d_h = grad.to_kind(Kind::Float).contiguous();
-            let d_h = blocks_backward(&weights, &tape.blocks, d_h, &mut grads);
+            let d_h = blocks_backward(&self.blocks, &tape.blocks, d_h, &mut grads);
             // tokens = [cls; patches W^T + b] + position.
             let d_tokens = d_h.view([tape.images, tokens, c.width]);
             let d_position = d_tokens.sum_dim_intlist(0, true, Kind::Float);
